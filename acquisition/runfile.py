@@ -1,0 +1,433 @@
+"""The consolidated HDF5 run file: written from the journals, read lazily.
+
+:func:`write_run` converts a run directory's journals into one HDF5 file (it is both
+the recorder's finalisation and the crash recovery: the journals are the truth, the
+HDF5 file a product). It writes to ``<out>.partial`` and renames, so a reader never
+sees a half-written file. :func:`open_run` opens a run file lazily, checks the schema
+and version, and turns HDF5 read failures (bad Fletcher-32 chunk checksum, truncated
+file) into :class:`~acquisition.errors.FormatError` naming the dataset. The layout is
+documented in ``docs/format.md``.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ultrasound import __version__
+
+from .errors import FormatError
+from .journal import KIND_GAP, KIND_RECORD, fsync_dir, scan_segment, segment_paths
+from .records import Record
+
+__all__ = ["SCHEMA", "SCHEMA_VERSION", "GAP_DTYPE", "RUN_FILE_NAME", "StreamReport",
+           "RunReport", "write_run", "open_run", "RunFile", "StreamView"]
+
+SCHEMA = "rhinous.run"
+SCHEMA_VERSION = 1
+RUN_FILE_NAME = "run.h5"
+#: Gap table row: host-time interval without data, the sequence numbers around it, why.
+GAP_DTYPE = np.dtype([("t_start_ns", "<i8"), ("t_end_ns", "<i8"), ("seq_before", "<i8"),
+                      ("seq_after", "<i8"), ("reason", "S96")])
+_CHUNK_BYTES = 1 << 20
+
+
+def _h5py():
+    import h5py
+    return h5py
+
+
+@dataclass
+class StreamReport:
+    """What the conversion found for one stream."""
+
+    name: str
+    records: int = 0
+    segments: int = 0
+    bad_frames: int = 0
+    skipped_bytes: int = 0
+    torn_tail_bytes: int = 0
+    torn_segment: str | None = None
+    rejected: int = 0
+    gaps: int = 0
+    first_seq: int | None = None
+    last_seq: int | None = None
+    errors: list[str] = field(default_factory=list)
+
+
+@dataclass
+class RunReport:
+    """Result of :func:`write_run`: the output file and one report per stream."""
+
+    out: Path
+    streams: dict[str, StreamReport]
+
+    @property
+    def records(self) -> int:
+        return sum(s.records for s in self.streams.values())
+
+    @property
+    def torn_tail_bytes(self) -> int:
+        return sum(s.torn_tail_bytes for s in self.streams.values())
+
+    def summary(self) -> str:
+        """Human-readable multi-line summary."""
+        lines = [f"wrote {self.out}: {self.records} records in {len(self.streams)} stream(s)"]
+        for s in self.streams.values():
+            seqs = "" if s.first_seq is None else f", seq {s.first_seq}..{s.last_seq}"
+            line = f"  {s.name}: {s.records} records from {s.segments} segment(s){seqs}, {s.gaps} gap(s)"
+            if s.torn_tail_bytes:
+                line += f"; torn tail of {s.torn_tail_bytes} bytes in {s.torn_segment} (discarded)"
+            if s.bad_frames:
+                line += f"; {s.bad_frames} corrupt frame(s), {s.skipped_bytes} bytes skipped"
+            if s.rejected:
+                line += f"; {s.rejected} record(s) rejected"
+            lines.append(line)
+            lines.extend(f"    ! {e}" for e in s.errors)
+        return "\n".join(lines)
+
+
+class _StreamWriter:
+    """Appends records of one stream to chunked, resizable, checksummed datasets."""
+
+    def __init__(self, group, header: dict):
+        self.g = group
+        self.dtype = np.dtype(header["dtype"])
+        self.shape = tuple(int(s) for s in header["shape"])
+        row_bytes = max(1, int(np.prod(self.shape, dtype=np.int64)) * self.dtype.itemsize)
+        rows = int(max(1, min(4096, _CHUNK_BYTES // row_bytes)))
+        kw = dict(fletcher32=True)
+        self.data = group.create_dataset("data", shape=(0, *self.shape), maxshape=(None, *self.shape),
+                                         dtype=self.dtype, chunks=(rows, *[max(1, s) for s in self.shape]), **kw)
+        self.data.attrs["units"] = header.get("units", "")
+        self.seq = group.create_dataset("seq", (0,), maxshape=(None,), dtype="<i8", chunks=(4096,), **kw)
+        self.t_host = group.create_dataset("t_host_ns", (0,), maxshape=(None,), dtype="<i8",
+                                           chunks=(4096,), **kw)
+        self.t_host.attrs["units"] = "ns"
+        self.t_host.attrs["clock"] = "host monotonic (time.monotonic_ns)"
+        self.t_dev = group.create_dataset("t_device", (0,), maxshape=(None,), dtype="<f8",
+                                          chunks=(4096,), **kw)
+        self.t_dev.attrs["units"] = "s"
+        self.t_dev.attrs["missing"] = "NaN"
+        self.meta = group.create_dataset("meta_json", (0,), maxshape=(None,), dtype="u1",
+                                         chunks=(65536,), **kw)
+        self.meta.attrs["encoding"] = "utf-8 JSON objects, concatenated; see meta_offsets"
+        self.meta_off = group.create_dataset("meta_offsets", (1,), maxshape=(None,), dtype="<i8",
+                                             chunks=(4096,), data=np.zeros(1, "<i8"), **kw)
+        self.rows = rows
+        self.n = 0
+        self.n_meta = 0
+        self._buf: list = []
+
+    def add(self, fr) -> None:
+        self._buf.append(fr)
+        if len(self._buf) >= self.rows:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self._buf:
+            return
+        k = len(self._buf)
+        n0, n1 = self.n, self.n + k
+        block = np.empty((k, *self.shape), self.dtype)
+        for i, fr in enumerate(self._buf):
+            block[i] = fr.array()
+        self.data.resize(n1, axis=0)
+        self.data[n0:n1] = block
+        for ds, vals in ((self.seq, [f.seq for f in self._buf]),
+                         (self.t_host, [f.t_host_ns for f in self._buf]),
+                         (self.t_dev, [np.nan if f.t_device is None else f.t_device for f in self._buf])):
+            ds.resize(n1, axis=0)
+            ds[n0:n1] = vals
+        metas = [json.dumps(f.descr.get("meta", {}), separators=(",", ":")).encode() for f in self._buf]
+        blob = np.frombuffer(b"".join(metas), dtype="u1")
+        ends = self.n_meta + np.cumsum([len(m) for m in metas])
+        self.meta.resize(self.n_meta + blob.size, axis=0)
+        if blob.size:
+            self.meta[self.n_meta:] = blob
+        self.meta_off.resize(n1 + 1, axis=0)
+        self.meta_off[n0 + 1:n1 + 1] = ends
+        self.n_meta += blob.size
+        self.n = n1
+        self._buf = []
+
+
+def _stream_header(stream_dir: Path, segs: list[Path]) -> dict | None:
+    js = stream_dir / "stream.json"
+    if js.exists():
+        try:
+            return json.loads(js.read_text())
+        except ValueError:
+            pass
+    return None
+
+
+def write_run(run_dir: os.PathLike, out: os.PathLike | None = None) -> RunReport:
+    """Build the run's HDF5 file from its journals.
+
+    Parameters
+    ----------
+    run_dir : path
+        A run directory written by :class:`~acquisition.recorder.Recorder` (it holds
+        ``run.json`` and ``journal/<stream>/seg-*.rjl``).
+    out : path, optional
+        Output file; default ``run_dir/run.h5``. Written as ``<out>.partial`` first and
+        renamed, so an existing file is only replaced by a complete one.
+
+    Returns
+    -------
+    RunReport
+        Records recovered per stream, torn tails, corrupt frames, gaps.
+
+    Example
+    -------
+    >>> report = write_run("runs/2026-12-14T04")    # doctest: +SKIP
+    >>> print(report.summary())                     # doctest: +SKIP
+    """
+    h5py = _h5py()
+    run_dir = Path(run_dir)
+    jdir = run_dir / "journal"
+    if not jdir.is_dir():
+        raise FormatError(f"{run_dir} is not a rhinous run directory: {jdir} is missing")
+    out = Path(out) if out is not None else run_dir / RUN_FILE_NAME
+    run_meta: dict = {}
+    rj = run_dir / "run.json"
+    if rj.exists():
+        try:
+            run_meta = json.loads(rj.read_text())
+        except ValueError as exc:
+            raise FormatError(f"{rj} is not valid JSON: {exc}") from None
+    tmp = out.with_name(out.name + ".partial")
+    reports: dict[str, StreamReport] = {}
+    with h5py.File(tmp, "w") as f:
+        f.attrs["schema"] = SCHEMA
+        f.attrs["schema_version"] = SCHEMA_VERSION
+        f.attrs["rhinous_version"] = __version__
+        f.attrs["written_utc"] = _dt.datetime.now(_dt.timezone.utc).isoformat()
+        f.attrs["run_json"] = json.dumps(run_meta)
+        f.attrs["source"] = "journal conversion"
+        streams = f.create_group("streams")
+        for sdir in sorted(p for p in jdir.iterdir() if p.is_dir()):
+            rep = StreamReport(sdir.name)
+            reports[sdir.name] = rep
+            segs = segment_paths(sdir)
+            rep.segments = len(segs)
+            header = _stream_header(sdir, segs)
+            scans = []
+            for sp in segs:
+                sc = scan_segment(sp)
+                if sc.error:
+                    rep.errors.append(sc.error)
+                if header is None and sc.header is not None:
+                    header = sc.header
+                scans.append(sc)
+                rep.bad_frames += sc.bad_frames
+                rep.skipped_bytes += sc.skipped_bytes
+                if sc.torn_tail_bytes:
+                    rep.torn_tail_bytes += sc.torn_tail_bytes
+                    rep.torn_segment = sp.name
+            if header is None:
+                rep.errors.append(f"{sdir}: no readable stream header (stream.json or segment); skipped")
+                continue
+            g = streams.create_group(sdir.name)
+            g.attrs["units"] = header.get("units", "")
+            g.attrs["description"] = header.get("description", "")
+            g.attrs["payload_dtype"] = header["dtype"]
+            g.attrs["payload_shape"] = list(header["shape"])
+            g.attrs["attrs_json"] = json.dumps(header.get("attrs", {}))
+            w = _StreamWriter(g, header)
+            gaps: list[tuple] = []
+            last = None
+            for sc in scans:
+                for fr in sc.frames:
+                    if fr.kind == KIND_GAP:
+                        gp = fr.descr["gap"]
+                        gaps.append((gp["t_start_ns"], gp["t_end_ns"], gp["seq_before"],
+                                     gp["seq_after"], gp["reason"].encode()[:96]))
+                        continue
+                    if fr.kind != KIND_RECORD:
+                        continue
+                    if (fr.descr["dtype"] != w.dtype.str or tuple(fr.descr["shape"]) != w.shape
+                            or (last is not None and fr.seq <= last.seq)):
+                        rep.rejected += 1
+                        continue
+                    if last is not None and fr.seq > last.seq + 1 and not any(
+                            g_[2] == last.seq and g_[3] == fr.seq for g_ in gaps):
+                        gaps.append((last.t_host_ns, fr.t_host_ns, last.seq, fr.seq,
+                                     b"sequence jump (records missing from the journal)"))
+                    w.add(fr)
+                    if rep.first_seq is None:
+                        rep.first_seq = fr.seq
+                    last = fr
+                sc.frames = []
+            w.flush()
+            rep.records = w.n
+            rep.last_seq = None if last is None else last.seq
+            g.attrs["n_records"] = w.n
+            gt = np.array(gaps, dtype=GAP_DTYPE)
+            gds = g.create_dataset("gaps", data=gt, maxshape=(None,), chunks=(256,), fletcher32=True)
+            gds.attrs["units"] = "t_*: ns host monotonic; seq_*: -1 when unknown"
+            rep.gaps = len(gt)
+    with open(tmp, "rb+") as fh:
+        os.fsync(fh.fileno())
+    os.replace(tmp, out)
+    fsync_dir(out.parent)
+    return RunReport(out, reports)
+
+
+# ---------------------------------------------------------------------------------- reading
+class StreamView:
+    """Lazy access to one stream of a run file; datasets are read only when indexed.
+
+    Attributes ``data``, ``seq``, ``t_host_ns``, ``t_device`` are the h5py datasets
+    (use :meth:`read` for checked reads); ``units`` is the payload unit.
+    """
+
+    def __init__(self, run: "RunFile", name: str, group):
+        self._run = run
+        self.name = name
+        self.group = group
+        need = ("data", "seq", "t_host_ns", "t_device", "meta_json", "meta_offsets", "gaps")
+        for key in need:
+            if key not in group:
+                raise FormatError(f"{run.path}: dataset /streams/{name}/{key} is missing "
+                                  f"(schema {SCHEMA} v{SCHEMA_VERSION} requires {', '.join(need)})")
+        self.data = group["data"]
+        self.seq = group["seq"]
+        self.t_host_ns = group["t_host_ns"]
+        self.t_device = group["t_device"]
+        n = self.data.shape[0]
+        for key in ("seq", "t_host_ns", "t_device"):
+            if group[key].shape != (n,):
+                raise FormatError(f"{run.path}: dataset /streams/{name}/{key} has shape "
+                                  f"{group[key].shape}, expected ({n},) to match data")
+        if group["meta_offsets"].shape != (n + 1,):
+            raise FormatError(f"{run.path}: dataset /streams/{name}/meta_offsets has shape "
+                              f"{group['meta_offsets'].shape}, expected ({n + 1},)")
+        self.units = str(group.attrs.get("units", ""))
+
+    def __len__(self) -> int:
+        return int(self.data.shape[0])
+
+    def read(self, key: str = "data", sel=slice(None)) -> np.ndarray:
+        """Read ``sel`` of dataset ``key``, raising :class:`FormatError` naming it on corruption."""
+        ds = self.group[key]
+        try:
+            return ds[sel]
+        except (OSError, RuntimeError, KeyError) as exc:
+            raise FormatError(f"{self._run.path}: dataset {ds.name} is corrupted or truncated "
+                              f"(read of {sel!r} failed: {exc})") from None
+
+    @property
+    def gaps(self) -> np.ndarray:
+        """The gap table (structured array with :data:`GAP_DTYPE` fields)."""
+        return self.read("gaps")
+
+    def metadata(self, i: int) -> dict:
+        """Metadata dict of record ``i``."""
+        off = self.read("meta_offsets", slice(i, i + 2))
+        if len(off) != 2:
+            raise IndexError(f"record {i} out of range for stream {self.name!r} with {len(self)} records")
+        raw = self.read("meta_json", slice(int(off[0]), int(off[1]))).tobytes()
+        try:
+            return json.loads(raw) if raw else {}
+        except ValueError as exc:
+            raise FormatError(f"{self._run.path}: /streams/{self.name}/meta_json row {i} is not JSON: "
+                              f"{exc}") from None
+
+    def record(self, i: int) -> Record:
+        """Record ``i`` as a :class:`~acquisition.records.Record`."""
+        n = len(self)
+        if not -n <= i < n:
+            raise IndexError(f"record {i} out of range for stream {self.name!r} with {n} records")
+        i %= n
+        td = float(self.read("t_device", i))
+        return Record(self.name, int(self.read("seq", i)), int(self.read("t_host_ns", i)),
+                      None if np.isnan(td) else td, self.read("data", i), self.metadata(i))
+
+    def verify(self) -> int:
+        """Read every chunk of every dataset (checks all Fletcher-32 sums); returns records."""
+        for key in ("seq", "t_host_ns", "t_device", "meta_json", "meta_offsets", "gaps"):
+            self.read(key)
+        rows = max(1, self.data.chunks[0] if self.data.chunks else 1024)
+        for i in range(0, len(self), rows):
+            self.read("data", slice(i, i + rows))
+        return len(self)
+
+
+class RunFile:
+    """A run file opened read-only; ``run[name]`` gives a :class:`StreamView`.
+
+    Example
+    -------
+    >>> with open_run("run/run.h5") as run:     # doctest: +SKIP
+    ...     rf = run["rf"]; print(len(rf), rf.read("data", 0).shape)
+    """
+
+    def __init__(self, path: os.PathLike):
+        h5py = _h5py()
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise FormatError(f"{self.path}: no such run file")
+        try:
+            self.h5 = h5py.File(self.path, "r")
+        except OSError as exc:
+            raise FormatError(f"{self.path} is not a readable HDF5 file (truncated or corrupted): "
+                              f"{exc}") from None
+        try:
+            schema = self.h5.attrs.get("schema")
+            version = self.h5.attrs.get("schema_version")
+            if schema != SCHEMA:
+                raise FormatError(f"{self.path}: root attribute 'schema' is {schema!r}, expected {SCHEMA!r}")
+            if version is None or int(version) != SCHEMA_VERSION:
+                raise FormatError(f"{self.path}: root attribute 'schema_version' is {version!r}; this "
+                                  f"reader handles version {SCHEMA_VERSION}")
+            if "streams" not in self.h5:
+                raise FormatError(f"{self.path}: group /streams is missing")
+            self.metadata = json.loads(self.h5.attrs.get("run_json", "{}"))
+            self._views = {name: StreamView(self, name, self.h5["streams"][name])
+                           for name in self.h5["streams"]}
+        except (OSError, KeyError, ValueError) as exc:
+            self.h5.close()
+            if isinstance(exc, FormatError):
+                raise
+            raise FormatError(f"{self.path}: HDF5 structure is damaged: {exc}") from None
+        except BaseException:
+            self.h5.close()
+            raise
+
+    @property
+    def streams(self) -> list[str]:
+        return list(self._views)
+
+    def __getitem__(self, name: str) -> StreamView:
+        try:
+            return self._views[name]
+        except KeyError:
+            raise KeyError(f"{self.path} has no stream {name!r}; streams: {self.streams}") from None
+
+    def __contains__(self, name) -> bool:
+        return name in self._views
+
+    def verify(self) -> dict[str, int]:
+        """Read all data of all streams; returns records per stream or raises FormatError."""
+        return {n: v.verify() for n, v in self._views.items()}
+
+    def close(self) -> None:
+        self.h5.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def open_run(path: os.PathLike) -> RunFile:
+    """Open a run file lazily (see :class:`RunFile`); raises :class:`FormatError` if unusable."""
+    return RunFile(path)
