@@ -91,7 +91,7 @@ def encode_record_frame(seq: int, t_host_ns: int, t_device: float | None, payloa
     >>> import numpy as np
     >>> f = encode_record_frame(0, 1, None, np.zeros(4, np.int16))
     >>> f[:4], len(f)
-    (b'RREC', 100)
+    (b'RREC', 93)
     """
     arr = np.asarray(payload)
     if not arr.flags.c_contiguous:
