@@ -1,0 +1,264 @@
+"""Tests of the pulse-echo forward model against independent truths.
+
+Truths used: the geometric arrival time (r_i + r_j) / c, the spreading law, the analytic
+attenuated Gaussian checked against an FFT application of exp(-a L f^2), the analytic
+sinc * cos directivity, reciprocity, linear superposition of time-shifted FMC rows, the
+realised noise level, and the image-source echo R / (2 z) of a smooth plane (Kirchhoff).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.signal import hilbert
+
+from ultrasound.array import LinearArray, load_probe
+from ultrasound.errors import DataError, GeometryError, ParameterError, RhinousError, ShapeError
+from ultrasound.medium import Medium
+from ultrasound.simulate import (SurfaceScatterers, add_noise, attenuated_pulse, debris_slug,
+                                 full_matrix, mesh_scatterers, plane_mesh, pulse_sigma_t,
+                                 signal_level, time_axis, tone_burst, transmit)
+
+C = 1480.0
+NO_ATT = Medium(C, 0.0)
+
+
+@pytest.fixture(scope="session")
+def arr7():
+    return LinearArray(7, 2.5e-3, 4e6, element_width=1.0e-3, bandwidth=0.6)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def warm_jit(arr7):
+    """Compile (or load from cache) every kernel variant once per session."""
+    full_matrix(arr7, [[0.02, 0.0, 0.0]], c=C, fs=40e6, n_samples=64)
+    transmit(arr7, np.zeros(7), [[0.02, 0.0, 0.0]], c=C, fs=40e6, n_samples=64)
+    v, f = plane_mesh((0.02, 0, 0), (-1, 0, 0), (2e-3, 2e-3))
+    s = mesh_scatterers(v, f, spacing=1e-3)
+    full_matrix(arr7, s, c=C, fs=40e6, n_samples=64)
+    transmit(arr7, np.zeros(7), s, c=C, fs=40e6, n_samples=64)
+
+
+def envelope_peak_time(x, fs, t0=0.0):
+    """Time of the envelope maximum, refined by a parabola through log-envelope (exact for a Gaussian)."""
+    env = np.abs(hilbert(np.asarray(x, dtype=np.float64)))
+    k = int(np.argmax(env))
+    y0, y1, y2 = np.log(env[k - 1: k + 2])
+    frac = 0.5 * (y0 - y2) / (y0 - 2 * y1 + y2)
+    peak = math.exp(y1 - 0.25 * (y0 - y2) * frac)
+    return t0 + (k + frac) / fs, peak
+
+
+# -- pulse ---------------------------------------------------------------------------
+
+def test_tone_burst_spectrum_bandwidth():
+    f0, bw, fs = 4e6, 0.6, 200e6
+    t, p = tone_burst(f0, bw, fs, n_sigma=6.0)
+    assert p[len(p) // 2] == pytest.approx(1.0)
+    spec = np.abs(np.fft.rfft(p, 1 << 16))
+    f = np.fft.rfftfreq(1 << 16, 1 / fs)
+    half = f[spec >= 0.5 * spec.max()]
+    assert f[np.argmax(spec)] == pytest.approx(f0, rel=2e-3)
+    assert (half.max() - half.min()) / f0 == pytest.approx(bw, rel=5e-3)
+
+
+def test_time_axis():
+    t = time_axis(5, 10e6, 2e-6)
+    assert np.allclose(t, 2e-6 + np.arange(5) * 1e-7)
+
+
+def test_attenuated_pulse_matches_fft_filter():
+    """The closed-form attenuated pulse equals the FFT application of exp(-a L f^2)."""
+    f0, bw, fs, a, L = 8e6, 0.6, 400e6, 2e-13, 0.3       # strong loss: beta - 1 = 0.28
+    n = 1 << 14
+    t = (np.arange(n) - n // 2) / fs
+    st = pulse_sigma_t(f0, bw)
+    p = np.exp(-0.5 * (t / st) ** 2) * np.cos(2 * np.pi * f0 * t)
+    f = np.fft.fftfreq(n, 1 / fs)
+    ref = np.real(np.fft.ifft(np.fft.fft(np.fft.ifftshift(p)) * np.exp(-a * L * f**2)))
+    ref = np.fft.fftshift(ref)
+    amp, fc, st2 = attenuated_pulse(f0, bw, a, L)
+    model = amp * np.exp(-0.5 * (t / st2) ** 2) * np.cos(2 * np.pi * fc * t)
+    assert np.max(np.abs(model - ref)) < 2e-3 * np.max(np.abs(ref))
+    assert fc < f0 and st2 > st
+
+
+# -- point scatterers ------------------------------------------------------------------
+
+def test_arrival_time_matches_geometry(arr7):
+    fs = 40e6
+    rng = np.random.default_rng(3)
+    pt = np.array([[0.035, 0.004, 0.0]])
+    d = full_matrix(arr7, pt, c=C, fs=fs, n_samples=2400, t0=2e-6, medium=Medium(C))
+    r = np.linalg.norm(arr7.positions - pt, axis=1)
+    for i, j in [(0, 0), (0, 6), (3, 5), tuple(rng.integers(0, 7, 2))]:
+        t_est, _ = envelope_peak_time(d[i, j], fs, t0=2e-6)
+        assert abs(t_est - (r[i] + r[j]) / C) < 1.0 / (10 * fs)
+
+
+def test_reciprocity(arr7):
+    rng = np.random.default_rng(0)
+    pts = np.column_stack([rng.uniform(0.01, 0.05, 20), rng.uniform(-0.01, 0.01, 20), np.zeros(20)])
+    d = full_matrix(arr7, pts, rng.uniform(0.2, 1.0, 20), c=C, fs=40e6, n_samples=3000)
+    assert np.abs(d).max() > 0
+    assert np.array_equal(d, d.transpose(1, 0, 2))
+
+
+def test_spreading_law():
+    one = LinearArray(1, 1e-3, 4e6, element_width=1e-3)
+    fs = 40e6
+    peaks = []
+    for z in (0.02, 0.05):
+        d = full_matrix(one, [[z, 0, 0]], c=C, fs=fs, n_samples=3000, medium=NO_ATT)
+        peaks.append(envelope_peak_time(d[0, 0], fs)[1])
+    assert peaks[0] / peaks[1] == pytest.approx((0.05 / 0.02) ** 2, rel=2e-3)
+    d = full_matrix(one, [[0.02, 0, 0]], c=C, fs=fs, n_samples=3000, medium=NO_ATT, spreading=False)
+    assert envelope_peak_time(d[0, 0], fs)[1] == pytest.approx(1.0, rel=2e-3)
+
+
+def test_attenuation_factor():
+    one = LinearArray(1, 1e-3, 8e6, element_width=1e-3, bandwidth=0.6)
+    fs, z = 80e6, 0.08
+    med = Medium(C, alpha_coeff=1e-13)
+    a = full_matrix(one, [[z, 0, 0]], c=C, fs=fs, n_samples=9000, medium=med, spreading=False)
+    b = full_matrix(one, [[z, 0, 0]], c=C, fs=fs, n_samples=9000, medium=NO_ATT, spreading=False)
+    L, sf = 2 * z, 0.6 * 8e6 / (2 * math.sqrt(2 * math.log(2)))
+    beta = 1 + 2 * 1e-13 * L * sf**2
+    expect = math.exp(-1e-13 * L * 8e6**2 / beta) / math.sqrt(beta)
+    ratio = envelope_peak_time(a[0, 0], fs)[1] / envelope_peak_time(b[0, 0], fs)[1]
+    assert ratio == pytest.approx(expect, rel=2e-3)
+    # other power law: amplitude factor exp(-alpha(f0) L), pulse shape unchanged
+    med1 = Medium(C, alpha_coeff=2e-7, alpha_power=1.0)
+    c1 = full_matrix(one, [[z, 0, 0]], c=C, fs=fs, n_samples=9000, medium=med1, spreading=False)
+    assert np.allclose(c1, b * math.exp(-2e-7 * 8e6 * L), atol=1e-6)
+
+
+def test_directivity_ratio():
+    w, f0 = 1.0e-3, 4e6
+    one = LinearArray(1, 1e-3, f0, element_width=w)
+    fs, r = 40e6, 0.03
+    lam = C / f0
+    peaks = {}
+    for th in (0.0, 0.3):
+        pt = [[r * math.cos(th), r * math.sin(th), 0.0]]
+        d = full_matrix(one, pt, c=C, fs=fs, n_samples=2000, medium=NO_ATT)
+        peaks[th] = envelope_peak_time(d[0, 0], fs)[1]
+    x = w * math.sin(0.3) / lam
+    dth = math.sin(math.pi * x) / (math.pi * x) * math.cos(0.3)
+    assert peaks[0.3] / peaks[0.0] == pytest.approx(dth**2, rel=2e-3)
+    # behind the face: no echo
+    d = full_matrix(one, [[-0.03, 0, 0]], c=C, fs=fs, n_samples=2000)
+    assert not np.any(d)
+
+
+def test_dual_plane_uses_14_elements():
+    s = load_probe("rhinous-dual-4mhz")
+    pt = np.array([[0.03, 0.002, -0.006]])
+    d = full_matrix(s, pt, c=C, fs=40e6, n_samples=2000)
+    assert d.shape == (14, 14, 2000)
+    r = np.linalg.norm(s.positions - pt, axis=1)
+    t_est, _ = envelope_peak_time(d[2, 10], 40e6)
+    assert abs(t_est - (r[2] + r[10]) / C) < 1 / (10 * 40e6)
+
+
+def test_snr_realised(arr7):
+    pts = [[0.03, 0.0, 0.0], [0.04, 0.003, 0.0]]
+    clean = full_matrix(arr7, pts, c=C, fs=40e6, n_samples=3000)
+    noisy = full_matrix(arr7, pts, c=C, fs=40e6, n_samples=3000, snr_db=12.0, rng=7)
+    again = full_matrix(arr7, pts, c=C, fs=40e6, n_samples=3000, snr_db=12.0, rng=7)
+    assert np.array_equal(noisy, again)
+    noise = noisy.astype(np.float64) - clean
+    snr = 20 * math.log10(signal_level(clean) / noise.std())
+    assert abs(snr - 12.0) < 0.5
+    with pytest.raises(DataError):
+        add_noise(np.zeros((3, 100)), 10.0)
+
+
+# -- delay-law shots -------------------------------------------------------------------
+
+def test_transmit_superposition(arr7):
+    """A delayed shot equals sum_i apod_i * FMC[i, j](t - d_i) (each row simulated with t0 - d_i)."""
+    rng = np.random.default_rng(1)
+    pts = np.column_stack([rng.uniform(0.02, 0.04, 5), rng.uniform(-5e-3, 5e-3, 5), np.zeros(5)])
+    amps = rng.uniform(0.5, 1.5, 5)
+    delays = rng.uniform(0.0, 1.3e-6, 7)
+    apod = rng.uniform(0.2, 1.0, 7)
+    fs, ns, t0 = 40e6, 2500, 1e-6
+    shot = transmit(arr7, delays, pts, amps, c=C, fs=fs, n_samples=ns, t0=t0, apodization=apod)
+    ref = np.zeros((7, ns))
+    for i in range(7):
+        ref += apod[i] * full_matrix(arr7, pts, amps, c=C, fs=fs, n_samples=ns, t0=t0 - delays[i])[i]
+    assert shot.shape == (7, ns)
+    assert np.max(np.abs(shot - ref)) < 1e-5 * np.max(np.abs(ref))
+
+
+def test_transmit_batched_equals_loop(arr7):
+    rng = np.random.default_rng(2)
+    n_shots = 4
+    pts = np.column_stack([rng.uniform(0.02, 0.04, 30), rng.uniform(-5e-3, 5e-3, 30),
+                           np.zeros(30)])
+    moving = pts[None] + np.arange(n_shots)[:, None, None] * np.array([1e-5, 2e-6, 0.0])
+    delays = rng.uniform(0.0, 1e-6, (n_shots, 7))
+    out = transmit(arr7, delays, moving, c=C, fs=40e6, n_samples=2200)
+    assert out.shape == (n_shots, 7, 2200)
+    for s in range(n_shots):
+        one = transmit(arr7, delays[s], moving[s], c=C, fs=40e6, n_samples=2200)
+        assert np.array_equal(out[s], one)
+    # shared delays over per-shot scatterers
+    out2 = transmit(arr7, delays[0], moving, c=C, fs=40e6, n_samples=2200)
+    assert np.array_equal(out2[0], out[0])
+
+
+# -- bad input -------------------------------------------------------------------------
+
+@pytest.mark.parametrize("kw, exc", [
+    (dict(fs=8e6), ParameterError),          # fs <= 2 f0
+    (dict(fs=7e6), ParameterError),
+    (dict(n_samples=0), ParameterError),
+    (dict(n_samples=2.5), ParameterError),
+    (dict(c=-1.0), ParameterError),
+    (dict(t0=float("nan")), ParameterError),
+    (dict(snr_db=float("inf")), ParameterError),
+    (dict(medium=Medium(1500.0)), ParameterError),   # disagrees with c
+])
+def test_bad_parameters(arr7, kw, exc):
+    args = dict(c=C, fs=40e6, n_samples=100)
+    args.update(kw)
+    with pytest.raises(exc) as info:
+        full_matrix(arr7, [[0.03, 0, 0]], **args)
+    assert isinstance(info.value, RhinousError)
+
+
+def test_nyquist_message_names_numbers(arr7):
+    with pytest.raises(ParameterError, match="fs = 8e\\+06 Hz.*2 \\* f0 = 8e\\+06"):
+        full_matrix(arr7, [[0.03, 0, 0]], c=C, fs=8e6, n_samples=100)
+
+
+def test_bad_shapes_and_data(arr7):
+    kw = dict(c=C, fs=40e6, n_samples=100)
+    with pytest.raises(ShapeError):
+        full_matrix(arr7, [[0.03, 0]], **kw)
+    with pytest.raises(ShapeError):
+        full_matrix(arr7, np.zeros((2, 3, 3)) + 0.03, **kw)
+    with pytest.raises(ShapeError):
+        full_matrix(arr7, [[0.03, 0, 0]], [1.0, 2.0], **kw)
+    with pytest.raises(DataError):
+        full_matrix(arr7, [[np.nan, 0, 0]], **kw)
+    with pytest.raises(DataError):
+        full_matrix(arr7, [[0.03, 0, 0]], [np.inf], **kw)
+    with pytest.raises(GeometryError):
+        full_matrix(arr7, [arr7.positions[0]], **kw)
+    with pytest.raises(GeometryError):
+        full_matrix("probe", [[0.03, 0, 0]], **kw)
+    with pytest.raises(ShapeError):
+        transmit(arr7, np.zeros(6), [[0.03, 0, 0]], **kw)
+    with pytest.raises(DataError):
+        transmit(arr7, np.full(7, np.nan), [[0.03, 0, 0]], **kw)
+    with pytest.raises(ShapeError):
+        transmit(arr7, np.zeros((3, 7)), np.zeros((4, 1, 3)) + 0.03, **kw)
+    with pytest.raises(ShapeError):
+        transmit(arr7, np.zeros(7), [[0.03, 0, 0]], apodization=np.ones(5), **kw)
+    with pytest.raises(ParameterError):
+        tone_burst(4e6, 0.6, 8e6)

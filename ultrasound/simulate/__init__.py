@@ -1,0 +1,33 @@
+"""Pulse-echo forward model of the phased-array sensor (linear acoustics, numba-accelerated).
+
+The ground truth of the imaging, Doppler and fusion tests and the engine of the simulated
+pulser-receiver. See ``docs/simulator.md`` for the physics and its sources.
+
+Public API
+----------
+tone_burst(f0, bandwidth, fs, *, n_sigma=4.0) -> (t, p)
+time_axis(n_samples, fs, t0=0.0) -> t
+full_matrix(array, scatterers, amplitudes=None, *, c, fs, n_samples, ...) -> (n_tx, n_rx, n_samples)
+transmit(array, delays, scatterers, amplitudes=None, *, c, fs, n_samples, ...) -> (..., n_rx, n_samples)
+add_noise(data, snr_db, *, rng=None), signal_level(data)
+mesh_scatterers(vertices, faces, *, spacing, ...) -> SurfaceScatterers
+plane_mesh(center, normal, size), debris_slug(size, *, position, roughness, seed)
+
+Examples
+--------
+>>> from ultrasound.array import load_probe
+>>> from ultrasound.simulate import full_matrix
+>>> sensor = load_probe("rhinous-dual-4mhz")
+>>> data = full_matrix(sensor.upper, [[0.04, 0.002, 0.0085]], c=1482.0, fs=40e6, n_samples=3000)
+>>> data.shape
+(7, 7, 3000)
+"""
+
+from .forward import add_noise, full_matrix, signal_level, transmit
+from .pulse import attenuated_pulse, pulse_sigma_f, pulse_sigma_t, time_axis, tone_burst
+from .scene import (SurfaceScatterers, debris_slug, mesh_scatterers, plane_mesh,
+                    reflection_coefficient)
+
+__all__ = ["tone_burst", "time_axis", "full_matrix", "transmit", "add_noise", "signal_level",
+           "attenuated_pulse", "pulse_sigma_f", "pulse_sigma_t", "SurfaceScatterers",
+           "mesh_scatterers", "plane_mesh", "debris_slug", "reflection_coefficient"]
