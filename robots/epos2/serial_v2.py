@@ -1,0 +1,347 @@
+"""MAXON SERIAL V2 framing (EPOS2 over USB): encode, decode, CRC and byte stuffing.
+
+Frame on the wire::
+
+    DLE(0x90) STX(0x02) OpCode Len Data[2*Len] CRC(lo, hi)
+
+``Len`` counts 16-bit data words; multi-byte values are little-endian. The CRC is
+CRC-CCITT (polynomial 0x1021, initial value 0, no reflection) over the frame's 16-bit
+words, each MSB first: word 0 = ``Len << 8 | OpCode``, then the data words, then one zero
+word in the CRC place (the manual's "augmented" formulation). A frame is valid when the
+same computation with the received CRC in that place gives 0. Every 0x90 byte after the
+DLE STX header (CRC included) is doubled on the wire.
+
+The codec is pure (bytes in, bytes out); the device exchange lives in
+:mod:`robots.epos2.driver`.
+"""
+
+from __future__ import annotations
+
+import binascii
+import struct
+from dataclasses import dataclass
+
+from acquisition.errors import ProtocolError
+from ultrasound.errors import ParameterError
+
+__all__ = ["DLE", "STX", "OP_READ_OBJECT", "OP_WRITE_OBJECT", "OP_RESPONSE", "MAX_WORDS",
+           "Frame", "crc_ccitt_words", "frame_crc", "encode_frame", "decode_frame",
+           "FrameDecoder", "read_object_request", "write_object_request",
+           "parse_read_object_request", "parse_write_object_request",
+           "read_object_response", "write_object_response",
+           "parse_read_object_response", "parse_write_object_response"]
+
+DLE = 0x90
+STX = 0x02
+#: ReadObject (expedited, up to 4 data bytes).
+OP_READ_OBJECT = 0x60
+#: WriteObject (expedited, up to 4 data bytes).
+OP_WRITE_OBJECT = 0x68
+#: OpCode of every answer frame.
+OP_RESPONSE = 0x00
+#: Largest data length, in 16-bit words, the protocol allows.
+MAX_WORDS = 143
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One decoded MAXON SERIAL V2 frame: ``opcode`` and the unstuffed ``data`` bytes."""
+
+    opcode: int
+    data: bytes
+
+    @property
+    def n_words(self) -> int:
+        """Data length in 16-bit words."""
+        return len(self.data) // 2
+
+
+def crc_ccitt_words(words) -> int:
+    """CRC-CCITT (0x1021, init 0) over 16-bit words, MSB first, exactly as the manual states it.
+
+    This is the bit-by-bit reference: the caller includes the zero word (or the received
+    CRC) at the end. :func:`frame_crc` computes the same value with a C table.
+
+    Parameters
+    ----------
+    words : iterable of int
+        16-bit words, 0..65535.
+
+    Returns
+    -------
+    int
+        The 16-bit CRC.
+
+    Example
+    -------
+    >>> hex(crc_ccitt_words([0x0260, 0xB001, 0x0030, 0x0000]))
+    '0x622e'
+    """
+    crc = 0
+    for w in words:
+        w = int(w)
+        if not 0 <= w <= 0xFFFF:
+            raise ParameterError(f"CRC word = {w!r} must be in [0, 65535]")
+        shifter = 0x8000
+        while shifter:
+            carry = crc & 0x8000
+            crc = (crc << 1) & 0xFFFF
+            if w & shifter:
+                crc |= 1
+            if carry:
+                crc ^= 0x1021
+            shifter >>= 1
+    return crc
+
+
+def _crc_bytes(opcode: int, data: bytes) -> bytes:
+    """The frame's words as the CRC sees them: (Len, OpCode), then each data word hi, lo."""
+    out = bytearray((len(data) // 2, opcode))
+    for i in range(0, len(data), 2):
+        out.append(data[i + 1])
+        out.append(data[i])
+    return bytes(out)
+
+
+def frame_crc(opcode: int, data: bytes) -> int:
+    """CRC of a frame (opcode + data, zero word in the CRC place); same as :func:`crc_ccitt_words`.
+
+    Example
+    -------
+    >>> hex(frame_crc(0x60, bytes([0x01, 0xB0, 0x30, 0x00])))
+    '0x622e'
+    """
+    return binascii.crc_hqx(_crc_bytes(opcode, data), 0)
+
+
+def _check_payload(opcode: int, data: bytes) -> bytes:
+    if not 0 <= int(opcode) <= 0xFF:
+        raise ParameterError(f"opcode = {opcode!r} must be in [0, 255]")
+    data = bytes(data)
+    if len(data) % 2:
+        raise ParameterError(f"data length = {len(data)} bytes must be a whole number of 16-bit words")
+    if len(data) // 2 > MAX_WORDS:
+        raise ParameterError(f"data length = {len(data) // 2} words exceeds the maximum {MAX_WORDS}")
+    return data
+
+
+def encode_frame(opcode: int, data: bytes) -> bytes:
+    """Encode one frame for the wire (header, payload, CRC, 0x90 stuffing).
+
+    Parameters
+    ----------
+    opcode : int
+        OpCode byte (e.g. :data:`OP_READ_OBJECT`).
+    data : bytes
+        Payload, an even number of bytes (at most ``2 * MAX_WORDS``).
+
+    Returns
+    -------
+    bytes
+        The stuffed frame.
+
+    Example
+    -------
+    >>> encode_frame(0x60, bytes([0x01, 0xB0, 0x30, 0x00])).hex(" ")
+    '90 02 60 02 01 b0 30 00 2e 62'
+    """
+    data = _check_payload(opcode, data)
+    crc = frame_crc(opcode, data)
+    body = bytes((opcode, len(data) // 2)) + data + struct.pack("<H", crc)
+    return bytes((DLE, STX)) + body.replace(b"\x90", b"\x90\x90")
+
+
+def decode_frame(wire: bytes) -> Frame:
+    """Decode exactly one stuffed frame; raises :class:`ProtocolError` on any defect.
+
+    Strict: besides the CRC, the bytes must hold one complete frame and nothing else, so a
+    corrupted length or a destroyed 0x90 pair (which shifts the frame end) is refused even
+    when the shifted bytes happen to pass the 16-bit CRC.
+
+    Example
+    -------
+    >>> f = decode_frame(bytes.fromhex("90 02 00 04 00 00 00 00 01 90 90 00 00 9a 5c"))
+    >>> f.opcode, f.data.hex()
+    (0, '0000000001900000')
+    """
+    dec = FrameDecoder()
+    frames = dec.feed(bytes(wire))
+    if dec.errors:
+        raise ProtocolError(f"bad MAXON SERIAL V2 frame {bytes(wire)[:32].hex(' ')}: {dec.last_error}")
+    if len(frames) != 1 or dec.pending or dec.discarded:
+        raise ProtocolError(f"expected exactly one complete frame in {len(wire)} bytes, got "
+                            f"{len(frames)} frame(s), {dec.pending} pending and {dec.discarded} stray byte(s)")
+    return frames[0]
+
+
+class FrameDecoder:
+    """Incremental decoder for a byte stream; resynchronises on DLE STX after any error.
+
+    ``feed(chunk)`` returns the frames completed by ``chunk``. Frames whose CRC, length or
+    stuffing is wrong are dropped and counted in :attr:`errors` (message in
+    :attr:`last_error`); a decoder never accepts a frame whose CRC check is not 0.
+
+    Example
+    -------
+    >>> d = FrameDecoder()
+    >>> wire = encode_frame(0x68, bytes(8))
+    >>> d.feed(wire[:5]), len(d.feed(wire[5:]))
+    ([], 1)
+    """
+
+    def __init__(self):
+        self.errors = 0
+        self.last_error = ""
+        #: bytes dropped outside any frame (noise, or the tail of a frame whose length was corrupted)
+        self.discarded = 0
+        self._reset()
+
+    def _reset(self):
+        self._state = "idle"     # idle, dle, body
+        self._body = bytearray()  # unstuffed bytes after STX
+        self._esc = False
+
+    @property
+    def pending(self) -> int:
+        """Bytes of an incomplete frame held so far."""
+        return 0 if self._state == "idle" else len(self._body) + 1
+
+    def _fail(self, why: str):
+        self.errors += 1
+        self.last_error = why
+        self._reset()
+
+    def feed(self, chunk: bytes) -> list[Frame]:
+        out: list[Frame] = []
+        for b in bytes(chunk):
+            st = self._state
+            if st == "idle":
+                if b == DLE:
+                    self._state = "dle"
+                else:
+                    self.discarded += 1
+                continue
+            if st == "dle":
+                if b == STX:
+                    self._state = "body"
+                    self._body = bytearray()
+                    self._esc = False
+                else:
+                    self.discarded += 1
+                    if b != DLE:
+                        self.discarded += 1
+                        self._state = "idle"
+                continue
+            # body: unstuff
+            if self._esc:
+                self._esc = False
+                if b == DLE:
+                    self._body.append(DLE)
+                elif b == STX:
+                    # a lone DLE followed by STX: a new frame starts; the old one was cut short
+                    self._fail("frame truncated by a new DLE STX")
+                    self._state = "body"
+                    continue
+                else:
+                    self._fail(f"lone 0x90 followed by 0x{b:02x} (stuffing error)")
+                    continue
+            elif b == DLE:
+                self._esc = True
+                continue
+            else:
+                self._body.append(b)
+            body = self._body
+            if len(body) >= 2:
+                n_words = body[1]
+                if n_words > MAX_WORDS:
+                    self._fail(f"length {n_words} words exceeds the maximum {MAX_WORDS}")
+                    continue
+                total = 2 + 2 * n_words + 2
+                if len(body) == total:
+                    opcode, data = body[0], bytes(body[2:2 + 2 * n_words])
+                    crc_rx = body[-2] | (body[-1] << 8)
+                    full = _crc_bytes(opcode, data) + bytes((crc_rx >> 8, crc_rx & 0xFF))
+                    if binascii.crc_hqx(full, 0) != 0:
+                        self._fail(f"CRC mismatch: received 0x{crc_rx:04x}, "
+                                   f"computed 0x{frame_crc(opcode, data):04x}")
+                        continue
+                    out.append(Frame(opcode, data))
+                    self._reset()
+        return out
+
+
+# --- ReadObject / WriteObject payloads ---------------------------------------------------
+
+def _check_address(node_id: int, index: int, subindex: int):
+    if not 0 <= int(node_id) <= 127:
+        raise ParameterError(f"node_id = {node_id!r} must be in [0, 127] (0 = the USB-connected unit)")
+    if not 0 <= int(index) <= 0xFFFF:
+        raise ParameterError(f"index = {index!r} must be in [0x0000, 0xFFFF]")
+    if not 0 <= int(subindex) <= 0xFF:
+        raise ParameterError(f"subindex = {subindex!r} must be in [0, 255]")
+
+
+def read_object_request(node_id: int, index: int, subindex: int) -> bytes:
+    """Wire bytes of a ReadObject (0x60) request.
+
+    Example
+    -------
+    >>> read_object_request(1, 0x30B0, 0).hex(" ")
+    '90 02 60 02 01 b0 30 00 2e 62'
+    """
+    _check_address(node_id, index, subindex)
+    return encode_frame(OP_READ_OBJECT, struct.pack("<BHB", node_id, index, subindex))
+
+
+def write_object_request(node_id: int, index: int, subindex: int, value: bytes) -> bytes:
+    """Wire bytes of a WriteObject (0x68) request; ``value`` is 1..4 bytes, zero-padded to 4."""
+    _check_address(node_id, index, subindex)
+    value = bytes(value)
+    if not 1 <= len(value) <= 4:
+        raise ParameterError(f"WriteObject value length = {len(value)} bytes must be in [1, 4]")
+    return encode_frame(OP_WRITE_OBJECT, struct.pack("<BHB", node_id, index, subindex) + value.ljust(4, b"\0"))
+
+
+def parse_read_object_request(frame: Frame) -> tuple[int, int, int]:
+    """``(node_id, index, subindex)`` of a ReadObject frame."""
+    if frame.opcode != OP_READ_OBJECT or len(frame.data) != 4:
+        raise ProtocolError(f"not a ReadObject request: opcode 0x{frame.opcode:02x}, {len(frame.data)} bytes")
+    return struct.unpack("<BHB", frame.data)
+
+
+def parse_write_object_request(frame: Frame) -> tuple[int, int, int, bytes]:
+    """``(node_id, index, subindex, value4)`` of a WriteObject frame."""
+    if frame.opcode != OP_WRITE_OBJECT or len(frame.data) != 8:
+        raise ProtocolError(f"not a WriteObject request: opcode 0x{frame.opcode:02x}, {len(frame.data)} bytes")
+    node, index, sub = struct.unpack("<BHB", frame.data[:4])
+    return node, index, sub, frame.data[4:]
+
+
+def read_object_response(error_code: int, value: bytes) -> bytes:
+    """Wire bytes of a ReadObject answer (error code, 4 data bytes).
+
+    Example
+    -------
+    >>> read_object_response(0, (0x9001).to_bytes(4, "little")).hex(" ")
+    '90 02 00 04 00 00 00 00 01 90 90 00 00 9a 5c'
+    """
+    return encode_frame(OP_RESPONSE, struct.pack("<I", error_code) + bytes(value).ljust(4, b"\0")[:4])
+
+
+def write_object_response(error_code: int) -> bytes:
+    """Wire bytes of a WriteObject answer (error code only)."""
+    return encode_frame(OP_RESPONSE, struct.pack("<I", error_code))
+
+
+def parse_read_object_response(frame: Frame) -> tuple[int, bytes]:
+    """``(error_code, value4)`` of a ReadObject answer."""
+    if frame.opcode != OP_RESPONSE or len(frame.data) != 8:
+        raise ProtocolError(f"not a ReadObject answer: opcode 0x{frame.opcode:02x}, {len(frame.data)} bytes (8 expected)")
+    return struct.unpack("<I", frame.data[:4])[0], frame.data[4:]
+
+
+def parse_write_object_response(frame: Frame) -> int:
+    """``error_code`` of a WriteObject answer."""
+    if frame.opcode != OP_RESPONSE or len(frame.data) != 4:
+        raise ProtocolError(f"not a WriteObject answer: opcode 0x{frame.opcode:02x}, {len(frame.data)} bytes (4 expected)")
+    return struct.unpack("<I", frame.data)[0]

@@ -1,0 +1,161 @@
+"""MAXON SERIAL V2 codec: the manual's worked example, stuffing, round trips and fuzzing."""
+
+import random
+import struct
+
+import pytest
+
+from acquisition.errors import ProtocolError
+from robots.epos2 import serial_v2 as sv2
+from ultrasound.errors import ParameterError
+
+REQ = bytes.fromhex("90 02 60 02 01 B0 30 00 2E 62")
+REPLY = bytes.fromhex("90 02 00 04 00 00 00 00 01 90 90 00 00 9A 5C")
+
+
+def test_manual_worked_example_request():
+    assert sv2.read_object_request(1, 0x30B0, 0) == REQ
+    # the manual's word-wise formulation with a zero word in the CRC place
+    assert sv2.crc_ccitt_words([0x0260, 0xB001, 0x0030, 0x0000]) == 0x622E
+    # the check over the frame with the received CRC in place gives 0
+    assert sv2.crc_ccitt_words([0x0260, 0xB001, 0x0030, 0x622E]) == 0
+    f = sv2.decode_frame(REQ)
+    assert sv2.parse_read_object_request(f) == (1, 0x30B0, 0)
+
+
+def test_manual_worked_example_reply_with_stuffed_0x90():
+    assert sv2.read_object_response(0, (0x00009001).to_bytes(4, "little")) == REPLY
+    f = sv2.decode_frame(REPLY)
+    err, value = sv2.parse_read_object_response(f)
+    assert err == 0 and int.from_bytes(value, "little") == 0x00009001
+    words = [0x0400, 0x0000, 0x0000, 0x9001, 0x0000, 0x5C9A]
+    assert sv2.crc_ccitt_words(words) == 0
+
+
+def test_table_crc_matches_bitwise_reference():
+    rng = random.Random(1)
+    for _ in range(300):
+        n = rng.randrange(0, 20)
+        data = bytes(rng.randrange(256) for _ in range(2 * n))
+        op = rng.randrange(256)
+        words = [(n << 8) | op] + [data[i] | (data[i + 1] << 8) for i in range(0, 2 * n, 2)] + [0]
+        assert sv2.frame_crc(op, data) == sv2.crc_ccitt_words(words)
+
+
+def test_stuffing_doubles_every_0x90_after_header():
+    data = bytes([0x90, 0x90, 0x00, 0x90])
+    wire = sv2.encode_frame(0x90, data)
+    assert wire[:2] == b"\x90\x02"
+    body = wire[2:]
+    # opcode 0x90 and three data bytes 0x90 doubled; the unstuffed body never has a lone 0x90
+    assert body.startswith(b"\x90\x90\x02\x90\x90\x90\x90\x00\x90\x90")
+    assert sv2.decode_frame(wire) == sv2.Frame(0x90, data)
+
+
+def test_round_trip_random_frames_and_split_stream():
+    rng = random.Random(2)
+    frames = []
+    stream = bytearray(b"\x00\x13garbage\x90")
+    for _ in range(200):
+        n = rng.randrange(0, sv2.MAX_WORDS + 1)
+        data = bytes(rng.choice([0x90, 0x02, 0x00, rng.randrange(256)]) for _ in range(2 * n))
+        op = rng.randrange(256)
+        frames.append(sv2.Frame(op, data))
+        stream += sv2.encode_frame(op, data)
+    dec = sv2.FrameDecoder()
+    got = []
+    i = 0
+    while i < len(stream):
+        k = rng.randrange(1, 40)
+        got += dec.feed(stream[i:i + k])
+        i += k
+    assert got == frames
+
+
+def test_write_object_round_trip():
+    wire = sv2.write_object_request(3, 0x607A, 0, struct.pack("<i", -123456))
+    node, index, sub, value = sv2.parse_write_object_request(sv2.decode_frame(wire))
+    assert (node, index, sub) == (3, 0x607A, 0)
+    assert struct.unpack("<i", value)[0] == -123456
+    assert sv2.parse_write_object_response(sv2.decode_frame(sv2.write_object_response(0x06090011))) == 0x06090011
+
+
+def test_bad_arguments_raise_parameter_errors():
+    with pytest.raises(ParameterError, match="node_id"):
+        sv2.read_object_request(128, 0x6040, 0)
+    with pytest.raises(ParameterError, match="whole number"):
+        sv2.encode_frame(0x60, b"\x01")
+    with pytest.raises(ParameterError, match="maximum 143"):
+        sv2.encode_frame(0x60, bytes(2 * 144))
+    with pytest.raises(ParameterError, match=r"\[1, 4\]"):
+        sv2.write_object_request(0, 0x6040, 0, b"")
+    with pytest.raises(ProtocolError, match="CRC"):
+        sv2.decode_frame(REQ[:-1] + b"\x63")
+    with pytest.raises(ProtocolError):
+        sv2.decode_frame(REQ[:-3])
+
+
+def _corrupt(rng, wire: bytes) -> bytes:
+    """Bit errors the CRC-16 is guaranteed to catch, plus truncation and drop/duplication."""
+    b = bytearray(wire)
+    kind = rng.randrange(5)
+    nbits = 8 * len(b)
+    if kind == 0:                                    # one bit flip, anywhere after the header
+        p = rng.randrange(16, nbits)
+        b[p // 8] ^= 1 << (p % 8)
+    elif kind == 1:                                  # two bit flips
+        for p in rng.sample(range(16, nbits), 2):
+            b[p // 8] ^= 1 << (p % 8)
+    elif kind == 2:                                  # three bit flips (odd: x+1 divides 0x11021)
+        for p in rng.sample(range(16, nbits), 3):
+            b[p // 8] ^= 1 << (p % 8)
+    elif kind == 3:                                  # a burst of <= 16 bits
+        start = rng.randrange(16, nbits - 1)
+        length = rng.randrange(1, min(16, nbits - start) + 1)
+        burst = rng.getrandbits(length) | 1 | (1 << (length - 1))
+        for j in range(length):
+            if burst >> j & 1:
+                p = start + j
+                b[p // 8] ^= 1 << (p % 8)
+    else:                                            # truncation
+        b = b[:rng.randrange(0, len(b))]
+    return bytes(b)
+
+
+def test_100k_corrupted_frames_never_accepted():
+    rng = random.Random(5)
+    accepted_wrong = 0
+    templates = []
+    for _ in range(64):
+        n = rng.randrange(1, 8)
+        data = bytes(rng.choice([0x90, rng.randrange(256)]) for _ in range(2 * n))
+        templates.append(sv2.Frame(rng.choice([0x00, 0x60, 0x68]), data))
+    for i in range(100_000):
+        f = templates[i % len(templates)]
+        bad = _corrupt(rng, sv2.encode_frame(f.opcode, f.data))
+        try:
+            sv2.decode_frame(bad)
+        except ProtocolError:
+            continue
+        accepted_wrong += 1
+    assert accepted_wrong == 0
+
+
+def test_burst_across_stuffed_pair_is_refused():
+    # found by the fuzzer: a burst turning "90 90 90 90" into "90 90 e6 cb" shifts the frame end;
+    # the shifted bytes pass the CRC by chance, the stray tail byte gives it away
+    bad = bytes.fromhex("90 02 60 04 90 90 e6 cb fc 90 90 43 90 90 de 90 90 44 c3")
+    dec = sv2.FrameDecoder()
+    assert len(dec.feed(bad)) == 1 and dec.discarded == 1
+    with pytest.raises(ProtocolError, match="stray"):
+        sv2.decode_frame(bad)
+
+
+def test_random_garbage_no_crash_and_only_crc_valid_frames_out():
+    rng = random.Random(9)
+    dec = sv2.FrameDecoder()
+    for _ in range(2000):
+        chunk = bytes(rng.choice([0x90, 0x02, rng.randrange(256)]) for _ in range(rng.randrange(0, 64)))
+        for fr in dec.feed(chunk):
+            assert sv2.decode_frame(sv2.encode_frame(fr.opcode, fr.data)) == fr
+    assert dec.pending <= 2 + 2 * sv2.MAX_WORDS + 2 + 1
