@@ -262,3 +262,136 @@ def test_bad_shapes_and_data(arr7):
         transmit(arr7, np.zeros(7), [[0.03, 0, 0]], apodization=np.ones(5), **kw)
     with pytest.raises(ParameterError):
         tone_burst(4e6, 0.6, 8e6)
+
+
+# -- surfaces --------------------------------------------------------------------------
+
+def _plate_echo(array, tilt, z=0.02, spacing_frac=0.5, roughness=math.inf, directivity=True):
+    lam = C / array.f0
+    v, f = plane_mesh((z, 0, 0), (-math.cos(tilt), math.sin(tilt), 0.0), (0.012, 0.012))
+    s = mesh_scatterers(v, f, spacing=lam * spacing_frac, reflection=1.0, roughness=roughness,
+                        diffuse=0.0)
+    t0 = 2 * z / C - 10e-6
+    return full_matrix(array, s, c=C, fs=40e6, n_samples=1000, t0=t0, medium=NO_ATT,
+                       directivity=directivity), s
+
+
+def test_flat_plate_image_source_amplitude():
+    """Kirchhoff sum over a smooth plate at normal incidence = image-source echo R p(t - 2z/c) / (2z)."""
+    one = LinearArray(1, 1e-3, 4e6, element_width=1e-3)
+    z = 0.02
+    for spacing_frac in (0.25, 0.5):
+        d, _ = _plate_echo(one, 0.0, z, spacing_frac, directivity=False)
+        t, peak = envelope_peak_time(d[0, 0], 40e6, t0=2 * z / C - 10e-6)
+        assert peak * 2 * z == pytest.approx(1.0, abs=5e-3)
+        assert abs(t - 2 * z / C) < 1 / (10 * 40e6)
+
+
+def test_flat_plate_tilt_weakens_echo(arr7):
+    d0, _ = _plate_echo(arr7, 0.0)
+    d1, _ = _plate_echo(arr7, math.radians(20))
+    d2, _ = _plate_echo(arr7, math.radians(20), roughness=0.15)
+    p0 = np.abs(hilbert(d0[3, 3])).max()
+    p1 = np.abs(hilbert(d1[3, 3])).max()
+    p2 = np.abs(hilbert(d2[3, 3])).max()
+    assert p0 * 0.04 == pytest.approx(0.997, abs=0.01)   # R / (2 z) with directivity ~1
+    assert p1 < 0.05 * p0
+    assert p2 < p1
+    assert np.array_equal(d1, d1.transpose(1, 0, 2))
+
+
+def test_facet_lobe_and_back_face():
+    """One facet seen by one element: amplitude ratio = cos(psi) * lobe(psi); back face gives 0."""
+    one = LinearArray(1, 1e-3, 4e6, element_width=1e-3)
+    z, sig, fd = 0.03, 0.3, 0.1
+    peaks = {}
+    for psi in (0.0, 0.4):
+        s = SurfaceScatterers([[z, 0.0, 0.0]], [[-math.cos(psi), math.sin(psi), 0.0]], [1e-8],
+                              reflection=0.5, roughness=sig, diffuse=fd)
+        d = full_matrix(one, s, c=C, fs=40e6, n_samples=2000, medium=NO_ATT)
+        peaks[psi] = envelope_peak_time(d[0, 0], 40e6)[1]
+    lobe = (1 - fd) * math.exp(-0.4**2 / (2 * sig**2)) + fd * math.cos(0.4)
+    assert peaks[0.4] / peaks[0.0] == pytest.approx(math.cos(0.4) * lobe, rel=2e-3)
+    # normal incidence amplitude: R dA / (2 pi c) * |d/dt p| peak / z^2, |dp/dt|max ~ 2 pi f_eff
+    back = SurfaceScatterers([[z, 0.0, 0.0]], [[1.0, 0.0, 0.0]], [1e-8], reflection=0.5)
+    assert not np.any(full_matrix(one, back, c=C, fs=40e6, n_samples=2000))
+
+
+def test_surface_transmit_superposition(arr7):
+    v, f = plane_mesh((0.025, 0.001, 0), (-1, 0.2, 0), (0.006, 0.006))
+    s = mesh_scatterers(v, f, spacing=C / 4e6 / 2)
+    delays = np.linspace(0, 0.6e-6, 7)
+    shot = transmit(arr7, delays, s, c=C, fs=40e6, n_samples=1500, t0=25e-6)
+    ref = sum(full_matrix(arr7, s, c=C, fs=40e6, n_samples=1500, t0=25e-6 - delays[i])[i]
+              for i in range(7))
+    assert np.abs(ref).max() > 0
+    assert np.max(np.abs(shot - ref)) < 1e-5 * np.max(np.abs(ref))
+
+
+def test_mesh_scatterers_sampling():
+    v, f = plane_mesh((0.03, 0, 0), (-1, 0, 0), (0.01, 0.004))
+    s = mesh_scatterers(v, f, spacing=0.5e-3)
+    assert s.total_area == pytest.approx(0.01 * 0.004, rel=1e-12)
+    assert np.allclose(s.normals, [-1, 0, 0])
+    assert np.allclose(s.positions[:, 0], 0.03)
+    assert np.all(np.abs(s.positions[:, 1]) <= 0.005) and np.all(np.abs(s.positions[:, 2]) <= 0.002)
+    # sample density: about one per spacing^2 / 2 (triangular lattice of the longest edge)
+    nn = np.sort(np.linalg.norm(s.positions[:, None, :] - s.positions[None, :, :], axis=-1), axis=1)[:, 1]
+    assert nn.max() < 0.5e-3
+    s2 = mesh_scatterers(v, f, spacing=0.5e-3)
+    assert np.array_equal(s.positions, s2.positions)
+    assert s.reflection == pytest.approx((20e6 - 1.48e6) / (20e6 + 1.48e6))
+    culled = mesh_scatterers(v, f, spacing=0.5e-3, visible_from=[[0.0, 0.0, 0.0]])
+    assert len(culled) == len(s)
+    with pytest.raises(GeometryError):
+        mesh_scatterers(v, f, spacing=0.5e-3, visible_from=[[0.06, 0.0, 0.0]])
+    with pytest.raises(ParameterError):
+        mesh_scatterers(v, f, spacing=0.0)
+    with pytest.raises(ShapeError):
+        mesh_scatterers(v, [[0, 1, 7]], spacing=1e-3)
+    with pytest.raises(ParameterError):
+        mesh_scatterers(v, f, spacing=1e-6, max_samples=1000)
+    with pytest.raises(ParameterError):
+        full_matrix(LinearArray(7, 2.5e-3, 4e6), s, [1.0], c=C, fs=40e6, n_samples=10)
+
+
+def test_debris_slug_closed_and_deterministic():
+    v, f = debris_slug(position=(0.07, 0.0, 0.0), seed=4)
+    v2, f2 = debris_slug(position=(0.07, 0.0, 0.0), seed=4)
+    v3, _ = debris_slug(position=(0.07, 0.0, 0.0), seed=5)
+    assert np.array_equal(v, v2) and np.array_equal(f, f2) and not np.allclose(v, v3)
+    # closed, consistently wound 2-manifold: every directed edge once, its reverse once
+    edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    fwd = {tuple(e) for e in edges}
+    assert len(fwd) == len(edges) and all((b, a) in fwd for a, b in fwd)
+    # outward: divergence theorem volume > 0 and near the ellipsoid's 4/3 pi abc
+    c = v.mean(axis=0)
+    vol = np.einsum("ij,ij->i", v[f[:, 0]] - c, np.cross(v[f[:, 1]] - c, v[f[:, 2]] - c)).sum() / 6
+    assert vol == pytest.approx(4 / 3 * math.pi * 0.05 * 0.02 * 0.015, rel=0.15)
+    ext = v.max(axis=0) - v.min(axis=0)
+    assert ext[0] == pytest.approx(0.10, rel=0.15) and ext[1] == pytest.approx(0.04, rel=0.3)
+    assert np.allclose(c, (0.07, 0, 0), atol=3e-3)
+    smooth, _ = debris_slug(roughness=0.0)
+    r = ((smooth - (0.08, 0, 0)) / (0.05, 0.02, 0.015)) ** 2
+    assert np.allclose(r.sum(axis=1), 1.0)
+    with pytest.raises(ParameterError):
+        debris_slug(roughness=0.1)
+    with pytest.raises(ParameterError):
+        debris_slug(size=(0.1, -0.04, 0.03))
+
+
+def test_debris_echo_starts_at_nearest_surface():
+    """Rugged slug below the sensor: the first strong monostatic echo comes from the nearest facet."""
+    one = LinearArray(1, 1e-3, 2e6, element_width=1e-3, bandwidth=0.6)
+    lam = C / 2e6
+    v, f = debris_slug(size=(0.04, 0.03, 0.02), position=(0.045, 0.0, 0.0), roughness=1e-3,
+                       correlation=6e-3, n_lon=48, n_lat=24, seed=2)
+    s = mesh_scatterers(v, f, spacing=lam / 2, visible_from=one.positions, roughness=0.5)
+    fs = 20e6
+    d = full_matrix(one, s, c=C, fs=fs, n_samples=1200, t0=30e-6, medium=NO_ATT)
+    env = np.abs(hilbert(d[0, 0].astype(np.float64)))
+    first = np.argmax(env > 0.3 * env.max())
+    r_min = np.min(np.linalg.norm(s.positions - one.positions[0], axis=1))
+    t_first = 30e-6 + first / fs
+    sig_t = pulse_sigma_t(2e6, 0.6)
+    assert -3 * sig_t < t_first - 2 * r_min / C < 2 * lam / C

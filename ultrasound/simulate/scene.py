@@ -123,13 +123,21 @@ def _mesh(vertices, faces):
 
 
 def mesh_scatterers(vertices, faces, *, spacing, z_debris=Z_DEBRIS_DEFAULT, reflection=None,
-                    roughness=0.3, diffuse=0.05, z_water=Z_WATER) -> SurfaceScatterers:
+                    roughness=0.3, diffuse=0.05, z_water=Z_WATER, visible_from=None,
+                    max_samples=20_000_000) -> SurfaceScatterers:
     """Sample a triangle mesh into surface scatterers at about ``spacing``.
 
     Each face is split into ``m**2`` congruent sub-triangles, ``m = ceil(longest edge /
     spacing)``, and one sample is placed at each sub-triangle's centroid with its area
-    (so the areas sum exactly to the mesh area). Deterministic. For coherent (Kirchhoff)
-    summation use ``spacing <= lambda / 4``; cost grows as area / spacing**2.
+    (so the areas sum exactly to the mesh area). Deterministic.
+
+    Spacing: the coherent (Kirchhoff) sum over a regular lattice aliases only when the
+    two-way phase gradient ``k (sin t_i + sin t_j) <= 2 k`` exceeds the lattice's spatial
+    Nyquist frequency, so ``spacing <= lambda / 2`` is the bound; ``lambda / 4`` is safe
+    for every angle (a 12 mm plate's echo changes by < 0.1 % from lambda/4 to lambda/2 at
+    normal incidence, by 8 % at 40 deg tilt). Cost grows as area / spacing**2: the
+    100 x 40 x 30 mm slug is 3e7 samples at lambda/3 for 8 MHz; cull with
+    ``visible_from`` and prefer lambda/2 for large meshes.
 
     Parameters
     ----------
@@ -149,6 +157,11 @@ def mesh_scatterers(vertices, faces, *, spacing, z_debris=Z_DEBRIS_DEFAULT, refl
         Diffuse (cos) floor fraction, 0 to 1 (default 0.05).
     z_water : float
         Water impedance, Rayl (default 1.48 MRayl).
+    visible_from : (m, 3) array_like, optional
+        Element positions (m): faces whose front side faces none of them are dropped
+        (back-face culling; it is not an occlusion test).
+    max_samples : int
+        Refuse (ParameterError) to make more samples than this (default 2e7, about 1.1 GB).
 
     Returns
     -------
@@ -170,12 +183,20 @@ def mesh_scatterers(vertices, faces, *, spacing, z_debris=Z_DEBRIS_DEFAULT, refl
     keep = dbl_area > 1e-18
     p0, p1, p2, cross, dbl_area = p0[keep], p1[keep], p2[keep], cross[keep], dbl_area[keep]
     normal = cross / dbl_area[:, None]
+    if visible_from is not None:
+        eye = points("visible_from", visible_from).reshape(-1, 3)
+        centroid = (p0 + p1 + p2) / 3.0
+        facing = np.einsum("fk,fek->fe", normal, eye[None, :, :] - centroid[:, None, :]) > 0.0
+        keep = facing.any(axis=1)
+        p0, p1, p2, normal, dbl_area = p0[keep], p1[keep], p2[keep], normal[keep], dbl_area[keep]
     edge = np.max(np.stack([np.linalg.norm(p1 - p0, axis=-1), np.linalg.norm(p2 - p1, axis=-1),
                             np.linalg.norm(p0 - p2, axis=-1)]), axis=0)
     m_face = np.maximum(1, np.ceil(edge / h - 1e-9)).astype(np.int64)
     total = int((m_face**2).sum())
-    if total > 50_000_000:
-        raise ParameterError(f"spacing = {h:g} m gives {total} samples (> 5e7); use a coarser spacing")
+    if total > int(max_samples):
+        raise ParameterError(f"spacing = {h:g} m gives {total} samples, more than max_samples = "
+                             f"{int(max_samples)}; use a coarser spacing, cull with visible_from, "
+                             f"or raise max_samples")
     pos_out, nrm_out, area_out = [], [], []
     for m in np.unique(m_face):
         sel = m_face == m
@@ -193,7 +214,7 @@ def mesh_scatterers(vertices, faces, *, spacing, z_debris=Z_DEBRIS_DEFAULT, refl
         nrm_out.append(np.repeat(normal[sel], uu.size, axis=0))
         area_out.append(np.repeat(0.5 * dbl_area[sel] / (m * m), uu.size))
     if not pos_out:
-        raise GeometryError("the mesh has no face with non-zero area")
+        raise GeometryError("the mesh has no face with non-zero area (facing visible_from, if given)")
     return SurfaceScatterers(np.concatenate(pos_out), np.concatenate(nrm_out), np.concatenate(area_out),
                              reflection=R, roughness=roughness, diffuse=diffuse)
 
