@@ -31,3 +31,10 @@ from .scene import (SurfaceScatterers, debris_slug, mesh_scatterers, plane_mesh,
 __all__ = ["tone_burst", "time_axis", "full_matrix", "transmit", "add_noise", "signal_level",
            "attenuated_pulse", "pulse_sigma_f", "pulse_sigma_t", "SurfaceScatterers",
            "mesh_scatterers", "plane_mesh", "debris_slug", "reflection_coefficient"]
+
+# UVP flow ensembles (issue 3, ultrasound/simulate/flow.py)
+from .flow import (Ensemble, FlowField, PoiseuillePipe, RoundJet, SolidBodyRotation, Uniform,  # noqa: E402
+                   WallSink, advect, ensemble, pulse_times)
+
+__all__ += ["ensemble", "Ensemble", "FlowField", "Uniform", "SolidBodyRotation", "PoiseuillePipe",
+            "WallSink", "RoundJet", "advect", "pulse_times"]

@@ -1,0 +1,629 @@
+"""UVP: measurement lines, range gates and the chain from RF ensembles to velocity vectors.
+
+Chain (per measurement line, one transmit per pulse, all elements of the sub-array
+receive)::
+
+    RF (n_pulses, n_rx, n_samples)
+      -> gated quadrature demodulation: for gate g and receiver i, ``n_sub`` IQ samples,
+         each the RF mixed with exp(-2j pi f0 t) and summed over one carrier period
+         (a boxcar that nulls the 2 f0 image), centred on the two-way time of the gate
+         for that receiver (transmit path + gate -> element i)
+      -> slow-time wall filter (regression or IIR, cut-off in Hz)
+      -> Kasai / Loupas / staggered-PRT / extended autocorrelation per (gate, receiver),
+         R averaged over the gate's sub-samples
+      -> validity (coherence |R(k)| / R(0) >= min_coherence) per channel
+      -> weighted least-squares vector per gate (:func:`ultrasound.vector.reconstruct`)
+
+Velocities: sensor frame, m/s; ``axial`` is the along-beam component, positive away
+from the probe.
+
+Physical limits: :func:`nyquist_velocity` ``c PRF / (4 f0)``, :func:`max_depth`
+``c / (2 PRF)``, their product ``c**2 / (8 f0)``. :func:`check_configuration` raises
+:class:`~ultrasound.errors.ConfigError` for a PRF too high for the deepest gate, a gate
+shorter than the pulse, an ensemble too short for the wall-filter cut-off, or gates
+outside the recorded samples.
+
+Examples
+--------
+>>> from ultrasound.uvp import nyquist_velocity, max_depth
+>>> round(nyquist_velocity(4e3, 4e6, 1480.0), 4), round(max_depth(4e3, 1480.0), 4)
+(0.37, 0.185)
+>>> round(nyquist_velocity(4e3, 4e6, 1480.0) * max_depth(4e3, 1480.0), 6)   # c**2 / (8 f0)
+0.06845
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+
+from . import clutter as _clutter
+from . import doppler as _doppler
+from ._validate import finite_array, in_range, positive
+from .array import LinearArray
+from .errors import BackendError, ConfigError, ParameterError, ShapeError
+from .vector import reconstruct, unit_vectors
+
+__all__ = ["nyquist_velocity", "max_depth", "max_prf", "depth_velocity_product", "pulse_length",
+           "MeasurementLine", "check_configuration", "gate_iq", "LineResult", "process_line",
+           "FlowMap", "flow_map"]
+
+
+def nyquist_velocity(prf, f0, c) -> float:
+    """Largest unambiguous along-beam speed of lag-1 pulsed Doppler, ``c PRF / (4 f0)`` (m/s).
+
+    Examples
+    --------
+    >>> round(nyquist_velocity(1480.0, 4e6, 1480.0), 4)
+    0.1369
+    """
+    return _doppler.nyquist_velocity(prf, f0, c)
+
+
+def max_depth(prf, c) -> float:
+    """Deepest range (m) whose echo returns before the next pulse, ``c / (2 PRF)``.
+
+    Examples
+    --------
+    >>> max_depth(1480.0, 1480.0)
+    0.5
+    """
+    return positive("c", c, "m/s") / (2.0 * positive("prf", prf, "Hz"))
+
+
+def max_prf(depth, c) -> float:
+    """Highest PRF (Hz) that reaches ``depth`` (m): ``c / (2 depth)``."""
+    return positive("c", c, "m/s") / (2.0 * positive("depth", depth, "m"))
+
+
+def depth_velocity_product(f0, c) -> float:
+    """The UVP trade-off ``v_Ny * P_max = c**2 / (8 f0)`` in m**2/s."""
+    return positive("c", c, "m/s") ** 2 / (8.0 * positive("f0", f0, "Hz"))
+
+
+def pulse_length(f0, bandwidth, c) -> float:
+    """Spatial (range) length of the two-way pulse, m: ``c T / 2`` with T its envelope FWHM.
+
+    For a Gaussian pulse of fractional -6 dB bandwidth ``bw``: ``T = 4 ln 2 / (pi bw f0)``.
+
+    Examples
+    --------
+    >>> round(pulse_length(4e6, 0.6, 1480.0) * 1e3, 3)
+    0.272
+    """
+    f0 = positive("f0", f0, "Hz")
+    bw = positive("bandwidth", bandwidth)
+    t = 4.0 * math.log(2.0) / (math.pi * bw * f0)
+    return positive("c", c, "m/s") * t / 2.0
+
+
+@dataclass(frozen=True, eq=False)
+class MeasurementLine:
+    """A measurement line of one linear (sub-)array and its range gates.
+
+    Parameters
+    ----------
+    array : LinearArray
+        Transmitting and receiving sub-array.
+    theta : float
+        Steering angle (rad, in the array plane, from the normal toward ``axis``).
+    transmit_element : int, optional
+        Fire this single element (the line starts at it) instead of a steered plane
+        wave from the array centre.
+    first_gate : float
+        Range of the first gate centre along the line, m.
+    gate_spacing : float
+        Centre-to-centre gate distance, m.
+    gate_length : float
+        Gate length along range, m (sets the number of IQ sub-samples per gate).
+    n_gates : int
+        Number of gates.
+    """
+
+    array: LinearArray
+    theta: float = 0.0
+    transmit_element: int | None = None
+    first_gate: float = 0.02
+    gate_spacing: float = 1e-3
+    gate_length: float = 1e-3
+    n_gates: int = 64
+    origin: np.ndarray = field(init=False, repr=False)
+    direction: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self):
+        if not isinstance(self.array, LinearArray):
+            raise ParameterError(f"array must be a LinearArray (one sub-array), got {type(self.array).__name__}")
+        in_range("theta", self.theta, -math.pi / 2, math.pi / 2, "rad", lo_open=True, hi_open=True)
+        positive("first_gate", self.first_gate, "m")
+        positive("gate_spacing", self.gate_spacing, "m")
+        positive("gate_length", self.gate_length, "m")
+        if isinstance(self.n_gates, bool) or int(self.n_gates) != self.n_gates or not 1 <= int(self.n_gates) <= 8192:
+            raise ParameterError(f"n_gates = {self.n_gates!r} must be an integer in [1, 8192]")
+        object.__setattr__(self, "n_gates", int(self.n_gates))
+        a = self.array
+        u = math.cos(self.theta) * np.asarray(a.normal) + math.sin(self.theta) * np.asarray(a.axis)
+        if self.transmit_element is None:
+            o = np.asarray(a.origin, dtype=np.float64)
+        else:
+            e = self.transmit_element
+            if isinstance(e, bool) or int(e) != e or not 0 <= int(e) < a.n_elements:
+                raise ParameterError(f"transmit_element = {e!r} must be an integer in [0, {a.n_elements - 1}]")
+            object.__setattr__(self, "transmit_element", int(e))
+            o = a.positions[int(e)].copy()
+        object.__setattr__(self, "origin", o)
+        object.__setattr__(self, "direction", u)
+
+    @property
+    def ranges(self) -> np.ndarray:
+        """Gate-centre ranges along the line, m, (n_gates,)."""
+        return self.first_gate + self.gate_spacing * np.arange(self.n_gates)
+
+    @property
+    def positions(self) -> np.ndarray:
+        """Gate centres in the sensor frame, (n_gates, 3) m."""
+        return self.origin[None, :] + self.ranges[:, None] * self.direction[None, :]
+
+    def transmit_law(self, c):
+        """``(delays (n_el,) s, apodization (n_el,))`` of the transmit."""
+        from .steering import delay_law
+        n = self.array.n_elements
+        if self.transmit_element is None:
+            return delay_law(self.array, c=c, theta=self.theta, allow_grating_lobes=True), np.ones(n)
+        ap = np.zeros(n)
+        ap[self.transmit_element] = 1.0
+        return np.zeros(n), ap
+
+    def transmit_times(self, c) -> np.ndarray:
+        """Time (s) at which the transmitted wave reaches each gate, (n_gates,)."""
+        c = positive("c", c, "m/s")
+        if self.transmit_element is None:
+            d, _ = self.transmit_law(c)
+            return float(np.mean(d)) + self.ranges / c      # plane wave through the array centre
+        return self.ranges / c
+
+    def e_tx(self) -> np.ndarray:
+        """Unit vectors from each gate toward the transmit aperture, (n_gates, 3)."""
+        if self.transmit_element is None:
+            return np.broadcast_to(-self.direction, (self.n_gates, 3)).copy()
+        return unit_vectors(self.positions, self.origin[None, :])
+
+    def e_rx(self) -> np.ndarray:
+        """Unit vectors from each gate toward each element, (n_gates, n_el, 3)."""
+        return unit_vectors(self.positions[:, None, :], self.array.positions[None, :, :])
+
+    def gate_times(self, c) -> np.ndarray:
+        """Two-way arrival time (s) of each gate at each receiver, (n_gates, n_el)."""
+        c = positive("c", c, "m/s")
+        back = np.linalg.norm(self.positions[:, None, :] - self.array.positions[None, :, :], axis=-1) / c
+        return self.transmit_times(c)[:, None] + back
+
+
+def _n_sub(line: MeasurementLine, f0: float, c: float) -> int:
+    return max(2, int(round(2.0 * line.gate_length / c * f0)))
+
+
+def check_configuration(line: MeasurementLine, *, prf, c, fs, n_samples, n_pulses, t0=0.0,
+                        cutoff=None, clutter="regression", margin=0) -> None:
+    """Raise :class:`ConfigError` if the line, PRF, record and wall filter cannot work.
+
+    Checks, with the numbers in the message: the deepest gate's echo returns before the
+    next pulse (``PRF <= c / (2 depth)``), ``fs > 2.5 f0``, the gate is at least one
+    pulse length long, every gate lies inside the recorded samples, the ensemble is long
+    enough for the wall-filter ``cutoff`` and for lag-1 estimation.
+
+    Examples
+    --------
+    >>> from ultrasound.array import load_probe
+    >>> line = MeasurementLine(load_probe("rhinous-dual-4mhz").upper, first_gate=0.05, n_gates=100,
+    ...                        gate_spacing=1e-3)
+    >>> check_configuration(line, prf=8e3, c=1480.0, fs=16e6, n_samples=4000, n_pulses=64)
+    Traceback (most recent call last):
+    ...
+    ultrasound.errors.ConfigError: PRF = 8000 Hz is too high for the deepest gate at 0.149 m: its echo returns after 0.0002 s > 1/PRF = 0.000125 s; max_depth(8000 Hz) = 0.0925 m, use PRF <= 4952 Hz
+    """
+    a = line.array
+    f0 = float(a.f0)
+    prf = positive("prf", prf, "Hz")
+    c = positive("c", c, "m/s")
+    fs = positive("fs", fs, "Hz")
+    if fs <= 2.5 * f0:
+        raise ConfigError(f"fs = {fs:g} Hz must exceed 2.5 f0 = {2.5 * f0:g} Hz for gated demodulation")
+    t_gate = line.gate_times(c)
+    t_last = float(t_gate.max()) + line.gate_length / c
+    if t_last > 1.0 / prf:
+        deepest = float(line.ranges[-1])
+        prf_ok = 1.0 / t_last
+        raise ConfigError(f"PRF = {prf:g} Hz is too high for the deepest gate at {deepest:.3g} m: its echo "
+                          f"returns after {t_last:.3g} s > 1/PRF = {1.0 / prf:.3g} s; max_depth({prf:g} Hz) = "
+                          f"{max_depth(prf, c):.4g} m, use PRF <= {math.floor(prf_ok)} Hz")
+    lp = pulse_length(f0, a.bandwidth, c)
+    if line.gate_length < lp:
+        raise ConfigError(f"gate_length = {line.gate_length * 1e3:.3g} mm is shorter than the pulse "
+                          f"({lp * 1e3:.3g} mm at f0 = {f0 / 1e6:g} MHz, bandwidth {a.bandwidth:g}); "
+                          f"use gate_length >= {lp * 1e3:.3g} mm")
+    per = fs / f0
+    n_sub = _n_sub(line, f0, c) + 2 * int(margin)
+    s_lo = (float(t_gate.min()) - float(t0)) * fs - n_sub * per / 2.0
+    s_hi = (float(t_gate.max()) - float(t0)) * fs + n_sub * per / 2.0 + per
+    if s_lo < 0 or s_hi > int(n_samples):
+        raise ConfigError(f"the gates need samples {math.floor(s_lo)}..{math.ceil(s_hi)} of the record, which has "
+                          f"0..{int(n_samples)} (t0 = {float(t0):g} s, fs = {fs:g} Hz); move the gates or "
+                          f"record longer")
+    n = int(n_pulses)
+    if n < 3:
+        raise ConfigError(f"n_pulses = {n} is too short: lag-1 estimation with a wall filter needs >= 3 pulses")
+    if cutoff is not None and clutter != "none":
+        need = _clutter.min_ensemble_duration(cutoff, "iir" if clutter == "iir" else "regression")
+        if n / prf < need:
+            raise ConfigError(f"an ensemble of {n} pulses at PRF {prf:g} Hz lasts {n / prf:.4g} s, too short for "
+                              f"a wall-filter cut-off of {float(cutoff):g} Hz ({clutter}: needs >= {need:.3g} s, "
+                              f"{math.ceil(need * prf)} pulses)")
+
+
+# -- gated quadrature demodulation ------------------------------------------------------
+
+def _gate_starts(line, *, c, fs, t0, n_sub):
+    """First RF sample index of each sub-window, (n_gates, n_rx, n_sub), and the window length."""
+    f0 = float(line.array.f0)
+    per = fs / f0
+    length = int(round(per))
+    tg = line.gate_times(c)                                   # (G, I)
+    centre = (tg - float(t0)) * fs                            # fractional sample
+    m = np.arange(n_sub) - (n_sub - 1) / 2.0
+    start = np.round(centre[..., None] + m * per - length / 2.0).astype(np.int64)
+    return start, length
+
+
+def _mixer(n_samples, fs, f0, t0):
+    t = float(t0) + np.arange(int(n_samples)) / fs
+    ph = 2.0 * np.pi * f0 * t
+    return np.cos(ph).astype(np.float32), (-np.sin(ph)).astype(np.float32)
+
+
+def _gate_iq_numpy(rf, start, length, cos_t, sin_t):
+    idx = start[..., None] + np.arange(length)               # (G, I, M, L)
+    g, i_, m, _ = idx.shape
+    ch = np.arange(i_)[None, :, None, None]
+    seg = rf[:, ch, idx]                                      # (N, G, I, M, L)
+    re = np.einsum("ngiml,giml->gimn", seg, cos_t[idx], optimize=True)
+    im = np.einsum("ngiml,giml->gimn", seg, sin_t[idx], optimize=True)
+    return ((re + 1j * im) * (2.0 / length)).astype(np.complex64)
+
+
+_NUMBA = {}
+
+
+def _numba_kernels():
+    if _NUMBA:
+        return _NUMBA
+    try:
+        import numba as nb
+    except ImportError as exc:  # pragma: no cover - numba is a dependency
+        raise BackendError(f"backend 'numba' needs numba: {exc}") from None
+
+    @nb.njit(parallel=True, cache=True, fastmath=False)
+    def gate_iq_k(rf, start, length, cos_t, sin_t, out):
+        n_p = rf.shape[0]
+        g_n, i_n, m_n = start.shape
+        scale = 2.0 / length
+        for gi in nb.prange(g_n * i_n):
+            g = gi // i_n
+            i = gi % i_n
+            for m in range(m_n):
+                s0 = start[g, i, m]
+                for n in range(n_p):
+                    re = 0.0
+                    im = 0.0
+                    for s in range(length):
+                        x = rf[n, i, s0 + s]
+                        re += x * cos_t[s0 + s]
+                        im += x * sin_t[s0 + s]
+                    out[g, i, m, n] = complex(re * scale, im * scale)
+
+    @nb.njit(parallel=True, cache=True, fastmath=False)
+    def regress_corr_k(iq, q, lag, r0, rk, r10):
+        # iq: (G, I, M, N) complex64; q: (N, P) orthonormal basis (P may be 0)
+        g_n, i_n, m_n, n_p = iq.shape
+        p_n = q.shape[1]
+        for gi in nb.prange(g_n * i_n):
+            g = gi // i_n
+            i = gi % i_n
+            buf = np.empty((m_n, n_p), dtype=np.complex128)
+            for m in range(m_n):
+                for n in range(n_p):
+                    buf[m, n] = iq[g, i, m, n]
+                for p in range(p_n):
+                    acc = 0.0 + 0.0j
+                    for n in range(n_p):
+                        acc += q[n, p] * buf[m, n]
+                    for n in range(n_p):
+                        buf[m, n] -= acc * q[n, p]
+            s0 = 0.0
+            sk = 0.0 + 0.0j
+            s10 = 0.0 + 0.0j
+            for m in range(m_n):
+                for n in range(n_p):
+                    v = buf[m, n]
+                    s0 += v.real * v.real + v.imag * v.imag
+                    if n + lag < n_p:
+                        sk += v.conjugate() * buf[m, n + lag]
+                    if m + 1 < m_n:
+                        s10 += v.conjugate() * buf[m + 1, n]
+            r0[g, i] = s0 / (m_n * n_p)
+            rk[g, i] = sk / (m_n * (n_p - lag))
+            r10[g, i] = s10 / (max(m_n - 1, 1) * n_p)
+
+    _NUMBA.update(gate_iq=gate_iq_k, regress_corr=regress_corr_k)
+    return _NUMBA
+
+
+def gate_iq(rf, line: MeasurementLine, *, c, fs, t0=0.0, margin=0, backend="numba"):
+    """Gated quadrature demodulation of an RF ensemble along ``line``.
+
+    Parameters
+    ----------
+    rf : (n_pulses, n_rx, n_samples) array_like
+        RF per pulse and receiver (``n_rx`` = the sub-array's elements).
+    line : MeasurementLine
+    c, fs, t0 : float
+        Speed of sound (m/s), sampling rate (Hz), time of sample 0 (s).
+    margin : int
+        Extra sub-samples on each side of each gate (for the EAM search).
+    backend : {"numba", "numpy"}
+
+    Returns
+    -------
+    iq : (n_gates, n_rx, n_sub + 2 margin, n_pulses) complex64
+        Sub-samples spaced one carrier period ``1 / f0``, each ``(2 / L) sum rf exp(-2j pi f0 t)``
+        over one period of ``L = round(fs / f0)`` samples.
+    fs_sub : float
+        Sub-sample rate (Hz), ``fs / (fs / f0) = f0``.
+    """
+    x = finite_array("rf", rf)
+    if x.ndim != 3 or x.shape[1] != line.array.n_elements:
+        raise ShapeError(f"rf must have shape (n_pulses, {line.array.n_elements}, n_samples), got {x.shape}")
+    x = np.ascontiguousarray(x, dtype=np.float32)
+    fs = positive("fs", fs, "Hz")
+    c = positive("c", c, "m/s")
+    f0 = float(line.array.f0)
+    n_sub = _n_sub(line, f0, c) + 2 * int(margin)
+    start, length = _gate_starts(line, c=c, fs=fs, t0=t0, n_sub=n_sub)
+    if start.min() < 0 or start.max() + length > x.shape[-1]:
+        raise ConfigError(f"the gates need RF samples {int(start.min())}..{int(start.max() + length)}, the record "
+                          f"has 0..{x.shape[-1]}; move the gates, change t0 or record longer")
+    cos_t, sin_t = _mixer(x.shape[-1], fs, f0, t0)
+    if backend == "numpy":
+        iq = _gate_iq_numpy(x, start, length, cos_t, sin_t)
+    elif backend == "numba":
+        k = _numba_kernels()
+        iq = np.empty(start.shape + (x.shape[0],), dtype=np.complex64)
+        k["gate_iq"](x, np.ascontiguousarray(start), int(length), cos_t, sin_t, iq)
+    else:
+        raise BackendError(f"backend = {backend!r}; choose 'numba' or 'numpy'")
+    return iq, f0
+
+
+class LineResult(NamedTuple):
+    """Everything the chain measured on one measurement line (G gates, I receivers).
+
+    positions (G, 3) m; f_doppler, var_doppler (G, I) Hz, Hz**2 (variance of the mean
+    estimate); power (G, I); coherence (G, I); channel_valid (G, I) bool; velocity (G, 3)
+    m/s; covariance (G, 3, 3) (m/s)**2; condition (G,); flagged (G,) bool; valid (G,) bool
+    (enough coherent channels); axial (G,) along-beam velocity m/s (+ away); axial_std (G,)
+    its standard deviation from the covariance; direction (3,) the beam direction; f_mean
+    (G, I) mean RF frequency (Loupas; f0 otherwise).
+    """
+
+    positions: np.ndarray
+    f_doppler: np.ndarray
+    var_doppler: np.ndarray
+    power: np.ndarray
+    coherence: np.ndarray
+    channel_valid: np.ndarray
+    velocity: np.ndarray
+    covariance: np.ndarray
+    condition: np.ndarray
+    flagged: np.ndarray
+    valid: np.ndarray
+    axial: np.ndarray
+    axial_std: np.ndarray
+    direction: np.ndarray
+    f_mean: np.ndarray
+
+
+def _estimate_var(rho, n_pairs, prf, lag):
+    """Variance (Hz**2) of the mean Doppler estimate from the lag coherence and the pair count."""
+    r = np.clip(rho, 1e-3, 1.0 - 1e-9)
+    var_phi = (1.0 - r**2) / (2.0 * r**2 * np.maximum(n_pairs, 1.0))
+    var_phi = np.minimum(var_phi, math.pi**2 / 3.0)          # uniform phase at worst
+    return var_phi * (prf / (2.0 * math.pi * lag)) ** 2
+
+
+def process_line(rf, line: MeasurementLine, *, prf=None, c, fs, t0=0.0, pulse_times=None,
+                 clutter="regression", cutoff=None, clutter_order=None, estimator="kasai", lag=1,
+                 dealias=None, max_fold=2, min_coherence=0.5, max_condition=100.0, backend="numba",
+                 check=True) -> LineResult:
+    """Run the UVP chain on one RF ensemble of a measurement line.
+
+    Parameters
+    ----------
+    rf : (n_pulses, n_rx, n_samples) array_like
+        RF ensemble (time last), e.g. :func:`ultrasound.simulate.ensemble` ``.rf``.
+    line : MeasurementLine
+    prf : float
+        PRF in Hz (uniform ensembles).
+    c, fs, t0 : float
+        Speed of sound (m/s), RF sampling rate (Hz), time of sample 0 (s).
+    pulse_times : (n_pulses,) array_like, optional
+        Pulse times (s) of a staggered ensemble (intervals T1, T2, T1, ...); needs
+        ``dealias="staggered"``.
+    clutter : {"regression", "iir", "none"}
+        Wall filter; ``cutoff`` in Hz (default: mean removal / 0.44 / T for regression).
+    clutter_order : int, optional
+        Force the regression order.
+    estimator : {"kasai", "loupas"}
+        Kasai uses ``f0``, Loupas the local mean RF frequency.
+    lag : int
+        Slow-time lag (larger lags for very slow flow: phase per lag grows).
+    dealias : {None, "staggered", "eam"}
+        Staggered-PRT pair or extended autocorrelation (``max_fold`` folds).
+    min_coherence : float
+        Channels with ``|R(lag)| / R(0)`` below this are invalid (noise).
+    max_condition : float
+        Vector gates above this conditioning figure are flagged.
+    backend : {"numba", "numpy"}
+        Kernels for demodulation and (regression) filter + correlations.
+    check : bool
+        Run :func:`check_configuration` first.
+
+    Returns
+    -------
+    LineResult
+    """
+    x = finite_array("rf", rf)
+    if x.ndim != 3:
+        raise ShapeError(f"rf must have shape (n_pulses, n_rx, n_samples), got {x.shape}")
+    n_p = x.shape[0]
+    c = positive("c", c, "m/s")
+    f0 = float(line.array.f0)
+    if clutter not in ("regression", "iir", "none"):
+        raise ParameterError(f"clutter = {clutter!r}; choose 'regression', 'iir' or 'none'")
+    if estimator not in ("kasai", "loupas"):
+        raise ParameterError(f"estimator = {estimator!r}; choose 'kasai' or 'loupas'")
+    if dealias not in (None, "staggered", "eam"):
+        raise ParameterError(f"dealias = {dealias!r}; choose None, 'staggered' or 'eam'")
+    times = None
+    if dealias == "staggered":
+        if pulse_times is None:
+            raise ParameterError("dealias='staggered' needs pulse_times (s) with alternating intervals T1, T2")
+        times = finite_array("pulse_times", pulse_times, dtype=np.float64).reshape(-1)
+        if times.shape != (n_p,):
+            raise ShapeError(f"pulse_times must have shape ({n_p},), got {times.shape}")
+        d = np.diff(times)
+        t1, t2 = float(np.mean(d[0::2])), float(np.mean(d[1::2]))
+        if np.any(np.abs(d[0::2] - t1) > 1e-9 + 1e-6 * t1) or np.any(np.abs(d[1::2] - t2) > 1e-9 + 1e-6 * t2):
+            raise ParameterError("pulse_times must alternate two intervals T1, T2 for staggered dealiasing")
+        prf_eff = 1.0 / t1                                   # gates must fit in the shorter interval
+        prf_check = 1.0 / min(t1, t2)
+    else:
+        if pulse_times is not None:
+            raise ParameterError("pulse_times is only used with dealias='staggered'; give prf")
+        prf_eff = positive("prf", prf, "Hz")
+        prf_check = prf_eff
+    margin = (int(max_fold) + 1) if dealias == "eam" else 0
+    if check:
+        check_configuration(line, prf=prf_check, c=c, fs=fs, n_samples=x.shape[-1], n_pulses=n_p, t0=t0,
+                            cutoff=cutoff, clutter=clutter, margin=margin)
+    iq, _ = gate_iq(x, line, c=c, fs=fs, t0=t0, margin=margin, backend=backend)
+    G, I, M, N = iq.shape
+    k = _doppler._lag(lag)
+    # wall filter + correlations
+    if clutter == "regression":
+        if times is not None:
+            prf_eq = (n_p - 1) / (times[-1] - times[0])
+        else:
+            prf_eq = prf_eff
+        if clutter_order is not None:
+            order = int(clutter_order)
+        elif cutoff is not None:
+            order = _clutter.regression_order(cutoff, n_p, prf=prf_eq)
+        else:
+            order = 0
+        q = _clutter.regression_basis(n_p, order, prf=prf_eq, times=times)
+    else:
+        q = np.zeros((n_p, 0))
+    fast = (backend == "numba" and dealias is None and clutter != "iir")
+    if clutter == "iir":
+        if cutoff is None:
+            raise ParameterError("clutter='iir' needs cutoff (Hz)")
+        iq = _clutter.iir_highpass(iq, prf=prf_eff, cutoff=cutoff, axis=-1).astype(np.complex64)
+    elif not fast and clutter == "regression":
+        iq = (iq - (iq @ q.astype(np.float32)) @ q.T.astype(np.float32)).astype(np.complex64)
+    core = iq[:, :, margin:M - margin, :] if margin else iq
+    f_mean = np.full((G, I), f0)
+    if fast:
+        kern = _numba_kernels()
+        r0 = np.empty((G, I))
+        rk = np.empty((G, I), dtype=np.complex128)
+        r10 = np.empty((G, I), dtype=np.complex128)
+        kern["regress_corr"](np.ascontiguousarray(core), np.ascontiguousarray(q, dtype=np.float64), k, r0, rk, r10)
+        phi = np.angle(rk)
+    elif dealias is None:
+        r0, rk = _doppler.lag_correlation(core, k, axis=-1, average=-2)
+        r10 = np.mean(np.conj(core[:, :, :-1, :]) * core[:, :, 1:, :], axis=(-2, -1))
+        phi = np.angle(rk)
+    if dealias is None:
+        fd = prf_eff * phi / (2.0 * math.pi * k)
+        if estimator == "loupas":
+            f_mean = f0 + f0 * np.angle(r10) / (2.0 * math.pi)
+            f_mean = np.where(f_mean > 0, f_mean, f0)
+            fd = fd * f0 / f_mean            # f0/c (e_tx+e_rx).V at the echoes' mean frequency
+        rho = _doppler.coherence(r0, rk)
+        n_pairs = (N - k) * M / 2.0
+        var_fd = _estimate_var(rho, n_pairs, prf_eff, k)
+    elif dealias == "staggered":
+        est = _doppler.staggered_autocorrelation(core, t1=t1, t2=t2, f0=f0, c=c, axis=-1, average=-2)
+        fd = -2.0 * f0 * est.velocity / c
+        r0 = est.power
+        i_a = np.arange(0, N - 1, 2)
+        ra = np.mean(np.conj(core[..., i_a]) * core[..., i_a + 1], axis=(-2, -1))
+        rho = _doppler.coherence(r0, ra)
+        var_fd = _estimate_var(rho, i_a.size * M / 2.0, 1.0 / t1, 1)
+    else:  # eam
+        est = _doppler.extended_autocorrelation(iq, prf=prf_eff, f0=f0, c=c, fs=f0, lag=k, max_fold=max_fold,
+                                                axis=-1, fast_axis=-2, margin=margin)
+        fd = -2.0 * f0 * est.velocity / c
+        r0, rk = _doppler.lag_correlation(core, k, axis=-1, average=-2)
+        rho = _doppler.coherence(r0, rk)
+        var_fd = _estimate_var(rho, (N - k) * M / 2.0, prf_eff, k)
+    in_range("min_coherence", min_coherence, 0.0, 1.0, lo_open=True, hi_open=True)
+    ch_valid = (rho >= min_coherence) & (r0 > 0)
+    e_tx, e_rx = line.e_tx(), line.e_rx()
+    fit = reconstruct(fd, var_fd, e_tx, e_rx, f0=f0, c=c, max_condition=max_condition, valid=ch_valid)
+    u = line.direction
+    axial = fit.velocity @ u
+    axial_std = np.sqrt(np.maximum(np.einsum("i,gij,j->g", u, fit.covariance, u), 0.0))
+    valid = ch_valid.sum(axis=1) >= 2
+    return LineResult(line.positions, fd, var_fd, r0, rho, ch_valid, fit.velocity, fit.covariance,
+                      fit.condition, fit.flagged, valid, axial, axial_std, u, f_mean)
+
+
+class FlowMap(NamedTuple):
+    """A steering sweep: velocity vectors with covariances at gate positions (sensor frame).
+
+    positions (n, 3) m; velocity (n, 3) m/s; covariance (n, 3, 3) (m/s)**2; axial (n,) m/s
+    along each gate's beam (+ away); axial_std (n,); valid (n,) bool; flagged (n,) bool;
+    condition (n,); line_index (n,) int; theta (n,) rad of the gate's line.
+    """
+
+    positions: np.ndarray
+    velocity: np.ndarray
+    covariance: np.ndarray
+    axial: np.ndarray
+    axial_std: np.ndarray
+    valid: np.ndarray
+    flagged: np.ndarray
+    condition: np.ndarray
+    line_index: np.ndarray
+    theta: np.ndarray
+
+
+def flow_map(ensembles, lines, **kwargs) -> FlowMap:
+    """Process one RF ensemble per measurement line and stack the gates into a :class:`FlowMap`.
+
+    ``ensembles`` is a sequence of RF arrays (n_pulses, n_rx, n_samples), one per line
+    in ``lines``; ``kwargs`` go to :func:`process_line` (``prf``, ``c``, ``fs``, ...).
+    """
+    ens = list(ensembles)
+    lns = list(lines)
+    if len(ens) != len(lns) or not lns:
+        raise ShapeError(f"need one ensemble per line, got {len(ens)} ensembles for {len(lns)} lines")
+    res = [process_line(e, ln, **kwargs) for e, ln in zip(ens, lns)]
+    idx = np.concatenate([np.full(ln.n_gates, i) for i, ln in enumerate(lns)])
+    th = np.concatenate([np.full(ln.n_gates, ln.theta) for ln in lns])
+    cat = lambda name: np.concatenate([getattr(r, name) for r in res])  # noqa: E731
+    return FlowMap(cat("positions"), cat("velocity"), cat("covariance"), cat("axial"), cat("axial_std"),
+                   cat("valid"), cat("flagged"), cat("condition"), idx, th)
