@@ -1,0 +1,552 @@
+"""Hokuyo UTM-30LX laser range finder: SCIP 2.0 codec, parser, emulator and driver.
+
+Protocol facts (``/work/shared/reference/acquisition-anchors.md`` section 3; SCIP 2.0
+specification C-42-03320B):
+
+* a request is a two-letter command, its parameters, an optional ``;tag`` (up to 16
+  characters, echoed), then LF;
+* a reply is the echo line, a status line (2 characters + sum), data lines of at most
+  64 characters + sum, and an empty line (LF LF);
+* the sum character is ``(sum(bytes) & 0x3F) + 0x30``; data lines are concatenated
+  (sums removed) **before** decoding because values cross line boundaries;
+* values are 6-bit characters offset by 0x30: 2 characters (GS/MS), 3 (GD/MD), 4 (the
+  24-bit millisecond timestamp, which wraps every 16 777.216 s);
+* UTM-30LX: 1081 steps of 0.25 deg (ARES 1440), front step 540, 40 Hz.
+* The parameter lines of PP carry ``KEY:VALUE;`` + sum; the sum covers ``KEY:VALUE``
+  (without ``;``) [secondary: as in the hokuyolx driver].
+
+The parser is strict (every sum, the 64-character line layout, the expected echo and
+the expected value count); with the 6-bit sum and the 0x30..0x6F alphabet this rejects
+every single-byte error, insertion or deletion in a scan reply. Two errors in one line
+that cancel in the sum cannot be detected by this protocol.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ultrasound.errors import ParameterError
+
+from .errors import ProtocolError, TransportTimeout
+from .transport import Transport
+
+__all__ = ["encode", "decode", "encode_values", "decode_values", "checksum", "format_reply",
+           "parse_reply", "ScipReply", "parse_scan", "TimestampUnwrapper", "UTM30LX_PARAMS",
+           "STATUS_MEANING", "ScipEmulator", "UTM30LX", "LidarScan", "step_angles"]
+
+LF = b"\n"
+#: ``PP`` reply of a UTM-30LX (values from the anchors' table).
+UTM30LX_PARAMS = {"MODL": "UTM-30LX", "DMIN": 23, "DMAX": 60000, "ARES": 1440, "AMIN": 0,
+                  "AMAX": 1080, "AFRT": 540, "SCAN": 2400}
+_INT_KEYS = ("DMIN", "DMAX", "ARES", "AMIN", "AMAX", "AFRT", "SCAN")
+STATUS_MEANING = {b"00": "OK", b"99": "scan data follows", b"01": "parameter error (start step)",
+                  b"02": "parameter error (end step)", b"03": "parameter error (cluster count)",
+                  b"04": "parameter error (end < start)", b"05": "parameter error (scan interval)",
+                  b"06": "parameter error (number of scans)", b"0L": "command not defined",
+                  b"10": "laser is off"}
+TIMESTAMP_WRAP_MS = 1 << 24
+
+
+def checksum(line: bytes) -> int:
+    """SCIP sum character of ``line``: low 6 bits of the byte sum plus 0x30.
+
+    Example
+    -------
+    >>> chr(checksum(b"00"))
+    'P'
+    """
+    return (sum(line) & 0x3F) + 0x30
+
+
+def encode(value: int, n_chars: int) -> bytes:
+    """Encode a non-negative integer in ``n_chars`` 6-bit SCIP characters.
+
+    Example
+    -------
+    >>> encode(1234, 2), encode(5432, 3), encode(16_000_000, 4)
+    (b'CB', b'1Dh', b'm2@0')
+    """
+    v = int(value)
+    if n_chars not in (2, 3, 4) or not 0 <= v < 1 << (6 * n_chars):
+        raise ParameterError(f"value {value!r} does not fit in {n_chars} SCIP characters "
+                             f"(0 .. {(1 << (6 * n_chars)) - 1}; n_chars in 2, 3, 4)")
+    return bytes(((v >> (6 * (n_chars - 1 - i))) & 0x3F) + 0x30 for i in range(n_chars))
+
+
+def decode(chars: bytes) -> int:
+    """Decode 2-4 SCIP characters to an integer (raises ProtocolError outside 0x30..0x6F).
+
+    Example
+    -------
+    >>> decode(b"CB"), decode(b"1Dh"), decode(b"m2@0")
+    (1234, 5432, 16000000)
+    """
+    v = 0
+    for c in bytes(chars):
+        if not 0x30 <= c <= 0x6F:
+            raise ProtocolError(f"byte 0x{c:02x} is not a SCIP data character (0x30..0x6f)")
+        v = (v << 6) | (c - 0x30)
+    return v
+
+
+def encode_values(values, n_chars: int) -> bytes:
+    """Encode an array of integers, ``n_chars`` characters each."""
+    v = np.asarray(values, dtype=np.int64).ravel()
+    if v.size and (v.min() < 0 or v.max() >= 1 << (6 * n_chars)):
+        raise ParameterError(f"values must be in [0, {(1 << (6 * n_chars)) - 1}] for {n_chars} characters")
+    shifts = 6 * np.arange(n_chars - 1, -1, -1)
+    return (((v[:, None] >> shifts) & 0x3F) + 0x30).astype(np.uint8).tobytes()
+
+
+def decode_values(data: bytes, n_chars: int) -> np.ndarray:
+    """Decode concatenated ``n_chars``-character values to an int64 array."""
+    a = np.frombuffer(data, dtype=np.uint8)
+    if a.size % n_chars:
+        raise ProtocolError(f"{a.size} data characters are not a multiple of {n_chars}")
+    bad = (a < 0x30) | (a > 0x6F)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise ProtocolError(f"byte 0x{a[i]:02x} at data offset {i} is not a SCIP data character")
+    d = (a.astype(np.int64) - 0x30).reshape(-1, n_chars)
+    shifts = 6 * np.arange(n_chars - 1, -1, -1)
+    return (d << shifts).sum(axis=1)
+
+
+def format_reply(echo: bytes, status: bytes, data: bytes = b"", *, timestamp: int | None = None,
+                 text_lines: list[bytes] | None = None) -> bytes:
+    """Build a complete SCIP reply block (echo, status, [timestamp], data lines, LF).
+
+    ``data`` is split into 64-character lines; ``text_lines`` (PP, VV) end in ``;`` and
+    get a sum over the line without the ``;``.
+    """
+    out = [echo, LF, status, bytes([checksum(status)]), LF]
+    if timestamp is not None:
+        ts = encode(timestamp % TIMESTAMP_WRAP_MS, 4)
+        out += [ts, bytes([checksum(ts)]), LF]
+    for i in range(0, len(data), 64):
+        chunk = data[i:i + 64]
+        out += [chunk, bytes([checksum(chunk)]), LF]
+    for t in text_lines or []:
+        out += [t, b";", bytes([checksum(t)]), LF]
+    out.append(LF)
+    return b"".join(out)
+
+
+@dataclass(frozen=True)
+class ScipReply:
+    """A checked reply: echo line, 2-character status, data lines with sums removed."""
+
+    echo: bytes
+    status: bytes
+    lines: tuple[bytes, ...]
+
+
+def parse_reply(block: bytes, expect_echo: bytes | None = None, *, text: bool = False) -> ScipReply:
+    """Parse and check one reply block (ending in LF LF).
+
+    Parameters
+    ----------
+    block : bytes
+        The bytes from the echo up to and including the empty line.
+    expect_echo : bytes, optional
+        The echo the request must produce (the request without its LF); compared exactly.
+    text : bool
+        Data lines are ``KEY:VALUE;`` + sum (PP, VV, II) rather than encoded data.
+
+    Raises
+    ------
+    ProtocolError
+        Truncated block, wrong echo, bad sum, a data line longer than 64 characters.
+    """
+    if len(block) < 6 or not block.endswith(b"\n\n"):
+        raise ProtocolError(f"SCIP reply of {len(block)} bytes is truncated (no terminating empty line)")
+    lines = block[:-2].split(LF)
+    if len(lines) < 2:
+        raise ProtocolError("SCIP reply has no status line")
+    echo, status = lines[0], lines[1]
+    if expect_echo is not None and echo != expect_echo:
+        raise ProtocolError(f"SCIP echo {echo[:40]!r} does not match the request {expect_echo[:40]!r}")
+    if any(c < 0x20 or c > 0x7E for c in echo):
+        raise ProtocolError(f"SCIP echo {echo[:40]!r} holds non-printable bytes")
+    if len(status) != 3 or status[2] != checksum(status[:2]) or \
+            not all(0x30 <= c <= 0x39 or 0x41 <= c <= 0x5A for c in status[:2]):
+        raise ProtocolError(f"SCIP status line {status!r} is malformed or fails its sum")
+    data = []
+    for k, ln in enumerate(lines[2:]):
+        if text:
+            if len(ln) < 3 or ln[-2:-1] != b";" or ln[-1] != checksum(ln[:-2]) or \
+                    any(c < 0x20 or c > 0x7E for c in ln):
+                raise ProtocolError(f"SCIP text line {k} {ln[:40]!r} is malformed or fails its sum")
+            data.append(ln[:-2])
+        else:
+            if not 2 <= len(ln) <= 65 or ln[-1] != checksum(ln[:-1]):
+                raise ProtocolError(f"SCIP data line {k} ({len(ln)} bytes) is malformed or fails its sum")
+            data.append(ln[:-1])
+    return ScipReply(echo, status[:2], tuple(data))
+
+
+def parse_scan(reply: ScipReply, n_chars: int, n_values: int) -> tuple[int, np.ndarray]:
+    """Timestamp (ms, 24 bit) and ``n_values`` decoded values of a GD/GS/MD/MS scan reply."""
+    if reply.status not in (b"00", b"99"):
+        raise ProtocolError(f"scan reply status {reply.status!r}: "
+                            f"{STATUS_MEANING.get(reply.status, 'error')}")
+    if len(reply.lines) < 1 or len(reply.lines[0]) != 4:
+        raise ProtocolError("scan reply has no 4-character timestamp line")
+    body = reply.lines[1:]
+    expected = n_values * n_chars
+    if any(len(ln) != 64 for ln in body[:-1]) or (body and not 1 <= len(body[-1]) <= 64):
+        raise ProtocolError("scan data lines must hold 64 characters except the last")
+    data = b"".join(body)
+    if len(data) != expected:
+        raise ProtocolError(f"scan holds {len(data)} data characters, expected {expected} "
+                            f"({n_values} values x {n_chars})")
+    return decode(reply.lines[0]), decode_values(data, n_chars)
+
+
+class TimestampUnwrapper:
+    """Unwrap the 24-bit millisecond device clock into a monotonic count of ms.
+
+    Example
+    -------
+    >>> u = TimestampUnwrapper()
+    >>> u(16_777_200), u(10)
+    (16777200, 16777226)
+    """
+
+    def __init__(self):
+        self._last = None
+        self._offset = 0
+
+    def __call__(self, ts: int) -> int:
+        if self._last is not None and ts < self._last and self._last - ts > TIMESTAMP_WRAP_MS // 2:
+            self._offset += TIMESTAMP_WRAP_MS
+        self._last = ts
+        return ts + self._offset
+
+
+def step_angles(first: int, last: int, cluster: int = 1, params: dict = UTM30LX_PARAMS) -> np.ndarray:
+    """Beam angles in rad of the values of a scan request: 2 pi (step - AFRT) / ARES.
+
+    A cluster of ``cluster`` steps is reported at its mean step.
+    """
+    steps = np.arange(first, last + 1, dtype=np.float64)
+    n = len(steps) // cluster + (1 if len(steps) % cluster else 0)
+    centres = np.array([steps[i * cluster:(i + 1) * cluster].mean() for i in range(n)])
+    return 2 * math.pi * (centres - params["AFRT"]) / params["ARES"]
+
+
+# --------------------------------------------------------------------------- emulator
+class ScipEmulator:
+    """A UTM-30LX speaking SCIP 2.0; bytes in through :meth:`feed`, replies out.
+
+    The scene is a circular tank wall (``tank_radius`` m) seen from ``position``
+    (x, y in m, heading 0 along +x); ranges are the exact ray-circle distances in mm.
+    Continuous scans (MD/MS) are produced by :meth:`tick` every 25 ms x (interval + 1).
+
+    Example
+    -------
+    >>> emu = ScipEmulator()
+    >>> emu.feed(b"QT\\n")
+    b'QT\\n00P\\n\\n'
+    """
+
+    def __init__(self, *, tank_radius: float = 1.5, position=(0.3, -0.2), start_ms: int = 0,
+                 clock=time.monotonic):
+        self.params = dict(UTM30LX_PARAMS)
+        self.tank_radius = float(tank_radius)
+        self.position = (float(position[0]), float(position[1]))
+        self.laser = False
+        self.clock = clock
+        self._t0 = clock() - start_ms / 1000.0
+        self._buf = bytearray()
+        self._stream = None          # (cmd, start, end, cluster, interval, remaining, tag, n_chars, next_t)
+        self.time_adjust = False
+
+    def now_ms(self) -> int:
+        return int((self.clock() - self._t0) * 1000) % TIMESTAMP_WRAP_MS
+
+    def ranges_mm(self, first: int, last: int, cluster: int = 1) -> np.ndarray:
+        """Exact ranges (mm, clipped to DMIN..DMAX) of the steps of a request."""
+        ang = step_angles(first, last, cluster, self.params)
+        px, py = self.position
+        dx, dy = np.cos(ang), np.sin(ang)
+        b = px * dx + py * dy
+        c = px * px + py * py - self.tank_radius ** 2
+        t = -b + np.sqrt(b * b - c)          # inside the circle: one positive root
+        return np.clip(np.rint(t * 1000), self.params["DMIN"], self.params["DMAX"]).astype(np.int64)
+
+    def _scan_block(self, echo: bytes, status: bytes, first, last, cluster, n_chars) -> bytes:
+        r = self.ranges_mm(first, last, cluster)
+        if n_chars == 2:
+            r = np.minimum(r, 4095)
+        return format_reply(echo, status, encode_values(r, n_chars), timestamp=self.now_ms())
+
+    def feed(self, data: bytes) -> bytes:
+        """Consume request bytes; return the reply bytes they produce."""
+        self._buf += data
+        out = []
+        while True:
+            k = min((i for i in (self._buf.find(b"\n"), self._buf.find(b"\r")) if i >= 0), default=-1)
+            if k < 0:
+                if len(self._buf) > 256:
+                    self._buf.clear()
+                break
+            line = bytes(self._buf[:k])
+            del self._buf[:k + 1]
+            if line:
+                out.append(self._handle(line))
+        return b"".join(out)
+
+    def _handle(self, line: bytes) -> bytes:
+        cmd, _, tag = line.partition(b";")
+        if len(tag) > 16:
+            return format_reply(line, b"0L")
+        name, args = cmd[:2], cmd[2:]
+        if name in (b"QT",):
+            self._stream = None
+            self.laser = False
+            return format_reply(line, b"00")
+        if name == b"RS":
+            self._stream = None
+            self.laser = False
+            self.time_adjust = False
+            return format_reply(line, b"00")
+        if name == b"BM":
+            self.laser = True
+            return format_reply(line, b"00")
+        if name == b"PP":
+            return format_reply(line, b"00", text_lines=[f"{k}:{v}".encode() for k, v in self.params.items()])
+        if name == b"TM":
+            if args == b"0":
+                self.time_adjust = True
+                return format_reply(line, b"00")
+            if args == b"1" and self.time_adjust:
+                return format_reply(line, b"00", timestamp=self.now_ms())
+            if args == b"2":
+                self.time_adjust = False
+                return format_reply(line, b"00")
+            return format_reply(line, b"01")
+        if name in (b"GD", b"GS", b"MD", b"MS"):
+            cont = name in (b"MD", b"MS")
+            n_chars = 3 if name in (b"GD", b"MD") else 2
+            need = 13 if cont else 10
+            if len(args) != need or not args.isdigit():
+                return format_reply(line, b"01")
+            first, last, cluster = int(args[0:4]), int(args[4:8]), int(args[8:10])
+            if first > self.params["AMAX"]:
+                return format_reply(line, b"01")
+            if last > self.params["AMAX"]:
+                return format_reply(line, b"02")
+            if last < first:
+                return format_reply(line, b"04")
+            cluster = max(cluster, 1)
+            if not cont:
+                if not self.laser:
+                    return format_reply(line, b"10")
+                return self._scan_block(line, b"00", first, last, cluster, n_chars)
+            interval, scans = int(args[10:11]), int(args[11:13])
+            self.laser = True
+            self._stream = [name, args[:11], first, last, cluster, interval, scans, tag, n_chars,
+                            self.clock()]
+            return format_reply(line, b"00")
+        return format_reply(line, b"0L")
+
+    def tick(self) -> bytes:
+        """Continuous-scan output due now (empty if none)."""
+        s = self._stream
+        if s is None:
+            return b""
+        name, fixed, first, last, cluster, interval, scans, tag, n_chars, next_t = s
+        if self.clock() < next_t:
+            return b""
+        out = []
+        period = 0.025 * (interval + 1)
+        while self.clock() >= s[9] and self._stream is not None:
+            remaining = max(s[6] - 1, 0) if s[6] else 0
+            echo = name + fixed + b"%02d" % remaining + ((b";" + tag) if tag else b"")
+            out.append(self._scan_block(echo, b"99", first, last, cluster, n_chars))
+            s[9] += period
+            if s[6]:
+                s[6] -= 1
+                if s[6] == 0:
+                    self._stream = None
+        return b"".join(out)
+
+    def serve(self, transport: Transport, stop: threading.Event, poll: float = 0.005) -> None:
+        """Serve requests on ``transport`` until ``stop`` is set or the link goes away."""
+        from .errors import TransportError
+        while not stop.is_set():
+            try:
+                try:
+                    data = transport.read(4096, poll)
+                except TransportTimeout:
+                    data = b""
+                reply = self.feed(data) if data else b""
+                reply += self.tick()
+                if reply:
+                    transport.write(reply)
+            except TransportError:
+                return
+
+
+# --------------------------------------------------------------------------- driver
+@dataclass(frozen=True)
+class LidarScan:
+    """One scan: ranges in m (NaN where the device reported an error code), angles in rad."""
+
+    ranges: np.ndarray
+    angles: np.ndarray
+    timestamp_ms: int
+    raw: np.ndarray
+
+
+class UTM30LX:
+    """Driver for the Hokuyo UTM-30LX over any :class:`~acquisition.transport.Transport`.
+
+    Parameters
+    ----------
+    transport : Transport
+        e.g. ``SerialTransport("/dev/ttyACM0")`` (USB CDC) or a pseudo-terminal slave.
+    timeout : float
+        Timeout of every request in s.
+
+    Example
+    -------
+    >>> lidar = UTM30LX(SerialTransport("/dev/ttyACM0"))   # doctest: +SKIP
+    >>> lidar.laser_on(); scan = lidar.scan()              # doctest: +SKIP
+    """
+
+    def __init__(self, transport: Transport, *, timeout: float = 1.0):
+        self.t = transport
+        self.timeout = float(timeout)
+        self.unwrap = TimestampUnwrapper()
+        self.params = dict(UTM30LX_PARAMS)
+        self._cont = None
+
+    def _request(self, cmd: bytes, *, text: bool = False) -> ScipReply:
+        self.t.write(cmd + LF)
+        block = self.t.read_until(b"\n\n", self.timeout)
+        return parse_reply(block, expect_echo=cmd, text=text)
+
+    def _ok(self, cmd: bytes) -> None:
+        r = self._request(cmd)
+        if r.status != b"00":
+            raise ProtocolError(f"{cmd.decode()} failed with status {r.status.decode()}: "
+                                f"{STATUS_MEANING.get(r.status, 'error')}")
+
+    def parameters(self) -> dict:
+        """``PP``: sensor parameters (ints for the numeric keys)."""
+        r = self._request(b"PP", text=True)
+        out = {}
+        for ln in r.lines:
+            key, sep, value = ln.decode("ascii").partition(":")
+            if not sep:
+                raise ProtocolError(f"PP line {ln!r} has no ':'")
+            if key in _INT_KEYS:
+                if not value.isdigit():
+                    raise ProtocolError(f"PP {key} = {value!r} is not an integer")
+                out[key] = int(value)
+            else:
+                out[key] = value
+        missing = [k for k in _INT_KEYS if k not in out]
+        if missing:
+            raise ProtocolError(f"PP reply lacks {missing}")
+        self.params = out
+        return out
+
+    def laser_on(self) -> None:
+        self._ok(b"BM")
+
+    def stop(self) -> None:
+        """``QT``: stop streaming and switch the laser off."""
+        self._cont = None
+        self.t.write(b"QT" + LF)
+        deadline = time.monotonic() + self.timeout
+        while True:       # skip scans already in flight until the QT echo arrives
+            block = self.t.read_until(b"\n\n", max(deadline - time.monotonic(), 1e-3))
+            if block.startswith(b"QT\n"):
+                r = parse_reply(block, expect_echo=b"QT")
+                if r.status != b"00":
+                    raise ProtocolError(f"QT failed with status {r.status!r}")
+                return
+
+    def reset(self) -> None:
+        """``RS``: reset the sensor state."""
+        self._cont = None
+        self._ok(b"RS")
+
+    def time_sync(self, n: int = 3) -> float:
+        """``TM0/TM1/TM2``: device clock offset (device ms - host ms) averaged over ``n`` polls."""
+        self._ok(b"TM0")
+        offsets = []
+        try:
+            for _ in range(n):
+                t0 = time.monotonic()
+                r = self._request(b"TM1")
+                t1 = time.monotonic()
+                if r.status != b"00" or len(r.lines) != 1 or len(r.lines[0]) != 4:
+                    raise ProtocolError(f"TM1 reply {r!r} is not a timestamp")
+                offsets.append(decode(r.lines[0]) - 500.0 * (t0 + t1))
+        finally:
+            self._ok(b"TM2")
+        return float(np.median(offsets))
+
+    def _make_scan(self, reply: ScipReply, first, last, cluster, n_chars) -> LidarScan:
+        n_values = len(step_angles(first, last, cluster, self.params))
+        ts, vals = parse_scan(reply, n_chars, n_values)
+        rng = vals.astype(np.float64) / 1000.0
+        rng[vals < self.params["DMIN"]] = np.nan       # error codes, not ranges
+        return LidarScan(rng, step_angles(first, last, cluster, self.params), self.unwrap(ts),
+                         vals.astype(np.uint32))
+
+    def scan(self, first: int = 0, last: int = 1080, cluster: int = 1) -> LidarScan:
+        """``GD``: one scan (the laser must be on)."""
+        self._check_steps(first, last, cluster)
+        cmd = b"GD%04d%04d%02d" % (first, last, cluster)
+        return self._make_scan(self._request(cmd), first, last, cluster, 3)
+
+    def _check_steps(self, first, last, cluster):
+        if not (0 <= first <= last <= self.params["AMAX"]) or not 1 <= cluster <= 99:
+            raise ParameterError(f"steps {first}..{last} (cluster {cluster}) must satisfy 0 <= first <= "
+                                 f"last <= {self.params['AMAX']} and 1 <= cluster <= 99")
+
+    def start_continuous(self, first: int = 0, last: int = 1080, cluster: int = 1,
+                         interval: int = 0, scans: int = 0) -> None:
+        """``MD``: start streaming ``scans`` scans (0 = until :meth:`stop`)."""
+        self._check_steps(first, last, cluster)
+        if not 0 <= interval <= 9 or not 0 <= scans <= 99:
+            raise ParameterError(f"interval {interval} must be 0..9 and scans {scans} 0..99")
+        cmd = b"MD%04d%04d%02d%01d%02d" % (first, last, cluster, interval, scans)
+        self._ok(cmd)
+        self._cont = [cmd[:13], scans, first, last, cluster]
+
+    def read_scan(self) -> LidarScan:
+        """Next streamed scan (after :meth:`start_continuous`)."""
+        if self._cont is None:
+            raise ProtocolError("read_scan() needs start_continuous() first")
+        fixed, scans, first, last, cluster = self._cont
+        remaining = max(scans - 1, 0) if scans else 0
+        expect = fixed + b"%02d" % remaining
+        block = self.t.read_until(b"\n\n", self.timeout)
+        reply = parse_reply(block, expect_echo=expect)
+        if reply.status != b"99":
+            raise ProtocolError(f"streamed scan has status {reply.status!r}, expected b'99'")
+        if scans:
+            self._cont[1] -= 1
+            if self._cont[1] == 0:
+                self._cont = None
+        return self._make_scan(reply, first, last, cluster, 3)
+
+    def close(self) -> None:
+        self.t.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

@@ -1,0 +1,180 @@
+"""Drivers against their emulators over real transports (pyserial pseudo-terminals, virtual links)."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from acquisition import scip, ultratek, un0rick
+from acquisition.errors import DeviceUnplugged, ProtocolError, TransportTimeout
+from acquisition.transport import SerialTransport, pty_pair, virtual_pair
+from ultrasound.errors import ParameterError, ShapeError
+
+
+@pytest.fixture
+def lidar():
+    """A UTM-30LX emulator served on a pty master; the driver opens the slave with pyserial."""
+    master, path = pty_pair("utm30lx")
+    emu = scip.ScipEmulator(start_ms=scip.TIMESTAMP_WRAP_MS - 60)   # wraps within 3 scans
+    stop = threading.Event()
+    th = threading.Thread(target=emu.serve, args=(master, stop), daemon=True)
+    th.start()
+    drv = scip.UTM30LX(SerialTransport(path), timeout=2.0)
+    yield drv, emu
+    stop.set()
+    th.join(5)
+    drv.close()
+    master.close()
+
+
+def test_scip_spec_examples_and_checksum():
+    assert scip.decode(b"CB") == 1234 and scip.decode(b"1Dh") == 5432 and scip.decode(b"m2@0") == 16_000_000
+    assert scip.encode(1234, 2) == b"CB" and scip.encode(5432, 3) == b"1Dh" and scip.encode(16_000_000, 4) == b"m2@0"
+    assert chr(scip.checksum(b"00")) == "P" and chr(scip.checksum(b"99")) == "b"
+    v = np.random.default_rng(1).integers(0, 1 << 18, 1081)
+    np.testing.assert_array_equal(scip.decode_values(scip.encode_values(v, 3), 3), v)
+    with pytest.raises(ProtocolError):
+        scip.decode(b"C\x7f")
+    with pytest.raises(ParameterError):
+        scip.encode(4096, 2)
+
+
+def test_lidar_round_trip(lidar):
+    drv, emu = lidar
+    params = drv.parameters()
+    assert params["ARES"] == 1440 and params["AFRT"] == 540 and params["AMAX"] == 1080
+    with pytest.raises(ProtocolError, match="laser is off"):
+        drv.scan()
+    drv.laser_on()
+    s = drv.scan()
+    assert s.ranges.shape == (1081,)
+    np.testing.assert_array_equal(s.raw, emu.ranges_mm(0, 1080))
+    # analytic check: the ray at step 540 (front, +x) hits the r = 1.5 m wall at x = 1.5 - 0.3 ... from (0.3, -0.2)
+    px, py = emu.position
+    assert s.ranges[540] == pytest.approx(np.sqrt(1.5**2 - py**2) - px, abs=1e-3)
+    assert s.angles[0] == pytest.approx(-135 * np.pi / 180) and s.angles[-1] == pytest.approx(135 * np.pi / 180)
+    part = drv.scan(100, 200, 3)
+    assert part.ranges.shape == (34,)
+    drv.start_continuous(scans=4)
+    stamps = [drv.read_scan().timestamp_ms for _ in range(4)]
+    assert all(b > a for a, b in zip(stamps, stamps[1:]))          # unwrapped across 2**24 ms
+    assert stamps[-1] > scip.TIMESTAMP_WRAP_MS
+    drv.start_continuous()
+    drv.read_scan()
+    drv.stop()
+    assert not emu.laser and emu._stream is None
+    offset = drv.time_sync(2)
+    assert np.isfinite(offset)
+    drv.reset()
+    with pytest.raises(ParameterError):
+        drv.scan(10, 5)
+
+
+def test_lidar_unplug_is_a_clear_error():
+    master, path = pty_pair()
+    drv = scip.UTM30LX(SerialTransport(path), timeout=0.3)
+    with pytest.raises(TransportTimeout):
+        drv.laser_on()                    # nobody answers
+    master.close()
+    with pytest.raises(DeviceUnplugged):
+        drv.laser_on()
+    drv.close()
+
+
+@pytest.fixture(scope="module")
+def simulated_un0rick():
+    emu = un0rick.Un0rickEmulator()
+    drv = un0rick.Un0rick(emu, emu.gpio)
+    return emu, drv
+
+
+def test_un0rick_returns_the_simulated_ascan_bit_exactly(simulated_un0rick):
+    from ultrasound.array import LinearArray
+    from ultrasound.simulate import transmit
+
+    emu, drv = simulated_un0rick
+    gains = np.linspace(100, 900, 32).astype(int)
+    drv.set_tgc(gains)
+    drv.set_timings(ponw=16)
+    lines = drv.acquire(2)
+    # independent truth: the simulator's A-scan, the TGC and the 10-bit offset-binary ADC
+    probe = LinearArray(1, 6e-3, 3.5e6, element_width=6e-3)
+    rf = transmit(probe, np.zeros(1), [[0.05, 0, 0], [0.10, 0, 0]], [1.0, 0.5], c=1480.0, fs=64e6,
+                  n_samples=16384)[0].astype(np.float64)
+    t = np.arange(16384) / 64e6
+    g_db = -4.5 + 48.0 * gains[np.minimum((t / 8e-6).astype(int), 31)] / 1023.0
+    vpu = 0.05 / np.max(np.abs(rf))
+    expect = np.clip(np.rint(512 + 511 * rf * vpu * 10 ** (g_db / 20)), 0, 1023).astype(np.uint16)
+    np.testing.assert_array_equal(lines[0], expect)
+    np.testing.assert_array_equal(lines[1], expect)
+    # the echo of the 5 cm reflector arrives at 2 * 0.05 / 1480 s
+    env = np.abs(un0rick.codes_to_volts(lines[0]))
+    k = np.argmax(env[: int(0.08 * 2 / 1480 * 64e6)])
+    assert k / 64e6 == pytest.approx(2 * 0.05 / 1480, abs=1e-6)
+    rec = drv.read_record(1)
+    assert rec.payload.shape == (1, 16384) and rec.metadata["registers"]["PONW"] == [16]
+    assert rec.metadata["registers"]["DACGAIN"] == gains.tolist() and rec.metadata["author"] == emu.AUTHOR
+
+
+def test_un0rick_driver_checks(simulated_un0rick):
+    emu, drv = simulated_un0rick
+    with pytest.raises(ParameterError, match="DACGAIN = 1024"):
+        drv.write("DACGAIN", 1024)
+    with pytest.raises(ParameterError, match="not writable"):
+        drv.write("ACQDONE", 1)
+    with pytest.raises(ShapeError):
+        drv.set_tgc(np.zeros(31))
+    with pytest.raises(ParameterError, match="n_lines"):
+        drv.acquire(33)
+    with pytest.raises(ProtocolError, match="read-only"):
+        emu.exchange(un0rick.encode_control(True, False, 1, 0xF0) + b"\x00\x01")
+    drv.write("LED1", 1)
+    drv.reset()
+    assert emu.regs[0x63] == 0                  # the FPGA reset cleared the registers
+    slow = un0rick.Un0rickEmulator(lambda i: np.zeros(16384), busy_polls=10**9)
+    with pytest.raises(TransportTimeout, match="not done"):
+        un0rick.Un0rick(slow).acquire(1, timeout=0.05)
+    lying = un0rick.Un0rickEmulator(lambda i: np.zeros(16384))
+    orig = lying.exchange
+    lying.exchange = lambda out, readlen=0: (bytes(b | 0x80 if i % 2 == 0 else b for i, b in
+                                                   enumerate(orig(out, readlen))) if readlen > 64 else orig(out, readlen))
+    with pytest.raises(ProtocolError, match="bits above"):
+        un0rick.Un0rick(lying).acquire(1)
+
+
+def test_ultratek_round_trip_over_virtual_link():
+    host, dev = virtual_pair("compactpulser")
+    emu = ultratek.CompactPulserEmulator()
+    stop = threading.Event()
+    th = threading.Thread(target=emu.serve, args=(dev, stop), daemon=True)
+    th.start()
+    with ultratek.CompactPulser(host) as p:
+        p.configure(voltage=300, frequency=4e6, damping=3, mode=0, trigger=0, lowpass=7)
+        p.start()
+        with pytest.raises(ParameterError, match=r"outside \[0, 300\] V"):
+            p.configure(voltage=400)
+        deadline = threading.Event()
+        for _ in range(200):
+            if emu.accepted == 7:
+                break
+            deadline.wait(0.01)
+        assert emu.state == {"V": 300, "W": 125, "P": 500, "D": 3, "M": 0, "T": 0, "L": 7}
+        assert emu.pulsing
+    for _ in range(200):
+        if not emu.pulsing:
+            break
+        deadline.wait(0.01)
+    assert not emu.pulsing and emu.rejected == 0       # close() stopped the pulser
+    stop.set()
+    th.join(5)
+
+
+def test_virtual_unplug():
+    host, dev = virtual_pair()
+    dev.unplug()
+    with pytest.raises(DeviceUnplugged, match="unplugged"):
+        host.write(b"V1\r")
+    with pytest.raises(DeviceUnplugged):
+        host.read(1, 0.1)
