@@ -209,6 +209,14 @@ def test_transmit_batched_equals_loop(arr7):
     # shared delays over per-shot scatterers
     out2 = transmit(arr7, delays[0], moving, c=C, fs=40e6, n_samples=2200)
     assert np.array_equal(out2[0], out[0])
+    # read-only / broadcast inputs reuse the compiled kernels (no second JIT signature)
+    ro = moving.copy()
+    ro.setflags(write=False)
+    transmit(arr7, np.broadcast_to(delays[0], (n_shots, 7)), ro, c=C, fs=40e6, n_samples=100)
+    full_matrix(arr7, ro[0], c=C, fs=40e6, n_samples=100)
+    from ultrasound.simulate import _kernels
+    assert len(_kernels.shots_kernel.signatures) == 1
+    assert len(_kernels.fmc_kernel.signatures) == 1
 
 
 # -- bad input -------------------------------------------------------------------------

@@ -59,6 +59,11 @@ __all__ = ["full_matrix", "transmit", "add_noise", "signal_level"]
 MAX_OUTPUT_VALUES = 2**31
 
 
+def _k(a, dtype=np.float64):
+    """C-contiguous, writeable array for a kernel argument (one numba signature for all inputs)."""
+    return np.require(a, dtype=dtype, requirements=["C_CONTIGUOUS", "ALIGNED", "WRITEABLE"])
+
+
 class _Elements:
     """Flattened element description of a LinearArray or DualPlaneArray."""
 
@@ -107,8 +112,7 @@ def _scene(scatterers, amplitudes, batched: bool):
         nrm = scatterers.normals
         sig = scatterers.roughness
         inv2s2 = 0.0 if not math.isfinite(sig) else 0.5 / (sig * sig)
-        return (np.ascontiguousarray(pos), np.ascontiguousarray(amp, dtype=np.float64),
-                np.ascontiguousarray(nrm), True, inv2s2, float(scatterers.diffuse))
+        return _k(pos), _k(amp), _k(nrm), True, inv2s2, float(scatterers.diffuse)
     pos = points("scatterers", scatterers)
     if pos.ndim == 2:
         pos = pos[None, ...]
@@ -122,7 +126,7 @@ def _scene(scatterers, amplitudes, batched: bool):
         amp = finite_array("amplitudes", amplitudes, dtype=np.float64)
         if amp.shape != (n,):
             raise ShapeError(f"amplitudes must have shape ({n},) to match scatterers {pos.shape}, got {amp.shape}")
-    return (np.ascontiguousarray(pos), np.ascontiguousarray(amp), np.zeros((1, 3)), False, 0.0, 0.0)
+    return _k(pos), _k(amp), np.zeros((1, 3)), False, 0.0, 0.0
 
 
 def _check_distances(el: _Elements, pos: np.ndarray):
@@ -218,7 +222,7 @@ def full_matrix(array, scatterers, amplitudes=None, *, c, fs, n_samples, t0=0.0,
     pos, amp, nrm, surface, inv2s2, diffuse = _scene(scatterers, amplitudes, batched=False)
     _check_distances(el, pos)
     out = _alloc((el.n, el.n, n))
-    _kernels.fmc_kernel(el.pos, el.nrm, el.ax, el.width, f0 / c, bool(directivity), pos[0], amp, nrm,
+    _kernels.fmc_kernel(el.pos, el.nrm, el.ax, el.width, f0 / c, bool(directivity), _k(pos[0]), amp, nrm,
                         surface, inv2s2, diffuse, c, fs, t0, f0, pulse_sigma_f(f0, el.bandwidth),
                         att_a2, att_fixed, bool(spreading), ns, out)
     if snr_db is not None:
@@ -287,13 +291,14 @@ def transmit(array, delays, scatterers, amplitudes=None, *, c, fs, n_samples, t0
     n_shots = next(iter(counts.values())) if counts else 1
     if n_shots < 1:
         raise ShapeError(f"need at least one shot, got shot counts {counts}")
-    dl2 = np.ascontiguousarray(dl.reshape(-1, el.n))
-    ap2 = np.ascontiguousarray(ap.reshape(-1, el.n))
+    dl2 = dl.reshape(-1, el.n)
+    ap2 = ap.reshape(-1, el.n)
     if dl2.shape[0] != ap2.shape[0]:
-        # broadcast the single one over the batched one
+        # broadcast the single one over the batched one (copies: kernels take writeable arrays)
         m = max(dl2.shape[0], ap2.shape[0])
-        dl2 = np.ascontiguousarray(np.broadcast_to(dl2, (m, el.n)))
-        ap2 = np.ascontiguousarray(np.broadcast_to(ap2, (m, el.n)))
+        dl2 = np.array(np.broadcast_to(dl2, (m, el.n)))
+        ap2 = np.array(np.broadcast_to(ap2, (m, el.n)))
+    dl2, ap2 = _k(dl2), _k(ap2)
     _check_distances(el, pos)
     out = _alloc((n_shots, el.n, n))
     _kernels.shots_kernel(el.pos, el.nrm, el.ax, el.width, f0 / c, bool(directivity), pos, amp, nrm,
