@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, assume, given, settings, strategies as st
 from scipy.signal import hilbert
 
 from ultrasound.array import LinearArray, load_probe
@@ -161,6 +162,12 @@ def test_dual_plane_uses_14_elements():
     r = np.linalg.norm(s.positions - pt, axis=1)
     t_est, _ = envelope_peak_time(d[2, 10], 40e6)
     assert abs(t_est - (r[2] + r[10]) / C) < 1 / (10 * 40e6)
+    # amplitudes: each sub-array's own directivity (upper along Y, lower along Z)
+    d = full_matrix(s, pt, c=C, fs=40e6, n_samples=2000, medium=NO_ATT)
+    D = np.concatenate([s.upper.directivity(pt[0], C), s.lower.directivity(pt[0], C)])
+    for i, j in [(2, 10), (9, 13), (0, 6)]:
+        peak = envelope_peak_time(d[i, j], 40e6)[1]
+        assert peak == pytest.approx(D[i] * D[j] / (r[i] * r[j]), rel=3e-3)
 
 
 def test_snr_realised(arr7):
@@ -403,3 +410,24 @@ def test_debris_echo_starts_at_nearest_surface():
     t_first = 30e-6 + first / fs
     sig_t = pulse_sigma_t(2e6, 0.6)
     assert -3 * sig_t < t_first - 2 * r_min / C < 2 * lam / C
+
+
+# -- random geometries -----------------------------------------------------------------
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(x=st.floats(0.008, 0.06), y=st.floats(-0.01, 0.01), z=st.floats(-0.004, 0.004),
+       i=st.integers(0, 6), j=st.integers(0, 6), t0=st.floats(0.0, 5e-6))
+def test_random_point_arrival_and_amplitude(arr7, x, y, z, i, j, t0):
+    fs = 40e6
+    pt = np.array([[x, y, z]])
+    r = np.linalg.norm(arr7.positions - pt, axis=1)
+    d = full_matrix(arr7, pt, c=C, fs=fs, n_samples=int((2 * r.max() / C - t0) * fs) + 200,
+                    t0=t0, medium=NO_ATT)
+    assert np.array_equal(d[i, j], d[j, i])
+    D = arr7.directivity(pt[0], C)
+    assume(abs(D[i] * D[j]) > 1e-3)          # not in a directivity null
+    t_est, peak = envelope_peak_time(d[i, j], fs, t0=t0)
+    assert abs(t_est - (r[i] + r[j]) / C) < 1 / (10 * fs)
+    assert peak == pytest.approx(abs(D[i] * D[j]) / (r[i] * r[j]), rel=3e-3)
+    assert np.sign(d[i, j, np.argmax(np.abs(d[i, j]))]) == np.sign(D[i] * D[j])
