@@ -33,6 +33,7 @@ class Geometry:
     normals: np.ndarray
     axes: np.ndarray | None
     f0: float | None
+    planar: bool = False  # all elements on one face: one normal, positions perpendicular to it
 
     @property
     def n(self) -> int:
@@ -44,20 +45,27 @@ def geometry(array) -> Geometry:
     if isinstance(array, LinearArray):
         ax = np.repeat(np.asarray(array.axis, dtype=np.float64)[None, :], array.n_elements, axis=0)
         return Geometry(np.asarray(array.positions, dtype=np.float64),
-                        np.asarray(array.normals, dtype=np.float64), ax, float(array.f0))
+                        np.asarray(array.normals, dtype=np.float64), ax, float(array.f0), True)
     if isinstance(array, DualPlaneArray):
         subs = (array.upper, array.lower)
+        pos_all = np.asarray(array.positions, dtype=np.float64)
         ax = np.concatenate([np.repeat(np.asarray(s.axis)[None, :], s.n_elements, axis=0) for s in subs])
         nrm = np.concatenate([s.normals for s in subs])
         return Geometry(np.asarray(array.positions, dtype=np.float64), nrm.astype(np.float64),
-                        ax.astype(np.float64), float(max(s.f0 for s in subs)))
+                        ax.astype(np.float64), float(max(s.f0 for s in subs)), _is_planar(pos_all, nrm))
     pos = points("array", array)
     if pos.ndim != 2 or pos.shape[0] < 1:
         raise ShapeError(f"array must be a LinearArray, a DualPlaneArray or element positions "
                          f"of shape (n, 3) in m, got shape {pos.shape}")
     nrm = np.zeros_like(pos)
     nrm[:, 0] = 1.0
-    return Geometry(pos, nrm, None, None)
+    return Geometry(pos, nrm, None, None, _is_planar(pos, nrm))
+
+
+def _is_planar(pos: np.ndarray, nrm: np.ndarray) -> bool:
+    n0 = nrm[0]
+    return bool(np.allclose(nrm, n0[None, :], atol=1e-12)
+                and np.allclose((pos - pos[0]) @ n0, 0.0, atol=1e-12))
 
 
 def check_scalars(geom: Geometry, c, fs, t0) -> tuple[float, float, float]:
@@ -136,15 +144,12 @@ def check_in_front(geom: Geometry, pts: np.ndarray) -> None:
     """Raise GeometryError if any point has depth <= 0 along some element's normal."""
     if pts.shape[0] == 0:
         return
-    nrm0 = geom.normals[0]
-    planar = (np.allclose(geom.normals, nrm0[None, :], atol=1e-12)
-              and np.allclose((geom.positions - geom.positions[0]) @ nrm0, 0.0, atol=1e-12))
-    if planar:  # one face: the depth is the same for every element
-        depth = ((pts - geom.positions[0]) @ nrm0)[None, :]
+    if geom.planar:  # one face: the depth is the same for every element
+        depth = (pts @ geom.normals[0] - float(geom.positions[0] @ geom.normals[0]))[None, :]
     else:
         depth = depth_lateral(geom, pts)[0]
-    bad = depth <= 0.0
-    if np.any(bad):
+    if depth.min() <= 0.0:
+        bad = depth <= 0.0
         e, p = np.unravel_index(int(np.argmax(bad)), bad.shape)
         n_bad = int(np.count_nonzero(np.any(bad, axis=0)))
         raise GeometryError(

@@ -20,6 +20,7 @@ same sum over all ``n^2`` pairs.
 
 from __future__ import annotations
 
+import types
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,22 +31,25 @@ from ._job import Job
 BIG = np.float32(1e30)
 
 
-@njit(parallel=True, cache=True)
-def _distance_table(pos, pts, scale, out):  # pragma: no cover - compiled
+def _distance_table(pos, x, y, z, scale, out):  # pragma: no cover - compiled
     n = pos.shape[0]
-    n_pix = pts.shape[0]
-    for p in prange(n_pix):
-        x = pts[p, 0]
-        y = pts[p, 1]
-        z = pts[p, 2]
+    n_pix = x.shape[0]
+    block = 2048
+    for bi in prange((n_pix + block - 1) // block):
+        p0 = bi * block
+        p1 = min(p0 + block, n_pix)
         for e in range(n):
-            dx = x - pos[e, 0]
-            dy = y - pos[e, 1]
-            dz = z - pos[e, 2]
-            out[e, p] = np.float32(np.sqrt(dx * dx + dy * dy + dz * dz) * scale)
+            ex = pos[e, 0]
+            ey = pos[e, 1]
+            ez = pos[e, 2]
+            row = out[e]
+            for p in range(p0, p1):
+                dx = x[p] - ex
+                dy = y[p] - ey
+                dz = z[p] - ez
+                row[p] = np.float32(np.sqrt(dx * dx + dy * dy + dz * dz) * scale)
 
 
-@njit(parallel=True, cache=True)
 def _pack_reciprocal(data, ptx, prx, out):  # pragma: no cover - compiled
     n_s = data.shape[2]
     for k in prange(out.shape[0]):
@@ -62,7 +66,6 @@ def _pack_reciprocal(data, ptx, prx, out):  # pragma: no cover - compiled
                 out[k, m + 1] = data[a, b, m] + data[b, a, m]
 
 
-@njit(parallel=True, cache=True)
 def _pack_rows(rows, out):  # pragma: no cover - compiled
     n_s = rows.shape[1]
     for k in prange(out.shape[0]):
@@ -71,6 +74,30 @@ def _pack_rows(rows, out):  # pragma: no cover - compiled
         out[k, n_s + 2] = 0
         for m in range(n_s):
             out[k, m + 1] = rows[k, m]
+
+
+def twin(fn, **flags):
+    """A parallel and a serial numba build of ``fn``, cached on disk under distinct names.
+
+    Small jobs (the 7-element sensor) run faster on one thread: a parallel region's start
+    and barrier cost tens of microseconds, and on a loaded machine a barrier can wait a
+    whole scheduler slice (milliseconds) for a descheduled worker.
+    """
+    out = []
+    for parallel in (True, False):
+        name = f"{fn.__name__}_{'parallel' if parallel else 'serial'}"
+        copy = types.FunctionType(fn.__code__, fn.__globals__, name)
+        copy.__qualname__ = name
+        copy.__doc__ = fn.__doc__
+        out.append(njit(parallel=parallel, cache=True, **flags)(copy))
+    return tuple(out)
+
+
+_DIST = twin(_distance_table, fastmath=True)
+_PACK_RECIPROCAL = twin(_pack_reciprocal)
+_PACK_ROWS = twin(_pack_rows)
+#: Arrays with fewer elements than this are built on one thread.
+SERIAL_BELOW = 1 << 20
 
 
 @dataclass
@@ -90,10 +117,10 @@ class Prepared:
 def distance_samples(job: Job) -> np.ndarray:
     """``|p - e| * fs / c`` as float32 ``(n, P)``."""
     pos = np.ascontiguousarray(job.geom.positions, dtype=np.float64)
-    pts = np.ascontiguousarray(job.pts, dtype=np.float64)
-    out = np.empty((pos.shape[0], pts.shape[0]), dtype=np.float32)
-    if pts.shape[0]:
-        _distance_table(pos, pts, job.fs / job.c, out)
+    xyz = np.ascontiguousarray(np.asarray(job.pts, dtype=np.float64).T)
+    out = np.empty((pos.shape[0], xyz.shape[1]), dtype=np.float32)
+    if xyz.shape[1]:
+        _DIST[out.size < SERIAL_BELOW](pos, xyz[0], xyz[1], xyz[2], job.fs / job.c, out)
     return out
 
 
@@ -123,16 +150,16 @@ def prepare(job: Job) -> Prepared:
         ptx = np.arange(n, dtype=np.int64)
         prx = ptx.copy()
         traces = np.empty((n, n_s + 3), dtype=dtype)
-        _pack_rows(job.data, traces)
+        _PACK_ROWS[traces.size < SERIAL_BELOW](job.data, traces)
     elif symmetric and not job.coherence:
         reciprocal = True
         ptx, prx = (a.astype(np.int64) for a in np.triu_indices(n))
         traces = np.empty((ptx.size, n_s + 3), dtype=dtype)
-        _pack_reciprocal(job.data, ptx, prx, traces)
+        _PACK_RECIPROCAL[traces.size < SERIAL_BELOW](job.data, ptx, prx, traces)
     else:
         ptx = np.repeat(np.arange(n, dtype=np.int64), n)
         prx = np.tile(np.arange(n, dtype=np.int64), n)
         traces = np.empty((n * n, n_s + 3), dtype=dtype)
-        _pack_rows(job.data.reshape(n * n, n_s), traces)
+        _PACK_ROWS[traces.size < SERIAL_BELOW](job.data.reshape(n * n, n_s), traces)
     off = np.float32(1.0 - job.t0 * job.fs)
     return Prepared(traces, ptx, prx, dtx, drx, off, np.float32(n_s + 1), reciprocal)
