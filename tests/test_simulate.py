@@ -300,6 +300,11 @@ def test_flat_plate_image_source_amplitude():
         t, peak = envelope_peak_time(d[0, 0], 40e6, t0=2 * z / C - 10e-6)
         assert peak * 2 * z == pytest.approx(1.0, abs=5e-3)
         assert abs(t - 2 * z / C) < 1 / (10 * 40e6)
+        # waveform and polarity: R p(t - 2z/c) / (2z) within the specular echo (edge waves come later)
+        tt = time_axis(1000, 40e6, 2 * z / C - 10e-6) - 2 * z / C
+        win = np.abs(tt) < 0.7e-6
+        ref = np.exp(-0.5 * (tt / pulse_sigma_t(4e6, 0.6)) ** 2) * np.cos(2 * np.pi * 4e6 * tt) / (2 * z)
+        assert np.max(np.abs(d[0, 0] - ref)[win]) < 5e-3 * ref.max()
 
 
 def test_flat_plate_tilt_weakens_echo(arr7):
