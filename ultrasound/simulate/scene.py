@@ -131,13 +131,13 @@ def mesh_scatterers(vertices, faces, *, spacing, z_debris=Z_DEBRIS_DEFAULT, refl
     spacing)``, and one sample is placed at each sub-triangle's centroid with its area
     (so the areas sum exactly to the mesh area). Deterministic.
 
-    Spacing: the coherent (Kirchhoff) sum over a regular lattice aliases only when the
-    two-way phase gradient ``k (sin t_i + sin t_j) <= 2 k`` exceeds the lattice's spatial
-    Nyquist frequency, so ``spacing <= lambda / 2`` is the bound; ``lambda / 4`` is safe
-    for every angle (a 12 mm plate's echo changes by < 0.1 % from lambda/4 to lambda/2 at
-    normal incidence, by 8 % at 40 deg tilt). Cost grows as area / spacing**2: the
-    100 x 40 x 30 mm slug is 3e7 samples at lambda/3 for 8 MHz; cull with
-    ``visible_from`` and prefer lambda/2 for large meshes.
+    Spacing: ``spacing`` is the sub-triangle edge (about 2.3 samples per spacing**2). The
+    coherent (Kirchhoff) sum over this lattice is alias-free at every angle for
+    ``spacing <= c / (sqrt(3) f_max)`` with ``f_max ~ f0 (1 + bw)`` the top of the pulse
+    band (0.36 lambda at bw = 0.6); use ``lambda / 4``, or ``lambda / 2`` where only
+    near-normal facets matter (a 12 mm plate's normal echo changes by < 0.1 % from lambda/4
+    to lambda/2, its 40 deg tilted echo by 8 %). Cost grows as area / spacing**2: the
+    100 x 40 x 30 mm slug is 7e6 samples at lambda/2 for 8 MHz even with ``visible_from``.
 
     Parameters
     ----------
