@@ -542,6 +542,21 @@ class UTM30LX:
                 self._cont = None
         return self._make_scan(reply, first, last, cluster, 3)
 
+    def read(self, timeout: float | None = None):
+        """Next streamed scan as a Record (stream ``"lidar"``, uint32 mm, device time in s).
+
+        Starts continuous scanning on first use; ``timeout`` overrides the request timeout.
+        """
+        from .records import Record, now_ns
+        if self._cont is None:
+            self.start_continuous()
+        if timeout is not None:
+            self.timeout = float(timeout)
+        scan = self.read_scan()
+        self._rseq = getattr(self, "_rseq", -1) + 1
+        return Record("lidar", self._rseq, now_ns(), scan.timestamp_ms / 1000.0, scan.raw,
+                      {"first_step": 0, "last_step": 1080})
+
     def close(self) -> None:
         self.t.close()
 

@@ -1,0 +1,252 @@
+"""Scene files for the simulated pulser-receiver: TOML, validated with errors naming file, key, range.
+
+A scene describes the water, the simulated device settings, the transmit sequence and
+what is in the tank, in the sensor frame (X range, upper sub-array along Y, lower
+along Z; metres, seconds, hertz, radians). Shipped scenes live in
+``acquisition/scenes/`` (see :func:`available_scenes`); the keys are documented in
+``docs/acquisition.md``.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ultrasound.errors import ConfigError
+
+__all__ = ["Scene", "Shot", "load_scene", "available_scenes", "SCENE_DIR"]
+
+SCENE_DIR = Path(__file__).with_name("scenes")
+
+_DEVICE_KEYS = {  # key: (type, lo, hi, default, unit)
+    "fs": (float, 1e6, 200e6, 40e6, "Hz"),
+    "n_samples": (int, 16, 65536, 2000, "samples"),
+    "prf": (float, 1.0, 20000.0, 1000.0, "Hz"),
+    "gain_db": (float, -20.0, 80.0, 20.0, "dB"),
+    "t0": (float, 0.0, 1e-3, 0.0, "s"),
+    "snr_db": (float, -20.0, 120.0, 40.0, "dB"),
+    "full_scale": (float, 1e-6, 1e6, 1.0, "simulator units at 0 dB"),
+}
+
+
+@dataclass(frozen=True)
+class Shot:
+    """One transmit event: which sub-array fires, steering angle (rad), focal range (m or None)."""
+
+    subarray: str = "upper"
+    theta: float = 0.0
+    focus_range: float | None = None
+
+
+@dataclass
+class Scene:
+    """A validated scene (see :func:`load_scene`)."""
+
+    name: str
+    source: str
+    water_temperature: float = 20.0
+    probe: str = "rhinous-dual-4mhz"
+    device: dict = field(default_factory=dict)
+    allow_grating_lobes: bool = True
+    shots: list[Shot] = field(default_factory=lambda: [Shot()])
+    points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    amplitudes: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    particles: dict | None = None
+    walls: list[dict] = field(default_factory=list)
+    winch: dict | None = None
+    seed: int = 0
+    description: str = ""
+
+    @property
+    def c(self) -> float:
+        from ultrasound.medium import sound_speed_water
+        return float(sound_speed_water(self.water_temperature))
+
+    def to_dict(self) -> dict:
+        """JSON-serialisable form (stored in the run metadata)."""
+        return {"name": self.name, "source": self.source, "water_temperature_degC": self.water_temperature,
+                "c_m_s": self.c, "probe": self.probe, "device": self.device,
+                "allow_grating_lobes": self.allow_grating_lobes,
+                "shots": [s.__dict__ for s in self.shots], "points": self.points.tolist(),
+                "amplitudes": self.amplitudes.tolist(), "particles": self.particles, "walls": self.walls,
+                "winch": self.winch, "seed": self.seed}
+
+
+class _Checker:
+    def __init__(self, source: str):
+        self.source = source
+
+    def err(self, key: str, msg: str) -> ConfigError:
+        return ConfigError(f"{self.source}: {key} {msg}")
+
+    def number(self, tab: dict, sect: str, key: str, typ, lo, hi, default=None, unit=""):
+        full = f"[{sect}] {key}" if sect else key
+        if key not in tab:
+            if default is None:
+                raise self.err(full, "is missing")
+            return default
+        v = tab[key]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or (typ is int and not isinstance(v, int)):
+            raise self.err(full, f"= {v!r} must be {'an integer' if typ is int else 'a number'}")
+        if not (math.isfinite(v) and lo <= v <= hi):
+            raise self.err(full, f"= {v!r} is outside the allowed range [{lo:g}, {hi:g}]{' ' + unit if unit else ''}")
+        return typ(v)
+
+    def vec3(self, tab: dict, sect: str, key: str, lim: float = 10.0, default=None) -> list[float]:
+        full = f"[{sect}] {key}"
+        if key not in tab:
+            if default is None:
+                raise self.err(full, "is missing")
+            return list(default)
+        v = tab[key]
+        if not isinstance(v, list) or len(v) != 3 or not all(
+                isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and abs(x) <= lim
+                for x in v):
+            raise self.err(full, f"= {v!r} must be 3 finite numbers (x, y, z) with |value| <= {lim:g}")
+        return [float(x) for x in v]
+
+    def known(self, tab: dict, sect: str, allowed) -> None:
+        extra = sorted(set(tab) - set(allowed))
+        if extra:
+            raise self.err(f"[{sect}]" if sect else "top level", f"has unknown key(s) {extra}; allowed: {sorted(allowed)}")
+
+
+def available_scenes() -> list[str]:
+    """Names of the scenes shipped with the package."""
+    return sorted(p.stem for p in SCENE_DIR.glob("*.toml"))
+
+
+def load_scene(name_or_path) -> Scene:
+    """Load and validate a scene from a shipped name (``"demo-tank"``) or a TOML path.
+
+    Raises
+    ------
+    ConfigError
+        Naming the file, the key and the allowed range.
+
+    Example
+    -------
+    >>> s = load_scene("demo-tank")
+    >>> s.probe, s.device["prf"], len(s.shots) > 0
+    ('rhinous-dual-4mhz', 1000.0, True)
+    """
+    p = Path(name_or_path)
+    if not p.suffix and not p.exists():
+        p = SCENE_DIR / f"{name_or_path}.toml"
+        if not p.exists():
+            raise ConfigError(f"scene {name_or_path!r} is neither a file nor a shipped scene "
+                              f"({', '.join(available_scenes())})")
+    src = str(p)
+    try:
+        doc = tomllib.loads(p.read_text())
+    except OSError as exc:
+        raise ConfigError(f"{src}: cannot read scene file: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{src}: not valid TOML: {exc}") from None
+    ck = _Checker(src)
+    ck.known(doc, "", {"scene", "device", "shot", "point", "particles", "wall", "winch"})
+    sc = doc.get("scene", {})
+    ck.known(sc, "scene", {"name", "description", "water_temperature", "seed"})
+    if not isinstance(sc.get("name", p.stem), str):
+        raise ck.err("[scene] name", "must be a string")
+    scene = Scene(name=sc.get("name", p.stem), source=src, description=str(sc.get("description", "")))
+    scene.water_temperature = ck.number(sc, "scene", "water_temperature", float, 0.0, 95.0, 20.0, "degC")
+    scene.seed = ck.number(sc, "scene", "seed", int, 0, 2**31 - 1, 0)
+
+    dev = doc.get("device", {})
+    ck.known(dev, "device", set(_DEVICE_KEYS) | {"probe", "allow_grating_lobes"})
+    probe = dev.get("probe", "rhinous-dual-4mhz")
+    from ultrasound.array import DualPlaneArray, load_probe
+    try:
+        arr = load_probe(probe)
+    except Exception as exc:
+        raise ck.err("[device] probe", f"= {probe!r} cannot be loaded: {exc}") from None
+    if not isinstance(arr, DualPlaneArray):
+        raise ck.err("[device] probe", f"= {probe!r} is not a dual-plane (14-channel) probe")
+    scene.probe = probe
+    scene.device = {k: ck.number(dev, "device", k, t, lo, hi, d, u) for k, (t, lo, hi, d, u) in _DEVICE_KEYS.items()}
+    f0 = max(arr.upper.f0, arr.lower.f0)
+    if scene.device["fs"] <= 2 * f0 * (1 + arr.upper.bandwidth / 2):
+        raise ck.err("[device] fs", f"= {scene.device['fs']:g} Hz must exceed 2 f_max = "
+                     f"{2 * f0 * (1 + arr.upper.bandwidth / 2):g} Hz for probe {probe}")
+    if 1.0 / scene.device["prf"] < scene.device["t0"] + scene.device["n_samples"] / scene.device["fs"]:
+        raise ck.err("[device] prf", f"= {scene.device['prf']:g} Hz: the pulse period is shorter than the "
+                     "record length t0 + n_samples / fs")
+    agl = dev.get("allow_grating_lobes", True)
+    if not isinstance(agl, bool):
+        raise ck.err("[device] allow_grating_lobes", f"= {agl!r} must be true or false")
+    scene.allow_grating_lobes = agl
+
+    shots = doc.get("shot", [{}])
+    if not isinstance(shots, list) or not shots or len(shots) > 256:
+        raise ck.err("[[shot]]", "must be a list of 1 to 256 tables")
+    scene.shots = []
+    for i, s in enumerate(shots):
+        sect = f"shot {i}"
+        ck.known(s, sect, {"subarray", "theta", "focus_range"})
+        sub = s.get("subarray", "upper")
+        if sub not in ("upper", "lower", "both"):
+            raise ck.err(f"[{sect}] subarray", f"= {sub!r} must be 'upper', 'lower' or 'both'")
+        theta = ck.number(s, sect, "theta", float, -math.pi / 2 * 0.99, math.pi / 2 * 0.99, 0.0, "rad")
+        fr = ck.number(s, sect, "focus_range", float, 1e-3, 10.0, -1.0, "m") if "focus_range" in s else None
+        scene.shots.append(Shot(sub, theta, fr))
+
+    pts = doc.get("point", [])
+    if not isinstance(pts, list):
+        raise ck.err("[[point]]", "must be a list of tables")
+    pos, amp = [], []
+    for i, t in enumerate(pts):
+        ck.known(t, f"point {i}", {"position", "amplitude"})
+        pos.append(ck.vec3(t, f"point {i}", "position", 5.0))
+        amp.append(ck.number(t, f"point {i}", "amplitude", float, 0.0, 1e3, 1.0))
+    scene.points = np.array(pos, dtype=np.float64).reshape(-1, 3)
+    scene.amplitudes = np.array(amp, dtype=np.float64)
+    for i, x in enumerate(scene.points[:, 0]):
+        if x < 2e-3:
+            raise ck.err(f"[point {i}] position", f"x = {x} m must be >= 0.002 m (in front of the sensor)")
+
+    if "particles" in doc:
+        t = doc["particles"]
+        ck.known(t, "particles", {"count", "region_min", "region_max", "velocity", "amplitude"})
+        part = {"count": ck.number(t, "particles", "count", int, 1, 100000),
+                "region_min": ck.vec3(t, "particles", "region_min", 5.0),
+                "region_max": ck.vec3(t, "particles", "region_max", 5.0),
+                "velocity": ck.vec3(t, "particles", "velocity", 10.0, (0, 0, 0)),
+                "amplitude": ck.number(t, "particles", "amplitude", float, 0.0, 1e3, 0.05)}
+        lo, hi = np.array(part["region_min"]), np.array(part["region_max"])
+        if np.any(hi <= lo) or lo[0] < 2e-3:
+            raise ck.err("[particles] region_min/region_max", f"= {lo.tolist()}/{hi.tolist()} must satisfy "
+                         "min < max on every axis and min x >= 0.002 m")
+        scene.particles = part
+
+    walls = doc.get("wall", [])
+    for i, t in enumerate(walls if isinstance(walls, list) else []):
+        sect = f"wall {i}"
+        ck.known(t, sect, {"center", "normal", "size", "spacing"})
+        w = {"center": ck.vec3(t, sect, "center", 5.0), "normal": ck.vec3(t, sect, "normal", 1e3),
+             "spacing": ck.number(t, sect, "spacing", float, 5e-5, 5e-3, 2.5e-4, "m")}
+        size = t.get("size")
+        if not (isinstance(size, list) and len(size) == 2 and all(
+                isinstance(x, (int, float)) and 1e-3 <= x <= 2.0 for x in size)):
+            raise ck.err(f"[{sect}] size", f"= {size!r} must be 2 side lengths in [0.001, 2] m")
+        w["size"] = [float(x) for x in size]
+        if np.linalg.norm(w["normal"]) == 0:
+            raise ck.err(f"[{sect}] normal", "must not be the zero vector")
+        if (w["size"][0] * w["size"][1]) / w["spacing"] ** 2 > 2e5:
+            raise ck.err(f"[{sect}] spacing", f"= {w['spacing']} m gives more than 200000 samples for size "
+                         f"{w['size']} m; use a coarser spacing or a smaller wall")
+        scene.walls.append(w)
+
+    if "winch" in doc:
+        t = doc["winch"]
+        ck.known(t, "winch", {"speed", "metres_per_count", "rate"})
+        scene.winch = {"speed": ck.number(t, "winch", "speed", float, -5.0, 5.0, 0.01, "m/s"),
+                       "metres_per_count": ck.number(t, "winch", "metres_per_count", float, 1e-7, 1.0, 1e-4, "m"),
+                       "rate": ck.number(t, "winch", "rate", float, 0.1, 10000.0, 100.0, "Hz")}
+    if len(scene.points) == 0 and scene.particles is None and not scene.walls:
+        raise ck.err("scene", "has nothing in the water: give [[point]], [particles] or [[wall]]")
+    return scene

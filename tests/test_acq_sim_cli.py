@@ -1,0 +1,224 @@
+"""Scenes, the simulated 14-channel pulser-receiver, the unplug policy and the CLI commands."""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import numpy as np
+import pytest
+
+from acquisition import scip
+from acquisition.errors import DeviceUnplugged
+from acquisition.policy import ReconnectPolicy, pump
+from acquisition.recorder import Recorder
+from acquisition.runfile import open_run
+from acquisition.scene import available_scenes, load_scene
+from acquisition.simdevice import SimulatedArrayDevice, SimulatedEncoder
+from acquisition.transport import virtual_pair
+from fusion.cli import main
+from ultrasound.errors import ConfigError, ParameterError
+
+SMALL = """
+[scene]
+name = "small"
+seed = 3
+[device]
+n_samples = 600
+t0 = 50e-6
+snr_db = 120.0
+gain_db = 0.0
+full_scale = 2000.0
+[[shot]]
+subarray = "upper"
+[[shot]]
+subarray = "lower"
+theta = 0.1
+[[point]]
+position = [0.045, 0.0, 0.0085]
+[[point]]
+position = [0.050, 0.0, -0.0085]
+amplitude = 0.5
+[particles]
+count = 5
+region_min = [0.040, -0.005, -0.005]
+region_max = [0.050, 0.005, 0.005]
+velocity = [0.0, 0.1, 0.0]
+amplitude = 0.01
+[winch]
+speed = 0.05
+rate = 250.0
+"""
+
+
+@pytest.fixture
+def small_scene(tmp_path):
+    p = tmp_path / "small.toml"
+    p.write_text(SMALL)
+    return p
+
+
+def test_shipped_scenes_load():
+    assert {"demo-tank", "tank-wall"} <= set(available_scenes())
+    s = load_scene("demo-tank")
+    assert s.device["prf"] == 1000.0 and s.points.shape == (2, 3) and s.particles["count"] == 100
+    assert load_scene("tank-wall").walls[0]["spacing"] == 2.5e-4
+
+
+@pytest.mark.parametrize("edit, match", [
+    (("n_samples = 600", "n_samples = 10"), r"small.toml: \[device\] n_samples = 10 is outside the allowed range \[16, 65536\]"),
+    (("snr_db = 120.0", "snr_db = 120.0\nbogus = 1"), r"\[device\] has unknown key\(s\) \['bogus'\]"),
+    (('subarray = "upper"', 'subarray = "left"'), r"\[shot 0\] subarray = 'left' must be"),
+    (("position = [0.045, 0.0, 0.0085]", "position = [0.045, 0.0]"), r"\[point 0\] position"),
+    (("position = [0.045, 0.0, 0.0085]", "position = [-0.01, 0.0, 0.0]"), r"in front of the sensor"),
+    (("t0 = 50e-6", "t0 = 50e-6\nfs = 8e6"), r"\[device\] fs = 8e\+06 Hz must exceed"),
+    (("t0 = 50e-6", "t0 = 50e-6\nprf = 19000.0"), r"\[device\] prf = 19000 Hz: the pulse period"),
+    (("[scene]", "[scene\n"), r"not valid TOML"),
+])
+def test_scene_errors_name_file_key_and_range(tmp_path, edit, match):
+    p = tmp_path / "small.toml"
+    p.write_text(SMALL.replace(*edit, 1))
+    with pytest.raises(ConfigError, match=match):
+        load_scene(p)
+
+
+def test_missing_scene():
+    with pytest.raises(ConfigError, match="neither a file nor a shipped scene"):
+        load_scene("no-such-scene")
+
+
+def test_sim_device_rf_is_the_simulator_truth(small_scene):
+    from ultrasound.array import load_probe
+    from ultrasound.simulate import transmit
+
+    scene = load_scene(small_scene)
+    scene.particles = None
+    dev = SimulatedArrayDevice(scene)
+    with pytest.raises(Exception, match="before arm"):
+        dev.read()
+    dev.arm()
+    r0, r1 = dev.read(), dev.read()
+    assert r0.payload.shape == (14, 600) and r0.payload.dtype == np.int16
+    assert (r0.seq, r1.seq, r0.t_device, r1.t_device) == (0, 1, 0.0, 1e-3)
+    probe = load_probe("rhinous-dual-4mhz")
+    c = scene.c
+    apod = np.r_[np.ones(7), np.zeros(7)]
+    rf = transmit(probe, np.zeros(14), scene.points, scene.amplitudes, c=c, fs=40e6, n_samples=600,
+                  t0=50e-6, apodization=apod)
+    np.testing.assert_array_equal(r0.payload, np.clip(np.rint(rf * 32767 / 2000.0), -32768, 32767))
+    # the upper point's echo on upper channel 3 (centre element, under the point) at 2 r / c
+    env = np.abs(r0.payload[3].astype(float))
+    r = np.linalg.norm(scene.points[0] - probe.positions[3])
+    t_peak = 50e-6 + np.argmax(env) / 40e6
+    assert t_peak == pytest.approx(2 * r / c, abs=0.15e-6)
+    # shot 1 fires the lower sub-array steered by 0.1 rad: its delays are the steering law
+    from ultrasound.steering import delay_law
+    d_lower = delay_law(probe.lower, c=c, theta=0.1, allow_grating_lobes=True)
+    np.testing.assert_allclose(dev.describe()["attrs"]["delay_laws_s"][1][7:], d_lower)
+    assert r1.metadata["shot"] == {"subarray": "lower", "theta": 0.1, "focus_range": None}
+    with pytest.raises(ParameterError, match="gain_db"):
+        dev.configure(gain_db=500)
+
+
+def test_particles_move_between_pulses(small_scene):
+    dev = SimulatedArrayDevice(small_scene)
+    dev.arm()
+    a = [dev.read().payload for _ in range(4)]
+    assert not np.array_equal(a[0], a[2])        # same shot, particles advected by 0.1 m/s * 2 ms
+
+
+def test_encoder_counts():
+    enc = SimulatedEncoder(speed=0.05, metres_per_count=1e-4, rate=250.0)
+    vals = [int(enc.read().payload) for _ in range(6)]
+    assert vals == [round(0.05 * k / 250.0 / 1e-4) for k in range(6)]
+
+
+def _lidar_factory(links):
+    """Open a fresh emulator + driver on a new virtual link (a re-plugged sensor)."""
+    def open_device():
+        host, dev = virtual_pair("utm30lx")
+        emu = scip.ScipEmulator()
+        stop = threading.Event()
+        th = threading.Thread(target=emu.serve, args=(dev, stop), daemon=True)
+        th.start()
+        links.append((host, dev, stop, th))
+        drv = scip.UTM30LX(host, timeout=0.5)
+        drv.start_continuous(0, 1080, 1)
+        return drv
+    return open_device
+
+
+class _Unplugger:
+    def __init__(self, links, after):
+        self.links, self.after, self.n = links, after, 0
+
+    def __call__(self, record):
+        self.n += 1
+        if self.n == self.after:
+            self.links[-1][1].unplug()          # pull the cable of the current link
+
+
+@pytest.mark.parametrize("mode", ["reconnect", "error"])
+def test_unplug_policy_and_gap_in_file(tmp_path, mode):
+    links = []
+    rec = Recorder(tmp_path / "run")
+    rec.add_stream("lidar", dtype="u4", shape=(1081,), units="mm")
+    policy = ReconnectPolicy(mode, max_attempts=3, backoff=0.01)
+    if mode == "reconnect":
+        stats = pump(_lidar_factory(links), rec, "lidar", n_records=8, policy=policy, read_timeout=0.5,
+                     on_record=_Unplugger(links, 3))
+        assert stats.records == 8 and stats.reconnects == 1 and len(links) == 2
+    else:
+        with pytest.raises(DeviceUnplugged):
+            pump(_lidar_factory(links), rec, "lidar", n_records=8, policy=policy, read_timeout=0.5,
+                 on_record=_Unplugger(links, 3))
+    for _, _, stop, th in links:
+        stop.set()
+        th.join(5)
+    rec.close()
+    with open_run(tmp_path / "run" / "run.h5") as f:
+        lid = f["lidar"]
+        gaps = lid.gaps
+        assert len(gaps) == 1 and gaps[0]["seq_before"] == 2 and b"unplugged" in gaps[0]["reason"]
+        assert gaps[0]["t_end_ns"] >= gaps[0]["t_start_ns"]
+        assert len(lid) == (8 if mode == "reconnect" else 3)
+        np.testing.assert_array_equal(lid.read("seq"), np.arange(len(lid)))
+        if mode == "reconnect":
+            assert gaps[0]["seq_after"] == 3 and b"reconnected" in gaps[0]["reason"]
+
+
+def test_cli_acquire_inspect_recover(tmp_path, small_scene, capsys):
+    run = tmp_path / "run"
+    assert main(["acquire", "--device", "sim", "--scene", str(small_scene), "--out", str(run),
+                 "--records", "12", "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "rf: 12 records" in out and "acquired 12 pulses" in out
+    assert main(["inspect", str(run / "run.h5"), "--json", "--verify"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["streams"]["rf"]["records"] == 12 and info["streams"]["rf"]["shape"] == [14, 600]
+    assert info["streams"]["rf"]["device_rate_hz"] == pytest.approx(1000.0)
+    assert info["streams"]["winch"]["records"] == 3         # 250 Hz over 11 ms of device time
+    assert info["verified"]
+    (run / "run.h5").unlink()
+    assert main(["recover", str(run)]) == 0
+    assert "rf: 12 records" in capsys.readouterr().out
+    assert main(["inspect", str(run)]) == 0
+    assert "rf: 12 records of int16 (14, 600)" in capsys.readouterr().out
+    # errors come back as clean messages and exit code 1
+    assert main(["inspect", str(tmp_path / "nope.h5")]) == 1
+    assert "no such run file" in capsys.readouterr().err
+    assert main(["acquire", "--scene", str(small_scene), "--out", str(run), "--records", "1"]) == 1
+    assert "already holds a journal" in capsys.readouterr().err
+    assert main(["acquire", "--scene", str(small_scene), "--out", str(tmp_path / "r2")]) == 1
+    assert "--records" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", ["acquisition.transport", "acquisition.scip", "acquisition.un0rick",
+                                  "acquisition.ultratek", "acquisition.scene", "acquisition.simdevice",
+                                  "acquisition.policy"])
+def test_docstring_examples(name):
+    import doctest
+    import importlib
+    result = doctest.testmod(importlib.import_module(name),
+                             optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
+    assert result.failed == 0
