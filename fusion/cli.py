@@ -17,6 +17,7 @@ from ultrasound import RhinousError, __version__
 COMMAND_MODULES = [
     "fusion.cli_info",
     "fusion.cli_image",
+    "acquisition.cli",
 ]
 
 
