@@ -90,7 +90,7 @@ class _Elements:
 
 
 def _medium(c, medium) -> tuple[float, float, float]:
-    """Return (c, att_a2, att_fixed_at_f0-coefficient-holder)."""
+    """Validate c and the medium -> (c, alpha_coeff, alpha_power); default water at 20 degC."""
     c = in_range("c", c, 100.0, 10000.0, "m/s")
     if medium is None:
         return c, attenuation_water(1.0, 20.0), 2.0
@@ -130,10 +130,11 @@ def _scene(scatterers, amplitudes, batched: bool):
 
 
 def _check_distances(el: _Elements, pos: np.ndarray):
-    if pos.size == 0:
+    """Raise GeometryError if a scatterer sits on an element centre (1/r blows up)."""
+    flat = pos.reshape(-1, 3)
+    if flat.shape[0] == 0:
         return
-    d2 = np.min(((pos.reshape(-1, 1, 3) - el.pos[None, :, :]) ** 2).sum(-1)) if pos.shape[0] * pos.shape[1] * el.n < 5e7 \
-        else min(float(np.min(((pos.reshape(-1, 3) - p) ** 2).sum(-1))) for p in el.pos)
+    d2 = min(float(np.min(np.sum((flat - p) ** 2, axis=1))) for p in el.pos)
     if d2 < 1e-12:
         raise GeometryError(f"a scatterer lies {math.sqrt(d2):g} m from an element centre; the far-field "
                             f"model needs scatterers at least 1e-6 m (in practice many wavelengths) away")
