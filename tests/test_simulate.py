@@ -436,3 +436,19 @@ def test_random_point_arrival_and_amplitude(arr7, x, y, z, i, j, t0):
     assert abs(t_est - (r[i] + r[j]) / C) < 1 / (10 * fs)
     assert peak == pytest.approx(abs(D[i] * D[j]) / (r[i] * r[j]), rel=3e-3)
     assert np.sign(d[i, j, np.argmax(np.abs(d[i, j]))]) == np.sign(D[i] * D[j])
+
+
+def test_focused_shot_adds_coherently(arr7):
+    """Focusing delays (lead's steering.focusing_delays) make all transmit echoes arrive together:
+    the receive-j peak is the coherent sum  sum_i D_i D_j / (r_i r_j)  at t = (max r + r_j) / c."""
+    from ultrasound.steering import focusing_delays
+    fs = 40e6
+    focus = np.array([0.03, 0.004, 0.0])
+    d = focusing_delays(arr7, focus, c=C)
+    shot = transmit(arr7, d, focus[None], c=C, fs=fs, n_samples=2400, medium=NO_ATT)
+    r = np.linalg.norm(arr7.positions - focus, axis=1)
+    D = arr7.directivity(focus, C)
+    for j in (0, 3, 6):
+        t, peak = envelope_peak_time(shot[j], fs)
+        assert abs(t - (r.max() + r[j]) / C) < 1 / (10 * fs)
+        assert peak == pytest.approx(np.sum(D * D[j] / (r * r[j])), rel=3e-3)
