@@ -45,11 +45,11 @@ from . import doppler as _doppler
 from ._validate import finite_array, in_range, positive
 from .array import LinearArray
 from .errors import BackendError, ConfigError, ParameterError, ShapeError
-from .vector import reconstruct, unit_vectors
+from .vector import design_matrix, solve, unit_vectors
 
 __all__ = ["nyquist_velocity", "max_depth", "max_prf", "depth_velocity_product", "pulse_length",
            "MeasurementLine", "check_configuration", "gate_iq", "LineResult", "process_line",
-           "FlowMap", "flow_map"]
+           "FlowMap", "flow_map", "effective_rows"]
 
 
 def nyquist_velocity(prf, f0, c) -> float:
@@ -121,6 +121,9 @@ class MeasurementLine:
         Gate length along range, m (sets the number of IQ sub-samples per gate).
     n_gates : int
         Number of gates.
+    focus_range : float, optional
+        Focus the steered transmit at this range (m) along the line; a narrow transmit
+        beam is what makes the lateral velocity observable (see :func:`effective_rows`).
     """
 
     array: LinearArray
@@ -130,6 +133,7 @@ class MeasurementLine:
     gate_spacing: float = 1e-3
     gate_length: float = 1e-3
     n_gates: int = 64
+    focus_range: float | None = None
     origin: np.ndarray = field(init=False, repr=False)
     direction: np.ndarray = field(init=False, repr=False)
 
@@ -143,6 +147,11 @@ class MeasurementLine:
         if isinstance(self.n_gates, bool) or int(self.n_gates) != self.n_gates or not 1 <= int(self.n_gates) <= 8192:
             raise ParameterError(f"n_gates = {self.n_gates!r} must be an integer in [1, 8192]")
         object.__setattr__(self, "n_gates", int(self.n_gates))
+        if self.focus_range is not None:
+            positive("focus_range", self.focus_range, "m")
+            if self.transmit_element is not None:
+                raise ParameterError("focus_range needs the steered (all-element) transmit; "
+                                     "drop transmit_element")
         a = self.array
         u = math.cos(self.theta) * np.asarray(a.normal) + math.sin(self.theta) * np.asarray(a.axis)
         if self.transmit_element is None:
@@ -171,7 +180,8 @@ class MeasurementLine:
         from .steering import delay_law
         n = self.array.n_elements
         if self.transmit_element is None:
-            return delay_law(self.array, c=c, theta=self.theta, allow_grating_lobes=True), np.ones(n)
+            return delay_law(self.array, c=c, theta=self.theta, focus_range=self.focus_range,
+                             allow_grating_lobes=True), np.ones(n)
         ap = np.zeros(n)
         ap[self.transmit_element] = 1.0
         return np.zeros(n), ap
@@ -181,12 +191,15 @@ class MeasurementLine:
         c = positive("c", c, "m/s")
         if self.transmit_element is None:
             d, _ = self.transmit_law(c)
-            return float(np.mean(d)) + self.ranges / c      # plane wave through the array centre
+            if self.focus_range is None:
+                return float(np.mean(d)) + self.ranges / c  # plane wave through the array centre
+            r = np.linalg.norm(self.positions[:, None, :] - self.array.positions[None, :, :], axis=-1)
+            return np.mean(d[None, :] + r / c, axis=1)      # centre of the element pulse train
         return self.ranges / c
 
     def e_tx(self) -> np.ndarray:
         """Unit vectors from each gate toward the transmit aperture, (n_gates, 3)."""
-        if self.transmit_element is None:
+        if self.transmit_element is None and self.focus_range is None:
             return np.broadcast_to(-self.direction, (self.n_gates, 3)).copy()
         return unit_vectors(self.positions, self.origin[None, :])
 
@@ -406,6 +419,67 @@ def gate_iq(rf, line: MeasurementLine, *, c, fs, t0=0.0, margin=0, backend="numb
     return iq, f0
 
 
+def effective_rows(line: MeasurementLine, c, *, n_angles=1201, max_angle=math.radians(80.0),
+                   spreading=True) -> np.ndarray:
+    """Doppler sensitivities ``d f_Di / d V`` of each gate and receiver over its measurement volume.
+
+    A gate of receiver ``i`` is not a point: it is the shell of points whose transmit +
+    receive travel time falls in the gate, weighted by the transmitted field and the
+    element's directivity. With a wide (unfocused, sparse, grating-lobed) transmit beam
+    the receive directivity of an off-centre element pulls its volume toward its own
+    axis, which flattens the across-array Doppler slope that carries the lateral
+    velocity. For uniformly seeded tracers the Kasai estimate is the power-weighted mean
+    Doppler over the shell, so the sensitivity row is (linearised, Re of the cross terms
+    of the transmit paths ``e, e'``)::
+
+        a_i = (f0 / c) sum_psi D_i**2 sum_{e,e'} C_ee' (u_e' + u_i)  /  sum_psi D_i**2 sum_{e,e'} C_ee'
+        C_ee' = A_e A_e' cos(2 pi f0 (t_e - t_e')) exp(-(t_e - t_e')**2 / (4 sigma_t**2))
+
+    with the shell sampled at the gate range over angles ``psi`` about the transmit
+    origin, ``A_e`` the apodised, directive (and, with ``spreading``, 1/r) amplitude of
+    transmit element ``e``, ``t_e`` its firing delay plus travel time, ``u`` unit vectors
+    from the point toward the elements and ``sigma_t`` the Gaussian pulse envelope width.
+    A point gate (:func:`ultrasound.vector.design_matrix`) is the narrow-beam limit.
+
+    Returns
+    -------
+    rows : (n_gates, n_rx, 3) ndarray
+        Hz per (m/s), for :func:`ultrasound.vector.solve`.
+    """
+    a = line.array
+    c = positive("c", c, "m/s")
+    f0 = float(a.f0)
+    sig_f = float(a.bandwidth) * f0 / (2.0 * math.sqrt(2.0 * math.log(2.0)))
+    sig_t = 1.0 / (2.0 * math.pi * sig_f)
+    delays, ap = line.transmit_law(c)
+    tx = np.nonzero(ap)[0]
+    psi = np.linspace(-float(max_angle), float(max_angle), int(n_angles))
+    u = line.direction
+    v = math.cos(line.theta) * np.asarray(a.axis) - math.sin(line.theta) * np.asarray(a.normal)
+    dirs = np.cos(psi)[:, None] * u[None, :] + np.sin(psi)[:, None] * v[None, :]        # (P, 3)
+    out = np.empty((line.n_gates, a.n_elements, 3))
+    el = a.positions
+    for g, rng_ in enumerate(line.ranges):
+        pts = line.origin[None, :] + rng_ * dirs                                          # (P, 3)
+        d_el = el[None, :, :] - pts[:, None, :]                                           # (P, E, 3)
+        r_el = np.linalg.norm(d_el, axis=-1)                                              # (P, E)
+        u_el = d_el / r_el[..., None]
+        dirv = a.directivity(pts, c)                                                      # (E, P)
+        D = dirv.T                                                                        # (P, E)
+        amp = ap[None, tx] * D[:, tx] / (r_el[:, tx] if spreading else 1.0)              # (P, T)
+        t_e = delays[None, tx] + r_el[:, tx] / c                                          # (P, T)
+        dt = t_e[:, :, None] - t_e[:, None, :]                                            # (P, T, T)
+        cmat = amp[:, :, None] * amp[:, None, :] * np.cos(2 * np.pi * f0 * dt) * np.exp(-dt**2 / (4 * sig_t**2))
+        w_tx = cmat.sum(axis=(1, 2))                                                      # (P,)
+        dir_tx = np.einsum("pab,pbk->pk", cmat, u_el[:, tx, :])                          # (P, 3): sum C u_e'
+        rx_w = (D / (r_el if spreading else 1.0)) ** 2                                    # (P, I)
+        num = (np.einsum("pi,pk->ik", rx_w, dir_tx)
+               + np.einsum("pi,p,pik->ik", rx_w, w_tx, u_el))                           # (I, 3)
+        den = np.einsum("pi,p->i", rx_w, w_tx)
+        out[g] = (f0 / c) * num / den[:, None]
+    return out
+
+
 class LineResult(NamedTuple):
     """Everything the chain measured on one measurement line (G gates, I receivers).
 
@@ -445,7 +519,7 @@ def _estimate_var(rho, n_pairs, prf, lag):
 def process_line(rf, line: MeasurementLine, *, prf=None, c, fs, t0=0.0, pulse_times=None,
                  clutter="regression", cutoff=None, clutter_order=None, estimator="kasai", lag=1,
                  dealias=None, max_fold=2, min_coherence=0.5, max_condition=100.0, backend="numba",
-                 check=True) -> LineResult:
+                 geometry="volume", rows=None, check=True) -> LineResult:
     """Run the UVP chain on one RF ensemble of a measurement line.
 
     Parameters
@@ -476,6 +550,11 @@ def process_line(rf, line: MeasurementLine, *, prf=None, c, fs, t0=0.0, pulse_ti
         Vector gates above this conditioning figure are flagged.
     backend : {"numba", "numpy"}
         Kernels for demodulation and (regression) filter + correlations.
+    geometry : {"volume", "point"}
+        Doppler sensitivities of the vector fit: measurement-volume averages
+        (:func:`effective_rows`, default) or the gate-centre directions ``e_tx + e_rx``.
+    rows : (n_gates, n_rx, 3) array_like, optional
+        Precomputed sensitivities (e.g. ``effective_rows(line, c)`` reused over ensembles).
     check : bool
         Run :func:`check_configuration` first.
 
@@ -581,8 +660,14 @@ def process_line(rf, line: MeasurementLine, *, prf=None, c, fs, t0=0.0, pulse_ti
         var_fd = _estimate_var(rho, (N - k) * M / 2.0, prf_eff, k)
     in_range("min_coherence", min_coherence, 0.0, 1.0, lo_open=True, hi_open=True)
     ch_valid = (rho >= min_coherence) & (r0 > 0)
-    e_tx, e_rx = line.e_tx(), line.e_rx()
-    fit = reconstruct(fd, var_fd, e_tx, e_rx, f0=f0, c=c, max_condition=max_condition, valid=ch_valid)
+    if rows is None:
+        if geometry == "volume":
+            rows = effective_rows(line, c)
+        elif geometry == "point":
+            rows = design_matrix(line.e_tx(), line.e_rx(), f0=f0, c=c)
+        else:
+            raise ParameterError(f"geometry = {geometry!r}; choose 'volume' or 'point'")
+    fit = solve(fd, var_fd, rows, max_condition=max_condition, valid=ch_valid)
     u = line.direction
     axial = fit.velocity @ u
     axial_std = np.sqrt(np.maximum(np.einsum("i,gij,j->g", u, fit.covariance, u), 0.0))

@@ -50,7 +50,7 @@ import numpy as np
 from ._validate import finite_array, positive
 from .errors import DataError, ParameterError, ShapeError
 
-__all__ = ["VectorFit", "reconstruct", "design_matrix", "angle_spread", "unit_vectors"]
+__all__ = ["VectorFit", "reconstruct", "solve", "design_matrix", "angle_spread", "unit_vectors"]
 
 
 class VectorFit(NamedTuple):
@@ -163,10 +163,32 @@ def reconstruct(f_doppler, var, e_tx, e_rx, *, f0, c, max_condition=100.0, valid
     DataError
         If ``var`` holds values <= 0 or NaN.
     """
+    return solve(f_doppler, var, design_matrix(e_tx, e_rx, f0=f0, c=c), max_condition=max_condition,
+                 valid=valid)
+
+
+def solve(f_doppler, var, rows, *, max_condition=100.0, valid=None) -> VectorFit:
+    """Weighted least squares of ``rows @ V = f_doppler``, the engine of :func:`reconstruct`.
+
+    ``rows`` (..., n_channels, 3) in Hz per (m/s) are the sensitivities ``d f_Di / d V``:
+    ``(f0 / c)(e_tx + e_rx_i)`` for a point gate (:func:`design_matrix`), or the
+    measurement-volume averages of :func:`ultrasound.uvp.effective_rows`. Other
+    arguments and the result as in :func:`reconstruct`.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> rows = np.array([[1.0, 0.0, 0.0], [0.0, 2.0, 0.0]])
+    >>> fit = solve(np.array([1.0, 1.0]), np.ones(2), rows)
+    >>> fit.velocity.tolist(), int(fit.n_dims)
+    ([1.0, 0.5, 0.0], 2)
+    """
     f = finite_array("f_doppler", f_doppler, dtype=np.float64)
     if f.ndim < 1:
         raise ShapeError("f_doppler must have a channel axis, shape (..., n_channels)")
-    a = design_matrix(e_tx, e_rx, f0=f0, c=c)
+    a = finite_array("rows", rows, dtype=np.float64)
+    if a.shape[-1:] != (3,):
+        raise ShapeError(f"rows must have shape (..., n_channels, 3), got {a.shape}")
     try:
         a = np.broadcast_to(a, f.shape + (3,))
     except ValueError:
