@@ -240,7 +240,8 @@ class Recorder:
         deadline = time.monotonic() + positive("timeout", timeout, "s")
         with self._durable_cond:
             while st.journal.durable_seq < seq:
-                self._check_open() if self._error else None
+                if self._error is not None:
+                    raise RecordingError(f"recorder for {self.run_dir} failed: {self._error}")
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise TransportTimeout(f"record {stream}#{seq} not durable after {timeout} s "

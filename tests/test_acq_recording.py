@@ -218,3 +218,33 @@ def test_docstring_examples(name):
     result = doctest.testmod(importlib.import_module(name),
                              optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
     assert result.failed == 0
+
+
+def test_journal_scanner_never_accepts_a_damaged_frame(tmp_path):
+    """Random bit flips, byte bursts and truncations of a segment: every frame the
+    scanner returns is byte-identical to one that was written."""
+    run, rec = make_run(tmp_path, n=20)
+    rec.close(finalize=False)
+    seg = segment_paths(run / "journal" / "rf")[0]
+    good = seg.read_bytes()
+    truth = {f.seq: (f.payload, f.descr) for f in scan_segment(seg).frames}
+    assert len(truth) == 20
+    rng = np.random.default_rng(5)
+    bad_path = tmp_path / "seg-999999.rjl"
+    for trial in range(300):
+        raw = bytearray(good)
+        kind = trial % 3
+        if kind == 0:
+            for _ in range(int(rng.integers(1, 4))):
+                raw[int(rng.integers(len(raw)))] ^= 1 << int(rng.integers(8))
+        elif kind == 1:
+            i = int(rng.integers(len(raw) - 16))
+            raw[i:i + 16] = rng.integers(0, 256, 16, dtype=np.uint8).tobytes()
+        else:
+            del raw[int(rng.integers(len(raw))):]
+        bad_path.write_bytes(bytes(raw))
+        scan = scan_segment(bad_path)
+        for f in scan.frames:
+            assert f.seq in truth and truth[f.seq] == (f.payload, f.descr)
+        lost = 20 - len(scan.frames)
+        assert lost == 0 or scan.bad_frames or scan.torn_tail_bytes or scan.error
