@@ -75,46 +75,74 @@ def point_scene(array, *, c, depth=0.025, lateral=0.001, snr_db=30.0, backend="n
             "figures": figures}
 
 
-def debris_scene(array, *, c, depth=0.045, snr_db=30.0, backend="numba", seed=0) -> dict:
+def _crop_faces(vertices, faces, keep):
+    """Faces (and only the vertices they use) whose centroid satisfies ``keep(centroids)``."""
+    cent = vertices[faces].mean(axis=1)
+    f = faces[keep(cent)]
+    used, inverse = np.unique(f, return_inverse=True)
+    return vertices[used], inverse.reshape(f.shape)
+
+
+def debris_scene(array, *, c, depth=0.045, snr_db=30.0, backend="numba", seed=0,
+                 slab=1.5e-3, half_width=14e-3) -> dict:
     """Image a rugged debris slug (the thesis's ~100 mm x 40 mm mock debris) and locate its surface.
 
-    The surface found in the image (per lateral column, the depth of the envelope maximum where it is
-    within 20 dB of the image peak) is compared with the mesh: distances to the nearest mesh sample
-    in the imaging plane, in m and wavelengths.
+    The slug (100 mm across the array, 40 mm in range, 30 mm in elevation; nearest surface at
+    ``depth``) is sampled at lambda/2 (enough for near-normal facets, see mesh_scatterers) inside the slab of +-``slab`` m around the imaging plane and
+    +-``half_width`` m laterally: a 1-D array has no elevation focusing, so the slab stands for the
+    elevation beam width and keeps the cost small. The surface found in the image (per lateral
+    column, the depth of the envelope maximum where it is within 20 dB of the image peak) is compared
+    with the mesh: distances to the nearest surface sample of the slab where it appears in the image
+    (range preserved), in m and wavelengths.
     """
     from scipy.spatial import cKDTree
 
     from ultrasound.imaging import tfm
-    from ultrasound.simulate import debris_slug, full_matrix_surface, mesh_scatterers
+    from ultrasound.simulate import SurfaceScatterers, debris_slug, full_matrix, mesh_scatterers
 
     lam = array.wavelength(c)
     fs = _sampling(array)
-    centre = np.asarray(array.origin) + (depth + 0.020) * np.asarray(array.normal)
-    vertices, faces = debris_slug(position=centre, seed=seed)
-    surface = mesh_scatterers(vertices, faces, spacing=lam / 3)
-    n_samples = int(np.ceil((2 * (depth + 0.030) / c + 4e-6) * fs))
+    origin, axis, normal = np.asarray(array.origin), np.asarray(array.axis), np.asarray(array.normal)
+    elev = np.cross(normal, axis)   # (normal, axis, elev) is right-handed, so faces keep their winding
+    # long side across the array: build along sensor axes, then rotate (x, y, z) -> (normal, axis, elev)
+    v, faces = debris_slug(size=(0.04, 0.10, 0.03), position=(0.0, 0.0, 0.0), seed=seed)
+    v = v - np.array([v[:, 0].min(), 0.0, 0.0])          # nearest point at range 0
+    vertices = origin + (v[:, :1] + depth) * normal + v[:, 1:2] * axis + v[:, 2:3] * elev
+    in_slab = lambda p: (np.abs((p - origin) @ elev) < slab) & (np.abs((p - origin) @ axis) < half_width)
+    # crop faces with a margin (faces are a few mm), then the samples exactly
+    vertices, faces = _crop_faces(vertices, faces, lambda p: (np.abs((p - origin) @ elev) < slab + 5e-3)
+                                  & (np.abs((p - origin) @ axis) < half_width + 5e-3))
+    surface = mesh_scatterers(vertices, faces, spacing=lam / 2, visible_from=array.positions)
+    keep = in_slab(surface.positions)
+    surface = SurfaceScatterers(surface.positions[keep], surface.normals[keep], surface.areas[keep],
+                                surface.reflection, surface.roughness, surface.diffuse)
+    n_samples = int(np.ceil((2 * np.hypot(depth + 0.030, half_width) / c + 4e-6) * fs))
     t = time.perf_counter()
-    fmc = full_matrix_surface(array, surface, c=c, fs=fs, n_samples=n_samples, snr_db=snr_db, rng=seed)
+    fmc = full_matrix(array, surface, c=c, fs=fs, n_samples=n_samples, snr_db=snr_db, rng=seed)
     t_sim = time.perf_counter() - t
     lat = np.arange(-12e-3, 12e-3 + 1e-12, lam / 2)
-    dep = np.arange(depth - 10e-3, depth + 12e-3 + 1e-12, lam / 4)
+    dep = np.arange(depth - 6e-3, depth + 14e-3 + 1e-12, lam / 4)
     grid = array.plane_grid(lat, dep)
     t = time.perf_counter()
     env = tfm(fmc, array, grid, c=c, fs=fs, envelope=True, backend=backend)
     t_img = time.perf_counter() - t
     db = log_compress(env, 60.0)
     cols = np.flatnonzero(db.max(axis=0) > -20.0)
-    found = np.stack([lat[cols], dep[np.argmax(env[:, cols], axis=0)]], axis=1) if cols.size else np.zeros((0, 2))
-    plane_pts = array.to_plane(surface.positions)
-    elev = (surface.positions - np.asarray(array.origin)) @ array.elevation
-    near = np.abs(elev) < lam
-    mesh_in_plane = plane_pts[near]
-    if found.size and mesh_in_plane.size:
-        dist, _ = cKDTree(mesh_in_plane).query(found)
+    found = (np.stack([lat[cols], dep[np.argmax(env[:, cols], axis=0)]], axis=1) if cols.size
+             else np.zeros((0, 2)))
+    # where each surface sample appears in the 2-D image: a 1-D array cannot tell elevation, so a
+    # sample at (lateral, depth, elevation) images at range sqrt(depth**2 + elevation**2)
+    lat_dep = array.to_plane(surface.positions)
+    el = (surface.positions - origin) @ elev
+    apparent = np.stack([lat_dep[:, 0], np.hypot(lat_dep[:, 1], el)], axis=1)
+    if found.size and apparent.size:
+        dist, _ = cKDTree(apparent).query(found)
     else:
         dist = np.array([np.inf])
+    mesh_in_plane = apparent[np.abs(el) < lam]
     figures = {
         "scene": "debris", "probe": array.name, "f0_hz": array.f0, "fs_hz": fs, "c_m_s": c,
+        "surface_samples": len(surface), "elevation_slab_m": slab,
         "surface_points_found": int(found.shape[0]),
         "surface_distance_median_m": float(np.median(dist)),
         "surface_distance_p90_m": float(np.percentile(dist, 90)),

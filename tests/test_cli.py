@@ -26,3 +26,23 @@ def test_help_lists_commands():
     text = build_parser().format_help()
     for cmd in ("info", "image", "demo"):
         assert cmd in text
+
+
+def test_image_point_writes_products_and_meets_resolution(tmp_path, capsys):
+    out = tmp_path / "point"
+    assert main(["image", "--simulate", "point", "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert (out / "image.png").stat().st_size > 1000
+    import numpy as np
+
+    with np.load(out / "image.npz") as z:
+        assert z["envelope"].shape == (z["depth_m"].size, z["lateral_m"].size)
+    lam = summary["c_m_s"] / summary["f0_hz"]
+    assert summary["peak_error_m"] < lam / 4
+    assert 0.75 <= summary["lateral_width_over_diffraction"] <= 1.25
+    assert "peak error" in capsys.readouterr().out
+
+
+def test_image_requires_a_scene(tmp_path, capsys):
+    assert main(["image", "--out", str(tmp_path)]) == 2
+    assert "--simulate" in capsys.readouterr().err
