@@ -7,6 +7,7 @@ Recorder              per-stream fsync-acknowledged journals, finalised into one
 recover               rebuild run.h5 from the journals after a crash (reports torn tails)
 open_run              lazy, schema-checked reader of run files (FormatError names the dataset)
 pump, ReconnectPolicy move a device's records into a recorder; raise or reconnect on unplug, with gaps
+acquisition.uff.export_uff  RF stream -> USTB UFF channel data (optional pyuff-ustb)
 
 Transports (``acquisition.transport``)
 --------------------------------------

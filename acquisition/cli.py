@@ -1,4 +1,4 @@
-"""``rhinous acquire``, ``rhinous inspect`` and ``rhinous recover``."""
+"""``rhinous acquire``, ``inspect``, ``recover`` and ``export-uff``."""
 
 from __future__ import annotations
 
@@ -159,8 +159,17 @@ def _recover(args) -> int:
     return 0
 
 
+def _export_uff(args) -> int:
+    from .uff import export_uff
+    res = export_uff(args.file, args.out, stream=args.stream)
+    print(f"wrote {res['out']}: {res['waves']} wave(s) x {res['frames']} frame(s)"
+          + (f", {res['dropped_records']} trailing record(s) of an incomplete cycle not exported"
+             if res["dropped_records"] else ""))
+    return 0
+
+
 def register(subparsers) -> None:
-    """Add ``acquire``, ``inspect`` and ``recover`` to the ``rhinous`` command line."""
+    """Add ``acquire``, ``inspect``, ``recover`` and ``export-uff`` to the ``rhinous`` command line."""
     p = subparsers.add_parser("acquire", help="record from a device (the simulated array) into a run directory")
     p.add_argument("--device", choices=["sim"], default="sim", help="device to acquire from (sim: simulated "
                    "14-channel phased-array pulser-receiver)")
@@ -190,3 +199,9 @@ def register(subparsers) -> None:
     p.add_argument("run_dir", type=Path)
     p.add_argument("--out", type=Path, default=None, help="output file (default RUN_DIR/run.h5)")
     p.set_defaults(func=_recover)
+
+    p = subparsers.add_parser("export-uff", help="export a run's RF stream to USTB's UFF (needs pyuff-ustb)")
+    p.add_argument("file", type=Path, help="run.h5 or a run directory")
+    p.add_argument("--out", type=Path, default=None, help="output .uff file (default next to the run file)")
+    p.add_argument("--stream", default="rf", help="RF stream to export (default rf)")
+    p.set_defaults(func=_export_uff)

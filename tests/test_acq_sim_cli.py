@@ -215,10 +215,35 @@ def test_cli_acquire_inspect_recover(tmp_path, small_scene, capsys):
 
 @pytest.mark.parametrize("name", ["acquisition.transport", "acquisition.scip", "acquisition.un0rick",
                                   "acquisition.ultratek", "acquisition.scene", "acquisition.simdevice",
-                                  "acquisition.policy"])
+                                  "acquisition.policy", "acquisition.uff", "acquisition.cli"])
 def test_docstring_examples(name):
     import doctest
     import importlib
     result = doctest.testmod(importlib.import_module(name),
                              optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
     assert result.failed == 0
+
+
+def test_uff_export_reads_back_with_pyuff(tmp_path, small_scene, capsys):
+    pyuff = pytest.importorskip("pyuff_ustb")
+    run = tmp_path / "run"
+    assert main(["acquire", "--scene", str(small_scene), "--out", str(run), "--records", "7", "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["export-uff", str(run), "--out", str(tmp_path / "x.uff")]) == 0
+    assert "2 wave(s) x 3 frame(s), 1 trailing record" in capsys.readouterr().out
+    ch = pyuff.Uff(str(tmp_path / "x.uff")).read("channel_data")
+    assert ch.data.shape == (600, 14, 2, 3)
+    assert ch.sampling_frequency == 40e6 and ch.initial_time == 50e-6 and ch.PRF == 1000.0
+    with open_run(run / "run.h5") as f:
+        rf = f["rf"].read("data")
+    for frame in range(3):
+        for wave in range(2):
+            np.testing.assert_array_equal(ch.data[:, :, wave, frame], rf[2 * frame + wave].T)
+    from ultrasound.array import load_probe
+    pos = load_probe("rhinous-dual-4mhz").positions
+    np.testing.assert_allclose(ch.probe.xyz, pos[:, [1, 2, 0]])
+    assert ch.sequence[0].wavefront == pyuff.Wavefront.plane
+    assert ch.sequence[1].source.elevation == pytest.approx(0.1)          # lower sub-array steered
+    np.testing.assert_array_equal(ch.sequence[1].apodization.apodization_vector, np.r_[np.zeros(7), np.ones(7)])
+    assert json.loads(ch.info)["coordinates"].startswith("UFF (x, y, z)")
+    assert not (tmp_path / "x.uff.partial").exists()
