@@ -206,6 +206,14 @@ class Epos2:
             error_register=self.read(od.ERROR_REGISTER), target_reached=bool(sw & 0x400),
             setpoint_ack=bool(sw & 0x1000), following_error=bool(sw & 0x2000))
 
+    def position(self) -> int:
+        """Position actual value (0x6064), qc."""
+        return self.read(od.POSITION_ACTUAL)
+
+    def velocity(self) -> int:
+        """Velocity actual value (0x606C), rpm."""
+        return self.read(od.VELOCITY_ACTUAL)
+
     def error_code(self) -> int:
         """Latest entry of the error history (0x1003:1); 0 when none."""
         return self.read(od.ERROR_HISTORY)

@@ -1,0 +1,324 @@
+"""RhinoUS-II wheeled base: differential-drive kinematics, wheel odometry with covariance,
+game-pad teleop with velocity / acceleration limits, and a command watchdog.
+
+Four independently driven wheels; the two wheels of each side are commanded the same
+speed (ipsilateral pairs synchronised), so the base is a differential drive of track
+width ``b``: ``v_l = v - omega b / 2``, ``v_r = v + omega b / 2``. Poses are in the world
+frame of the grating floor: x forward, y left, heading ``theta`` (rad) about z.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from acquisition.records import Record
+from ultrasound._validate import in_range, positive
+from ultrasound.errors import ConfigError
+
+from .clock import WallClock
+from .config import integer, load_config, number
+from .epos2.objects import Mode
+from .errors import LimitError
+
+__all__ = ["BaseConfig", "load_base_config", "wheel_speeds", "body_twist", "DiffDriveOdometry",
+           "TeleopMapper", "RhinoBase"]
+
+_WHEELS = ("front_left", "rear_left", "front_right", "rear_right")
+
+
+@dataclass(frozen=True)
+class BaseConfig:
+    """Geometry, drive train and limits of the base (SI units)."""
+
+    wheel_diameter: float = 0.300
+    track_width: float = 0.600
+    gear_ratio: float = 100.0
+    counts_per_rev: int = 4096
+    right_motor_sign: int = -1
+    max_speed: float = 0.30
+    max_yaw_rate: float = 1.0
+    max_acceleration: float = 0.5
+    max_yaw_acceleration: float = 2.0
+    watchdog_timeout: float = 0.200
+    deadzone: float = 0.05
+    nodes: tuple = (1, 2, 3, 4)
+    k_left: float = 1e-4
+    k_right: float = 1e-4
+
+    @property
+    def counts_per_metre(self) -> float:
+        """Encoder counts per metre of wheel travel."""
+        return self.counts_per_rev * self.gear_ratio / (math.pi * self.wheel_diameter)
+
+    def motor_rpm(self, wheel_speed: float) -> float:
+        """Motor speed (rpm) for a wheel surface speed (m/s)."""
+        return wheel_speed / (math.pi * self.wheel_diameter) * 60.0 * self.gear_ratio
+
+
+def load_base_config(name_or_path="rhinous2-base") -> BaseConfig:
+    """Read a base configuration (``[base]``, ``[base.nodes]``, ``[odometry]``), checking every value.
+
+    Example
+    -------
+    >>> load_base_config().wheel_diameter
+    0.3
+    """
+    doc, where = load_config(name_or_path)
+    b = doc.get("base")
+    if not isinstance(b, dict):
+        raise ConfigError(f"{where}: missing the [base] table")
+    nodes = b.get("nodes", {})
+    if not isinstance(nodes, dict):
+        raise ConfigError(f"{where}: [base.nodes] must be a table")
+    ids = tuple(integer(nodes, k, f"{where} [base.nodes]", 1, 127, d) for k, d in zip(_WHEELS, (1, 2, 3, 4)))
+    if len(set(ids)) != 4:
+        raise ConfigError(f"{where}: [base.nodes] IDs {ids} must be four different CAN node IDs")
+    sign = integer(b, "right_motor_sign", where, -1, 1, -1)
+    if sign == 0:
+        raise ConfigError(f"{where}: right_motor_sign must be -1 or 1, got 0")
+    o = doc.get("odometry", {})
+    return BaseConfig(
+        wheel_diameter=number(b, "wheel_diameter", where, 0.01, 2.0, None, "m"),
+        track_width=number(b, "track_width", where, 0.05, 5.0, None, "m"),
+        gear_ratio=number(b, "gear_ratio", where, 0.01, 10000.0, None),
+        counts_per_rev=integer(b, "counts_per_rev", where, 1, 1 << 24, None),
+        right_motor_sign=sign,
+        max_speed=number(b, "max_speed", where, 1e-3, 5.0, 0.3, "m/s"),
+        max_yaw_rate=number(b, "max_yaw_rate", where, 1e-3, 20.0, 1.0, "rad/s"),
+        max_acceleration=number(b, "max_acceleration", where, 1e-3, 20.0, 0.5, "m/s^2"),
+        max_yaw_acceleration=number(b, "max_yaw_acceleration", where, 1e-3, 100.0, 2.0, "rad/s^2"),
+        watchdog_timeout=number(b, "watchdog_timeout", where, 0.005, 10.0, 0.2, "s"),
+        deadzone=number(b, "deadzone", where, 0.0, 0.5, 0.05),
+        nodes=ids,
+        k_left=number(o, "k_left", f"{where} [odometry]", 0.0, 1.0, 1e-4, "m^2/m"),
+        k_right=number(o, "k_right", f"{where} [odometry]", 0.0, 1.0, 1e-4, "m^2/m"),
+    )
+
+
+def wheel_speeds(v: float, omega: float, track_width: float) -> tuple[float, float]:
+    """Left and right wheel surface speeds (m/s) for a body twist (v m/s, omega rad/s).
+
+    Example
+    -------
+    >>> wheel_speeds(0.2, 1.0, 0.6)
+    (-0.09999999999999998, 0.5)
+    """
+    b = positive("track_width", track_width, "m")
+    return float(v) - float(omega) * b / 2.0, float(v) + float(omega) * b / 2.0
+
+
+def body_twist(v_left: float, v_right: float, track_width: float) -> tuple[float, float]:
+    """Body twist ``(v, omega)`` from the left / right wheel speeds; inverse of :func:`wheel_speeds`.
+
+    Example
+    -------
+    >>> body_twist(*wheel_speeds(0.2, 1.0, 0.6), 0.6)
+    (0.2, 1.0)
+    """
+    b = positive("track_width", track_width, "m")
+    return (float(v_left) + float(v_right)) / 2.0, (float(v_right) - float(v_left)) / b
+
+
+class DiffDriveOdometry:
+    """Wheel odometry from encoder counts, with first-order covariance propagation.
+
+    Each side's travel increment ``ds`` carries the variance ``k |ds|`` (independent
+    sides); the pose covariance is ``P <- Fx P Fx^T + Fu Q Fu^T`` for the midpoint-heading
+    motion model.
+
+    Parameters
+    ----------
+    config : BaseConfig
+
+    Example
+    -------
+    >>> odo = DiffDriveOdometry(BaseConfig())
+    >>> n = BaseConfig().counts_per_metre      # one metre straight ahead
+    >>> _ = odo.update(0, 0); _ = odo.update(n, n); [round(float(v), 4) for v in odo.pose]
+    [1.0, 0.0, 0.0]
+    """
+
+    def __init__(self, config: BaseConfig):
+        self.cfg = config
+        self.pose = np.zeros(3)
+        self.cov = np.zeros((3, 3))
+        self.distance = 0.0
+        self._last = None
+
+    def reset(self, pose=(0.0, 0.0, 0.0)) -> None:
+        self.pose = np.asarray(pose, float).copy()
+        self.cov = np.zeros((3, 3))
+        self.distance = 0.0
+        self._last = None
+
+    def update(self, counts_left: float, counts_right: float) -> np.ndarray:
+        """Advance with the side encoder counts (mean of each pair, in the wheel's forward sense)."""
+        c = np.array([counts_left, counts_right], float)
+        if self._last is None:           # the first reading is the reference
+            self._last = c
+            return self.pose
+        d = (c - self._last) / self.cfg.counts_per_metre
+        self._last = c
+        return self.step(d[0], d[1])
+
+    def step(self, ds_left: float, ds_right: float) -> np.ndarray:
+        """Advance with the travel of each side (m)."""
+        b = self.cfg.track_width
+        ds = (ds_left + ds_right) / 2.0
+        dth = (ds_right - ds_left) / b
+        x, y, th = self.pose
+        hm = th + dth / 2.0
+        c, s = math.cos(hm), math.sin(hm)
+        if abs(dth) > 1e-9:               # exact arc of constant curvature
+            r = ds / dth
+            self.pose = np.array([x + r * (math.sin(th + dth) - math.sin(th)),
+                                  y - r * (math.cos(th + dth) - math.cos(th)), th + dth])
+        else:
+            self.pose = np.array([x + ds * c, y + ds * s, th + dth])
+        fx = np.array([[1.0, 0.0, -ds * s], [0.0, 1.0, ds * c], [0.0, 0.0, 1.0]])
+        # d(pose)/d(ds_right, ds_left)
+        fu = np.array([[c / 2 - ds * s / (2 * b), c / 2 + ds * s / (2 * b)],
+                       [s / 2 + ds * c / (2 * b), s / 2 - ds * c / (2 * b)],
+                       [1.0 / b, -1.0 / b]])
+        q = np.diag([self.cfg.k_right * abs(ds_right), self.cfg.k_left * abs(ds_left)])
+        self.cov = fx @ self.cov @ fx.T + fu @ q @ fu.T
+        self.distance += abs(ds)
+        return self.pose
+
+
+class TeleopMapper:
+    """Game-pad axes -> body twist, with dead zone, velocity and acceleration limits.
+
+    ``forward`` and ``turn`` are axis values in [-1, 1] (forward / back, turn left > 0).
+
+    Example
+    -------
+    >>> t = TeleopMapper(BaseConfig())
+    >>> t.update(1.0, 0.0, dt=0.1)     # accelerates at 0.5 m/s^2: 0.05 m/s after 0.1 s
+    (0.05, 0.0)
+    """
+
+    def __init__(self, config: BaseConfig):
+        self.cfg = config
+        self.v = 0.0
+        self.omega = 0.0
+
+    def _axis(self, name, a):
+        a = in_range(name, a, -1.0, 1.0)
+        dz = self.cfg.deadzone
+        if abs(a) <= dz:
+            return 0.0
+        return math.copysign((abs(a) - dz) / (1.0 - dz), a)
+
+    def target(self, forward: float, turn: float) -> tuple[float, float]:
+        """Unlimited-rate twist the axes ask for (already inside the velocity limits)."""
+        return self._axis("forward", forward) * self.cfg.max_speed, self._axis("turn", turn) * self.cfg.max_yaw_rate
+
+    def update(self, forward: float, turn: float, dt: float) -> tuple[float, float]:
+        """Step the rate-limited twist by ``dt`` s toward the axes' target."""
+        dt = positive("dt", dt, "s")
+        vt, wt = self.target(forward, turn)
+        dv = max(-self.cfg.max_acceleration * dt, min(self.cfg.max_acceleration * dt, vt - self.v))
+        dw = max(-self.cfg.max_yaw_acceleration * dt, min(self.cfg.max_yaw_acceleration * dt, wt - self.omega))
+        self.v = round(self.v + dv, 12)
+        self.omega = round(self.omega + dw, 12)
+        return self.v, self.omega
+
+
+class RhinoBase:
+    """The base: four EPOS2 wheel drives in profile-velocity mode, odometry and watchdog.
+
+    Parameters
+    ----------
+    drives : dict
+        ``{"front_left": Epos2, "rear_left": ..., "front_right": ..., "rear_right": ...}``.
+    config : BaseConfig
+    clock : object with ``now()`` / ``sleep()``
+
+    The control loop calls :meth:`update` periodically; it reads the encoders, advances
+    the odometry and, if neither :meth:`command` nor :meth:`heartbeat` came within
+    ``watchdog_timeout``, commands zero velocity (``watchdog_tripped`` is then True
+    until the next command).
+    """
+
+    def __init__(self, drives: dict, config: BaseConfig, clock=None):
+        missing = [w for w in _WHEELS if w not in drives]
+        if missing:
+            raise ConfigError(f"RhinoBase needs drives for {list(_WHEELS)}; missing {missing}")
+        self.drives = drives
+        self.cfg = config
+        self.clock = clock or WallClock()
+        self.odometry = DiffDriveOdometry(config)
+        self.last_command_time = None
+        self.watchdog_tripped = False
+        self.commanded = (0.0, 0.0)
+        self.stop_time = None
+        self._seq = 0
+
+    def enable(self) -> None:
+        """Profile-velocity mode on every wheel, acceleration limit loaded, operation enabled."""
+        acc_rpm_s = self.cfg.motor_rpm(self.cfg.max_acceleration + self.cfg.max_yaw_acceleration * self.cfg.track_width / 2)
+        vmax = self.cfg.motor_rpm(self.cfg.max_speed + self.cfg.max_yaw_rate * self.cfg.track_width / 2)
+        for name in _WHEELS:
+            d = self.drives[name]
+            d.set_mode(Mode.PROFILE_VELOCITY)
+            d.set_profile(velocity=max(1.0, vmax * 1.05), acceleration=max(1.0, acc_rpm_s))
+            d.enable()
+            d.set_velocity(0)
+        self.odometry.update(*self._side_counts())
+        self.last_command_time = self.clock.now()
+
+    def _sign(self, name):
+        return self.cfg.right_motor_sign if name.endswith("right") else 1
+
+    def _side_counts(self):
+        c = {n: self._sign(n) * self.drives[n].position() for n in _WHEELS}
+        return (c["front_left"] + c["rear_left"]) / 2.0, (c["front_right"] + c["rear_right"]) / 2.0
+
+    def _send(self, v, omega):
+        vl, vr = wheel_speeds(v, omega, self.cfg.track_width)
+        for name in _WHEELS:
+            ws = vl if name.endswith("left") else vr
+            self.drives[name].set_velocity(self._sign(name) * self.cfg.motor_rpm(ws))
+        self.commanded = (float(v), float(omega))
+
+    def command(self, v: float, omega: float) -> None:
+        """Drive at ``v`` m/s and ``omega`` rad/s (limits enforced: :class:`LimitError`); feeds the watchdog."""
+        if not math.isfinite(v) or abs(v) > self.cfg.max_speed + 1e-12:
+            raise LimitError(f"v = {v!r} m/s is outside [-{self.cfg.max_speed}, {self.cfg.max_speed}] m/s")
+        if not math.isfinite(omega) or abs(omega) > self.cfg.max_yaw_rate + 1e-12:
+            raise LimitError(f"omega = {omega!r} rad/s is outside [-{self.cfg.max_yaw_rate}, {self.cfg.max_yaw_rate}] rad/s")
+        self._send(v, omega)
+        self.last_command_time = self.clock.now()
+        self.watchdog_tripped = False
+        self.stop_time = None
+
+    def heartbeat(self) -> None:
+        """Keep the present command alive (feeds the watchdog)."""
+        self.last_command_time = self.clock.now()
+
+    def update(self) -> np.ndarray:
+        """Read the encoders, advance the odometry, enforce the watchdog; returns the pose."""
+        now = self.clock.now()
+        if (not self.watchdog_tripped and self.last_command_time is not None
+                and now - self.last_command_time > self.cfg.watchdog_timeout):
+            self._send(0.0, 0.0)
+            self.watchdog_tripped = True
+            self.stop_time = now
+        return self.odometry.update(*self._side_counts())
+
+    def stop(self) -> None:
+        """Command zero velocity now."""
+        self._send(0.0, 0.0)
+        self.stop_time = self.clock.now()
+
+    def pose_record(self) -> Record:
+        """The odometry as a ``wheel_odometry`` record: payload [x, y, theta, P (9, row-major)]."""
+        payload = np.concatenate([self.odometry.pose, self.odometry.cov.ravel()])
+        r = Record("wheel_odometry", self._seq, int(round(self.clock.now() * 1e9)), None, payload,
+                   {"units": "m, m, rad; covariance m^2, m rad, rad^2", "frame": "grating floor"})
+        self._seq += 1
+        return r

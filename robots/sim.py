@@ -1,0 +1,102 @@
+"""Simulated rigs: emulated EPOS2 controllers wired to plant models, on a simulated clock.
+
+Each rig builds the emulators, serves them over MAXON SERIAL V2 on an in-memory link
+(:func:`acquisition.transport.virtual_pair`) through one USB gateway, and hands back
+real :class:`~robots.epos2.driver.Epos2` drivers, so the controllers under test talk the
+same wire protocol as on hardware. The plants integrate the ground truth the tests and
+the CLI compare against.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from acquisition.transport import virtual_pair
+
+from .base import BaseConfig, RhinoBase, _WHEELS
+from .clock import SimClock
+from .epos2.driver import Epos2, SerialV2Link
+from .epos2.emulator import Epos2Emulator, MotorModel, SerialGateway
+
+__all__ = ["SerialRig", "BaseSim"]
+
+
+class SerialRig:
+    """A USB gateway serving ``emulators`` and a host link to it; :meth:`drive` makes drivers."""
+
+    def __init__(self, clock, emulators, usb_node=None, timeout: float = 0.5):
+        self.clock = clock
+        self.host, dev = virtual_pair("epos2-usb")
+        self.gateway = SerialGateway(dev, emulators, usb_node=usb_node).start()
+        self.link = SerialV2Link(self.host, timeout=timeout)
+
+    def drive(self, node_id: int, timeout: float = 2.0) -> Epos2:
+        return Epos2(self.link, node_id, clock=self.clock, timeout=timeout)
+
+    def close(self) -> None:
+        self.gateway.stop()
+        self.host.close()
+
+
+class BaseSim:
+    """The RhinoUS-II base on the simulated floor.
+
+    Parameters
+    ----------
+    config : BaseConfig
+        What the controller believes.
+    true_wheel_diameter, true_track_width : float, optional
+        The plant's actual values (m); default the nominal ones. An effective track
+        width larger than the nominal one models skid-steer scrubbing of a 4-wheel base.
+    clock : SimClock, optional
+
+    The ground-truth pose ``truth`` (x, y, theta) integrates the emulated wheel speeds.
+    """
+
+    def __init__(self, config: BaseConfig, *, true_wheel_diameter=None, true_track_width=None, clock=None):
+        self.cfg = config
+        self.clock = clock or SimClock(max_step=0.002)
+        self.d_true = float(true_wheel_diameter or config.wheel_diameter)
+        self.b_true = float(true_track_width or config.track_width)
+        motor = MotorModel(counts_per_rev=config.counts_per_rev, tau=0.02, kp=30.0, max_rpm=10000.0)
+        self.emulators = {name: Epos2Emulator(self.clock, motor, node_id=nid, dt=0.002)
+                          for name, nid in zip(_WHEELS, config.nodes)}
+        self.truth = np.zeros(3)
+        self.t = self.clock.now()
+        self.clock.register(self)
+        self.rig = SerialRig(self.clock, list(self.emulators.values()))
+        self.base = RhinoBase({n: self.rig.drive(self.emulators[n].node_id) for n in _WHEELS}, config, self.clock)
+
+    def _wheel_speed(self, name) -> float:
+        sign = self.cfg.right_motor_sign if name.endswith("right") else 1
+        rpm = sign * self.emulators[name].velocity_rpm
+        return rpm / 60.0 / self.cfg.gear_ratio * math.pi * self.d_true
+
+    def advance_to(self, t: float) -> None:
+        for e in self.emulators.values():
+            e.advance_to(t)
+        h = t - self.t
+        if h <= 0:
+            return
+        vl = (self._wheel_speed("front_left") + self._wheel_speed("rear_left")) / 2
+        vr = (self._wheel_speed("front_right") + self._wheel_speed("rear_right")) / 2
+        v, w = (vl + vr) / 2, (vr - vl) / self.b_true
+        x, y, th = self.truth
+        hm = th + w * h / 2
+        self.truth = np.array([x + v * h * math.cos(hm), y + v * h * math.sin(hm), th + w * h])
+        self.t = t
+
+    def run(self, v: float, omega: float, duration: float, period: float = 0.02, heartbeat: bool = True):
+        """Command (v, omega) and run the control loop for ``duration`` s (heartbeat each period)."""
+        self.base.command(v, omega)
+        n = max(1, int(round(duration / period)))
+        for _ in range(n):
+            self.clock.sleep(period)
+            if heartbeat:
+                self.base.heartbeat()
+            self.base.update()
+
+    def close(self) -> None:
+        self.rig.close()
