@@ -86,6 +86,23 @@ def test_attenuated_pulse_matches_fft_filter():
     assert fc < f0 and st2 > st
 
 
+@pytest.mark.parametrize("fs_over_f0, n_sigma", [(2.05, 4.0), (10.0, 4.0), (100.0, 12.0)])
+def test_kernel_recurrence_equals_direct_formula(fs_over_f0, n_sigma):
+    """The kernel's recurrence reproduces exp(-t^2/2s^2) cos(2 pi f0 t) sample by sample
+    (float32 output), within +- n_sigma and exactly zero outside."""
+    f0, z = 4e6, 0.03
+    fs = fs_over_f0 * f0
+    one = LinearArray(1, 1e-3, f0, element_width=1e-3)
+    n = int(3 * 2 * z / C * fs)
+    d = full_matrix(one, [[z, 0, 0]], c=C, fs=fs, n_samples=n, medium=NO_ATT, directivity=False,
+                    spreading=False, n_sigma=n_sigma)[0, 0]
+    tt = time_axis(n, fs) - 2 * z / C
+    st = pulse_sigma_t(f0, 0.6)
+    ref = np.where(np.abs(tt) <= n_sigma * st,
+                   np.exp(-0.5 * (tt / st) ** 2) * np.cos(2 * np.pi * f0 * tt), 0.0)
+    assert np.max(np.abs(d - ref)) < 1e-6
+
+
 # -- point scatterers ------------------------------------------------------------------
 
 def test_arrival_time_matches_geometry(arr7):

@@ -4,14 +4,15 @@ Every kernel writes ``out`` rows that belong to exactly one thread (one (tx, rx)
 full-matrix capture, one (shot, rx) pair for delay-law shots), so there are no write races.
 Per echo only the samples within ``+- n_sigma`` envelope standard deviations of the arrival
 time are touched. The pulse ``A exp(-t^2 / (2 s^2)) cos(w t)`` is evaluated analytically at
-each sample time with an exact complex recurrence (no sampled pulse is interpolated)::
+each sample time with exact recurrences (no sampled pulse is interpolated)::
 
-    z_n = A exp(-t_n^2 / (2 s^2) + i w t_n),   t_{n+1} = t_n + dt
-    z_{n+1} = z_n q_n,   q_n = exp(-(2 t_n dt + dt^2) / (2 s^2) + i w dt),   q_{n+1} = q_n Q,
-    Q = exp(-dt^2 / s^2)
+    g_n = A exp(-t_n^2 / (2 s^2)),   t_{n+1} = t_n + dt
+    g_{n+1} = g_n r_n,   r_n = exp(-(2 t_n dt + dt^2) / (2 s^2)),   r_{n+1} = r_n exp(-dt^2 / s^2)
+    cos(w t_{n+1}) = 2 cos(w dt) cos(w t_n) - cos(w t_{n-1})      (Chebyshev; same for sin)
 
-in float64, so the rounding error after m steps is ~m * 1e-16 relative (m ~ 10^2).
-The surface variant adds the Kirchhoff time derivative ``Re[z_n (-t_n / s^2 + i w)]``.
+in float64 (rounding ~1e-13 relative after a few hundred steps; the chains are
+independent, so a sample costs ~4 cycles instead of the ~8 of a complex-phasor recurrence).
+The surface variant adds the Kirchhoff time derivative ``g (-t_n / s^2 cos - w sin)``.
 
 Element geometry arrays: ``el_pos``, ``el_nrm``, ``el_ax`` (n_el, 3) and ``el_w`` (n_el,);
 directivity ``sinc(w sin(t) / lambda) cos(t)`` (cos clipped at 0), identical to
@@ -71,21 +72,38 @@ def _add_echo(out, row0, row1, tau, amp, fc, st, t0, fs, n_sigma, deriv):
     w = _TWO_PI * fc
     inv2s2 = 0.5 / (st * st)
     t = t0 + lo * dt - tau
-    z = amp * math.exp(-t * t * inv2s2) * complex(math.cos(w * t), math.sin(w * t))
-    q = math.exp(-(2.0 * t * dt + dt * dt) * inv2s2) * complex(math.cos(w * dt), math.sin(w * dt))
+    # Gaussian: g_n = amp exp(-t_n^2 / (2 s^2)), g_{n+1} = g_n r_n, r_{n+1} = r_n qq
+    g = amp * math.exp(-t * t * inv2s2)
+    r = math.exp(-(2.0 * t * dt + dt * dt) * inv2s2)
     qq = math.exp(-dt * dt / (st * st))
+    # carrier by the Chebyshev recurrence cos(x_{n+1}) = 2 cos(w dt) cos(x_n) - cos(x_{n-1})
+    k2 = 2.0 * math.cos(w * dt)
+    c1 = math.cos(w * t)
+    c0 = math.cos(w * (t - dt))
     if deriv:
+        # d/dt [g cos(w t)] = g (-t / s^2) cos(w t) - g w sin(w t)
+        s1 = math.sin(w * t)
+        s0 = math.sin(w * (t - dt))
         inv_s2 = 1.0 / (st * st)
         for n in range(lo, hi + 1):
             tn = t0 + n * dt - tau
-            out[row0, row1, n] += z.real * (-tn * inv_s2) - z.imag * w
-            z = z * q
-            q = q * qq
+            out[row0, row1, n] += g * (-tn * inv_s2 * c1 - w * s1)
+            c2 = k2 * c1 - c0
+            s2 = k2 * s1 - s0
+            c0 = c1
+            c1 = c2
+            s0 = s1
+            s1 = s2
+            g *= r
+            r *= qq
     else:
         for n in range(lo, hi + 1):
-            out[row0, row1, n] += z.real
-            z = z * q
-            q = q * qq
+            out[row0, row1, n] += g * c1
+            c2 = k2 * c1 - c0
+            c0 = c1
+            c1 = c2
+            g *= r
+            r *= qq
 
 
 @njit(cache=True, inline="always")
