@@ -202,4 +202,4 @@ def write_ply(path, points, *, binary: bool = True) -> None:
         if binary:
             fh.write(pts.astype("<f8").tobytes())
         else:
-            fh.write("".join(f"{x!r} {y!r} {z!r}\n" for x, y, z in pts).encode("ascii"))
+            fh.write("".join(f"{float(x)!r} {float(y)!r} {float(z)!r}\n" for x, y, z in pts).encode("ascii"))
