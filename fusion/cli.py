@@ -18,6 +18,7 @@ COMMAND_MODULES = [
     "fusion.cli_info",
     "fusion.cli_image",
     "acquisition.cli",
+    "robots.cli_vision",
 ]
 
 
