@@ -469,3 +469,22 @@ def test_focused_shot_adds_coherently(arr7):
         t, peak = envelope_peak_time(shot[j], fs)
         assert abs(t - (r.max() + r[j]) / C) < 1 / (10 * fs)
         assert peak == pytest.approx(np.sum(D * D[j] / (r * r[j])), rel=3e-3)
+
+
+def test_height_jitter_ament_factor():
+    """Random heights h ~ N(0, s^2) along the normal cut the coherent specular echo by exp(-2 k^2 s^2)."""
+    f0 = 4e6
+    lam, z = C / f0, 0.02
+    one = LinearArray(1, 1e-3, f0, element_width=1e-3, bandwidth=0.3)
+    v, f = plane_mesh((z, 0, 0), (-1, 0, 0), (0.012, 0.012))
+    t0 = 2 * z / C - 10e-6
+    amps = []
+    for hj in (0.0, lam / 20):
+        s = mesh_scatterers(v, f, spacing=lam / 4, reflection=1.0, roughness=math.inf, diffuse=0.0,
+                            height_jitter=hj, seed=0)
+        d = full_matrix(one, s, c=C, fs=40e6, n_samples=1000, t0=t0, medium=NO_ATT, directivity=False)
+        amps.append(np.abs(hilbert(d[0, 0].astype(np.float64)))[400])
+    k = 2 * math.pi / lam
+    assert amps[1] / amps[0] == pytest.approx(math.exp(-2 * k**2 * (lam / 20) ** 2), rel=0.03)
+    with pytest.raises(ParameterError):
+        mesh_scatterers(v, f, spacing=lam, height_jitter=-1e-4)

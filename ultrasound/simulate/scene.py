@@ -124,7 +124,7 @@ def _mesh(vertices, faces):
 
 def mesh_scatterers(vertices, faces, *, spacing, z_debris=Z_DEBRIS_DEFAULT, reflection=None,
                     roughness=0.3, diffuse=0.05, z_water=Z_WATER, visible_from=None,
-                    max_samples=20_000_000) -> SurfaceScatterers:
+                    height_jitter=0.0, seed=0, max_samples=20_000_000) -> SurfaceScatterers:
     """Sample a triangle mesh into surface scatterers at about ``spacing``.
 
     Each face is split into ``m**2`` congruent sub-triangles, ``m = ceil(longest edge /
@@ -160,6 +160,13 @@ def mesh_scatterers(vertices, faces, *, spacing, z_debris=Z_DEBRIS_DEFAULT, refl
     visible_from : (m, 3) array_like, optional
         Element positions (m): faces whose front side faces none of them are dropped
         (back-face culling; it is not an occlusion test).
+    height_jitter : float
+        RMS displacement (m) of each sample along its normal, Gaussian, default 0: a random
+        phase screen for roughness finer than the mesh. By the Kirchhoff (Ament) result the
+        coherent normal-incidence echo drops by ``exp(-2 k^2 h^2)`` (k = 2 pi / lambda) and
+        the lost energy returns as incoherent speckle at all angles.
+    seed : int
+        Seed of the jitter (the sampling itself is deterministic).
     max_samples : int
         Refuse (ParameterError) to make more samples than this (default 2e7, about 1.1 GB).
 
@@ -176,6 +183,7 @@ def mesh_scatterers(vertices, faces, *, spacing, z_debris=Z_DEBRIS_DEFAULT, refl
     """
     v, f = _mesh(vertices, faces)
     h = positive("spacing", spacing, "m")
+    jit = in_range("height_jitter", height_jitter, 0.0, 1.0, "m")
     R = reflection_coefficient(z_debris, z_water) if reflection is None else reflection
     p0, p1, p2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
     cross = np.cross(p1 - p0, p2 - p0)
@@ -215,7 +223,10 @@ def mesh_scatterers(vertices, faces, *, spacing, z_debris=Z_DEBRIS_DEFAULT, refl
         area_out.append(np.repeat(0.5 * dbl_area[sel] / (m * m), uu.size))
     if not pos_out:
         raise GeometryError("the mesh has no face with non-zero area (facing visible_from, if given)")
-    return SurfaceScatterers(np.concatenate(pos_out), np.concatenate(nrm_out), np.concatenate(area_out),
+    pos, nrm = np.concatenate(pos_out), np.concatenate(nrm_out)
+    if jit > 0.0:
+        pos = pos + np.random.default_rng(seed).normal(0.0, jit, pos.shape[0])[:, None] * nrm
+    return SurfaceScatterers(pos, nrm, np.concatenate(area_out),
                              reflection=R, roughness=roughness, diffuse=diffuse)
 
 
