@@ -19,8 +19,9 @@ from .base import BaseConfig, RhinoBase, _WHEELS
 from .clock import SimClock
 from .epos2.driver import Epos2, SerialV2Link
 from .epos2.emulator import Epos2Emulator, MotorModel, SerialGateway
+from .winch import RotationConfig, RotationUnit, Winch, WinchConfig
 
-__all__ = ["SerialRig", "BaseSim"]
+__all__ = ["SerialRig", "BaseSim", "WinchSim"]
 
 
 class SerialRig:
@@ -97,6 +98,67 @@ class BaseSim:
             if heartbeat:
                 self.base.heartbeat()
             self.base.update()
+
+    def close(self) -> None:
+        self.rig.close()
+
+
+class WinchSim:
+    """Winch drum, passive roller and rotation unit on emulated EPOS2 nodes.
+
+    Parameters
+    ----------
+    config : WinchConfig
+        What the controller believes (drum and roller diameters).
+    rotation : RotationConfig, optional
+    slip : float
+        Fraction of the drum-paid length the cable does not actually move (0.25 = 25 %).
+    true_roller_diameter : float, optional
+        The roller's real diameter (m); default the configured one.
+
+    ``cable_length`` is the true length paid out below the grating (m).
+    """
+
+    def __init__(self, config: WinchConfig, rotation: RotationConfig | None = None, *, slip: float = 0.0,
+                 true_roller_diameter=None, clock=None):
+        if not 0.0 <= slip < 1.0:
+            from ultrasound.errors import ParameterError
+            raise ParameterError(f"slip = {slip!r} must be in [0, 1)")
+        self.cfg = config
+        self.rcfg = rotation or RotationConfig()
+        self.clock = clock or SimClock(max_step=0.002)
+        self.slip = float(slip)
+        self.roller_d_true = float(true_roller_diameter or config.roller_diameter)
+        self.cable_length = 0.0
+        self.drum_emu = Epos2Emulator(self.clock, MotorModel(counts_per_rev=config.drum_counts_per_rev, tau=0.01),
+                                      node_id=config.drum_node, dt=0.002)
+        self.roller_emu = Epos2Emulator(self.clock, node_id=config.roller_node, encoder_source=self._roller_counts)
+        self.rot_emu = Epos2Emulator(self.clock, MotorModel(counts_per_rev=self.rcfg.counts_per_rev, tau=0.01),
+                                     node_id=self.rcfg.node, dt=0.002)
+        self._drum_last = self.drum_emu.position_qc
+        self.clock.register(self.drum_emu)
+        self.clock.register(self.rot_emu)
+        self.clock.register(self)
+        self.rig = SerialRig(self.clock, [self.drum_emu, self.roller_emu, self.rot_emu])
+        self.winch = Winch(self.rig.drive(config.drum_node, timeout=600.0), self.rig.drive(config.roller_node),
+                           config, self.clock)
+        self.rotation = RotationUnit(self.rig.drive(self.rcfg.node, timeout=60.0), self.rcfg, self.clock)
+
+    def _roller_counts(self) -> float:
+        return self.cable_length / (math.pi * self.roller_d_true) * self.cfg.roller_counts_per_rev
+
+    def advance_to(self, t: float) -> None:
+        self.drum_emu.advance_to(t)
+        q = self.drum_emu.position_qc
+        d_drum = (q - self._drum_last) / self.cfg.drum_counts_per_metre
+        self._drum_last = q
+        self.cable_length += (1.0 - self.slip) * d_drum
+        self.rot_emu.advance_to(t)
+
+    @property
+    def sensor_yaw(self) -> float:
+        """True unwrapped sensor angle (rad)."""
+        return self.rot_emu.position_qc / self.rcfg.counts_per_rad
 
     def close(self) -> None:
         self.rig.close()
