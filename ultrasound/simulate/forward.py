@@ -45,7 +45,7 @@ import math
 import numpy as np
 from scipy.signal import hilbert
 
-from .._validate import finite_array, in_range, points, positive
+from .._validate import finite_array, in_range, points
 from ..array import DualPlaneArray, LinearArray
 from ..errors import DataError, GeometryError, ParameterError, ShapeError
 from ..medium import Medium, attenuation_water
@@ -95,7 +95,8 @@ def _medium(c, medium) -> tuple[float, float, float]:
     if medium is None:
         return c, attenuation_water(1.0, 20.0), 2.0
     if not isinstance(medium, Medium):
-        raise ParameterError(f"medium must be an ultrasound.medium.Medium or None, got {type(medium).__name__}")
+        raise ParameterError(f"medium must be an ultrasound.medium.Medium or None, "
+                             f"got {type(medium).__name__}")
     if abs(medium.c - c) > 1e-9 * c:
         raise ParameterError(f"c = {c:g} m/s disagrees with medium.c = {medium.c:g} m/s; pass the same value")
     return c, float(medium.alpha_coeff), float(medium.alpha_power)
@@ -125,7 +126,8 @@ def _scene(scatterers, amplitudes, batched: bool):
     else:
         amp = finite_array("amplitudes", amplitudes, dtype=np.float64)
         if amp.shape != (n,):
-            raise ShapeError(f"amplitudes must have shape ({n},) to match scatterers {pos.shape}, got {amp.shape}")
+            raise ShapeError(f"amplitudes must have shape ({n},) to match scatterers {pos.shape}, "
+                             f"got {amp.shape}")
     return _k(pos), _k(amp), np.zeros((1, 3)), False, 0.0, 0.0
 
 
