@@ -26,7 +26,8 @@ def warm_numba():
     """Load (or compile) the numba builds once per session, outside the timed tests."""
     a = LinearArray(4, 0.3e-3, 5e6)
     d = np.zeros((4, 4, 200), np.float32)
-    for grid in (a.plane_grid([0.0], [2e-3]), a.plane_grid(np.linspace(-1e-3, 1e-3, 800), np.linspace(1e-3, 2e-3, 400))):
+    big = a.plane_grid(np.linspace(-1e-3, 1e-3, 800), np.linspace(1e-3, 2e-3, 400))
+    for grid in (a.plane_grid([0.0], [2e-3]), big):
         tfm(d, a, grid, c=C, fs=FS)
         tfm(d, a, grid, c=C, fs=FS, envelope=True, coherence=True)
     full_matrix(a, [[2e-3, 0.0, 0.0]], c=C, fs=FS, n_samples=200)

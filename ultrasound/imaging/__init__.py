@@ -38,7 +38,7 @@ import numpy as np
 
 from .._validate import finite_array, in_range
 from ..array import LinearArray
-from ..errors import BackendError, GeometryError, ParameterError, ShapeError
+from ..errors import BackendError, GeometryError, ShapeError
 from ..signal import analytic, log_compress
 from ._common import (aperture_mask, check_data, check_f_number, check_grid, check_in_front,
                       check_scalars, geometry, n_contributing)

@@ -11,7 +11,7 @@ reciprocity).
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import prange
 
 from ._job import Job
 from ._prep import prepare, twin
