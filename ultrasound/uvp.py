@@ -4,10 +4,10 @@ Chain (per measurement line, one transmit per pulse, all elements of the sub-arr
 receive)::
 
     RF (n_pulses, n_rx, n_samples)
-      -> gated quadrature demodulation: for gate g and receiver i, ``n_sub`` IQ samples,
-         each the RF mixed with exp(-2j pi f0 t) and summed over one carrier period
-         (a boxcar that nulls the 2 f0 image), centred on the two-way time of the gate
-         for that receiver (transmit path + gate -> element i)
+      -> gated quadrature demodulation: for gate g and receiver i, ``n_sub`` IQ samples
+         one carrier period apart, each the RF mixed with exp(-2j pi f0 t) and summed
+         with a two-period Hann window (it nulls the 2 f0 image), centred on the two-way
+         time of the gate for that receiver (transmit path + gate -> element i)
       -> slow-time wall filter (regression or IIR, cut-off in Hz)
       -> Kasai / Loupas / staggered-PRT / extended autocorrelation per (gate, receiver),
          R averaged over the gate's sub-samples
@@ -259,8 +259,8 @@ def check_configuration(line: MeasurementLine, *, prf, c, fs, n_samples, n_pulse
                           f"use gate_length >= {lp * 1e3:.3g} mm")
     per = fs / f0
     n_sub = _n_sub(line, f0, c) + 2 * int(margin)
-    s_lo = (float(t_gate.min()) - float(t0)) * fs - n_sub * per / 2.0
-    s_hi = (float(t_gate.max()) - float(t0)) * fs + n_sub * per / 2.0 + per
+    s_lo = (float(t_gate.min()) - float(t0)) * fs - n_sub * per / 2.0 - per
+    s_hi = (float(t_gate.max()) - float(t0)) * fs + n_sub * per / 2.0 + 2 * per
     if s_lo < 0 or s_hi > int(n_samples):
         raise ConfigError(f"the gates need samples {math.floor(s_lo)}..{math.ceil(s_hi)} of the record, which has "
                           f"0..{int(n_samples)} (t0 = {float(t0):g} s, fs = {fs:g} Hz); move the gates or "
@@ -279,10 +279,15 @@ def check_configuration(line: MeasurementLine, *, prf, c, fs, n_samples, n_pulse
 # -- gated quadrature demodulation ------------------------------------------------------
 
 def _gate_starts(line, *, c, fs, t0, n_sub):
-    """First RF sample index of each sub-window, (n_gates, n_rx, n_sub), and the window length."""
+    """First RF sample index of each sub-window, (n_gates, n_rx, n_sub), and the window length.
+
+    Each IQ sub-sample is a Hann-weighted sum over two carrier periods: the window's
+    zeros at 2 f0 +- f0/2 keep the image of the mixing out (a one-period boxcar leaks it
+    at -15 dB for a 60 % band pulse, which biases slow velocities low by several %).
+    """
     f0 = float(line.array.f0)
     per = fs / f0
-    length = int(round(per))
+    length = 2 * int(round(per))
     tg = line.gate_times(c)                                   # (G, I)
     centre = (tg - float(t0)) * fs                            # fractional sample
     m = np.arange(n_sub) - (n_sub - 1) / 2.0
@@ -296,14 +301,19 @@ def _mixer(n_samples, fs, f0, t0):
     return np.cos(ph).astype(np.float32), (-np.sin(ph)).astype(np.float32)
 
 
+def _window(length):
+    w = np.sin(np.pi * (np.arange(length) + 0.5) / length) ** 2       # periodic Hann
+    return (w * (2.0 / w.sum())).astype(np.float32)                   # |iq| = envelope
+
+
 def _gate_iq_numpy(rf, start, length, cos_t, sin_t):
     idx = start[..., None] + np.arange(length)               # (G, I, M, L)
     g, i_, m, _ = idx.shape
     ch = np.arange(i_)[None, :, None, None]
-    seg = rf[:, ch, idx]                                      # (N, G, I, M, L)
+    seg = rf[:, ch, idx] * _window(length)                    # (N, G, I, M, L)
     re = np.einsum("ngiml,giml->gimn", seg, cos_t[idx], optimize=True)
     im = np.einsum("ngiml,giml->gimn", seg, sin_t[idx], optimize=True)
-    return ((re + 1j * im) * (2.0 / length)).astype(np.complex64)
+    return (re + 1j * im).astype(np.complex64)
 
 
 _NUMBA = {}
@@ -318,10 +328,9 @@ def _numba_kernels():
         raise BackendError(f"backend 'numba' needs numba: {exc}") from None
 
     @nb.njit(parallel=True, cache=True, fastmath=False)
-    def gate_iq_k(rf, start, length, cos_t, sin_t, out):
+    def gate_iq_k(rf, start, length, cos_t, sin_t, win, out):
         n_p = rf.shape[0]
         g_n, i_n, m_n = start.shape
-        scale = 2.0 / length
         for gi in nb.prange(g_n * i_n):
             g = gi // i_n
             i = gi % i_n
@@ -331,10 +340,10 @@ def _numba_kernels():
                     re = 0.0
                     im = 0.0
                     for s in range(length):
-                        x = rf[n, i, s0 + s]
+                        x = rf[n, i, s0 + s] * win[s]
                         re += x * cos_t[s0 + s]
                         im += x * sin_t[s0 + s]
-                    out[g, i, m, n] = complex(re * scale, im * scale)
+                    out[g, i, m, n] = complex(re, im)
 
     @nb.njit(parallel=True, cache=True, fastmath=False)
     def regress_corr_k(iq, q, lag, r0, rk, r10):
@@ -390,8 +399,9 @@ def gate_iq(rf, line: MeasurementLine, *, c, fs, t0=0.0, margin=0, backend="numb
     Returns
     -------
     iq : (n_gates, n_rx, n_sub + 2 margin, n_pulses) complex64
-        Sub-samples spaced one carrier period ``1 / f0``, each ``(2 / L) sum rf exp(-2j pi f0 t)``
-        over one period of ``L = round(fs / f0)`` samples.
+        Sub-samples spaced one carrier period ``1 / f0``, each ``sum w rf exp(-2j pi f0 t)``
+        over two periods (``L = 2 round(fs / f0)`` samples) with a Hann window ``w`` scaled
+        so that ``|iq|`` is the echo envelope.
     fs_sub : float
         Sub-sample rate (Hz), ``fs / (fs / f0) = f0``.
     """
@@ -413,7 +423,7 @@ def gate_iq(rf, line: MeasurementLine, *, c, fs, t0=0.0, margin=0, backend="numb
     elif backend == "numba":
         k = _numba_kernels()
         iq = np.empty(start.shape + (x.shape[0],), dtype=np.complex64)
-        k["gate_iq"](x, np.ascontiguousarray(start), int(length), cos_t, sin_t, iq)
+        k["gate_iq"](x, np.ascontiguousarray(start), int(length), cos_t, sin_t, _window(length), iq)
     else:
         raise BackendError(f"backend = {backend!r}; choose 'numba' or 'numpy'")
     return iq, f0
@@ -486,7 +496,7 @@ class LineResult(NamedTuple):
     positions (G, 3) m; f_doppler, var_doppler (G, I) Hz, Hz**2 (variance of the mean
     estimate); power (G, I); coherence (G, I); channel_valid (G, I) bool; velocity (G, 3)
     m/s; covariance (G, 3, 3) (m/s)**2; condition (G,); flagged (G,) bool; valid (G,) bool
-    (enough coherent channels); axial (G,) along-beam velocity m/s (+ away); axial_std (G,)
+    (at least two coherent channels, one for a single-element probe); axial (G,) along-beam velocity m/s (+ away); axial_std (G,)
     its standard deviation from the covariance; direction (3,) the beam direction; f_mean
     (G, I) mean RF frequency (Loupas; f0 otherwise).
     """
@@ -517,7 +527,7 @@ def _estimate_var(rho, n_pairs, prf, lag):
 
 
 def process_line(rf, line: MeasurementLine, *, prf=None, c, fs, t0=0.0, pulse_times=None,
-                 clutter="regression", cutoff=None, clutter_order=None, estimator="kasai", lag=1,
+                 clutter="regression", cutoff=None, clutter_order=None, estimator="loupas", lag=1,
                  dealias=None, max_fold=2, min_coherence=0.5, max_condition=100.0, backend="numba",
                  geometry="volume", rows=None, check=True) -> LineResult:
     """Run the UVP chain on one RF ensemble of a measurement line.
@@ -538,8 +548,9 @@ def process_line(rf, line: MeasurementLine, *, prf=None, c, fs, t0=0.0, pulse_ti
         Wall filter; ``cutoff`` in Hz (default: mean removal / 0.44 / T for regression).
     clutter_order : int, optional
         Force the regression order.
-    estimator : {"kasai", "loupas"}
-        Kasai uses ``f0``, Loupas the local mean RF frequency.
+    estimator : {"loupas", "kasai"}
+        Loupas (default) scales by the local mean RF frequency of the echoes, Kasai by
+        ``f0`` (biased by the attenuation downshift and the pulse spectrum, ~1-4 %).
     lag : int
         Slow-time lag (larger lags for very slow flow: phase per lag grows).
     dealias : {None, "staggered", "eam"}
@@ -563,8 +574,8 @@ def process_line(rf, line: MeasurementLine, *, prf=None, c, fs, t0=0.0, pulse_ti
     LineResult
     """
     x = finite_array("rf", rf)
-    if x.ndim != 3:
-        raise ShapeError(f"rf must have shape (n_pulses, n_rx, n_samples), got {x.shape}")
+    if x.ndim != 3 or x.shape[1] != line.array.n_elements:
+        raise ShapeError(f"rf must have shape (n_pulses, {line.array.n_elements}, n_samples), got {x.shape}")
     n_p = x.shape[0]
     c = positive("c", c, "m/s")
     f0 = float(line.array.f0)
@@ -671,7 +682,7 @@ def process_line(rf, line: MeasurementLine, *, prf=None, c, fs, t0=0.0, pulse_ti
     u = line.direction
     axial = fit.velocity @ u
     axial_std = np.sqrt(np.maximum(np.einsum("i,gij,j->g", u, fit.covariance, u), 0.0))
-    valid = ch_valid.sum(axis=1) >= 2
+    valid = ch_valid.sum(axis=1) >= min(2, I)
     return LineResult(line.positions, fd, var_fd, r0, rho, ch_valid, fit.velocity, fit.covariance,
                       fit.condition, fit.flagged, valid, axial, axial_std, u, f_mean)
 

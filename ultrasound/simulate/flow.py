@@ -10,7 +10,8 @@ Particles are seeded uniformly at random in a box (``region``) at ``density`` pe
 and advected inside it. Leaving the box through a face brings a particle back through
 the opposite face (periodic box), so particles keep **entering and leaving the beam**
 at a steady rate; a particle swallowed by a sink (closer than ``r_min`` to the outlet)
-or leaving a pipe is re-seeded at a random position of the box. Make the box larger
+or leaving a pipe is re-seeded where the field's ``inflow`` allows (for a sink: the far
+side of the box, where the flux that feeds it enters; otherwise anywhere in the box). Make the box larger
 than the insonified gates so that re-seeding happens outside them.
 
 Flow fields (``field(points) -> velocities``, m and m/s, sensor frame):
@@ -81,6 +82,10 @@ class FlowField:
     def inside(self, p: np.ndarray) -> np.ndarray:
         """Where particles may live (default everywhere)."""
         return np.ones(p.shape[:-1], dtype=bool)
+
+    def inflow(self, p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """Where re-seeded particles may appear (default: anywhere in the domain)."""
+        return self.inside(p)
 
 
 @dataclass(frozen=True)
@@ -177,6 +182,14 @@ class WallSink(FlowField):
     def inside(self, p):
         d = p - np.asarray(self.outlet)
         return (d @ np.asarray(self.wall_normal) > 0) & (np.linalg.norm(d, axis=-1) > float(self.r_min))
+
+    def inflow(self, p, lo, hi):
+        """Swallowed particles come back in the far field: beyond 90 % of the box's largest
+        distance from the outlet (the flux that feeds the sink enters there)."""
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        r_far = float(np.max(np.linalg.norm(corners - np.asarray(self.outlet), axis=1)))
+        far = np.linalg.norm(p - np.asarray(self.outlet), axis=-1) > 0.9 * r_far
+        return self.inside(p) & far
 
     @staticmethod
     def speed(q, r):
@@ -337,16 +350,18 @@ def ensemble(array, field: FlowField, *, n_pulses, c, fs, n_samples, region, den
         raise ParameterError(f"the seeding gives {n_p} particles; allowed 1..{int(max_particles)} "
                              f"(box volume {vol:.3g} m^3)")
 
-    def seed(k):
+    def seed(k, where):
         out = np.empty((0, 3))
+        tries = 0
         while out.shape[0] < k:
-            cand = lo + (hi - lo) * gen.random((2 * (k - out.shape[0]) + 8, 3))
-            out = np.concatenate([out, cand[field.inside(cand)]])
-            if out.shape[0] == 0 and cand.shape[0] > 1e6:
+            cand = lo + (hi - lo) * gen.random((4 * (k - out.shape[0]) + 64, 3))
+            out = np.concatenate([out, cand[where(cand)]])
+            tries += cand.shape[0]
+            if out.shape[0] == 0 and tries > 1e6:
                 raise GeometryError("the flow field's domain does not intersect the seeding region")
         return out[:k]
 
-    p = seed(n_p)
+    p = seed(n_p, field.inside)
     first = p.copy()
     pos = np.empty((times.size, n_p, 3))
     pos[0] = p
@@ -356,7 +371,7 @@ def ensemble(array, field: FlowField, *, n_pulses, c, fs, n_samples, region, den
         p = lo + np.mod(p - lo, hi - lo)                       # periodic box
         gone = ~field.inside(p)
         if np.any(gone):
-            p[gone] = seed(int(gone.sum()))
+            p[gone] = seed(int(gone.sum()), lambda q: field.inflow(q, lo, hi))
             n_res += int(gone.sum())
         pos[i] = p
     amps = 0.5 + gen.random(n_p)                                # scattering strengths

@@ -1,0 +1,237 @@
+"""End-to-end UVP acceptance on simulated ensembles with known truth (issue 3).
+
+Probes: the seed sensor's upper sub-array (``rhinous-dual-4mhz``: 7 elements, 2.5 mm pitch)
+for the along-beam profiles, and a classic single-element UVP transducer (5 mm, 4 MHz,
+narrow beam) where the truth varies across the beam (pipe, sink): a 7 x 1 mm element
+transmit insonifies a +-20 mm wide shell at 50 mm, which would smear those fields.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from ultrasound import ConfigError, ParameterError, ShapeError
+from ultrasound.array import LinearArray, load_probe
+from ultrasound.simulate import (PoiseuillePipe, SolidBodyRotation, Uniform, WallSink, ensemble,
+                                 pulse_times, transmit)
+from ultrasound.uvp import (MeasurementLine, check_configuration, depth_velocity_product, effective_rows,
+                            flow_map, gate_iq, max_depth, nyquist_velocity, process_line, pulse_length)
+from ultrasound.vector import design_matrix
+
+C, FS = 1480.0, 16e6
+UPPER = load_probe("rhinous-dual-4mhz").upper
+ZU = UPPER.origin[2]
+UVP1 = LinearArray(1, 1e-3, 4e6, element_width=5e-3, name="uvp-5mm")
+BOX = ([0.015, -0.045, ZU - 0.0015], [0.085, 0.045, ZU + 0.0015])
+
+
+def rms_rel(meas, true):
+    return float(np.sqrt(np.mean((np.asarray(meas) - true) ** 2)) / np.sqrt(np.mean(np.asarray(true) ** 2)))
+
+
+@pytest.fixture(scope="session")
+def warm():
+    """Compile (or load from cache) the numba kernels once."""
+    line = MeasurementLine(UPPER, first_gate=0.03, n_gates=2, gate_length=1.5e-3)
+    rf = np.zeros((8, 7, 1000), np.float32)
+    rf[:, :, 500] = 1.0
+    process_line(rf, line, prf=2e3, c=C, fs=FS, clutter="none", backend="numba", geometry="point")
+    return True
+
+
+def upper_line(**kw):
+    base = dict(first_gate=0.035, gate_spacing=2e-3, gate_length=1.5e-3, n_gates=16)
+    base.update(kw)
+    return MeasurementLine(UPPER, **base)
+
+
+def test_physical_limits():
+    assert nyquist_velocity(4e3, 4e6, C) == pytest.approx(C * 4e3 / 16e6)
+    assert max_depth(4e3, C) == pytest.approx(C / 8e3)
+    assert nyquist_velocity(1480, 4e6, C) * max_depth(1480, C) == pytest.approx(depth_velocity_product(4e6, C))
+    assert depth_velocity_product(4e6, 1480.0) == pytest.approx(0.068, abs=5e-4)    # anchors table
+    assert pulse_length(4e6, 0.6, C) == pytest.approx(C / 2 * 4 * math.log(2) / (math.pi * 0.6 * 4e6))
+
+
+def test_configuration_errors_name_the_limit():
+    line = upper_line(first_gate=0.05, n_gates=100, gate_spacing=1e-3)
+    with pytest.raises(ConfigError, match="PRF = 8000 Hz is too high"):
+        check_configuration(line, prf=8e3, c=C, fs=FS, n_samples=4000, n_pulses=64)
+    with pytest.raises(ConfigError, match="shorter than the pulse"):
+        check_configuration(upper_line(gate_length=0.1e-3), prf=2e3, c=C, fs=FS, n_samples=2000, n_pulses=64)
+    with pytest.raises(ConfigError, match="too short for a wall-filter cut-off of 1 Hz"):
+        check_configuration(upper_line(), prf=4e3, c=C, fs=FS, n_samples=2000, n_pulses=64, cutoff=1.0)
+    with pytest.raises(ConfigError, match="record"):
+        check_configuration(upper_line(), prf=2e3, c=C, fs=FS, n_samples=500, n_pulses=64)
+    with pytest.raises(ConfigError, match="2.5 f0"):
+        check_configuration(upper_line(), prf=2e3, c=C, fs=9e6, n_samples=2000, n_pulses=64)
+    with pytest.raises(ParameterError):
+        MeasurementLine(UPPER, transmit_element=7)
+    with pytest.raises(ShapeError):
+        process_line(np.zeros((8, 6, 1000)), upper_line(), prf=2e3, c=C, fs=FS)
+
+
+def test_uniform_flow_along_beam_error_at_20db(warm):
+    prf = 2e3
+    vny = nyquist_velocity(prf, UPPER.f0, C)
+    v = 0.6 * vny * np.array([math.cos(0.5), math.sin(0.5), 0.0])
+    line = upper_line()
+    ens = ensemble(UPPER, Uniform(v), n_pulses=64, prf=prf, c=C, fs=FS, n_samples=1600, region=BOX,
+                   density=2e8, rng=1, snr_db=20)
+    res = process_line(ens.rf, line, prf=prf, c=C, fs=FS)
+    assert res.valid.all()
+    truth = v @ line.direction
+    assert rms_rel(res.axial[res.valid], truth) <= 0.02
+    # the single-plane vector fit of this sparse probe is ill-conditioned: flagged, not dropped
+    assert res.flagged.all() and np.all(np.isfinite(res.velocity))
+
+
+def test_rotation_along_beam_error_at_20db(warm):
+    prf = 2e3
+    vny = nyquist_velocity(prf, UPPER.f0, C)
+    y0 = 0.03
+    field = SolidBodyRotation(0.5 * vny / y0, center=(0.05, y0, ZU))
+    line = upper_line(gate_spacing=3e-3, gate_length=3e-3, n_gates=11)
+    ens = ensemble(UPPER, field, n_pulses=128, prf=prf, c=C, fs=FS, n_samples=1600, region=BOX, density=2e8,
+                   rng=2, snr_db=20)
+    res = process_line(ens.rf, line, prf=prf, c=C, fs=FS)
+    truth = field(res.positions) @ line.direction           # = omega * y0 all along the line
+    assert np.allclose(truth, 0.5 * vny)
+    assert res.valid.all()
+    assert rms_rel(res.axial, truth) <= 0.02
+
+
+def test_staggered_prt_dealiasing_to_1p8_nyquist(warm):
+    prf = 2e3
+    vny = nyquist_velocity(prf, UPPER.f0, C)
+    v = np.array([1.8 * vny, 0.0, 0.0])
+    t1, t2 = 1 / prf, 4 / (3 * prf)
+    line = upper_line(gate_length=3e-3, gate_spacing=3e-3, n_gates=11)
+    ens = ensemble(UPPER, Uniform(v), n_pulses=64, stagger=(t1, t2), c=C, fs=FS, n_samples=1600, region=BOX,
+                   density=2e8, rng=3, snr_db=20)
+    res = process_line(ens.rf, line, pulse_times=ens.pulse_times, dealias="staggered", c=C, fs=FS)
+    assert res.valid.all()
+    assert rms_rel(res.axial, v[0]) <= 0.02
+    with pytest.raises(ParameterError):
+        process_line(ens.rf, line, pulse_times=ens.pulse_times, c=C, fs=FS)
+
+
+def test_extended_autocorrelation_dealiasing_to_1p6_nyquist(warm):
+    prf = 2e3
+    vny = nyquist_velocity(prf, UPPER.f0, C)
+    v = np.array([1.6 * vny, 0.0, 0.0])
+    line = upper_line(gate_length=3e-3, gate_spacing=3e-3, n_gates=11)
+    ens = ensemble(UPPER, Uniform(v), n_pulses=64, prf=prf, c=C, fs=FS, n_samples=1600, region=BOX,
+                   density=2e8, rng=4, snr_db=20)
+    plain = process_line(ens.rf, line, prf=prf, c=C, fs=FS)
+    assert np.all(np.abs(plain.axial - v[0]) > vny)           # aliased without dealiasing
+    res = process_line(ens.rf, line, prf=prf, c=C, fs=FS, dealias="eam", estimator="kasai")
+    assert res.valid.all()
+    assert rms_rel(res.axial, v[0]) <= 0.02
+
+
+def test_poiseuille_pipe_profile(warm):
+    prf, r_pipe, u_max, alpha = 2e3, 0.015, 0.25, math.radians(60)
+    axis = np.array([math.cos(alpha), math.sin(alpha), 0.0])
+    pipe = PoiseuillePipe(u_max, r_pipe, center=(0.06, 0.0, 0.0), axis=axis)
+    chord = r_pipe / math.sin(alpha)
+    line = MeasurementLine(UVP1, first_gate=0.06 - chord, gate_spacing=0.75e-3, gate_length=1e-3,
+                           n_gates=int(2 * chord / 0.75e-3) + 1)
+    ens = ensemble(UVP1, pipe, n_pulses=512, prf=prf, c=C, fs=FS, n_samples=1700,
+                   region=([0.035, -0.025, -0.00075], [0.085, 0.025, 0.00075]), density=2e9, rng=5, snr_db=20)
+    res = process_line(ens.rf, line, prf=prf, c=C, fs=FS)
+    rho = np.abs(line.ranges - 0.06) * math.sin(alpha)
+    central = rho < 0.8 * r_pipe
+    profile = res.axial / math.cos(alpha)
+    truth = u_max * (1 - (rho / r_pipe) ** 2)
+    assert res.valid[central].all()
+    assert np.max(np.abs(profile[central] - truth[central])) <= 0.02 * u_max
+
+
+def test_wall_sink_14_l_per_min(warm):
+    q, prf = 14e-3 / 60, 1e3
+    assert q == pytest.approx(2.33e-4, rel=2e-3)
+    sink = WallSink(q, outlet=(0.2, 0.0, 0.0), wall_normal=(-1.0, 0.0, 0.0))
+    line = MeasurementLine(UVP1, first_gate=0.05, gate_spacing=5e-3, gate_length=1.5e-3, n_gates=21)
+    ens = ensemble(UVP1, sink, n_pulses=512, prf=prf, c=C, fs=FS, n_samples=3400,
+                   region=([0.02, -0.025, -0.001], [0.2, 0.025, 0.001]), density=5e8, rng=6, snr_db=20)
+    res = process_line(ens.rf, line, prf=prf, c=C, fs=FS, cutoff=1.0)
+    dist = 0.2 - line.ranges                                   # 50 .. 150 mm from the outlet
+    truth = WallSink.speed(q, dist)                            # toward the outlet = away from the probe
+    assert truth[0] == pytest.approx(1.65e-3, rel=0.01) and truth[-1] == pytest.approx(14.8e-3, rel=0.01)
+    assert res.valid.all()
+    assert np.all(np.abs(res.axial / truth - 1) <= 0.10)
+
+
+def test_zero_flow_stays_in_the_noise_floor_and_noise_is_invalid(warm):
+    prf = 2e3
+    line = upper_line()
+    ens = ensemble(UPPER, Uniform((0.0, 0.0, 0.0)), n_pulses=64, prf=prf, c=C, fs=FS, n_samples=1600,
+                   region=BOX, density=2e8, rng=7, snr_db=20)
+    res = process_line(ens.rf, line, prf=prf, c=C, fs=FS, clutter="none")
+    assert res.valid.all()
+    assert np.all(np.abs(res.axial) <= 4 * res.axial_std)      # the stated noise floor, 4 sigma
+    assert np.sqrt(np.mean((res.axial / res.axial_std) ** 2)) <= 2.0
+    # with the wall filter on, stationary echoes are clutter: nothing is reported as flow
+    filt = process_line(ens.rf, line, prf=prf, c=C, fs=FS, clutter="regression", clutter_order=1)
+    assert not filt.valid.any()
+    noise = ensemble(UPPER, Uniform((0.1, 0.0, 0.0)), n_pulses=64, prf=prf, c=C, fs=FS, n_samples=1600,
+                     region=BOX, density=2e8, rng=8, noise_only=True)
+    for clutter in ("none", "regression"):
+        nres = process_line(noise.rf, line, prf=prf, c=C, fs=FS, clutter=clutter)
+        assert not nres.valid.any()
+        assert not nres.channel_valid.any()
+
+
+def test_numba_and_numpy_agree(warm):
+    prf = 2e3
+    rng = np.random.default_rng(9)
+    rf = rng.standard_normal((32, 7, 1700)).astype(np.float32)
+    line = upper_line(n_gates=16)
+    a, _ = gate_iq(rf, line, c=C, fs=FS, backend="numba")
+    b, _ = gate_iq(rf, line, c=C, fs=FS, backend="numpy")
+    assert np.allclose(a, b, rtol=1e-4, atol=1e-4 * np.abs(b).max())
+    ens = ensemble(UPPER, Uniform((0.05, 0.02, 0.0)), n_pulses=32, prf=prf, c=C, fs=FS, n_samples=1600,
+                   region=BOX, density=1e8, rng=10, snr_db=20)
+    for est in ("kasai", "loupas"):
+        ra = process_line(ens.rf, line, prf=prf, c=C, fs=FS, backend="numba", estimator=est, clutter_order=2)
+        rb = process_line(ens.rf, line, prf=prf, c=C, fs=FS, backend="numpy", estimator=est, clutter_order=2)
+        assert np.allclose(ra.f_doppler, rb.f_doppler, atol=1e-3)
+        assert np.array_equal(ra.channel_valid, rb.channel_valid)
+        assert np.allclose(ra.axial, rb.axial, atol=1e-5)
+
+
+def test_measurement_volume_model_matches_the_simulator(warm):
+    """The sparse probe's receive volumes flatten the across-array Doppler slope; the model predicts it."""
+    prf = 2e3
+    v = np.array([0.1 * math.cos(0.5), 0.1 * math.sin(0.5), 0.0])
+    line = upper_line(first_gate=0.04, n_gates=11)
+    rows = effective_rows(line, C)
+    point = design_matrix(line.e_tx(), line.e_rx(), f0=UPPER.f0, c=C)
+    meas = []
+    for seed in (11, 12):
+        ens = ensemble(UPPER, Uniform(v), n_pulses=64, prf=prf, c=C, fs=FS, n_samples=1600, region=BOX,
+                       density=2e8, rng=seed)
+        meas.append(process_line(ens.rf, line, prf=prf, c=C, fs=FS, clutter="none", rows=rows).f_doppler)
+    fd = np.mean(meas, axis=(0, 1))                           # per-channel mean over gates and seeds
+    err_volume = np.abs(fd - (rows @ v).mean(0))
+    err_point = np.abs(fd - (point @ v).mean(0))
+    slope_point = np.ptp((point @ v).mean(0))
+    assert slope_point > 30.0                                  # Hz across the 7 channels for a point gate
+    assert err_volume.max() < 0.25 * slope_point               # the volume model explains the data
+    assert err_point.max() > 0.3 * slope_point                 # the point model does not
+
+
+def test_flow_map_sweep(warm):
+    prf = 2e3
+    v = np.array([0.05, 0.0, 0.0])
+    lines = [upper_line(theta=t, n_gates=6, gate_spacing=4e-3) for t in (-0.1, 0.0, 0.1)]
+    ens = [ensemble(UPPER, Uniform(v), n_pulses=32, prf=prf, c=C, fs=FS, n_samples=1600, region=BOX,
+                    density=1e8, rng=20 + i, theta=ln.theta, snr_db=20).rf for i, ln in enumerate(lines)]
+    fm = flow_map(ens, lines, prf=prf, c=C, fs=FS)
+    assert fm.positions.shape == (18, 3) and fm.covariance.shape == (18, 3, 3)
+    assert np.array_equal(fm.line_index, np.repeat([0, 1, 2], 6))
+    assert np.allclose(fm.theta[6:12], 0.0)
+    with pytest.raises(ShapeError):
+        flow_map(ens[:2], lines, prf=prf, c=C, fs=FS)
