@@ -143,6 +143,9 @@ def test_large_fmc_with_reciprocity_matches_reference(backend):
     _close(tfm(data, arr, grid, c=1480.0, fs=40e6, backend=backend), ref)
     _close(tfm(data, arr, grid, c=1480.0, fs=40e6, backend=backend, envelope=True),
            tfm(data, arr, grid, c=1480.0, fs=40e6, backend="numpy", envelope=True))
+    _close(tfm(data, arr, grid, c=1480.0, fs=40e6, backend=backend, coherence=True, f_number=1.0),
+           tfm(data, arr, grid, c=1480.0, fs=40e6, backend="numpy", coherence=True, f_number=1.0),
+           tol=3 * TOL)
 
 
 def test_interpolation_and_record_edges_against_hand_values():
