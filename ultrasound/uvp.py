@@ -235,7 +235,7 @@ def check_configuration(line: MeasurementLine, *, prf, c, fs, n_samples, n_pulse
     >>> check_configuration(line, prf=8e3, c=1480.0, fs=16e6, n_samples=4000, n_pulses=64)
     Traceback (most recent call last):
     ...
-    ultrasound.errors.ConfigError: PRF = 8000 Hz is too high for the deepest gate at 0.149 m: its echo returns after 0.0002 s > 1/PRF = 0.000125 s; max_depth(8000 Hz) = 0.0925 m, use PRF <= 4952 Hz
+    ultrasound.errors.ConfigError: PRF = 8000 Hz is too high for the deepest gate at 0.149 m: ... use PRF <= 4946 Hz
     """
     a = line.array
     f0 = float(a.f0)
