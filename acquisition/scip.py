@@ -280,11 +280,17 @@ class ScipEmulator:
         t = -b + np.sqrt(b * b - c)          # inside the circle: one positive root
         return np.clip(np.rint(t * 1000), self.params["DMIN"], self.params["DMAX"]).astype(np.int64)
 
-    def _scan_block(self, echo: bytes, status: bytes, first, last, cluster, n_chars) -> bytes:
+    def _scan_block(self, echo: bytes, status: bytes, first, last, cluster, n_chars,
+                    t_ms: int | None = None) -> bytes:
         r = self.ranges_mm(first, last, cluster)
         if n_chars == 2:
             r = np.minimum(r, 4095)
-        return format_reply(echo, status, encode_values(r, n_chars), timestamp=self.now_ms())
+        ts = self.now_ms() if t_ms is None else t_ms % TIMESTAMP_WRAP_MS
+        return format_reply(echo, status, encode_values(r, n_chars), timestamp=ts)
+
+    def set_clock_ms(self, ms: int) -> None:
+        """Set the device clock (ms since power-on) to ``ms`` now (e.g. just before a wrap)."""
+        self._t0 = self.clock() - ms / 1000.0
 
     def feed(self, data: bytes) -> bytes:
         """Consume request bytes; return the reply bytes they produce."""
@@ -369,7 +375,9 @@ class ScipEmulator:
         while self.clock() >= s[9] and self._stream is not None:
             remaining = max(s[6] - 1, 0) if s[6] else 0
             echo = name + fixed + b"%02d" % remaining + ((b";" + tag) if tag else b"")
-            out.append(self._scan_block(echo, b"99", first, last, cluster, n_chars))
+            # stamped with the scan's scheduled time, so a backlog keeps its 25 ms spacing
+            out.append(self._scan_block(echo, b"99", first, last, cluster, n_chars,
+                                        int(round((s[9] - self._t0) * 1000))))
             s[9] += period
             if s[6]:
                 s[6] -= 1

@@ -277,15 +277,20 @@ class VirtualTransport(Transport):
             self._tx.cond.notify_all()
 
     def unplug(self) -> None:
-        """Simulate a cable pull: both directions fail with DeviceUnplugged."""
+        """Simulate a cable pull: bytes in flight are lost, both directions fail with DeviceUnplugged."""
+        for p in (self._rx, self._tx):
+            with p.cond:
+                p.closed = True
+                p.buf.clear()
+                p.cond.notify_all()
+
+    def close(self) -> None:
+        """Close this end; bytes already written still reach the peer, then it sees the unplug."""
+        self._closed = True
         for p in (self._rx, self._tx):
             with p.cond:
                 p.closed = True
                 p.cond.notify_all()
-
-    def close(self) -> None:
-        self._closed = True
-        self.unplug()
 
 
 def virtual_pair(name: str = "virtual") -> tuple[VirtualTransport, VirtualTransport]:

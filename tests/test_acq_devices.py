@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -13,15 +14,26 @@ from acquisition.transport import SerialTransport, pty_pair, virtual_pair
 from ultrasound.errors import ParameterError, ShapeError
 
 
+def wait_for(cond, timeout=20.0):
+    """Poll ``cond`` until true or ``timeout`` s (generous: the machines are shared)."""
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.005)
+    return True
+
+
 @pytest.fixture
 def lidar():
     """A UTM-30LX emulator served on a pty master; the driver opens the slave with pyserial."""
+    pytest.importorskip("serial", reason="pyserial (a dependency of acquisition) is not installed")
     master, path = pty_pair("utm30lx")
-    emu = scip.ScipEmulator(start_ms=scip.TIMESTAMP_WRAP_MS - 60)   # wraps within 3 scans
+    emu = scip.ScipEmulator(start_ms=1000)
     stop = threading.Event()
     th = threading.Thread(target=emu.serve, args=(master, stop), daemon=True)
     th.start()
-    drv = scip.UTM30LX(SerialTransport(path), timeout=2.0)
+    drv = scip.UTM30LX(SerialTransport(path), timeout=10.0)
     yield drv, emu
     stop.set()
     th.join(5)
@@ -57,9 +69,10 @@ def test_lidar_round_trip(lidar):
     assert s.angles[0] == pytest.approx(-135 * np.pi / 180) and s.angles[-1] == pytest.approx(135 * np.pi / 180)
     part = drv.scan(100, 200, 3)
     assert part.ranges.shape == (34,)
+    emu.set_clock_ms(scip.TIMESTAMP_WRAP_MS - 30)                # the 24-bit clock wraps in 30 ms
     drv.start_continuous(scans=4)
     stamps = [drv.read_scan().timestamp_ms for _ in range(4)]
-    assert all(b > a for a, b in zip(stamps, stamps[1:]))          # unwrapped across 2**24 ms
+    assert np.all(np.diff(stamps) == 25)                           # unwrapped across 2**24 ms, 40 Hz
     assert stamps[-1] > scip.TIMESTAMP_WRAP_MS
     drv.start_continuous()
     drv.read_scan()
@@ -73,6 +86,7 @@ def test_lidar_round_trip(lidar):
 
 
 def test_lidar_unplug_is_a_clear_error():
+    pytest.importorskip("serial", reason="pyserial (a dependency of acquisition) is not installed")
     master, path = pty_pair()
     drv = scip.UTM30LX(SerialTransport(path), timeout=0.3)
     with pytest.raises(TransportTimeout):
@@ -155,18 +169,10 @@ def test_ultratek_round_trip_over_virtual_link():
         p.start()
         with pytest.raises(ParameterError, match=r"outside \[0, 300\] V"):
             p.configure(voltage=400)
-        deadline = threading.Event()
-        for _ in range(200):
-            if emu.accepted == 7:
-                break
-            deadline.wait(0.01)
+        assert wait_for(lambda: emu.accepted == 7)
         assert emu.state == {"V": 300, "W": 125, "P": 500, "D": 3, "M": 0, "T": 0, "L": 7}
         assert emu.pulsing
-    for _ in range(200):
-        if not emu.pulsing:
-            break
-        deadline.wait(0.01)
-    assert not emu.pulsing and emu.rejected == 0       # close() stopped the pulser
+    assert wait_for(lambda: not emu.pulsing) and emu.rejected == 0       # close() stopped the pulser
     stop.set()
     th.join(5)
 

@@ -142,7 +142,7 @@ def _lidar_factory(links):
         th = threading.Thread(target=emu.serve, args=(dev, stop), daemon=True)
         th.start()
         links.append((host, dev, stop, th))
-        drv = scip.UTM30LX(host, timeout=0.5)
+        drv = scip.UTM30LX(host, timeout=10.0)
         drv.start_continuous(0, 1080, 1)
         return drv
     return open_device
@@ -165,12 +165,12 @@ def test_unplug_policy_and_gap_in_file(tmp_path, mode):
     rec.add_stream("lidar", dtype="u4", shape=(1081,), units="mm")
     policy = ReconnectPolicy(mode, max_attempts=3, backoff=0.01)
     if mode == "reconnect":
-        stats = pump(_lidar_factory(links), rec, "lidar", n_records=8, policy=policy, read_timeout=0.5,
+        stats = pump(_lidar_factory(links), rec, "lidar", n_records=8, policy=policy, read_timeout=10.0,
                      on_record=_Unplugger(links, 3))
         assert stats.records == 8 and stats.reconnects == 1 and len(links) == 2
     else:
         with pytest.raises(DeviceUnplugged):
-            pump(_lidar_factory(links), rec, "lidar", n_records=8, policy=policy, read_timeout=0.5,
+            pump(_lidar_factory(links), rec, "lidar", n_records=8, policy=policy, read_timeout=10.0,
                  on_record=_Unplugger(links, 3))
     for _, _, stop, th in links:
         stop.set()
@@ -219,6 +219,8 @@ def test_cli_acquire_inspect_recover(tmp_path, small_scene, capsys):
 def test_docstring_examples(name):
     import doctest
     import importlib
+    if name == "acquisition.transport":
+        pytest.importorskip("serial", reason="pyserial (a dependency of acquisition) is not installed")
     result = doctest.testmod(importlib.import_module(name),
                              optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
     assert result.failed == 0
