@@ -108,3 +108,11 @@ def test_labels_errors(tmp_path):
         load_labels(tmp_path / "none.csv")
     with pytest.raises(ParameterError):
         MotionLabel("rotation", 2.0, 1.0)
+
+
+def test_gram_singular_values_match_svd(sharp):
+    from robots.vision.blur import _singular_values
+    img = sharp[:90, :130].astype(float)
+    assert np.allclose(_singular_values(img), np.linalg.svd(img, compute_uv=False), rtol=1e-6, atol=1e-6)
+    patches = np.random.default_rng(1).uniform(0, 255, (7, 20, 20))
+    assert np.allclose(_singular_values(patches), np.linalg.svd(patches, compute_uv=False), atol=1e-6)
