@@ -19,6 +19,7 @@ COMMAND_MODULES = [
     "fusion.cli_image",
     "acquisition.cli",
     "robots.cli_vision",
+    "robots.cli",
 ]
 
 

@@ -15,13 +15,14 @@ import numpy as np
 
 from acquisition.transport import virtual_pair
 
+from .arm import BwdArm, Trajectory
 from .base import BaseConfig, RhinoBase, _WHEELS
 from .clock import SimClock
 from .epos2.driver import Epos2, SerialV2Link
 from .epos2.emulator import Epos2Emulator, MotorModel, SerialGateway
 from .winch import RotationConfig, RotationUnit, Winch, WinchConfig
 
-__all__ = ["SerialRig", "BaseSim", "WinchSim"]
+__all__ = ["SerialRig", "BaseSim", "WinchSim", "ArmSim"]
 
 
 class SerialRig:
@@ -159,6 +160,52 @@ class WinchSim:
     def sensor_yaw(self) -> float:
         """True unwrapped sensor angle (rad)."""
         return self.rot_emu.position_qc / self.rcfg.counts_per_rad
+
+    def close(self) -> None:
+        self.rig.close()
+
+
+class ArmSim:
+    """The BWD arm's five motors (m1, m2w, m2f, m3w, m3f) on emulated EPOS2 nodes 11..15.
+
+    :meth:`play` streams a joint trajectory through the transmissions to the motors in
+    maxon position mode (one set-point per sample) and reads the encoders back.
+    """
+
+    NODES = (11, 12, 13, 14, 15)
+
+    def __init__(self, arm: BwdArm, clock=None):
+        self.arm = arm
+        self.clock = clock or SimClock(max_step=0.002)
+        cpr = arm.cfg.motor_counts_per_rev
+        self.emulators = [Epos2Emulator(self.clock, MotorModel(counts_per_rev=cpr, tau=0.005, kp=60.0),
+                                        node_id=n, dt=0.002) for n in self.NODES]
+        for e in self.emulators:
+            e.values[(0x6065, 0)] = 10 * cpr        # following-error window: 10 motor turns
+            self.clock.register(e)
+        self.rig = SerialRig(self.clock, self.emulators)
+        self.drives = [self.rig.drive(n) for n in self.NODES]
+
+    def enable(self) -> None:
+        from .epos2.objects import Mode
+        for d in self.drives:
+            d.set_mode(Mode.POSITION)
+            d.enable()
+
+    def play(self, traj: Trajectory) -> np.ndarray:
+        """Follow ``traj``; returns the measured joint angles (n, 3) rad, one row per sample."""
+        cpr = self.arm.cfg.motor_counts_per_rev
+        out = np.empty_like(traj.q)
+        t_prev = traj.t[0]
+        for i, (t, q) in enumerate(zip(traj.t, traj.q)):
+            counts = self.arm.motors_to_counts(self.arm.joints_to_motors(q)[0])
+            for d, c in zip(self.drives, counts):
+                d.set_position_setpoint(int(c))
+            self.clock.sleep(max(0.0, t - t_prev))
+            t_prev = t
+            theta = np.array([d.position() for d in self.drives]) * 2 * math.pi / cpr
+            out[i] = self.arm.motors_to_joints(theta)[0]
+        return out
 
     def close(self) -> None:
         self.rig.close()

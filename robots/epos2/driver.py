@@ -352,6 +352,15 @@ class Epos2:
         self.write(od.TARGET_VELOCITY, int(round(float(rpm))))
         self._controlword(0x000F)
 
+    def set_position_setpoint(self, position: int, check: bool = False) -> None:
+        """maxon position mode (-1): write the set-point 0x2062 (qc); the drive follows at once.
+
+        For streaming trajectories; ``check`` also verifies state and mode first (2 reads).
+        """
+        if check:
+            self._require(Mode.POSITION, "set_position_setpoint")
+        self.write(od.POSITION_MODE_SETTING, int(position))
+
     def halt(self) -> None:
         """Controlword bit 8: decelerate to rest and hold (PPM / PVM)."""
         self._controlword(0x010F)
