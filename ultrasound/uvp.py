@@ -327,7 +327,7 @@ def _numba_kernels():
     except ImportError as exc:  # pragma: no cover - numba is a dependency
         raise BackendError(f"backend 'numba' needs numba: {exc}") from None
 
-    @nb.njit(parallel=True, cache=True, fastmath=False)
+    @nb.njit(parallel=True, cache=True, fastmath=True)
     def gate_iq_k(rf, start, length, cos_t, sin_t, win, out):
         n_p = rf.shape[0]
         g_n, i_n, m_n = start.shape
@@ -345,7 +345,7 @@ def _numba_kernels():
                         im += x * sin_t[s0 + s]
                     out[g, i, m, n] = complex(re, im)
 
-    @nb.njit(parallel=True, cache=True, fastmath=False)
+    @nb.njit(parallel=True, cache=True, fastmath=True)
     def regress_corr_k(iq, q, lag, r0, rk, r10):
         # iq: (G, I, M, N) complex64; q: (N, P) orthonormal basis (P may be 0)
         g_n, i_n, m_n, n_p = iq.shape
