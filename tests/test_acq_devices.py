@@ -27,7 +27,6 @@ def wait_for(cond, timeout=20.0):
 @pytest.fixture
 def lidar():
     """A UTM-30LX emulator served on a pty master; the driver opens the slave with pyserial."""
-    pytest.importorskip("serial", reason="pyserial (a dependency of acquisition) is not installed")
     master, path = pty_pair("utm30lx")
     emu = scip.ScipEmulator(start_ms=1000)
     stop = threading.Event()
@@ -86,7 +85,6 @@ def test_lidar_round_trip(lidar):
 
 
 def test_lidar_unplug_is_a_clear_error():
-    pytest.importorskip("serial", reason="pyserial (a dependency of acquisition) is not installed")
     master, path = pty_pair()
     drv = scip.UTM30LX(SerialTransport(path), timeout=0.3)
     with pytest.raises(TransportTimeout):

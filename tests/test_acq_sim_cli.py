@@ -219,15 +219,13 @@ def test_cli_acquire_inspect_recover(tmp_path, small_scene, capsys):
 def test_docstring_examples(name):
     import doctest
     import importlib
-    if name == "acquisition.transport":
-        pytest.importorskip("serial", reason="pyserial (a dependency of acquisition) is not installed")
     result = doctest.testmod(importlib.import_module(name),
                              optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
     assert result.failed == 0
 
 
 def test_uff_export_reads_back_with_pyuff(tmp_path, small_scene, capsys):
-    pyuff = pytest.importorskip("pyuff_ustb")
+    import pyuff_ustb as pyuff
     run = tmp_path / "run"
     assert main(["acquire", "--scene", str(small_scene), "--out", str(run), "--records", "7", "--quiet"]) == 0
     capsys.readouterr()
