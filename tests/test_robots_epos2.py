@@ -158,8 +158,17 @@ def test_abort_codes_come_back_as_sdo_abort(rig):
         link.write_raw(1, 0x6060, 0, b"\x05")       # mode 5 does not exist
     with pytest.raises(ParameterError, match="outside"):
         d.write(od.PROFILE_VELOCITY, -1)
-    with pytest.raises(SdoAbort):
+    with pytest.raises(SdoAbort, match="timed out"):
         link.read_raw(9, 0x6041, 0)                  # no such node behind the gateway
+
+
+def test_unknown_opcode_gets_an_error_answer():
+    from robots.epos2 import serial_v2 as sv2
+    clk = SimClock()
+    host, dev = virtual_pair()
+    gw = SerialGateway(dev, [Epos2Emulator(clk)])
+    reply = gw.handle(sv2.encode_frame(0x70, bytes(4)))       # NMT service: not emulated
+    assert sv2.parse_write_object_response(sv2.decode_frame(reply)) == 0x0F00FFBF
 
 
 def test_maxon_negative_velocity_mode(rig):

@@ -33,7 +33,11 @@ _ABORT_TEXT = {
     0x06090030: "value range exceeded",
     0x08000022: "not allowed in the present device state",
     0x08000000: "general error",
-    0x0F00FFC1: "unknown opcode",
+    0x0F00FFBF: "command illegal (maxon)",
+    0x0F00FFC0: "wrong NMT state (maxon)",
+    0x0F00FFBE: "password incorrect (maxon)",
+    0x0F00FFBC: "not in service mode (maxon)",
+    0x0F00FFB9: "node-ID error (maxon)",
     0x05040000: "SDO protocol timed out",
 }
 

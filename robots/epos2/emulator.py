@@ -430,8 +430,8 @@ class SerialGateway:
         if frame.opcode == sv2.OP_READ_OBJECT and len(frame.data) == 4:
             node, index, sub = sv2.parse_read_object_request(frame)
             emu = self._node(node)
-            if emu is None:
-                return sv2.read_object_response(ABORT["general"], b"")
+            if emu is None:   # a forwarded SDO nobody answers
+                return sv2.read_object_response(ABORT["sdo_timeout"], b"")
             try:
                 v = emu.read(index, sub)
             except SdoAbortCode as exc:
@@ -442,7 +442,7 @@ class SerialGateway:
             node, index, sub, raw = sv2.parse_write_object_request(frame)
             emu = self._node(node)
             if emu is None:
-                return sv2.write_object_response(ABORT["general"])
+                return sv2.write_object_response(ABORT["sdo_timeout"])
             d = od.OBJECTS.get((index, sub))
             try:
                 if d is None:
@@ -452,7 +452,7 @@ class SerialGateway:
                 return sv2.write_object_response(exc.code)
             return sv2.write_object_response(0)
         # unknown opcode: answer with a general error so the host never hangs
-        return sv2.encode_frame(sv2.OP_RESPONSE, (0x0F00FFC1).to_bytes(4, "little"))
+        return sv2.write_object_response(0x0F00FFBF)     # maxon: command illegal
 
     def _node(self, node_id):
         return self.nodes.get(self.usb_node if node_id == 0 else node_id)

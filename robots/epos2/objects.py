@@ -144,6 +144,7 @@ ABORT = {
     "range": 0x06090030,
     "state": 0x08000022,
     "general": 0x08000000,
+    "sdo_timeout": 0x05040000,
 }
 
 
