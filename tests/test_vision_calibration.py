@@ -152,3 +152,25 @@ def test_integrate_increments_closes_a_square():
 def test_errors_are_rhinous_errors():
     with pytest.raises(RhinousError):
         fit_homography([[0, 0]] * 4, [[0, 0]] * 4)
+
+
+def test_top_view_undistorts_with_intrinsics():
+    """With K and lens distortion the remap undoes the distortion: same top view as a pinhole."""
+    import cv2
+    rig = CameraRig()
+    k = rig.K
+    dist = np.array([-0.12, 0.03, 0.0005, -0.0003, 0.0])
+    pinhole = render_checkerboard_on_floor(rig, (0.40, -0.08), noise=0.0)
+    # distorted frame: each distorted pixel shows the pinhole image at its undistorted position
+    vv, uu = np.mgrid[0:rig.height, 0:rig.width].astype(np.float32)
+    und = cv2.undistortPoints(np.stack([uu, vv], -1).reshape(-1, 1, 2), k, dist, P=k).reshape(rig.height, rig.width, 2)
+    distorted = cv2.remap(pinhole, und[..., 0], und[..., 1], cv2.INTER_LINEAR)
+    plain = default_top_view(rig)
+    tv = TopView(plain.h_ground_to_image, plain.x_range, plain.y_range, plain.mm_per_px, plain.r_c,
+                 plain.image_size, k, dist)
+    a = plain.warp(pinhole).astype(float)
+    b = tv.warp(distorted).astype(float)
+    c = plain.warp(distorted).astype(float)
+    inner = (slice(10, -10), slice(10, -10))
+    assert np.mean(np.abs(a - b)[inner]) < 3.0           # grey levels
+    assert np.mean(np.abs(a - c)[inner]) > 4 * np.mean(np.abs(a - b)[inner])

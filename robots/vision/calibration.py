@@ -71,7 +71,7 @@ def fit_homography(src, dst) -> np.ndarray:
     Example
     -------
     >>> sq = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float)
-    >>> np.round(fit_homography(sq, 2 * sq + 1), 6)
+    >>> np.round(fit_homography(sq, 2 * sq + 1), 6) + 0.0
     array([[2., 0., 1.],
            [0., 2., 1.],
            [0., 0., 1.]])

@@ -178,7 +178,7 @@ def fit_rigid_2d(src, dst, *, threshold: float, n_hypotheses: int = 300,
     -------
     >>> src = np.random.default_rng(0).uniform(-1, 1, (50, 2))
     >>> p, inl, _ = fit_rigid_2d(src, src + [0.1, 0.0], threshold=1e-3)
-    >>> np.round(p, 6)
+    >>> np.round(p, 6) + 0.0
     array([0.1, 0. , 0. ])
     """
     src = np.asarray(src, dtype=float)

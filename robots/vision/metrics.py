@@ -149,7 +149,7 @@ def read_ply(path) -> np.ndarray:
     header = raw[:end].decode("ascii", "replace").splitlines()
     body = raw[end + len(b"end_header"):]
     body = body[1:] if body.startswith(b"\n") else body[2:] if body.startswith(b"\r\n") else body
-    fmt, n_vertex, props, in_vertex, before = None, None, [], False, 0
+    fmt, n_vertex, props, in_vertex = None, None, [], False
     for line in header:
         w = line.split()
         if not w:
