@@ -235,3 +235,19 @@ def test_flow_map_sweep(warm):
     assert np.allclose(fm.theta[6:12], 0.0)
     with pytest.raises(ShapeError):
         flow_map(ens[:2], lines, prf=prf, c=C, fs=FS)
+
+
+def test_steered_sparse_line_measures_the_principal_component(warm):
+    """Steering the sparse probe by 0.25 rad does not steer its Doppler sensitivity: the best-measured
+    component stays near the array normal, and that component is right within 2 %."""
+    prf = 2e3
+    vny = nyquist_velocity(prf, UPPER.f0, C)
+    v = 0.6 * vny * np.array([math.cos(0.5), math.sin(0.5), 0.0])
+    line = upper_line(theta=0.25)
+    ens = ensemble(UPPER, Uniform(v), n_pulses=64, prf=prf, c=C, fs=FS, n_samples=1600, theta=0.25, region=BOX,
+                   density=2e8, rng=13, snr_db=20)
+    res = process_line(ens.rf, line, prf=prf, c=C, fs=FS)
+    truth = res.principal_direction @ v
+    assert rms_rel(res.principal, truth) <= 0.02
+    assert np.all(np.abs(np.arctan2(res.principal_direction[:, 1], res.principal_direction[:, 0])) < 0.1)
+    assert np.all(res.principal_std < res.axial_std)            # along the steered beam: ill-determined

@@ -498,7 +498,11 @@ class LineResult(NamedTuple):
     m/s; covariance (G, 3, 3) (m/s)**2; condition (G,); flagged (G,) bool; valid (G,) bool
     (at least two coherent channels, one for a single-element probe); axial (G,) along-beam velocity m/s (+ away); axial_std (G,)
     its standard deviation from the covariance; direction (3,) the beam direction; f_mean
-    (G, I) mean RF frequency (Loupas; f0 otherwise).
+    (G, I) mean RF frequency (Loupas; f0 otherwise); principal_direction (G, 3) the unit
+    direction the channels determine best (the largest eigenvector of ``sum rows rows^T``,
+    close to the beam for a narrow beam, close to the array normal for the sparse seed
+    probe whatever the steering); principal (G,) the velocity component along it, m/s;
+    principal_std (G,) its standard deviation.
     """
 
     positions: np.ndarray
@@ -516,6 +520,9 @@ class LineResult(NamedTuple):
     axial_std: np.ndarray
     direction: np.ndarray
     f_mean: np.ndarray
+    principal_direction: np.ndarray
+    principal: np.ndarray
+    principal_std: np.ndarray
 
 
 def _estimate_var(rho, n_pairs, prf, lag):
@@ -683,8 +690,15 @@ def process_line(rf, line: MeasurementLine, *, prf=None, c, fs, t0=0.0, pulse_ti
     axial = fit.velocity @ u
     axial_std = np.sqrt(np.maximum(np.einsum("i,gij,j->g", u, fit.covariance, u), 0.0))
     valid = ch_valid.sum(axis=1) >= min(2, I)
+    rows_b = np.broadcast_to(np.asarray(rows, dtype=np.float64), (G, I, 3))
+    ng = np.einsum("gi,gik,gil->gkl", ch_valid.astype(np.float64), rows_b, rows_b)
+    _, evec = np.linalg.eigh(ng)
+    pdir = evec[..., :, -1]
+    pdir = pdir * np.where(pdir @ u < 0, -1.0, 1.0)[:, None]
+    princ = np.einsum("gk,gk->g", fit.velocity, pdir)
+    princ_std = np.sqrt(np.maximum(np.einsum("gi,gij,gj->g", pdir, fit.covariance, pdir), 0.0))
     return LineResult(line.positions, fd, var_fd, r0, rho, ch_valid, fit.velocity, fit.covariance,
-                      fit.condition, fit.flagged, valid, axial, axial_std, u, f_mean)
+                      fit.condition, fit.flagged, valid, axial, axial_std, u, f_mean, pdir, princ, princ_std)
 
 
 class FlowMap(NamedTuple):
@@ -692,7 +706,9 @@ class FlowMap(NamedTuple):
 
     positions (n, 3) m; velocity (n, 3) m/s; covariance (n, 3, 3) (m/s)**2; axial (n,) m/s
     along each gate's beam (+ away); axial_std (n,); valid (n,) bool; flagged (n,) bool;
-    condition (n,); line_index (n,) int; theta (n,) rad of the gate's line.
+    condition (n,); line_index (n,) int; theta (n,) rad of the gate's line;
+    principal_direction (n, 3), principal (n,), principal_std (n,): the best-measured
+    component (see :class:`LineResult`).
     """
 
     positions: np.ndarray
@@ -705,6 +721,9 @@ class FlowMap(NamedTuple):
     condition: np.ndarray
     line_index: np.ndarray
     theta: np.ndarray
+    principal_direction: np.ndarray
+    principal: np.ndarray
+    principal_std: np.ndarray
 
 
 def flow_map(ensembles, lines, **kwargs) -> FlowMap:
@@ -722,4 +741,5 @@ def flow_map(ensembles, lines, **kwargs) -> FlowMap:
     th = np.concatenate([np.full(ln.n_gates, ln.theta) for ln in lns])
     cat = lambda name: np.concatenate([getattr(r, name) for r in res])  # noqa: E731
     return FlowMap(cat("positions"), cat("velocity"), cat("covariance"), cat("axial"), cat("axial_std"),
-                   cat("valid"), cat("flagged"), cat("condition"), idx, th)
+                   cat("valid"), cat("flagged"), cat("condition"), idx, th, cat("principal_direction"),
+                   cat("principal"), cat("principal_std"))
