@@ -42,6 +42,14 @@ def test_state_machine_transitions_are_read_back(rig):
     assert d.statusword() & 0x6F == 0x07
     assert d.enable() == Cia402State.OPERATION_ENABLED
     assert d.disable() == Cia402State.SWITCH_ON_DISABLED
+    # CiA 402 transitions 3 + 4 in one command from "ready to switch on"
+    d.write(od.CONTROLWORD_IDX, 0x0006)
+    d.write(od.CONTROLWORD_IDX, 0x000F)
+    assert d.state() == Cia402State.OPERATION_ENABLED
+    # enable operation is ignored from "switch on disabled"
+    d.disable()
+    d.write(od.CONTROLWORD_IDX, 0x000F)
+    assert d.state() == Cia402State.SWITCH_ON_DISABLED
 
 
 def test_node_zero_is_the_usb_unit_and_others_are_forwarded(rig):

@@ -11,6 +11,7 @@ read back from the statusword, never assumed, and every blocking call has a time
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import dataclass
 
 from acquisition.errors import ProtocolError, TransportTimeout
@@ -77,7 +78,6 @@ class SerialV2Link:
         self.exchanges = 0
 
     def _exchange(self, request: bytes) -> sv2.Frame:
-        import time
         with self._lock:
             self.transport.write(request)
             dec = sv2.FrameDecoder()

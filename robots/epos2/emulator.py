@@ -246,11 +246,10 @@ class Epos2Emulator:
             if s in (_S.READY_TO_SWITCH_ON, _S.OPERATION_ENABLED):
                 self.state = _S.SWITCHED_ON
         elif cmd == Command.ENABLE_OPERATION:
-            if s in (_S.SWITCHED_ON, _S.QUICK_STOP_ACTIVE):
+            # from "ready to switch on" this is "switch on + enable operation" (transitions 3 + 4)
+            if s in (_S.READY_TO_SWITCH_ON, _S.SWITCHED_ON, _S.QUICK_STOP_ACTIVE):
                 self.state = _S.OPERATION_ENABLED
                 self.p_dem = self.pos
-            if s == _S.READY_TO_SWITCH_ON:
-                pass   # not allowed in one step (CiA 402): stays
         if self.state != _S.OPERATION_ENABLED:
             self._ppm_target = None
             self._setpoint_ack = False
