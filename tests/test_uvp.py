@@ -251,3 +251,24 @@ def test_steered_sparse_line_measures_the_principal_component(warm):
     assert rms_rel(res.principal, truth) <= 0.02
     assert np.all(np.abs(np.arctan2(res.principal_direction[:, 1], res.principal_direction[:, 0])) < 0.1)
     assert np.all(res.principal_std < res.axial_std)            # along the steered beam: ill-determined
+
+
+def test_cli_simulated_sink(tmp_path, warm):
+    import json
+
+    import h5py
+
+    from fusion.cli import main
+
+    out = tmp_path / "sink"
+    assert main(["uvp", "--simulate", "sink", "--out", str(out), "--pulses", "256", "--seed", "3"]) == 0
+    summ = json.loads((out / "summary.json").read_text())
+    assert summ["scenario"] == "sink" and summ["n_valid"] == summ["n_gates"] == 21
+    assert summ["principal_max_error_rel"] < 0.5          # relative to the RMS speed over 50-150 mm
+    with h5py.File(out / "flow_map.h5") as f:
+        assert f["velocity"].attrs["unit"] == "m/s" and f["positions"].attrs["unit"] == "m"
+        assert f["covariance"].shape == (21, 3, 3)
+        truth = f["truth/principal"][()]
+        assert np.all(np.abs(f["principal"][()] / truth - 1) <= 0.10)
+    assert (out / "flow_map.png").stat().st_size > 10_000
+    assert main(["uvp", "--out", str(out)]) == 1           # neither --simulate nor a recording
