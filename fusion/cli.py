@@ -20,6 +20,7 @@ COMMAND_MODULES = [
     "acquisition.cli",
     "robots.cli_vision",
     "robots.cli",
+    "fusion.cli_uvp",
 ]
 
 
