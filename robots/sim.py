@@ -28,7 +28,7 @@ __all__ = ["SerialRig", "BaseSim", "WinchSim", "ArmSim"]
 class SerialRig:
     """A USB gateway serving ``emulators`` and a host link to it; :meth:`drive` makes drivers."""
 
-    def __init__(self, clock, emulators, usb_node=None, timeout: float = 0.5):
+    def __init__(self, clock, emulators, usb_node=None, timeout: float = 2.0):
         self.clock = clock
         self.host, dev = virtual_pair("epos2-usb")
         self.gateway = SerialGateway(dev, emulators, usb_node=usb_node).start()

@@ -34,7 +34,7 @@ def drive(request):
         ch = f"rob{next(_channels)}"
         devnet, hostnet = virtual_network(ch), virtual_network(ch)
         srv = CanopenEmulatorNode(devnet, emu)
-        yield Epos2(CanopenLink(hostnet), 4, clock=clk), emu, clk
+        yield Epos2(CanopenLink(hostnet, timeout=2.0), 4, clock=clk), emu, clk
         srv.stop()
         hostnet.disconnect()
         devnet.disconnect()

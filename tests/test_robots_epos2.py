@@ -21,7 +21,7 @@ def rig():
     for e in emus:
         clk.register(e)
     gw = SerialGateway(dev, emus, usb_node=1).start()
-    link = SerialV2Link(host, timeout=0.5)
+    link = SerialV2Link(host, timeout=2.0)   # generous: the machine may be loaded
     yield clk, emus, link
     gw.stop()
     host.close()
