@@ -64,8 +64,12 @@ class VOConfig:
     n_hypotheses, min_inliers : int
         RANSAC samples and the fewest inliers of a valid fit.
     subpixel : bool
-        Refine key points to sub-pixel accuracy (removes a ~2 % scale bias of integer
-        FAST positions at the few-pixel shifts between frames).
+        Refine key points to sub-pixel accuracy (integer FAST positions bias the
+        few-pixel shifts between frames).
+    n_levels : int
+        ORB pyramid levels. The top view is metric, so there is no scale change to cover;
+        a single level avoids the pyramid's coordinate rounding (measured on the synthetic
+        drive: distance bias +1.4 % with 4 levels, +0.5 % with 1).
     """
 
     n_features: int = 1000
@@ -78,6 +82,7 @@ class VOConfig:
     n_hypotheses: int = 300
     min_inliers: int = 8
     subpixel: bool = True
+    n_levels: int = 1
 
     def __post_init__(self):
         if int(self.n_features) < 10:
@@ -87,6 +92,8 @@ class VOConfig:
         in_range("min_match_ratio", self.min_match_ratio, 0.0, 1.0)
         in_range("ft_threshold", self.ft_threshold, 0.0, 1.0)
         in_range("inlier_px", self.inlier_px, 0.1, 50.0, "px")
+        if not 1 <= int(self.n_levels) <= 8:
+            raise ParameterError(f"n_levels = {self.n_levels} must be in [1, 8]")
         if int(self.min_inliers) < 3:
             raise ParameterError(f"min_inliers = {self.min_inliers} must be >= 3")
 
@@ -139,7 +146,7 @@ class VisualOdometry:
     def __init__(self, top_view: TopView, config: VOConfig | None = None):
         self.tv = top_view
         self.cfg = VOConfig() if config is None else config
-        self.orb = cv2.ORB_create(nfeatures=int(self.cfg.n_features), scaleFactor=1.2, nlevels=4,
+        self.orb = cv2.ORB_create(nfeatures=int(self.cfg.n_features), scaleFactor=1.2, nlevels=int(self.cfg.n_levels),
                                   edgeThreshold=15, patchSize=15, fastThreshold=int(self.cfg.fast_threshold))
         self.matcher = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True)
         self._prev = None
