@@ -90,6 +90,9 @@ def test_compensation_raises_grating_rate(failure_drive):
     assert low["gr_compensated"] >= low["gr_uncompensated"] + 0.15
     assert low["gr_compensated"] >= 0.8
     assert low["gr_compensated"] >= low["gr_truth"] - 0.05
+    lack = summary["failures"][1]
+    assert lack["cause"] == "lack_of_features"
+    assert lack["gr_compensated"] >= lack["gr_uncompensated"]
 
 
 def test_mosaic_from_truth_has_regular_cells(clean_drive, top_view):
