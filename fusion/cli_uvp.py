@@ -3,7 +3,8 @@
 ``rhinous uvp --simulate uniform|rotation|pipe|sink --out DIR`` simulates tracer-particle
 ensembles for a known flow field, runs the UVP chain (:mod:`ultrasound.uvp`) and writes
 
-* ``DIR/flow_map.h5``: datasets ``positions`` (m), ``velocity`` (m/s), ``covariance``
+* ``DIR/flow_map.h5``: datasets ``positions`` (nominal gates, m), ``centroids``
+  (measurement-volume centres, m; the truth is evaluated there), ``velocity`` (m/s), ``covariance``
   ((m/s)^2), ``axial``/``axial_std`` (m/s, along each line, + away from the probe),
   ``principal``/``principal_std`` (m/s) with ``principal_direction`` (the component the
   channels determine best), ``valid``, ``flagged``, ``condition``, ``line_index``,
@@ -82,7 +83,7 @@ def run_simulation(name: str, *, snr_db: float = 20.0, seed: int = 0, n_pulses: 
                        snr_db=snr_db, rng=seed + i)
         rfs.append(ens.rf)
     fm = flow_map(rfs, sc["lines"], prf=sc["prf"], c=C, fs=FS, **sc["process"])
-    v_true = sc["field"](fm.positions)
+    v_true = sc["field"](fm.centroids)              # the field where each gate's volume is
     truth = {"velocity": v_true, "principal": np.einsum("gk,gk->g", v_true, fm.principal_direction),
              "axial": np.array([v_true[i] @ sc["lines"][fm.line_index[i]].direction for i in range(len(v_true))])}
     meta = {"scenario": name, "probe": sc["array"].name, "n_elements": sc["array"].n_elements,
@@ -131,7 +132,7 @@ def write_hdf5(path: Path, fm, truth, meta) -> None:
     import h5py
 
     tmp = path.with_suffix(".h5.tmp")
-    units = {"positions": "m", "velocity": "m/s", "covariance": "(m/s)^2", "axial": "m/s", "axial_std": "m/s",
+    units = {"positions": "m", "centroids": "m", "velocity": "m/s", "covariance": "(m/s)^2", "axial": "m/s", "axial_std": "m/s",
              "principal": "m/s", "principal_std": "m/s", "principal_direction": "1", "valid": "bool",
              "flagged": "bool", "condition": "1", "line_index": "1", "theta": "rad"}
     with h5py.File(tmp, "w") as f:
@@ -155,7 +156,7 @@ def quiver_png(path: Path, fm, truth, meta) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    p = fm.positions * 1e3
+    p = fm.centroids * 1e3
     d = fm.principal_direction
     meas = fm.principal[:, None] * d * 1e3
     true = truth["principal"][:, None] * d * 1e3

@@ -346,7 +346,7 @@ def _numba_kernels():
                     out[g, i, m, n] = complex(re, im)
 
     @nb.njit(parallel=True, cache=True, fastmath=True)
-    def regress_corr_k(iq, q, lag, r0, rk, r10):
+    def regress_corr_k(iq, q, lag, r0, rk, r10, rkm, r0m):
         # iq: (G, I, M, N) complex64; q: (N, P) orthonormal basis (P may be 0)
         g_n, i_n, m_n, n_p = iq.shape
         p_n = q.shape[1]
@@ -367,13 +367,19 @@ def _numba_kernels():
             sk = 0.0 + 0.0j
             s10 = 0.0 + 0.0j
             for m in range(m_n):
+                p0 = 0.0
+                pk = 0.0 + 0.0j
                 for n in range(n_p):
                     v = buf[m, n]
-                    s0 += v.real * v.real + v.imag * v.imag
+                    p0 += v.real * v.real + v.imag * v.imag
                     if n + lag < n_p:
-                        sk += v.conjugate() * buf[m, n + lag]
+                        pk += v.conjugate() * buf[m, n + lag]
                     if m + 1 < m_n:
                         s10 += v.conjugate() * buf[m + 1, n]
+                s0 += p0
+                sk += pk
+                rkm[g, i, m] = pk / (n_p - lag)
+                r0m[g, i, m] = p0 / n_p
             r0[g, i] = s0 / (m_n * n_p)
             rk[g, i] = sk / (m_n * (n_p - lag))
             r10[g, i] = s10 / (max(m_n - 1, 1) * n_p)
@@ -430,7 +436,7 @@ def gate_iq(rf, line: MeasurementLine, *, c, fs, t0=0.0, margin=0, backend="numb
 
 
 def effective_rows(line: MeasurementLine, c, *, n_angles=1201, max_angle=math.radians(80.0),
-                   spreading=True) -> np.ndarray:
+                   spreading=True, return_centroids=False):
     """Doppler sensitivities ``d f_Di / d V`` of each gate and receiver over its measurement volume.
 
     A gate of receiver ``i`` is not a point: it is the shell of points whose transmit +
@@ -455,6 +461,10 @@ def effective_rows(line: MeasurementLine, c, *, n_angles=1201, max_angle=math.ra
     -------
     rows : (n_gates, n_rx, 3) ndarray
         Hz per (m/s), for :func:`ultrasound.vector.solve`.
+    centroids : (n_gates, 3) ndarray
+        Only with ``return_centroids``: the power-weighted centre of each gate's
+        measurement volume (all receivers), m. For the sparse seed probe a steered line's
+        volume stays near the array axis: this, not the nominal gate, is where it measures.
     """
     a = line.array
     c = positive("c", c, "m/s")
@@ -468,6 +478,7 @@ def effective_rows(line: MeasurementLine, c, *, n_angles=1201, max_angle=math.ra
     v = math.cos(line.theta) * np.asarray(a.axis) - math.sin(line.theta) * np.asarray(a.normal)
     dirs = np.cos(psi)[:, None] * u[None, :] + np.sin(psi)[:, None] * v[None, :]        # (P, 3)
     out = np.empty((line.n_gates, a.n_elements, 3))
+    cen = np.empty((line.n_gates, 3))
     el = a.positions
     for g, rng_ in enumerate(line.ranges):
         pts = line.origin[None, :] + rng_ * dirs                                          # (P, 3)
@@ -487,7 +498,9 @@ def effective_rows(line: MeasurementLine, c, *, n_angles=1201, max_angle=math.ra
                + np.einsum("pi,p,pik->ik", rx_w, w_tx, u_el))                           # (I, 3)
         den = np.einsum("pi,p->i", rx_w, w_tx)
         out[g] = (f0 / c) * num / den[:, None]
-    return out
+        wp = rx_w.sum(axis=1) * w_tx
+        cen[g] = (wp @ pts) / wp.sum()
+    return (out, cen) if return_centroids else out
 
 
 class LineResult(NamedTuple):
@@ -502,7 +515,8 @@ class LineResult(NamedTuple):
     direction the channels determine best (the largest eigenvector of ``sum rows rows^T``,
     close to the beam for a narrow beam, close to the array normal for the sparse seed
     probe whatever the steering); principal (G,) the velocity component along it, m/s;
-    principal_std (G,) its standard deviation.
+    principal_std (G,) its standard deviation; centroids (G, 3) m, the centre of each
+    gate's measurement volume (the nominal ``positions`` with ``geometry="point"``).
     """
 
     positions: np.ndarray
@@ -523,6 +537,29 @@ class LineResult(NamedTuple):
     principal_direction: np.ndarray
     principal: np.ndarray
     principal_std: np.ndarray
+    centroids: np.ndarray
+
+
+def _independent_subsamples(line, c, n_sub):
+    """Sub-samples of a gate that see different scatterers: gate duration / pulse duration."""
+    a = line.array
+    t_pulse = 4.0 * math.log(2.0) / (math.pi * float(a.bandwidth) * float(a.f0))
+    return float(np.clip(n_sub / (float(a.f0) * t_pulse), 1.0, n_sub))
+
+
+def _spread_var(rkm, r0m, rk, m_eff, prf, lag):
+    """Variance (Hz**2) of the gate's Doppler estimate from the scatter of its sub-sample phases.
+
+    Sub-samples a pulse length apart see different scatterers; the power-weighted spread of
+    their lag phases about the gate's phase, divided by the number of independent ones,
+    measures the speckle (geometric broadening) error that slow-time coherence does not show.
+    """
+    dev = np.angle(rkm * np.conj(rk)[..., None])
+    w = r0m
+    wsum = np.maximum(w.sum(axis=-1), 1e-300)
+    var_phi = np.sum(w * dev**2, axis=-1) / wsum / max(m_eff, 1.0)
+    var_phi = np.minimum(var_phi, math.pi**2 / 3.0)
+    return var_phi * (prf / (2.0 * math.pi * lag)) ** 2
 
 
 def _estimate_var(rho, n_pairs, prf, lag):
@@ -571,8 +608,9 @@ def process_line(rf, line: MeasurementLine, *, prf=None, c, fs, t0=0.0, pulse_ti
     geometry : {"volume", "point"}
         Doppler sensitivities of the vector fit: measurement-volume averages
         (:func:`effective_rows`, default) or the gate-centre directions ``e_tx + e_rx``.
-    rows : (n_gates, n_rx, 3) array_like, optional
-        Precomputed sensitivities (e.g. ``effective_rows(line, c)`` reused over ensembles).
+    rows : (n_gates, n_rx, 3) array_like or (rows, centroids), optional
+        Precomputed sensitivities (e.g. ``effective_rows(line, c, return_centroids=True)``
+        reused over ensembles).
     check : bool
         Run :func:`check_configuration` first.
 
@@ -646,10 +684,14 @@ def process_line(rf, line: MeasurementLine, *, prf=None, c, fs, t0=0.0, pulse_ti
         r0 = np.empty((G, I))
         rk = np.empty((G, I), dtype=np.complex128)
         r10 = np.empty((G, I), dtype=np.complex128)
-        kern["regress_corr"](np.ascontiguousarray(core), np.ascontiguousarray(q, dtype=np.float64), k, r0, rk, r10)
+        rkm = np.empty(core.shape[:3], dtype=np.complex128)
+        r0m = np.empty(core.shape[:3])
+        kern["regress_corr"](np.ascontiguousarray(core), np.ascontiguousarray(q, dtype=np.float64), k, r0, rk, r10,
+                             rkm, r0m)
         phi = np.angle(rk)
     elif dealias is None:
-        r0, rk = _doppler.lag_correlation(core, k, axis=-1, average=-2)
+        r0m, rkm = _doppler.lag_correlation(core, k, axis=-1)
+        r0, rk = r0m.mean(axis=-1), rkm.mean(axis=-1)
         r10 = np.mean(np.conj(core[:, :, :-1, :]) * core[:, :, 1:, :], axis=(-2, -1))
         phi = np.angle(rk)
     if dealias is None:
@@ -659,8 +701,12 @@ def process_line(rf, line: MeasurementLine, *, prf=None, c, fs, t0=0.0, pulse_ti
             f_mean = np.where(f_mean > 0, f_mean, f0)
             fd = fd * f0 / f_mean            # f0/c (e_tx+e_rx).V at the echoes' mean frequency
         rho = _doppler.coherence(r0, rk)
-        n_pairs = (N - k) * M / 2.0
-        var_fd = _estimate_var(rho, n_pairs, prf_eff, k)
+        m_eff = _independent_subsamples(line, c, M)
+        n_pairs = (N - k) * m_eff
+        var_fd = np.maximum(_estimate_var(rho, n_pairs, prf_eff, k),
+                            _spread_var(rkm, r0m, rk, m_eff, prf_eff, k))
+        if estimator == "loupas":
+            var_fd = var_fd * (f0 / f_mean) ** 2
     elif dealias == "staggered":
         est = _doppler.staggered_autocorrelation(core, t1=t1, t2=t2, f0=f0, c=c, axis=-1, average=-2)
         fd = -2.0 * f0 * est.velocity / c
@@ -678,13 +724,18 @@ def process_line(rf, line: MeasurementLine, *, prf=None, c, fs, t0=0.0, pulse_ti
         var_fd = _estimate_var(rho, (N - k) * M / 2.0, prf_eff, k)
     in_range("min_coherence", min_coherence, 0.0, 1.0, lo_open=True, hi_open=True)
     ch_valid = (rho >= min_coherence) & (r0 > 0)
+    centroids = None
     if rows is None:
         if geometry == "volume":
-            rows = effective_rows(line, c)
+            rows, centroids = effective_rows(line, c, return_centroids=True)
         elif geometry == "point":
             rows = design_matrix(line.e_tx(), line.e_rx(), f0=f0, c=c)
         else:
             raise ParameterError(f"geometry = {geometry!r}; choose 'volume' or 'point'")
+    elif isinstance(rows, tuple):
+        rows, centroids = rows
+    if centroids is None:
+        centroids = line.positions
     fit = solve(fd, var_fd, rows, max_condition=max_condition, valid=ch_valid)
     u = line.direction
     axial = fit.velocity @ u
@@ -698,7 +749,8 @@ def process_line(rf, line: MeasurementLine, *, prf=None, c, fs, t0=0.0, pulse_ti
     princ = np.einsum("gk,gk->g", fit.velocity, pdir)
     princ_std = np.sqrt(np.maximum(np.einsum("gi,gij,gj->g", pdir, fit.covariance, pdir), 0.0))
     return LineResult(line.positions, fd, var_fd, r0, rho, ch_valid, fit.velocity, fit.covariance,
-                      fit.condition, fit.flagged, valid, axial, axial_std, u, f_mean, pdir, princ, princ_std)
+                      fit.condition, fit.flagged, valid, axial, axial_std, u, f_mean, pdir, princ, princ_std,
+                      np.asarray(centroids, dtype=np.float64))
 
 
 class FlowMap(NamedTuple):
@@ -708,7 +760,7 @@ class FlowMap(NamedTuple):
     along each gate's beam (+ away); axial_std (n,); valid (n,) bool; flagged (n,) bool;
     condition (n,); line_index (n,) int; theta (n,) rad of the gate's line;
     principal_direction (n, 3), principal (n,), principal_std (n,): the best-measured
-    component (see :class:`LineResult`).
+    component (see :class:`LineResult`); centroids (n, 3) m, measurement-volume centres.
     """
 
     positions: np.ndarray
@@ -724,6 +776,7 @@ class FlowMap(NamedTuple):
     principal_direction: np.ndarray
     principal: np.ndarray
     principal_std: np.ndarray
+    centroids: np.ndarray
 
 
 def flow_map(ensembles, lines, **kwargs) -> FlowMap:
@@ -742,4 +795,4 @@ def flow_map(ensembles, lines, **kwargs) -> FlowMap:
     cat = lambda name: np.concatenate([getattr(r, name) for r in res])  # noqa: E731
     return FlowMap(cat("positions"), cat("velocity"), cat("covariance"), cat("axial"), cat("axial_std"),
                    cat("valid"), cat("flagged"), cat("condition"), idx, th, cat("principal_direction"),
-                   cat("principal"), cat("principal_std"))
+                   cat("principal"), cat("principal_std"), cat("centroids"))
