@@ -1,7 +1,37 @@
 """rhinous.robots: motor-controller drivers, base / winch / rotation-unit / arm control, camera-side methods.
 
-Talks to hardware through the transports of ``acquisition``; publishes pose,
-depth and angle streams that ``fusion`` consumes (see the robots and camera-side issues).
+Modules
+-------
+epos2      Maxon EPOS2: MAXON SERIAL V2 codec, CiA 402 state machine, emulator, one driver API
+           over serial (``SerialV2Link``) and CANopen (``CanopenLink``)
+base       RhinoUS-II differential-drive kinematics, odometry with covariance, teleop, watchdog
+winch      winch depth control on the passive-roller encoder, slip detection, rotation unit,
+           grating-lattice pass planner
+arm        the BWD wire-driven arm: tendon transmission, kinematics, chapter-5 trajectories
+sim        simulated rigs (base, winch, arm) speaking the real serial protocol
+vision     camera-side methods (top-view VO, blur-filtered datasets, metrics); needs the
+           ``vision`` extra (OpenCV), so import ``robots.vision`` explicitly
+
+Byte transports come from ``acquisition.transport``; pose, depth and angle streams are
+published as ``acquisition`` records for ``fusion``.
 """
 
-__all__: list[str] = []
+from .arm import BwdArm, BwdTransmission, SimpleTransmission, design_trajectory, load_arm_config, thesis_trajectory
+from .base import BaseConfig, DiffDriveOdometry, RhinoBase, TeleopMapper, load_base_config
+from .clock import SimClock, WallClock
+from .epos2.canopen_link import CanopenLink
+from .epos2.driver import Epos2, SerialV2Link
+from .epos2.emulator import Epos2Emulator, SerialGateway
+from .epos2.objects import Cia402State, Mode
+from .errors import DriveError, DriveFault, DriveStateError, LimitError, NoSafePassError, RobotError, SdoAbort, SlipError
+from .winch import RotationUnit, Winch, load_winch_config, lower_through_lattice, plan_yaw, safe_yaw_intervals
+
+__all__ = [
+    "Epos2", "SerialV2Link", "CanopenLink", "Epos2Emulator", "SerialGateway", "Mode", "Cia402State",
+    "RhinoBase", "BaseConfig", "load_base_config", "DiffDriveOdometry", "TeleopMapper",
+    "Winch", "RotationUnit", "safe_yaw_intervals", "plan_yaw", "lower_through_lattice", "load_winch_config",
+    "BwdArm", "BwdTransmission", "SimpleTransmission", "load_arm_config", "design_trajectory",
+    "thesis_trajectory", "SimClock", "WallClock",
+    "RobotError", "DriveError", "DriveFault", "DriveStateError", "SdoAbort", "LimitError", "SlipError",
+    "NoSafePassError",
+]
