@@ -121,8 +121,9 @@ def summary(fm, truth, meta) -> dict:
         cosang = np.sum(vm * vt, axis=1) / (np.linalg.norm(vm, axis=1) * mag_t)
         out["vector_direction_error_deg_rms"] = float(np.degrees(np.sqrt(np.mean(np.arccos(np.clip(cosang, -1, 1)) ** 2))))
     else:
-        out["vector_note"] = ("every gate's single-plane vector fit is ill-conditioned (condition > 100): the "
-                              "lateral component is not reported as measured; see principal_* for the measured one")
+        out["vector_note"] = ("no gate has a usable vector fit (one receive channel, or a single-plane fit with "
+                              "condition > 100): the lateral component is not reported as measured; see "
+                              "principal_* for the component that is")
     out["median_condition"] = float(np.median(fm.condition[np.isfinite(fm.condition)])) if np.isfinite(fm.condition).any() else None
     return out
 
