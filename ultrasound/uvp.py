@@ -329,14 +329,15 @@ def _numba_kernels():
 
     @nb.njit(parallel=True, cache=True, fastmath=True)
     def gate_iq_k(rf, start, length, cos_t, sin_t, win, out):
+        # one task per RF row (pulse, receiver): the row stays in L1 while all its gates are summed
         n_p = rf.shape[0]
         g_n, i_n, m_n = start.shape
-        for gi in nb.prange(g_n * i_n):
-            g = gi // i_n
-            i = gi % i_n
-            for m in range(m_n):
-                s0 = start[g, i, m]
-                for n in range(n_p):
+        for ni in nb.prange(n_p * i_n):
+            n = ni // i_n
+            i = ni % i_n
+            for g in range(g_n):
+                for m in range(m_n):
+                    s0 = start[g, i, m]
                     re = 0.0
                     im = 0.0
                     for s in range(length):
