@@ -8,7 +8,6 @@
 Run: ``.venv/bin/python examples/flow_map.py`` (about 20 s on 2 cores).
 """
 
-import math
 
 import numpy as np
 

@@ -13,8 +13,7 @@ import pytest
 
 from ultrasound import ConfigError, ParameterError, ShapeError
 from ultrasound.array import LinearArray, load_probe
-from ultrasound.simulate import (PoiseuillePipe, SolidBodyRotation, Uniform, WallSink, ensemble,
-                                 pulse_times, transmit)
+from ultrasound.simulate import PoiseuillePipe, SolidBodyRotation, Uniform, WallSink, ensemble
 from ultrasound.uvp import (MeasurementLine, check_configuration, depth_velocity_product, effective_rows,
                             flow_map, gate_iq, max_depth, nyquist_velocity, process_line, pulse_length)
 from ultrasound.vector import design_matrix
