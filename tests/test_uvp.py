@@ -271,3 +271,25 @@ def test_cli_simulated_sink(tmp_path, warm):
         assert np.all(np.abs(f["principal"][()] / truth - 1) <= 0.10)
     assert (out / "flow_map.png").stat().st_size > 10_000
     assert main(["uvp", "--out", str(out)]) == 1           # neither --simulate nor a recording
+
+
+def test_flow_fields_against_their_formulas():
+    from ultrasound.simulate import RoundJet, advect
+
+    jet = RoundJet(3.0, 0.01, origin=(0.0, 0.0, 0.0), direction=(1.0, 0.0, 0.0))
+    x = np.array([[0.3, 0.0, 0.0], [0.6, 0.0, 0.0], [0.3, 0.094 * 0.3, 0.0], [0.02, 0.0, 0.0]])
+    u = jet(x)[:, 0]
+    assert u[0] == pytest.approx(5.8 * 3.0 * 0.01 / 0.3)                 # centre line B U_j d / x
+    assert u[1] == pytest.approx(u[0] / 2)                                # 1/x decay
+    assert u[2] == pytest.approx(u[0] / 2)                                # half-width S x
+    assert u[3] == pytest.approx(3.0)                                     # potential core
+    sink = WallSink(2.33e-4, outlet=(0.2, 0.0, 0.0), wall_normal=(-1.0, 0.0, 0.0), background=(0.0, 1e-3, 0.0))
+    v = sink([[0.1, 0.0, 0.0]])[0]
+    assert v[0] == pytest.approx(2.33e-4 / (2 * math.pi * 0.1**2)) and v[1] == pytest.approx(1e-3)
+    assert not sink.inside(np.array([[0.25, 0.0, 0.0]]))[0]              # behind the wall
+    pipe = PoiseuillePipe(0.2, 0.01)
+    assert pipe.flow_rate == pytest.approx(math.pi * 0.01**2 * 0.1)      # pi R^2 U_mean
+    assert np.allclose(pipe([[0.005, 0.3, 0.0]])[0], [0.0, 0.2 * 0.75, 0.0])
+    rot = SolidBodyRotation(2.0, center=(0.0, 0.0, 0.0))
+    p = advect(rot, [[0.05, 0.0, 0.0]], math.pi / 4, substeps=50)[0]     # a quarter turn at 2 rad/s
+    assert np.allclose(p, [0.0, 0.05, 0.0], atol=1e-7)
