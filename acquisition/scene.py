@@ -10,13 +10,13 @@ along Z; metres, seconds, hertz, radians). Shipped scenes live in
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from ultrasound.errors import ConfigError
+from ultrasound.config import TomlChecker, read_toml
+from ultrasound.errors import ConfigError  # noqa: F401  (documented as raised here)
 
 __all__ = ["Scene", "Shot", "load_scene", "available_scenes", "SCENE_DIR"]
 
@@ -76,45 +76,6 @@ class Scene:
                 "winch": self.winch, "seed": self.seed}
 
 
-class _Checker:
-    def __init__(self, source: str):
-        self.source = source
-
-    def err(self, key: str, msg: str) -> ConfigError:
-        return ConfigError(f"{self.source}: {key} {msg}")
-
-    def number(self, tab: dict, sect: str, key: str, typ, lo, hi, default=None, unit=""):
-        full = f"[{sect}] {key}" if sect else key
-        if key not in tab:
-            if default is None:
-                raise self.err(full, "is missing")
-            return default
-        v = tab[key]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or (typ is int and not isinstance(v, int)):
-            raise self.err(full, f"= {v!r} must be {'an integer' if typ is int else 'a number'}")
-        if not (math.isfinite(v) and lo <= v <= hi):
-            raise self.err(full, f"= {v!r} is outside the allowed range [{lo:g}, {hi:g}]{' ' + unit if unit else ''}")
-        return typ(v)
-
-    def vec3(self, tab: dict, sect: str, key: str, lim: float = 10.0, default=None) -> list[float]:
-        full = f"[{sect}] {key}"
-        if key not in tab:
-            if default is None:
-                raise self.err(full, "is missing")
-            return list(default)
-        v = tab[key]
-        if not isinstance(v, list) or len(v) != 3 or not all(
-                isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and abs(x) <= lim
-                for x in v):
-            raise self.err(full, f"= {v!r} must be 3 finite numbers (x, y, z) with |value| <= {lim:g}")
-        return [float(x) for x in v]
-
-    def known(self, tab: dict, sect: str, allowed) -> None:
-        extra = sorted(set(tab) - set(allowed))
-        if extra:
-            raise self.err(f"[{sect}]" if sect else "top level", f"has unknown key(s) {extra}; allowed: {sorted(allowed)}")
-
-
 def available_scenes() -> list[str]:
     """Names of the scenes shipped with the package."""
     return sorted(p.stem for p in SCENE_DIR.glob("*.toml"))
@@ -134,26 +95,15 @@ def load_scene(name_or_path) -> Scene:
     >>> s.probe, s.device["prf"], len(s.shots) > 0
     ('rhinous-dual-4mhz', 1000.0, True)
     """
-    p = Path(name_or_path)
-    if not p.suffix and not p.exists():
-        p = SCENE_DIR / f"{name_or_path}.toml"
-        if not p.exists():
-            raise ConfigError(f"scene {name_or_path!r} is neither a file nor a shipped scene "
-                              f"({', '.join(available_scenes())})")
-    src = str(p)
-    try:
-        doc = tomllib.loads(p.read_text())
-    except OSError as exc:
-        raise ConfigError(f"{src}: cannot read scene file: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{src}: not valid TOML: {exc}") from None
-    ck = _Checker(src)
+    doc, src = read_toml(name_or_path, SCENE_DIR, what="scene")
+    stem = Path(src).stem
+    ck = TomlChecker(src)
     ck.known(doc, "", {"scene", "device", "shot", "point", "particles", "wall", "winch"})
     sc = doc.get("scene", {})
     ck.known(sc, "scene", {"name", "description", "water_temperature", "seed"})
-    if not isinstance(sc.get("name", p.stem), str):
+    if not isinstance(sc.get("name", stem), str):
         raise ck.err("[scene] name", "must be a string")
-    scene = Scene(name=sc.get("name", p.stem), source=src, description=str(sc.get("description", "")))
+    scene = Scene(name=sc.get("name", stem), source=src, description=str(sc.get("description", "")))
     scene.water_temperature = ck.number(sc, "scene", "water_temperature", float, 0.0, 95.0, 20.0, "degC")
     scene.seed = ck.number(sc, "scene", "seed", int, 0, 2**31 - 1, 0)
 

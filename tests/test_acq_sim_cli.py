@@ -66,7 +66,7 @@ def test_shipped_scenes_load():
 
 
 @pytest.mark.parametrize("edit, match", [
-    (("n_samples = 600", "n_samples = 10"), r"small.toml: \[device\] n_samples = 10 is outside the allowed range \[16, 65536\]"),
+    (("n_samples = 600", "n_samples = 10"), r"small.toml: \[device\] n_samples = 10 samples is outside the allowed range \[16, 65536\]"),
     (("snr_db = 120.0", "snr_db = 120.0\nbogus = 1"), r"\[device\] has unknown key\(s\) \['bogus'\]"),
     (('subarray = "upper"', 'subarray = "left"'), r"\[shot 0\] subarray = 'left' must be"),
     (("position = [0.045, 0.0, 0.0085]", "position = [0.045, 0.0]"), r"\[point 0\] position"),
@@ -83,7 +83,7 @@ def test_scene_errors_name_file_key_and_range(tmp_path, edit, match):
 
 
 def test_missing_scene():
-    with pytest.raises(ConfigError, match="neither a file nor a shipped scene"):
+    with pytest.raises(ConfigError, match="unknown scene .no-such-scene.; shipped: demo-tank"):
         load_scene("no-such-scene")
 
 

@@ -106,7 +106,7 @@ def test_probe_file_errors_name_file_and_key(tmp_path):
     with pytest.raises(ConfigError, match=r"bad\.toml.*f0.*outside"):
         load_probe(bad)
     bad.write_text('[probe]\nkind = "linear"\n[array]\nn_elements = 8\nf0 = 5e6\n')
-    with pytest.raises(ConfigError, match="missing key 'pitch'"):
+    with pytest.raises(ConfigError, match=r"\[array\] pitch is missing"):
         load_probe(bad)
     bad.write_text('[probe]\nkind = "triangle"\n')
     with pytest.raises(ConfigError, match="kind"):

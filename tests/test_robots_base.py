@@ -23,10 +23,10 @@ def test_shipped_config():
 def test_config_errors_name_file_key_and_range(tmp_path):
     p = tmp_path / "bad.toml"
     p.write_text("[base]\nwheel_diameter = -0.3\ntrack_width = 0.6\ngear_ratio = 10.0\ncounts_per_rev = 4096\n")
-    with pytest.raises(ConfigError, match=r"bad.toml: wheel_diameter = -0.3 m must be a number in \[0.01, 2\]"):
+    with pytest.raises(ConfigError, match=r"bad.toml: wheel_diameter = -0.3 m is outside the allowed range \[0.01, 2\] m"):
         load_base_config(p)
     p.write_text("[base]\nwheel_diameter = 0.3\n")
-    with pytest.raises(ConfigError, match="missing key 'track_width'"):
+    with pytest.raises(ConfigError, match="track_width is missing"):
         load_base_config(p)
     with pytest.raises(ConfigError, match="unknown robot configuration"):
         load_base_config("no-such-robot")

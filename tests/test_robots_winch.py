@@ -174,5 +174,5 @@ def test_lowering_through_lattice_turns_first_and_refuses_without_moving():
 def test_winch_config_errors(tmp_path):
     p = tmp_path / "w.toml"
     p.write_text("[winch]\n[rotation]\n[lattice]\n")
-    with pytest.raises(ConfigError, match="missing key 'drum_node'"):
+    with pytest.raises(ConfigError, match="drum_node is missing"):
         load_winch_config(p)

@@ -21,8 +21,6 @@ Examples
 
 from __future__ import annotations
 
-import math
-import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -30,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from ._validate import in_range, positive
+from .config import TomlChecker, read_toml, shipped_names
 from .errors import ConfigError, GeometryError, ParameterError
 
 __all__ = ["LinearArray", "DualPlaneArray", "load_probe", "available_probes"]
@@ -272,37 +271,28 @@ class DualPlaneArray:
 
 # -- probe files ---------------------------------------------------------------------
 _LINEAR_KEYS = {
-    "n_elements": (int, 1, 1024, ""),
-    "pitch": (float, 1e-6, 0.1, "m"),
-    "element_width": (float, 1e-6, 0.1, "m"),
-    "f0": (float, 1e4, 1e9, "Hz"),
-    "bandwidth": (float, 0.01, 2.0, ""),
+    "n_elements": (int, 1, 1024, "", None),
+    "pitch": (float, 1e-6, 0.1, "m", None),
+    "element_width": (float, 1e-6, 0.1, "m", False),
+    "f0": (float, 1e4, 1e9, "Hz", None),
+    "bandwidth": (float, 0.01, 2.0, "", False),
 }
 
 
-def _linear_from_table(tab: dict, where: str, label: str) -> LinearArray:
-    kw = {"name": str(tab.get("name", label))}
-    for key, (typ, lo, hi, unit) in _LINEAR_KEYS.items():
-        if key not in tab:
-            if key in ("element_width", "bandwidth"):
-                continue
-            raise ConfigError(f"{where}: [{label}] is missing key {key!r}")
-        v = tab[key]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or (typ is int and not isinstance(v, int)):
-            raise ConfigError(f"{where}: [{label}].{key} = {v!r} must be a {typ.__name__}")
-        if not lo <= v <= hi or (isinstance(v, float) and not math.isfinite(v)):
-            raise ConfigError(f"{where}: [{label}].{key} = {v!r} is outside [{lo:g}, {hi:g}] {unit}".rstrip())
-        kw[key] = typ(v)
+def _linear_from_table(tab: dict, ck: TomlChecker, label: str, name: str) -> LinearArray:
+    ck.known(tab, label, set(_LINEAR_KEYS) | {"name", "origin", "axis", "normal"})
+    kw = {"name": str(tab.get("name", name))}
+    for key, (typ, lo, hi, unit, default) in _LINEAR_KEYS.items():
+        v = ck.number(tab, label, key, typ, lo, hi, default, unit)
+        if v is not False:
+            kw[key] = v
     for key in ("origin", "axis", "normal"):
         if key in tab:
-            v = tab[key]
-            if not isinstance(v, list) or len(v) != 3 or not all(isinstance(x, (int, float)) for x in v):
-                raise ConfigError(f"{where}: [{label}].{key} = {v!r} must be a list of 3 numbers")
-            kw[key] = tuple(float(x) for x in v)
+            kw[key] = tuple(ck.vec3(tab, label, key, 1.0))
     try:
         return LinearArray(**kw)
     except (ParameterError, GeometryError) as exc:
-        raise ConfigError(f"{where}: [{label}]: {exc}") from None
+        raise ConfigError(f"{ck.where}: [{label}]: {exc}") from None
 
 
 def _probe_dir():
@@ -311,7 +301,7 @@ def _probe_dir():
 
 def available_probes() -> list[str]:
     """Names of the probe definitions shipped in ``ultrasound/probes/``."""
-    return sorted(p.name[:-5] for p in _probe_dir().iterdir() if p.name.endswith(".toml"))
+    return shipped_names(_probe_dir())
 
 
 def load_probe(name_or_path) -> LinearArray | DualPlaneArray:
@@ -327,40 +317,24 @@ def load_probe(name_or_path) -> LinearArray | DualPlaneArray:
     ConfigError
         Naming the file, the key and the allowed range.
     """
-    s = str(name_or_path)
-    if s.endswith(".toml") or "/" in s or Path(s).exists():
-        path = Path(s)
-        if not path.is_file():
-            raise ConfigError(f"probe file {s!r} does not exist")
-        text, where = path.read_text(), str(path)
-    else:
-        res = _probe_dir() / f"{s}.toml"
-        if not res.is_file():
-            raise ConfigError(f"unknown probe {s!r}; shipped probes: {', '.join(available_probes())}")
-        text, where = res.read_text(), f"ultrasound/probes/{s}.toml"
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{where}: not valid TOML: {exc}") from None
-    head = doc.get("probe")
-    if not isinstance(head, dict):
-        raise ConfigError(f"{where}: missing the [probe] table")
-    kind = head.get("kind")
-    name = str(head.get("name", Path(where).stem))
+    doc, where = read_toml(name_or_path, _probe_dir(), what="probe",
+                           label=f"ultrasound/probes/{name_or_path}.toml")
+    ck = TomlChecker(where)
+    head = ck.table(doc, "probe")
+    ck.known(head, "probe", {"name", "kind", "description"})
+    kind = ck.string(head, "probe", "kind", ("linear", "dual-plane"))
+    name = ck.string(head, "probe", "name", default=Path(where).stem)
     if kind == "linear":
-        if "array" not in doc:
-            raise ConfigError(f"{where}: kind 'linear' needs an [array] table")
-        return _linear_from_table({"name": name, **doc["array"]}, where, "array")
-    if kind == "dual-plane":
-        subs = {}
-        for label in ("upper", "lower"):
-            if label not in doc:
-                raise ConfigError(f"{where}: kind 'dual-plane' needs an [{label}] table")
-            subs[label] = _linear_from_table({"name": f"{name}/{label}", **doc[label]}, where, label)
-        housing = doc.get("housing", {})
-        size = tuple(float(housing.get(k, d)) for k, d in (("size_x", 0.030), ("size_y", 0.022), ("size_z", 0.034)))
-        try:
-            return DualPlaneArray(subs["upper"], subs["lower"], housing=size, name=name)
-        except GeometryError as exc:
-            raise ConfigError(f"{where}: {exc}") from None
-    raise ConfigError(f"{where}: [probe].kind = {kind!r} must be 'linear' or 'dual-plane'")
+        ck.known(doc, "", {"probe", "array"})
+        return _linear_from_table(ck.table(doc, "array"), ck, "array", name)
+    ck.known(doc, "", {"probe", "upper", "lower", "housing"})
+    subs = {label: _linear_from_table(ck.table(doc, label), ck, label, f"{name}/{label}")
+            for label in ("upper", "lower")}
+    housing = doc.get("housing", {})
+    ck.known(housing, "housing", {"size_x", "size_y", "size_z"})
+    size = tuple(ck.number(housing, "housing", k, float, 1e-3, 1.0, d, "m")
+                 for k, d in (("size_x", 0.030), ("size_y", 0.022), ("size_z", 0.034)))
+    try:
+        return DualPlaneArray(subs["upper"], subs["lower"], housing=size, name=name)
+    except GeometryError as exc:
+        raise ConfigError(f"{where}: {exc}") from None

@@ -1,0 +1,155 @@
+"""Reading and checking the project's TOML configuration files (probes, scenes, robots, frames).
+
+One place for the rules every configuration follows: a file is given by path or by the
+name of a file shipped in a package folder; every value is checked on load, and an error
+names the file, the table and key, and the allowed range.
+
+Examples
+--------
+>>> doc = {"array": {"pitch": 2.5e-3, "n_elements": 7}}
+>>> ck = TomlChecker("my-probe.toml")
+>>> ck.number(doc["array"], "array", "pitch", float, 1e-6, 0.1, unit="m")
+0.0025
+>>> ck.number(doc["array"], "array", "n_elements", int, 1, 6)
+Traceback (most recent call last):
+...
+ultrasound.errors.ConfigError: my-probe.toml: [array] n_elements = 7 is outside the allowed range [1, 6]
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+
+from .errors import ConfigError
+
+__all__ = ["read_toml", "shipped_names", "TomlChecker"]
+
+
+def shipped_names(folder) -> list[str]:
+    """Stems of the ``*.toml`` files in ``folder`` (a Path or importlib Traversable)."""
+    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
+
+
+def read_toml(name_or_path, folder, *, what: str = "configuration", label: str | None = None) -> tuple[dict, str]:
+    """Parse a TOML file given by path, or by the name of a file shipped in ``folder``.
+
+    Parameters
+    ----------
+    name_or_path : str or path-like
+        A path (anything ending in ``.toml``, containing a ``/`` or existing on disk) or the
+        stem of a shipped file.
+    folder : Path or Traversable
+        Where the shipped files live.
+    what : str
+        What the file describes, for messages ("probe", "scene", ...).
+    label : str, optional
+        How to name a shipped file in messages (default ``folder/name.toml``).
+
+    Returns
+    -------
+    document, where : dict, str
+        The parsed document and the file's name for error messages.
+
+    Raises
+    ------
+    ConfigError
+        Unknown name (listing the shipped ones), missing or unreadable file, invalid TOML.
+    """
+    s = str(name_or_path)
+    if s.endswith(".toml") or "/" in s or Path(s).exists():
+        path, where = Path(s), s
+        if not path.is_file():
+            raise ConfigError(f"{what} file {s!r} does not exist")
+    else:
+        path = folder / f"{s}.toml"
+        where = label or f"{getattr(folder, 'name', folder)}/{s}.toml"
+        if not path.is_file():
+            raise ConfigError(f"unknown {what} {s!r}; shipped: {', '.join(shipped_names(folder)) or 'none'}")
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{where}: cannot read the {what} file: {exc}") from None
+    try:
+        return tomllib.loads(text), where
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{where}: not valid TOML: {exc}") from None
+
+
+class TomlChecker:
+    """Typed, range-checked access to the tables of one TOML document.
+
+    Every failure is a :class:`~ultrasound.errors.ConfigError` reading
+    ``"<where>: [<section>] <key> ..."``.
+    """
+
+    def __init__(self, where: str):
+        self.where = where
+
+    @staticmethod
+    def _full(section: str, key: str) -> str:
+        return f"[{section}] {key}" if section else key
+
+    def err(self, key: str, msg: str) -> ConfigError:
+        """A ConfigError about ``key`` (already qualified with its section)."""
+        return ConfigError(f"{self.where}: {key} {msg}")
+
+    def _get(self, table: dict, section: str, key: str, default):
+        if key not in table:
+            if default is None:
+                raise self.err(self._full(section, key), "is missing")
+            return default, True
+        return table[key], False
+
+    def number(self, table: dict, section: str, key: str, typ=float, lo=-math.inf, hi=math.inf,
+               default=None, unit: str = ""):
+        """``table[key]`` as ``typ`` (float or int) inside ``[lo, hi]``; ``default`` if absent."""
+        v, absent = self._get(table, section, key, default)
+        if absent:
+            return v
+        full = self._full(section, key)
+        u = f" {unit}" if unit else ""
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or (typ is int and not isinstance(v, int)):
+            raise self.err(full, f"= {v!r} must be {'an integer' if typ is int else 'a number'}")
+        if not (math.isfinite(v) and lo <= v <= hi):
+            raise self.err(full, f"= {v!r}{u} is outside the allowed range [{lo:g}, {hi:g}]{u}")
+        return typ(v)
+
+    def vec3(self, table: dict, section: str, key: str, lim: float = 10.0, default=None) -> list[float]:
+        """``table[key]`` as 3 finite floats with ``|value| <= lim``."""
+        v, absent = self._get(table, section, key, default)
+        if absent:
+            return [float(x) for x in v]
+        if not isinstance(v, list) or len(v) != 3 or not all(
+                isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and abs(x) <= lim
+                for x in v):
+            raise self.err(self._full(section, key),
+                           f"= {v!r} must be 3 finite numbers (x, y, z) with |value| <= {lim:g}")
+        return [float(x) for x in v]
+
+    def string(self, table: dict, section: str, key: str, choices=None, default=None) -> str:
+        """``table[key]`` as a string, one of ``choices`` when given."""
+        v, absent = self._get(table, section, key, default)
+        if absent:
+            return v
+        full = self._full(section, key)
+        if not isinstance(v, str):
+            raise self.err(full, f"= {v!r} must be a string")
+        if choices is not None and v not in choices:
+            raise self.err(full, f"= {v!r} must be one of {', '.join(map(repr, choices))}")
+        return v
+
+    def table(self, doc: dict, section: str) -> dict:
+        """The sub-table ``doc[section]``, which must exist."""
+        t = doc.get(section)
+        if not isinstance(t, dict):
+            raise ConfigError(f"{self.where}: missing the [{section}] table")
+        return t
+
+    def known(self, table: dict, section: str, allowed) -> None:
+        """Refuse keys of ``table`` that are not in ``allowed`` (catches typos)."""
+        extra = sorted(set(table) - set(allowed))
+        if extra:
+            raise self.err(f"[{section}]" if section else "top level",
+                           f"has unknown key(s) {extra}; allowed: {sorted(allowed)}")
