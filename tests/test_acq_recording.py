@@ -210,16 +210,6 @@ def test_sigkill_loses_no_acknowledged_record(tmp_path):
     assert json.loads((run / "run.json").read_text())["fsync_every"] == 16
 
 
-@pytest.mark.parametrize("name", ["acquisition.records", "acquisition.journal", "acquisition.runfile",
-                                  "acquisition.recorder"])
-def test_docstring_examples(name):
-    import doctest
-    import importlib
-    result = doctest.testmod(importlib.import_module(name),
-                             optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
-    assert result.failed == 0
-
-
 def test_journal_scanner_never_accepts_a_damaged_frame(tmp_path):
     """Random bit flips, byte bursts and truncations of a segment: every frame the
     scanner returns is byte-identical to one that was written."""

@@ -213,17 +213,6 @@ def test_cli_acquire_inspect_recover(tmp_path, small_scene, capsys):
     assert "--records" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("name", ["acquisition.transport", "acquisition.scip", "acquisition.un0rick",
-                                  "acquisition.ultratek", "acquisition.scene", "acquisition.simdevice",
-                                  "acquisition.policy", "acquisition.uff", "acquisition.cli"])
-def test_docstring_examples(name):
-    import doctest
-    import importlib
-    result = doctest.testmod(importlib.import_module(name),
-                             optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
-    assert result.failed == 0
-
-
 def test_uff_export_reads_back_with_pyuff(tmp_path, small_scene, capsys):
     import pyuff_ustb as pyuff
     run = tmp_path / "run"

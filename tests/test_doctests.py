@@ -1,4 +1,4 @@
-"""The examples in the public docstrings run and print what they say."""
+"""The examples in the public docstrings of every package run and print what they say."""
 
 import doctest
 import importlib
@@ -6,9 +6,13 @@ import pkgutil
 
 import pytest
 
+import acquisition
+import fusion
+import robots
 import ultrasound
 
-MODULES = sorted(m.name for m in pkgutil.walk_packages(ultrasound.__path__, "ultrasound."))
+MODULES = sorted(m.name for pkg in (ultrasound, acquisition, robots, fusion)
+                 for m in pkgutil.walk_packages(pkg.__path__, pkg.__name__ + "."))
 
 
 @pytest.mark.parametrize("name", MODULES)
