@@ -191,6 +191,9 @@ def run_arm(*, config="bwd-arm", rotation_speed_deg: float = 10.0, rate: float =
         d.mkdir(parents=True, exist_ok=True)
         np.savez(d / "trajectory.npz", t=tr.t, q=tr.q, pose=tr.pose, labels=tr.labels, motion=tr.motion,
                  q_measured=qm)
+        # the motion labels in the form `rhinous dataset --labels` reads (kind,t_start,t_end)
+        rows = [f"{m.label},{m.t_start:.6f},{m.t_stop:.6f}" for m in tr.motions]
+        (d / "labels.csv").write_text("kind,t_start,t_end\n" + "\n".join(rows) + "\n")
     return summary
 
 
@@ -258,7 +261,7 @@ def register(subparsers) -> None:
     _common(a, "bwd-arm", "folder for summary.json and trajectory.npz", False)
     asub = a.add_subparsers(dest="action", metavar="ACTION", required=True)
     t = asub.add_parser("trajectory", help="overlapping J3 rotations joined by rapid transitions")
-    _common(t, "bwd-arm", "folder for summary.json and trajectory.npz", True)
+    _common(t, "bwd-arm", "folder for summary.json, trajectory.npz and labels.csv", True)
     t.add_argument("--rotation-speed", type=float, default=10.0, help="deg/s of the recorded rotations")
     t.add_argument("--rate", type=float, default=20.0, help="sample rate, Hz")
     t.set_defaults(func=_cmd_arm)

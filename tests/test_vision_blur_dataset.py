@@ -116,3 +116,18 @@ def test_gram_singular_values_match_svd(sharp):
     assert np.allclose(_singular_values(img), np.linalg.svd(img, compute_uv=False), rtol=1e-6, atol=1e-6)
     patches = np.random.default_rng(1).uniform(0, 255, (7, 20, 20))
     assert np.allclose(_singular_values(patches), np.linalg.svd(patches, compute_uv=False), atol=1e-6)
+
+
+def test_arm_trajectory_labels_drive_the_dataset_selection():
+    """The robots issue's designed trajectory labels every motion; images taken during its
+    transitions are dropped, images in the middle of its rotations are kept."""
+    from robots.arm import thesis_trajectory
+    from robots.vision.dataset import labels_from_trajectory
+
+    traj = thesis_trajectory()
+    labels = labels_from_trajectory(traj)
+    assert len(labels) == len(traj.motions) and {lab.kind for lab in labels} <= {"rotation", "transition"}
+    mids = [(lab.t_start + lab.t_end) / 2 for lab in labels]
+    decisions = select_images(mids, labels, lambda i: 0.0, settle_time=0.01)
+    for lab, dec in zip(labels, decisions):
+        assert dec.kept == (lab.kind == "rotation")

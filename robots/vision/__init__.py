@@ -13,7 +13,7 @@ Modules: :mod:`~robots.vision.calibration` (intrinsics, floor homography, top vi
 from .blur import blur_degree, blur_map, motion_blur, singular_value_share
 from .calibration import (TopView, calibrate_intrinsics, fit_homography, ground_homography_from_checkerboard,
                           load_calibration, save_calibration)
-from .dataset import Decision, MotionLabel, create_dataset, load_labels, select_images
+from .dataset import Decision, MotionLabel, create_dataset, labels_from_trajectory, load_labels, select_images
 from .geometry import camera_to_robot_motion, fit_rigid_2d, integrate_increments
 from .grating import Cell, Mosaic, build_mosaic, cells_traversed, detect_cells, grating_rate
 from .metrics import ReconstructionScore, accuracy_completeness, error_rate_per_1500, read_ply, write_ply
@@ -25,7 +25,7 @@ __all__ = [
     "blur_degree", "blur_map", "motion_blur", "singular_value_share",
     "TopView", "calibrate_intrinsics", "fit_homography", "ground_homography_from_checkerboard",
     "load_calibration", "save_calibration",
-    "Decision", "MotionLabel", "create_dataset", "load_labels", "select_images",
+    "Decision", "MotionLabel", "create_dataset", "labels_from_trajectory", "load_labels", "select_images",
     "camera_to_robot_motion", "fit_rigid_2d", "integrate_increments",
     "Cell", "Mosaic", "build_mosaic", "cells_traversed", "detect_cells", "grating_rate",
     "ReconstructionScore", "accuracy_completeness", "error_rate_per_1500", "read_ply", "write_ply",

@@ -26,7 +26,7 @@ from ultrasound._validate import in_range, positive
 
 from .blur import blur_degree
 
-__all__ = ["MotionLabel", "Decision", "load_labels", "select_images", "create_dataset",
+__all__ = ["MotionLabel", "Decision", "load_labels", "labels_from_trajectory", "select_images", "create_dataset",
            "IMAGE_SUFFIXES", "list_images"]
 
 KINDS = ("rotation", "translation", "transition", "still")
@@ -58,6 +58,15 @@ class Decision:
     reason: str
     motion: int
     blur: float
+
+
+def labels_from_trajectory(trajectory) -> list:
+    """Motion labels from a designed arm trajectory (``robots.arm.design_trajectory``).
+
+    Each of the trajectory's motions (``label`` "rotation" or "transition", ``t_start``,
+    ``t_stop`` in s) becomes a :class:`MotionLabel`.
+    """
+    return [MotionLabel(m.label, float(m.t_start), float(m.t_stop)) for m in trajectory.motions]
 
 
 def load_labels(path) -> list:
