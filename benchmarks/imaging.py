@@ -117,10 +117,14 @@ def main(argv=None) -> int:
     meta = {"python": platform.python_version(), "numpy": np.__version__, "numba": numba.__version__,
             "numba_threads": numba.get_num_threads(), "cpus": os.cpu_count(),
             "machine": platform.processor() or platform.machine(),
-            "opencl_device": device_name() if "opencl" in args.backends else None}
+            "opencl_device": device_name() if "opencl" in args.backends else None,
+            "loadavg_start": os.getloadavg()}
     print(json.dumps(meta))
     results = {"meta": meta, "workloads": [bench(w, args.backends, args.rounds, args.budget_s)
                                            for w in args.workloads]}
+    meta["loadavg_end"] = os.getloadavg()
+    print(f"load average at start {meta['loadavg_start'][0]:.2f}, at end {meta['loadavg_end'][0]:.2f} "
+          f"(other processes share the {os.cpu_count()} cores)")
     path = Path(args.out)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(results, indent=2))
