@@ -329,7 +329,8 @@ def _numba_kernels():
 
     @nb.njit(parallel=True, cache=True, fastmath=True)
     def gate_iq_k(rf, start, length, cos_t, sin_t, win, out):
-        # one task per RF row (pulse, receiver): the row stays in L1 while all its gates are summed
+        # one task per RF row (pulse, receiver): the row stays in L1 while all its gates are
+        # summed, and the results go out contiguously as (receiver, pulse, gate, sub-sample)
         n_p = rf.shape[0]
         g_n, i_n, m_n = start.shape
         for ni in nb.prange(n_p * i_n):
@@ -344,7 +345,7 @@ def _numba_kernels():
                         x = rf[n, i, s0 + s] * win[s]
                         re += x * cos_t[s0 + s]
                         im += x * sin_t[s0 + s]
-                    out[g, i, m, n] = complex(re, im)
+                    out[i, n, g, m] = complex(re, im)
 
     @nb.njit(parallel=True, cache=True, fastmath=True)
     def regress_corr_k(iq, q, lag, r0, rk, r10, rkm, r0m):
@@ -429,8 +430,9 @@ def gate_iq(rf, line: MeasurementLine, *, c, fs, t0=0.0, margin=0, backend="numb
         iq = _gate_iq_numpy(x, start, length, cos_t, sin_t)
     elif backend == "numba":
         k = _numba_kernels()
-        iq = np.empty(start.shape + (x.shape[0],), dtype=np.complex64)
-        k["gate_iq"](x, np.ascontiguousarray(start), int(length), cos_t, sin_t, _window(length), iq)
+        tmp = np.empty((start.shape[1], x.shape[0], start.shape[0], start.shape[2]), dtype=np.complex64)
+        k["gate_iq"](x, np.ascontiguousarray(start), int(length), cos_t, sin_t, _window(length), tmp)
+        iq = np.ascontiguousarray(tmp.transpose(2, 0, 3, 1))          # (gate, receiver, sub, pulse)
     else:
         raise BackendError(f"backend = {backend!r}; choose 'numba' or 'numpy'")
     return iq, f0
