@@ -179,3 +179,24 @@ def test_unknown_backend_names_the_choices():
     with pytest.raises(BackendError, match="numpy, numba, opencl"):
         tfm(np.zeros((2, 2, 10), np.float32), a, a.plane_grid([0.0], [5e-3]), c=1500.0, fs=20e6,
             backend="cuda")
+
+
+def test_opencl_without_a_platform_raises_backend_error(monkeypatch):
+    import pyopencl
+
+    from ultrasound.imaging import _opencl
+
+    def no_platform():
+        raise pyopencl.LogicError("clGetPlatformIDs failed: PLATFORM_NOT_FOUND_KHR")
+
+    monkeypatch.setattr(_opencl, "_STATE", {})  # forget the cached context (restored afterwards)
+    monkeypatch.setattr(pyopencl, "get_platforms", no_platform)
+    monkeypatch.delenv("PYOPENCL_CTX", raising=False)
+    a = LinearArray(2, 1e-3, 2e6)
+    with pytest.raises(BackendError, match="no usable OpenCL platform.*pocl"):
+        tfm(np.zeros((2, 2, 10), np.float32), a, a.plane_grid([0.0], [5e-3]), c=1500.0, fs=20e6,
+            backend="opencl")
+    monkeypatch.setattr(pyopencl, "get_platforms", lambda: [])
+    with pytest.raises(BackendError, match="no OpenCL device found"):
+        tfm(np.zeros((2, 2, 10), np.float32), a, a.plane_grid([0.0], [5e-3]), c=1500.0, fs=20e6,
+            backend="opencl")
