@@ -165,7 +165,13 @@ def aperture_mask(geom: Geometry, pts: np.ndarray, f_number: float | None) -> np
     """
     if f_number is None:
         return None
-    depth, lateral = depth_lateral(geom, pts)
+    if geom.planar and geom.axes is not None and np.allclose(geom.axes, geom.axes[0][None, :], atol=1e-12):
+        # one linear array: depth is per point, lateral offset = |u_p - u_e| along the axis
+        n0, a0 = geom.normals[0], geom.axes[0]
+        depth = (pts @ n0 - float(geom.positions[0] @ n0))[None, :]
+        lateral = np.abs((pts @ a0)[None, :] - (geom.positions @ a0)[:, None])
+    else:
+        depth, lateral = depth_lateral(geom, pts)
     return lateral <= depth / (2.0 * f_number) * (1.0 + 1e-12) + 1e-15
 
 
