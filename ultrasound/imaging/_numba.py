@@ -1,12 +1,13 @@
 """The numba back end: parallel, pixel-blocked, branch-free delay-and-sum (internal).
 
 Each thread takes a block of ``BLOCK`` consecutive image points and keeps their partial
-sums in a small local accumulator; for every (tx, rx) pair it streams the two delay-table
-rows of the block (contiguous float32) and gathers two samples of one trace, which stays
-in L1/L2 while the block is processed. See :mod:`._prep` for the table and trace layout
-(zero padding instead of bounds branches, apodisation folded into the tables, FMC
-reciprocity).
-"""
+sums in a small local accumulator. For every (tx, rx) pair it makes two passes over the
+block: the first adds the two delay-table rows (contiguous float32), clips onto the zero
+padding and splits the sample position into index and fraction (this loop vectorises);
+the second gathers two samples of the pair's trace, which stays in L1/L2 while the block
+is processed, and interpolates. See :mod:`._prep` for the table and trace layout (zero
+padding instead of bounds branches, apodisation folded into the tables, FMC reciprocity).
+Small jobs run a single-threaded build of the same kernel."""
 
 from __future__ import annotations
 
