@@ -1,0 +1,350 @@
+"""The debris map (fusion/debris.py): compounding, hole filling, surface, scores, writers.
+
+Truths: brute-force per-voxel loops, analytic fields (linear field for the normalised
+convolution, a sphere for the isosurface), and the simulator's mesh for the acceptance test.
+"""
+
+import math
+
+import h5py
+import numpy as np
+import pytest
+
+from fusion import debris as D
+from ultrasound.array import load_probe
+from ultrasound.errors import DataError, GeometryError, ParameterError, ShapeError
+from ultrasound.medium import sound_speed_water
+from ultrasound.simulate import debris_slug, plane_mesh
+
+C = sound_speed_water(20.0)
+
+
+# ---------------------------------------------------------------------------- grid, compounding
+
+
+def test_grid_index_is_nearest_voxel():
+    g = D.VoxelGrid((0.01, -0.02, 0.003), 2e-3, (7, 5, 4))
+    rng = np.random.default_rng(1)
+    lo, hi = np.array(g.bounds[::2]), np.array(g.bounds[1::2])
+    p = rng.uniform(lo - 3e-3, hi + 3e-3, (500, 3))
+    idx = g.index(p)
+    centres = g.centers().reshape(-1, 3)
+    d = np.linalg.norm(p[:, None, :] - centres[None, :, :], axis=-1)
+    inside = np.all((p >= lo - 1e-3) & (p < hi + 1e-3), axis=1)
+    assert np.array_equal(idx >= 0, inside)
+    assert np.array_equal(idx[inside], np.argmin(d[inside], axis=1))
+
+
+def test_grid_around_holds_points_and_refuses_bad_input():
+    p = np.array([[0.0, 0.0, 0.0], [0.0105, -0.02, 0.004]])
+    g = D.VoxelGrid.around(p, 1e-3, margin=2e-3)
+    assert np.all(g.index(p) >= 0)
+    assert g.shape == (15, 25, 9)
+    with pytest.raises(ShapeError, match="shape"):
+        D.VoxelGrid((0, 0, 0), 1e-3, (3, 3))
+    with pytest.raises(ParameterError, match="voxels"):
+        D.VoxelGrid((0, 0, 0), 1e-5, (10_000, 10_000, 10))
+    with pytest.raises(ParameterError, match="spacing"):
+        D.VoxelGrid((0, 0, 0), -1e-3, (3, 3, 3))
+    with pytest.raises(DataError):
+        D.VoxelGrid.around(np.zeros((0, 3)), 1e-3)
+
+
+def _random_images(seed=0, n_img=4):
+    rng = np.random.default_rng(seed)
+    g = D.VoxelGrid((0.0, 0.0, 0.0), 1e-3, (9, 8, 7))
+    imgs, pos, w = [], [], []
+    for k in range(n_img):
+        shape = (13, 11) if k % 2 == 0 else (90,)
+        imgs.append(rng.random(shape))
+        pos.append(rng.uniform(-1e-3, 9e-3, shape + (3,)))      # some fall outside
+        w.append(rng.uniform(0.1, 2.0) if k < 2 else rng.uniform(0.0, 1.0, shape))
+    return g, imgs, pos, w
+
+
+def _brute(g, imgs, pos, w):
+    n = g.size
+    sw, swv, mx, cnt = np.zeros(n), np.zeros(n), np.full(n, -np.inf), np.zeros(n, int)
+    centres = g.centers().reshape(-1, 3)
+    lo, hi = np.array(g.bounds[::2]) - 5e-4, np.array(g.bounds[1::2]) + 5e-4
+    for img, p, wk in zip(imgs, pos, w):
+        wk = np.broadcast_to(wk, img.shape).ravel()
+        for v, q, ww in zip(img.ravel(), p.reshape(-1, 3), wk):
+            if np.any(q < lo) or np.any(q >= hi):
+                continue
+            i = int(np.argmin(np.linalg.norm(centres - q, axis=1)))
+            sw[i] += ww
+            swv[i] += ww * v
+            mx[i] = max(mx[i], v)
+            cnt[i] += 1
+    mean = np.where(sw > 0, swv / np.where(sw > 0, sw, 1), 0.0)
+    return mean.reshape(g.shape), np.where(cnt > 0, mx, 0).reshape(g.shape), sw.reshape(g.shape), \
+        cnt.reshape(g.shape)
+
+
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
+def test_compound_matches_brute_force(backend):
+    g, imgs, pos, w = _random_images()
+    vol = D.compound(imgs, pos, w, grid=g, backend=backend)
+    mean, mx, sw, cnt = _brute(g, imgs, pos, w)
+    assert np.array_equal(vol.count, cnt)
+    np.testing.assert_allclose(vol.weight, sw, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(vol.mean, mean, rtol=1e-10, atol=1e-12)
+    np.testing.assert_array_equal(vol.maximum, mx)
+    assert np.array_equal(vol.known, sw > 0)
+    assert 0 < vol.known_ratio < 1
+
+
+def test_merge_equals_one_compounding():
+    g, imgs, pos, w = _random_images(seed=5)
+    whole = D.compound(imgs, pos, w, grid=g, backend="numpy")
+    parts = D.merge([D.compound(imgs[:2], pos[:2], w[:2], grid=g, backend="numpy"),
+                     D.compound(imgs[2:], pos[2:], w[2:], grid=g, backend="numpy")])
+    np.testing.assert_allclose(parts.mean, whole.mean, rtol=1e-12, atol=1e-14)
+    np.testing.assert_array_equal(parts.maximum, whole.maximum)
+    np.testing.assert_array_equal(parts.count, whole.count)
+    other = D.compound(imgs[:1], pos[:1], grid=D.VoxelGrid((0, 0, 0), 2e-3, (9, 8, 7)), backend="numpy")
+    with pytest.raises(GeometryError, match="one grid"):
+        D.merge([whole, other])
+
+
+def test_compound_refuses_bad_input():
+    g = D.VoxelGrid((0, 0, 0), 1e-3, (4, 4, 4))
+    img = np.ones((3, 2))
+    pos = np.zeros((3, 2, 3))
+    with pytest.raises(ShapeError, match=r"\(3, 2, 3\)"):
+        D.compound([img], [np.zeros((2, 3, 3))], grid=g)
+    with pytest.raises(DataError):
+        D.compound([np.full((3, 2), np.nan)], [pos], grid=g)
+    with pytest.raises(DataError):
+        D.compound([img], [np.full((3, 2, 3), np.inf)], grid=g)
+    with pytest.raises(ParameterError, match=">= 0"):
+        D.compound([img], [pos], [-1.0], grid=g)
+    with pytest.raises(ShapeError, match="broadcast"):
+        D.compound([img], [pos], [np.ones(5)], grid=g)
+    with pytest.raises(ShapeError, match="1 images but 2"):
+        D.compound([img], [pos, pos], grid=g)
+    with pytest.raises(ParameterError, match="backend"):
+        D.compound([img], [pos], grid=g, backend="cuda")
+    with pytest.raises(ParameterError, match="VoxelGrid"):
+        D.compound([img], [pos], grid=(0, 0, 0))
+    with pytest.raises(DataError, match="no images"):
+        D.compound([], [], grid=g)
+
+
+def test_image_weight_formula():
+    assert D.image_weight(resolution=1e-3) == 1.0
+    assert math.isclose(D.image_weight(0.0, resolution=1e-3), 0.5)
+    # sigma = 3 voxels -> 1 / (1 + 9)
+    assert math.isclose(D.image_weight(None, np.eye(3) * 9e-6, resolution=1e-3), 0.1)
+    assert math.isclose(D.image_weight(10.0, np.diag([1e-6, 2e-6, 3e-6]), resolution=1e-3),
+                        (10 / 11) * (1 / (1 + 2)))
+    with pytest.raises(ShapeError, match=r"\(3, 3\)"):
+        D.image_weight(10.0, np.eye(2), resolution=1e-3)
+    with pytest.raises(ParameterError, match="resolution"):
+        D.image_weight(10.0, resolution=0.0)
+
+
+# ---------------------------------------------------------------------------- hole filling
+
+
+def test_fill_holes_reproduces_a_linear_field_and_respects_the_known_ratio():
+    g = D.VoxelGrid((0.0, 0.0, 0.0), 1e-3, (12, 12, 12))
+    centres = g.centers()
+    field = 2.0 + 30.0 * centres[..., 0] - 50.0 * centres[..., 1] + 80.0 * centres[..., 2]
+    known = (np.arange(12) % 2 == 0)[None, None, :] & np.ones((12, 12, 1), bool)  # every other z layer
+    vol = D.compound([field[known]], [centres[known]], grid=g, backend="numpy")
+    f = D.fill_holes(vol, radius=2, min_known_ratio=0.25)
+    inner = np.zeros(g.shape, bool)
+    inner[2:-2, 2:-2, 2:-2] = True
+    target = inner & ~known
+    assert np.all(f.filled[target])
+    # symmetric neighbourhood -> a normalised convolution is exact for a linear field
+    np.testing.assert_allclose(f.mean[target], field[target], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(f.maximum[target], field[target], rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(f.mean[known], vol.mean[known])      # measured voxels untouched
+    # an isolated known voxel: share 1/125 < 0.25, nothing filled
+    lone = D.compound([[1.0]], [[g.centers()[6, 6, 6]]], grid=g, backend="numpy")
+    assert not D.fill_holes(lone, radius=2, min_known_ratio=0.25).filled.any()
+    assert D.fill_holes(lone, radius=2, min_known_ratio=0.0).filled.sum() == 124
+    with pytest.raises(ParameterError, match="radius"):
+        D.fill_holes(vol, radius=0)
+    with pytest.raises(ParameterError, match="min_known_ratio"):
+        D.fill_holes(vol, min_known_ratio=1.5)
+
+
+# ---------------------------------------------------------------------------- surface
+
+
+def test_isosurface_of_a_sphere_lies_on_the_sphere():
+    g = D.VoxelGrid((0.0, 0.0, 0.0), 1e-3, (31, 31, 31))
+    c = g.centers().reshape(-1, 3)
+    centre, r0 = np.array([0.015, 0.015, 0.015]), 0.010
+    vol = D.compound([r0 - np.linalg.norm(c - centre, axis=1)], [c], grid=g, backend="numpy")
+    s = D.isosurface(vol, 0.0, field="mean")
+    r = np.linalg.norm(np.asarray(s.points) - centre, axis=1)
+    assert s.n_points > 1000
+    assert np.max(np.abs(r - r0)) < 0.05e-3
+    # surface_level: fraction of the robust maximum of the known voxels
+    assert math.isclose(D.surface_level(vol, fraction=0.5, percentile=100.0, field="mean"), 0.5 * r0)
+    with pytest.raises(ParameterError, match="field"):
+        D.isosurface(vol, 0.0, field="median")
+
+
+def test_first_echo_points_picks_the_first_echo_peak():
+    n_d, n_l = 50, 4
+    depth = np.arange(n_d) * 1e-4
+    env = np.zeros((n_d, n_l))
+    env[10:13, 0] = [0.5, 1.0, 0.4]        # first echo at 11, later stronger echo at 30
+    env[29:32, 0] = [1.0, 3.0, 1.0]
+    env[20, 1] = 0.05                       # below -20 dB of 3.0
+    env[25:27, 2] = [0.4, 0.6]
+    pos = np.zeros((n_d, n_l, 3))
+    pos[..., 2] = -depth[:, None]
+    pos[..., 0] = np.arange(n_l)[None, :] * 1e-3
+    pts, vals = D.first_echo_points(env, pos, threshold_db=-20.0)
+    np.testing.assert_allclose(pts, [[0.0, 0.0, -11e-4], [2e-3, 0.0, -26e-4]])
+    np.testing.assert_allclose(vals, [1.0, 0.6])
+    pts_t, _ = D.first_echo_points(env.T, pos.transpose(1, 0, 2), axis=1)
+    np.testing.assert_allclose(pts_t, pts)
+    with pytest.raises(ShapeError):
+        D.first_echo_points(env, pos[:, :2])
+    with pytest.raises(ParameterError, match="threshold_db"):
+        D.first_echo_points(env, pos, threshold_db=5.0)
+
+
+def test_insonified_truth_region_facing_directivity_occlusion():
+    a = load_probe("rhinous-dual-4mhz").upper
+    R, t = D.yaw_pose(0.0, (0.0, 0.0, 0.0))
+    px = a.plane_grid(np.linspace(-0.030, 0.030, 121), np.linspace(0.030, 0.060, 61))
+    view = D.View(a, R, t, px, 1.5e-3)
+    z = 0.0085
+    p = np.array([[0.040, 0.0, z],          # in the slice, facing: yes
+                  [0.040, 0.0, z + 3e-3],   # out of the elevation slice
+                  [0.040, 0.0, z],          # back-facing
+                  [0.040, 0.0, z],          # normal 60 deg off the line of sight
+                  [0.050, 0.0, z],          # behind the first sample (occluded)
+                  [0.031, 0.025, z]])       # 29 deg off the nearest element: outside its -6 dB directivity
+    n = np.array([[-1.0, 0, 0], [-1.0, 0, 0], [1.0, 0, 0], [-0.5, math.sqrt(0.75), 0],
+                  [-1.0, 0, 0], [-1.0, 0, 0]])
+    ins = D.insonified_truth(p, n, [view], c=C)
+    assert ins.tolist() == [True, False, False, False, False, False]
+    assert D.insonified_truth(p[4:5], n[4:5], [view], c=C).tolist() == [True]   # alone it is seen
+    assert D.insonified_truth(p[3:4], n[3:4], [view], c=C, max_incidence=math.radians(61)).tolist() == [True]
+    with pytest.raises(GeometryError, match="rotation"):
+        D.View(a, np.diag([1.0, 1.0, -1.0]), t, px, 1e-3)
+    with pytest.raises(DataError, match="no views"):
+        D.insonified_truth(p, n, [], c=C)
+
+
+def test_score_surface_fails_a_displaced_reconstruction():
+    v, f = plane_mesh((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), (0.05, 0.05))
+    tp, _ = D.truth_samples(v, f, spacing=1e-3)
+    good = D.score_surface(tp + [0, 0, 2e-3], tp)
+    assert good["5mm"]["accuracy"] == 1.0 and good["5mm"]["completeness"] == 1.0
+    bad = D.score_surface(tp + [0, 0, 10e-3], tp)
+    assert bad["5mm"]["accuracy"] == 0.0 and bad["5mm"]["completeness"] == 0.0
+    assert bad["20mm"]["accuracy"] == 1.0
+    half = tp[:, 0] < 0
+    s = D.score_surface(tp[half], tp, half)          # completeness only against the mask
+    assert s["5mm"]["completeness"] == 1.0
+    with pytest.raises(DataError, match="insonified"):
+        D.score_surface(tp, tp, np.zeros(len(tp), bool))
+
+
+# ---------------------------------------------------------------------------- acceptance
+
+
+@pytest.fixture(scope="session")
+def slug_survey():
+    """A rugged slug (100 x 40 x 30 mm) seen from 3 exact poses, both sub-arrays (6 TFM images)."""
+    probe = load_probe("rhinous-dual-4mhz")
+    centre = np.array([0.0, 0.0, -0.40])
+    v, f = debris_slug(size=(0.10, 0.04, 0.03), position=tuple(centre), seed=3)
+    lam = probe.upper.wavelength(C)
+    lat = np.arange(-12e-3, 12e-3 + 1e-9, lam / 2)
+    dep = np.arange(0.030, 0.065, lam / 4)
+    imgs, pix, views, poses = [], [], [], []
+    for x in (-0.02, 0.0, 0.02):       # from -y, looking +y, nearest surface at ~45 mm
+        R, t = D.yaw_pose(math.pi / 2, (x, -0.065, -0.40))
+        poses.append((R, t))
+        for sub in ("upper", "lower"):
+            env, px, view = D.simulate_view(probe.subarray(sub), v, f, R, t, c=C, lateral=lat, depth=dep,
+                                            seed=len(imgs), coherence=True)
+            imgs.append(env)
+            pix.append(px)
+            views.append(view)
+    tp, tn = D.truth_samples(v, f, spacing=1e-3)
+    ins = D.insonified_truth(tp, tn, views, c=C)
+    grid = D.VoxelGrid.around(np.concatenate([p.reshape(-1, 3) for p in pix]), 1e-3, margin=2e-3)
+    return dict(imgs=imgs, pix=pix, views=views, poses=poses, tp=tp, tn=tn, ins=ins, grid=grid)
+
+
+def test_acceptance_slug_surface_exact_poses(slug_survey):
+    s = slug_survey
+    assert s["ins"].sum() > 500          # the insonified strips are not trivially small
+    w = [D.image_weight(30.0, np.eye(3) * 1e-8, resolution=1e-3)] * len(s["imgs"])
+    vol = D.compound(s["imgs"], s["pix"], w, grid=s["grid"])
+    surf = D.isosurface(vol)             # level: 0.1 x the 99.5th percentile of the known maxima
+    score = D.score_surface(np.asarray(surf.points), s["tp"], s["ins"])
+    assert score["5mm"]["accuracy"] >= 0.90, score
+    assert score["5mm"]["completeness"] >= 0.80, score
+    assert score["20mm"]["accuracy"] >= score["5mm"]["accuracy"]
+    # the per-beam first echoes of the same images (-26 dB of the brightest image) agree
+    ref = max(float(e.max()) for e in s["imgs"])
+    fe = np.concatenate([D.first_echo_points(e, p, threshold_db=-26.0, reference=ref)[0]
+                         for e, p in zip(s["imgs"], s["pix"])])
+    sfe = D.score_surface(fe, s["tp"], s["ins"])
+    assert sfe["5mm"]["accuracy"] >= 0.90 and sfe["5mm"]["completeness"] >= 0.80, sfe
+
+
+def test_acceptance_fails_with_misplaced_images(slug_survey):
+    """Negative control: the same images placed 12 mm off (into the water) miss the 5 mm bounds."""
+    s = slug_survey
+    shifted = [p + np.array([0.0, -0.012, 0.0]) for p in s["pix"]]   # toward the sensors
+    grid = D.VoxelGrid.around(np.concatenate([p.reshape(-1, 3) for p in shifted]), 1e-3, margin=2e-3)
+    surf = D.isosurface(D.compound(s["imgs"], shifted, grid=grid))
+    score = D.score_surface(np.asarray(surf.points), s["tp"], s["ins"])
+    assert score["5mm"]["accuracy"] < 0.5 and score["5mm"]["completeness"] < 0.5, score
+    assert score["20mm"]["accuracy"] > 0.9
+
+
+# ---------------------------------------------------------------------------- writers
+
+
+def test_writers_round_trip(tmp_path, slug_survey):
+    import pyvista as pv
+
+    s = slug_survey
+    vol = D.fill_holes(D.compound(s["imgs"], s["pix"], grid=s["grid"]), radius=1, min_known_ratio=0.3)
+    surf = D.isosurface(vol)
+    p_vti = D.write_vti(vol, tmp_path / "debris.vti")
+    img = pv.read(p_vti)
+    assert tuple(img.dimensions) == vol.grid.shape
+    np.testing.assert_allclose(np.asarray(img.point_data["maximum"]).reshape(vol.grid.shape, order="F"),
+                               vol.maximum)
+    np.testing.assert_allclose(img.origin, vol.grid.origin)
+    p_vtp = D.write_vtp(surf, tmp_path / "surface.vtp")
+    back = pv.read(p_vtp)
+    np.testing.assert_allclose(back.points, surf.points)
+    D.write_vtp(s["tp"][:100], tmp_path / "truth.vtp")
+    score = D.score_surface(np.asarray(surf.points), s["tp"], s["ins"])
+    h5 = D.write_hdf5(tmp_path / "products.h5", vol, surf, scores=score, mode="w")
+    with h5py.File(h5, "r") as f:
+        np.testing.assert_array_equal(f["debris/volume/count"][()], vol.count)
+        np.testing.assert_array_equal(f["debris/volume/filled"][()], vol.filled)
+        assert f["debris/volume"].attrs["spacing_m"] == vol.grid.spacing
+        assert f["debris/surface/vertices"].attrs["units"] == "m"
+        assert f["debris/surface/faces"].shape[1] == 3
+        assert math.isclose(f["debris/scores/5mm"].attrs["accuracy"], score["5mm"]["accuracy"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["debris.vti", "products.h5", "surface.vtp",
+                                                          "truth.vtp"]      # no temporary files left
+    png = tmp_path / "debris.png"
+    renderer = D.render_png(png, surf, tank_bounds=(-0.58, 0.58, -0.36, 0.36, -0.6, 0.0),
+                            sensors=[t for _, t in s["poses"]])
+    assert renderer in ("pyvista", "matplotlib")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    with pytest.raises(ParameterError, match=".vti"):
+        D.write_vti(vol, tmp_path / "x.vtk")
+    with pytest.raises(DataError, match="empty"):
+        D.render_png(png, pv.PolyData())
