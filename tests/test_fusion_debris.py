@@ -309,6 +309,23 @@ def test_acceptance_fails_with_misplaced_images(slug_survey):
     assert score["20mm"]["accuracy"] > 0.9
 
 
+def test_debris_map_pipeline_and_products(tmp_path, slug_survey):
+    s = slug_survey
+    m = D.debris_map(s["imgs"], s["pix"], truth=(s["tp"], s["tn"]), views=s["views"], c=C)
+    assert m.volume.filled.any()                 # the crossing slices leave fillable holes
+    assert m.scores["5mm"]["accuracy"] >= 0.90 and m.scores["5mm"]["completeness"] >= 0.80, m.scores
+    np.testing.assert_array_equal(m.insonified, s["ins"])
+    summ = m.summary()
+    assert summ["pixels"] == sum(e.size for e in s["imgs"])       # every pixel is inside the grid
+    assert summ["surface_points"] == m.surface.n_points and summ["pixels_per_s"] > 0
+    files = D.write_products(tmp_path / "out", m, tank_bounds=(-0.58, 0.58, -0.36, 0.36, -0.6, 0.0),
+                             sensors=[t for _, t in s["poses"]])
+    for key in ("volume_vti", "hdf5", "surface_vtp", "surface_png"):
+        assert (tmp_path / "out" / files[key]).stat().st_size > 0
+    with pytest.raises(ParameterError, match="c \\(m/s\\)"):
+        D.debris_map(s["imgs"], s["pix"], truth=(s["tp"], s["tn"]), views=s["views"])
+
+
 # ---------------------------------------------------------------------------- writers
 
 
