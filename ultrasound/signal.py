@@ -21,6 +21,7 @@ Examples
 from __future__ import annotations
 
 import numpy as np
+import scipy.fft as sp_fft
 import scipy.signal as sps
 
 from ._validate import finite_array, in_range, positive
@@ -107,7 +108,9 @@ def analytic(x):
     True
     """
     a = _real("x", x)
-    z = sps.hilbert(a, axis=-1)
+    n = a.shape[-1]
+    # zero-pad to a fast FFT length (record lengths like 1500 or 2400 are slow primes-wise)
+    z = sps.hilbert(a, N=sp_fft.next_fast_len(n, real=True), axis=-1)[..., :n]
     return z.astype(np.complex64 if a.dtype == np.float32 else np.complex128, copy=False)
 
 
