@@ -218,7 +218,7 @@ def _grid(t_ns, name="t_ns", n_min=2):
 
 def fuse_base_pose(t_ns, sources, *, start=(0.0, 0.0, 0.0), start_cov=None, accel_std: float = 0.5,
                    yaw_accel_std: float = 2.0, max_speed: float = 0.3, max_yaw_rate: float = 1.0,
-                   gate: float | None = None, smooth: bool = True) -> PoseEstimate:
+                   fixes=(), gate: float | None = None, smooth: bool = True) -> PoseEstimate:
     """Fuse body-frame increments of several sources into the base pose; RTS-smooth it.
 
     Parameters
@@ -236,6 +236,10 @@ def fuse_base_pose(t_ns, sources, *, start=(0.0, 0.0, 0.0), start_cov=None, acce
         (defaults: the base's acceleration limits, ``robots/configs/rhinous2-base.toml``).
     max_speed, max_yaw_rate : float
         Bounds (m/s, rad/s) giving the prior's spread on the first step (no velocity yet).
+    fixes : sequence of (t_ns, pose (3,), cov (3, 3))
+        Absolute pose measurements at grid times (a known marker, the lattice opening the
+        winch passed, the start pose re-visited); the smoother carries their correction back
+        along the trajectory. Their NIS is reported under ``"fixes"``.
     gate : float, optional
         Refuse an update whose NIS exceeds this (e.g. 16.3 = chi-square(3) at 99.9 %).
     smooth : bool
@@ -277,6 +281,24 @@ def fuse_base_pose(t_ns, sources, *, start=(0.0, 0.0, 0.0), start_cov=None, acce
     c0 = np.eye(3) * 1e-10 if start_cov is None else finite_array("start_cov", start_cov, dtype=np.float64)
     if c0.shape != (3, 3):
         raise ShapeError(f"start_cov must be (3, 3), got {c0.shape}")
+
+    fix_at = {}
+    for item in fixes:
+        try:
+            tf, pf, cf = item
+        except (TypeError, ValueError):
+            raise ShapeError("each fix must be (t_ns, pose (3,), cov (3, 3))") from None
+        k = int(np.searchsorted(t, int(tf)))
+        if k >= n or t[k] != int(tf):
+            raise DataError(f"fix at t = {int(tf)} ns is not a grid time (grid {t[0]} .. {t[-1]} ns)")
+        pf = finite_array("fix pose", pf, dtype=np.float64).ravel()
+        cf = finite_array("fix cov", cf, dtype=np.float64)
+        if pf.shape != (3,) or cf.shape != (3, 3):
+            raise ShapeError(f"a fix needs pose (3,) and cov (3, 3), got {pf.shape} and {cf.shape}")
+        if np.any(np.linalg.eigvalsh(0.5 * (cf + cf.T)) <= 0):
+            raise DataError(f"the covariance of the fix at {int(tf)} ns is not positive definite")
+        fix_at[k] = (pf, cf)
+    fix_nis = np.full(n, np.nan)
 
     kf = KalmanFilter(dim_x=6, dim_z=3)
     kf.x = np.concatenate([p0, p0])
@@ -326,13 +348,22 @@ def fuse_base_pose(t_ns, sources, *, start=(0.0, 0.0, 0.0), start_cov=None, acce
                 rejected[s.name][k - 1] = True
                 continue
             kf.update(z - hx + hm @ x, R=rz, H=hm)
+        if k in fix_at:
+            pf, cf = fix_at[k]
+            hf = np.hstack([eye, np.zeros((3, 3))])
+            # the fix's heading on the state's branch of the unwrapped angle
+            zf = pf.copy()
+            zf[2] = kf.x[2] + np.angle(np.exp(1j * (pf[2] - kf.x[2])))
+            y = zf - kf.x[:3]
+            fix_nis[k] = float(y @ np.linalg.solve(kf.P[:3, :3] + cf, y))
+            kf.update(zf, R=cf, H=hf)
         xs[k], ps[k] = kf.x, kf.P
     if smooth:
         xsm, psm, _, _ = kf.rts_smoother(xs, ps, Fs=fs, Qs=qs, inv=np.linalg.pinv)
     else:
         xsm, psm = xs, ps
     return PoseEstimate(t_ns=t, pose=xsm[:, :3].copy(), cov=psm[:, :3, :3].copy(), filtered_pose=xs[:, :3].copy(),
-                        filtered_cov=ps[:, :3, :3].copy(), nis=nis, rejected=rejected)
+                        filtered_cov=ps[:, :3, :3].copy(), nis={**nis, "fixes": fix_nis}, rejected=rejected)
 
 
 # ------------------------------------------------------------------------------ depth
