@@ -1154,20 +1154,30 @@ def render_png(path, surface, *, tank_bounds=None, truth=None, sensors=None, tit
         import pyvista as pv
 
         pv.OFF_SCREEN = True
-        pl = pv.Plotter(off_screen=True, window_size=(1024, 768))
+        pl = pv.Plotter(off_screen=True, window_size=(1400, 700), shape=(1, 2))
         pl.set_background("white")
-        pl.add_mesh(surface, color="#b5651d", smooth_shading=True)
-        if tank_bounds is not None:
-            pl.add_mesh(pv.Box(bounds=tuple(float(b) for b in tank_bounds)).outline(), color="black")
-        if truth is not None:
-            pl.add_points(np.asarray(truth, dtype=np.float64).reshape(-1, 3), color="grey", point_size=2,
-                          opacity=0.3)
-        if sensors is not None:
-            pl.add_points(np.asarray(sensors, dtype=np.float64).reshape(-1, 3), color="red", point_size=8,
-                          render_points_as_spheres=True)
-        pl.add_text(title, font_size=12, color="black")
-        pl.show_axes()
-        pl.camera_position = "iso"
+        # left: the tank with the sensors and the debris; right: a close-up of the surface
+        for col in (0, 1):
+            pl.subplot(0, col)
+            pl.add_mesh(surface, color="#b5651d", smooth_shading=True)
+            if truth is not None:
+                pl.add_points(np.asarray(truth, dtype=np.float64).reshape(-1, 3), color="grey", point_size=2,
+                              opacity=0.25)
+            if sensors is not None:
+                pl.add_points(np.asarray(sensors, dtype=np.float64).reshape(-1, 3), color="red", point_size=8,
+                              render_points_as_spheres=True)
+            if col == 0 and tank_bounds is not None:
+                pl.add_mesh(pv.Box(bounds=tuple(float(b) for b in tank_bounds)).outline(), color="black")
+            pl.show_axes()
+            pl.camera_position = "iso"
+            if col == 1:
+                pl.reset_camera(bounds=surface.bounds)
+                pl.show_bounds(bounds=surface.bounds, color="black", xtitle="x (m)", ytitle="y (m)",
+                               ztitle="z (m)", font_size=8, fmt="%.3f")
+        pl.subplot(0, 0)
+        pl.add_text(title, font_size=11, color="black")
+        pl.subplot(0, 1)
+        pl.add_text("close-up (brown: isosurface, grey: truth)", font_size=9, color="black")
         tmp = _tmp(path).with_suffix(".png")
         try:
             pl.screenshot(str(tmp))
