@@ -358,6 +358,9 @@ class Track:
     variance : array_like, optional
         Per-sample variance (n,) / (n, k), or (n, 3, 3) covariances for ``"se2"``;
         interpolated linearly (the larger neighbour's share grows with alpha).
+    gaps : array_like (m, 2), optional
+        Recorded gaps (``t_start_ns``, ``t_end_ns``), e.g. the run file's gap table: a query
+        strictly inside one is refused whatever ``max_gap`` says.
 
     Example
     -------
@@ -373,6 +376,7 @@ class Track:
     kind: str = "linear"
     max_gap: float = 1.0
     variance: np.ndarray | None = None
+    gaps: np.ndarray | None = None
     _unwrapped: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self):
@@ -408,6 +412,13 @@ class Track:
             if var.shape[:1] != t.shape:
                 raise ShapeError(f"stream {self.name!r}: variance has shape {var.shape}, expected ({t.size}, ...)")
             self.variance = var
+        g = np.zeros((0, 2), np.int64) if self.gaps is None else np.asarray(self.gaps)
+        if g.size == 0:
+            g = np.zeros((0, 2), np.int64)
+        if g.ndim != 2 or g.shape[1] != 2 or g.dtype.kind not in "iu":
+            raise ShapeError(f"gaps of stream {self.name!r} must be (m, 2) integer ns (start, end), got "
+                             f"{g.shape} {g.dtype}")
+        self.gaps = g.astype(np.int64)
         u = v.copy()
         if self.kind == "se2":
             u[:, 2] = np.unwrap(v[:, 2])
@@ -441,10 +452,35 @@ class Track:
         vals = pay if columns is None else pay[:, columns]
         return cls(name, t - int(round(latency * 1e9)), vals, kind=kind, max_gap=max_gap)
 
+    @classmethod
+    def from_view(cls, view, kind="linear", *, columns=None, max_gap=1.0, latency=0.0, clock=None):
+        """Build a track from a run file's stream (:class:`acquisition.runfile.StreamView`, or any
+        object with ``name`` and ``read(key)`` for ``"data"``, ``"t_host_ns"``, ``"t_device"``,
+        ``"gaps"``); the recorded gaps are refused on query. Arguments as :meth:`from_records`.
+        """
+        name = view.name
+        if len(view) == 0:
+            raise MissingStreamError(f"stream {name!r} is empty in the recording")
+        data = np.asarray(view.read("data"), float)
+        pay = data.reshape(data.shape[0], -1)
+        if clock is not None:
+            td = np.asarray(view.read("t_device"), float)
+            if not np.all(np.isfinite(td)):
+                raise DataError(f"stream {name!r}: a clock fit was given but some records have no device time")
+            t = clock.to_host_ns(td)
+        else:
+            t = np.asarray(view.read("t_host_ns"), np.int64)
+        shift = int(round(latency * 1e9))
+        gt = view.read("gaps")
+        gaps = np.column_stack([gt["t_start_ns"], gt["t_end_ns"]]).astype(np.int64) - shift if len(gt) else None
+        vals = pay if columns is None else pay[:, columns]
+        return cls(name, t - shift, vals, kind=kind, max_gap=max_gap, gaps=gaps)
+
     def shifted(self, latency: float) -> "Track":
         """A copy with ``latency`` s subtracted from the time stamps (undoing a fixed delay)."""
-        return Track(self.name, self.t_ns - int(round(float(latency) * 1e9)), self.values, kind=self.kind,
-                     max_gap=self.max_gap, variance=self.variance)
+        d = int(round(float(latency) * 1e9))
+        return Track(self.name, self.t_ns - d, self.values, kind=self.kind, max_gap=self.max_gap,
+                     variance=self.variance, gaps=self.gaps - d)
 
     @property
     def span_ns(self) -> tuple[int, int]:
@@ -477,6 +513,14 @@ class Track:
             raise GapError(f"query time {int(tq.ravel()[j])} ns falls in a {gap.ravel()[j]:.3f} s gap of "
                            f"stream {self.name!r} (from {int(self.t_ns[i.ravel()[j]])} ns), longer than "
                            f"max_gap = {self.max_gap} s ({np.count_nonzero(bad)} of {tq.size} queries)")
+        if self.gaps.shape[0]:
+            inside = (tq[..., None] > self.gaps[:, 0]) & (tq[..., None] < self.gaps[:, 1])
+            if np.any(inside):
+                j = int(np.flatnonzero(inside.any(axis=-1).ravel())[0])
+                gs, ge = self.gaps[int(np.argmax(inside.reshape(-1, self.gaps.shape[0])[j]))]
+                raise GapError(f"query time {int(tq.ravel()[j])} ns falls in the recorded gap "
+                               f"[{gs}, {ge}] ns of stream {self.name!r} "
+                               f"({np.count_nonzero(inside.any(axis=-1))} of {tq.size} queries)")
         alpha = (tq - self.t_ns[i]) / (self.t_ns[i + 1] - self.t_ns[i]).astype(np.float64)
         return i, alpha
 

@@ -3,9 +3,12 @@
 import numpy as np
 import pytest
 
-from fusion.frames import FrameChain, available_frame_chains, load_frame_chain
+from fusion.frames import FrameChain, available_frame_chains, config_dir, load_frame_chain
 from ultrasound.array import load_probe
 from ultrasound.errors import ConfigError, DataError, ShapeError
+
+
+SHIPPED = config_dir() / "rhinous2-frames.toml"
 
 
 @pytest.fixture(scope="module")
@@ -33,8 +36,7 @@ def test_hand_worked_chain(fc):
 
 
 def test_clockwise_sign_and_zero_from_config(tmp_path):
-    text = (load_frame_chain().where and
-            open("fusion/configs/rhinous2-frames.toml").read()).replace("sign = 1", "sign = -1")
+    text = SHIPPED.read_text().replace("sign = 1", "sign = -1")
     text = text.replace("zero = 0.0", "zero = 0.5")
     p = tmp_path / "cw.toml"
     p.write_text(text)
@@ -138,7 +140,7 @@ def test_bad_inputs_are_refused(fc):
     ("[cable]", "[cable]\nlength = 2", "unknown key"),
 ])
 def test_config_errors_name_file_and_key(tmp_path, old, new, msg):
-    text = open("fusion/configs/rhinous2-frames.toml").read()
+    text = SHIPPED.read_text()
     assert old in text
     p = tmp_path / "bad.toml"
     p.write_text(text.replace(old, new))

@@ -180,3 +180,40 @@ def test_shifted_track_undoes_a_latency():
     fixed = late.shifted(est.lag)
     tq = np.round(np.arange(1, 19, 0.37) * S).astype(np.int64)
     assert np.max(np.abs(fixed.at(tq) - _yaw_motion(tq * 1e-9))) < 2e-3
+
+
+def test_tracks_from_a_recording_refuse_its_gaps_and_align_offset_clocks(tmp_path):
+    """Through the real recorder and run file: the recorded gap is refused, and a stream whose
+    device clock runs 3.5 s ahead lands on the host time line after the clock fit."""
+    from acquisition.recorder import Recorder
+    from acquisition.runfile import open_run
+
+    host0 = 50 * S
+    with Recorder(tmp_path / "run") as rec:
+        rec.add_stream("winch_depth", dtype="f8", shape=(2,), units="m")
+        rec.add_stream("sensor_yaw", dtype="f8", shape=(2,), units="rad")
+        for k in range(200):
+            th = host0 + k * 10_000_000
+            if 80 <= k < 120:
+                continue                                           # the winch link dropped 0.4 s
+            rec.append(Record("winch_depth", k, th, None, np.array([0.001 * k, 0.001 * k]), {}))
+        rec.add_gap("winch_depth", host0 + 79 * 10_000_000, host0 + 120 * 10_000_000, "link lost")
+        for k in range(200):
+            th = host0 + k * 10_000_000 + 2_000_000                # 2 ms transport delay
+            rec.append(Record("sensor_yaw", k, th, 3.5 + 50.0 + k * 0.01, np.array([0.01 * k, 0.01 * k]), {}))
+    run = open_run(tmp_path / "run" / "run.h5")
+    try:
+        depth = Track.from_view(run["winch_depth"], "linear", columns=0, max_gap=1.0)
+        assert float(depth.at(host0 + 505_000_000)) == pytest.approx(0.0505)
+        with pytest.raises(GapError, match="recorded gap.*winch_depth"):
+            depth.at(host0 + 1_000_000_000)                        # max_gap alone would allow it
+        view = run["sensor_yaw"]
+        clock = fit_clock(view.read("t_device"), view.read("t_host_ns"))
+        yaw = Track.from_view(view, "angle", columns=0, clock=clock)
+        # a constant transport delay is indistinguishable from a clock offset (it stays in the
+        # offset; estimate_latency against a shared motion is what removes it)
+        assert clock.offset == pytest.approx(-3.5 + 0.002, abs=1e-6) and abs(clock.drift) < 1e-9
+        assert np.all(np.abs(yaw.t_ns - (host0 + np.arange(200) * 10_000_000 + 2_000_000)) < 1_000)
+        assert float(yaw.at(host0 + 1_007_000_000)) == pytest.approx(1.005, abs=1e-6)
+    finally:
+        run.close()
