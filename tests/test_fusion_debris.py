@@ -365,3 +365,26 @@ def test_writers_round_trip(tmp_path, slug_survey):
         D.write_vti(vol, tmp_path / "x.vtk")
     with pytest.raises(DataError, match="empty"):
         D.render_png(png, pv.PolyData())
+
+
+def test_render_falls_back_to_matplotlib_and_says_so(tmp_path, monkeypatch):
+    import pyvista as pv
+
+    g = D.VoxelGrid((0.0, 0.0, 0.0), 1e-3, (9, 9, 9))
+    c = g.centers().reshape(-1, 3)
+    surf = D.isosurface(D.compound([np.linalg.norm(c - 4e-3, axis=1) < 3e-3], [c], grid=g, backend="numpy"), 0.5)
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("no OpenGL context")
+
+    monkeypatch.setattr(pv, "Plotter", broken)
+    titles = []
+    import matplotlib.axes
+
+    orig = matplotlib.axes.Axes.set_title
+    monkeypatch.setattr(matplotlib.axes.Axes, "set_title",
+                        lambda self, label, *a, **k: (titles.append(label), orig(self, label, *a, **k))[1])
+    png = tmp_path / "fallback.png"
+    assert D.render_png(png, surf, sensors=[[0.0, 0.0, 0.01]]) == "matplotlib"
+    assert png.read_bytes()[:4] == b"\x89PNG"
+    assert any("matplotlib fallback" in t and "RuntimeError" in t for t in titles)
