@@ -255,6 +255,15 @@ class FrameChain:
         cov = j @ c @ np.swapaxes(j, -1, -2)
         return w, 0.5 * (cov + np.swapaxes(cov, -1, -2))
 
+    def place(self, points, state):
+        """World positions and covariances of sensor-frame points measured at ``state``
+        (a :class:`fusion.timebase.RigState`): :meth:`to_world_cov` with its fields.
+
+        ``points`` (..., 3) broadcast against the state's leading dimensions.
+        """
+        return self.to_world_cov(points, state.pose, state.depth, state.angle, pose_cov=state.pose_cov,
+                                 depth_var=state.depth_var, angle_var=state.angle_var)
+
     def directions_to_world_cov(self, directions, pose, depth, angle, *, pose_cov=None, angle_var=0.0):
         """World unit directions (..., 3) and their covariance (..., 3, 3) from the heading and
         rotation-unit uncertainty: ``(var_theta + var_angle) v v^T`` with ``v = e_z x d``."""

@@ -33,7 +33,7 @@ from scipy import optimize, signal
 from ultrasound._validate import finite_array, positive
 from ultrasound.errors import DataError, ParameterError, ShapeError
 
-__all__ = ["ClockFit", "fit_clock", "LatencyEstimate", "estimate_latency", "se2_interpolate",
+__all__ = ["RigState", "ClockFit", "fit_clock", "LatencyEstimate", "estimate_latency", "se2_interpolate",
            "Track", "Timebase", "OutOfSpanError", "GapError", "MissingStreamError",
            "TRACK_KINDS"]
 
@@ -545,6 +545,31 @@ class Track:
         return (1.0 - a) * self.variance[i] + a * self.variance[i + 1]
 
 
+@dataclass(frozen=True)
+class RigState:
+    """Pose chain inputs at query times, ready for :meth:`fusion.frames.FrameChain.to_world_cov`.
+
+    Attributes
+    ----------
+    t_ns : ndarray (...)
+    pose : ndarray (..., 3)
+        Base x, y (m), theta (rad, unwrapped).
+    pose_cov : ndarray (..., 3, 3)
+    depth, depth_var : ndarray (...)
+        Paid-out length (m, positive down) and its variance (m^2).
+    angle, angle_var : ndarray (...)
+        Rotation-unit angle (rad, unwrapped) and its variance (rad^2).
+    """
+
+    t_ns: np.ndarray
+    pose: np.ndarray
+    pose_cov: np.ndarray
+    depth: np.ndarray
+    depth_var: np.ndarray
+    angle: np.ndarray
+    angle_var: np.ndarray
+
+
 class Timebase:
     """The aligned pose streams of one run, by name.
 
@@ -588,6 +613,44 @@ class Timebase:
     def at(self, name: str, t_ns):
         """Interpolated value of stream ``name`` at host time(s) ``t_ns``."""
         return self[name].at(t_ns)
+
+    def rig_state(self, t_ns, *, pose: str = "base_pose", depth: str = "depth", angle: str = "sensor_yaw",
+                  depth_std: float | None = None, angle_std: float | None = None) -> RigState:
+        """Base pose, depth and rotation angle with their (co)variances at host time(s) ``t_ns``.
+
+        The pose track must carry (n, 3, 3) covariances (e.g. :meth:`fusion.estimation.PoseEstimate.track`).
+        Depth and angle variances come from their tracks, or from ``depth_std`` (m) / ``angle_std``
+        (rad) for tracks without one; neither given for a track without variance is an error
+        (no silent zero uncertainty).
+
+        Example
+        -------
+        >>> t = np.array([0, 10**9])
+        >>> tb = Timebase([Track("base_pose", t, np.zeros((2, 3)), kind="se2", variance=np.zeros((2, 3, 3))),
+        ...                Track("depth", t, np.array([1.0, 2.0]), variance=np.full(2, 1e-6)),
+        ...                Track("sensor_yaw", t, np.zeros(2), kind="angle")])
+        >>> st = tb.rig_state(500_000_000, angle_std=1e-3)
+        >>> float(st.depth), float(st.angle_var)
+        (1.5, 1e-06)
+        """
+        self.require(pose, depth, angle)
+        tp, td, ta = self.tracks[pose], self.tracks[depth], self.tracks[angle]
+        if tp.kind != "se2" or tp.variance is None or tp.variance.shape[1:] != (3, 3):
+            raise DataError(f"stream {pose!r} must be an se2 track with (n, 3, 3) covariances for rig_state")
+        out = {}
+        for key, tr, std, unit in (("depth", td, depth_std, "m"), ("angle", ta, angle_std, "rad")):
+            val = tr.at(t_ns)
+            if val.ndim != np.ndim(t_ns):
+                raise ShapeError(f"stream {tr.name!r} must be scalar per sample for rig_state, got {tr.values.shape}")
+            if tr.variance is not None:
+                var = tr.variance_at(t_ns)
+            elif std is not None:
+                var = np.full(val.shape, positive(f"{key}_std", std, unit) ** 2)
+            else:
+                raise DataError(f"stream {tr.name!r} carries no variance: give {key}_std ({unit})")
+            out[key], out[key + "_var"] = val, var
+        tq = np.asarray(t_ns)
+        return RigState(t_ns=tq, pose=tp.at(tq), pose_cov=tp.variance_at(tq), **out)
 
     def common_span_ns(self, *names: str) -> tuple[int, int]:
         """The host-time interval covered by every named stream (all streams if none named)."""

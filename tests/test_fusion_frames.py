@@ -152,3 +152,43 @@ def test_config_errors_name_file_and_key(tmp_path, old, new, msg):
 def test_frame_chain_refuses_improper_mount():
     with pytest.raises(ConfigError, match="rotation matrix"):
         FrameChain((0, 0), 0.0, 1, 0.0, (0, 0, 0), np.diag([1.0, 1.0, -1.0]))
+
+
+def test_rig_state_places_a_scatterer_within_its_covariance(fc):
+    """End to end on simulated truth: a fixed world scatterer seen from a moving rig, the streams
+    stamped with a latency (yaw 60 ms late) and noise; aligned tracks + the chain put it back
+    within its propagated covariance, and skipping the latency correction misplaces it."""
+    from fusion.timebase import Timebase, Track
+
+    rng = np.random.default_rng(21)
+    S = 1_000_000_000
+    t = np.arange(0, 20, 0.05)
+    t_ns = np.round(t * S).astype(np.int64)
+    truth_pose = np.column_stack([0.02 * t, 0.01 * np.sin(0.3 * t), 0.05 * np.sin(0.2 * t)])
+    truth_depth = 0.5 + 0.02 * t
+    truth_ang = 1.5 * np.sin(1.0 * t)
+    scat = np.array([0.55, 0.05, -0.7])
+    pc = np.diag([4e-6, 4e-6, 1e-5])
+    sd, sa = 1e-3, 2e-3
+    pose_meas = truth_pose + rng.multivariate_normal(np.zeros(3), pc, t.size)
+    tb = Timebase([
+        Track("base_pose", t_ns, pose_meas, kind="se2", variance=np.tile(pc, (t.size, 1, 1))),
+        Track("depth", t_ns, truth_depth + rng.normal(0, sd, t.size), variance=np.full(t.size, sd ** 2)),
+        Track("sensor_yaw", t_ns + 60_000_000, truth_ang + rng.normal(0, sa, t.size), kind="angle").shifted(0.06),
+    ])
+    tq = np.round(np.arange(1, 19, 0.5) * S).astype(np.int64)
+    # what the sensor measured (sensor-frame position of the scatterer) at the query times
+    tqs = tq * 1e-9
+    tp = np.column_stack([0.02 * tqs, 0.01 * np.sin(0.3 * tqs), 0.05 * np.sin(0.2 * tqs)])
+    p_sensor = fc.to_sensor(scat, tp, 0.5 + 0.02 * tqs, 1.5 * np.sin(1.0 * tqs))
+    st = tb.rig_state(tq, angle_std=sa)
+    w, cov = fc.place(p_sensor, st)
+    d2 = np.einsum("ni,nij,nj->n", w - scat, np.linalg.inv(cov), w - scat)
+    # interpolated noisy samples: the propagated covariance must not be over-confident
+    assert np.mean(d2) < 3 * 1.5 and np.mean(d2 < 16.3) > 0.97
+    late = Timebase([tb["base_pose"], tb["depth"],
+                     Track("sensor_yaw", t_ns + 60_000_000, tb["sensor_yaw"].values, kind="angle")])
+    w_late, _ = fc.place(p_sensor, late.rig_state(tq, angle_std=sa))
+    assert np.sqrt(np.mean(np.sum((w_late - scat) ** 2, -1))) > 2 * np.sqrt(np.mean(np.sum((w - scat) ** 2, -1)))
+    with pytest.raises(DataError, match="carries no variance: give angle_std"):
+        tb.rig_state(tq)
