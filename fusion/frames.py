@@ -288,7 +288,7 @@ def load_frame_chain(name_or_path="rhinous2-frames") -> FrameChain:
     -------
     >>> fc = load_frame_chain()
     >>> fc.exit_offset, fc.yaw_sign, fc.probe.n_channels
-    ((0.3, 0.0), 1, 14)
+    ((0.3, 0.0), -1, 14)
     """
     s = str(name_or_path)
     doc, where = read_toml(s, config_dir(), what="frame chain", label=f"fusion/configs/{s}.toml")

@@ -18,32 +18,34 @@ def fc():
 
 def test_shipped_chain_loads(fc):
     assert "rhinous2-frames" in available_frame_chains()
-    assert fc.exit_offset == (0.3, 0.0) and fc.zero_z == 0.0 and fc.yaw_sign == 1
+    assert fc.exit_offset == (0.3, 0.0) and fc.zero_z == 0.0 and fc.yaw_sign == -1
     assert np.allclose(fc.mount_rotation, np.eye(3))
     assert fc.probe.n_channels == 14
 
 
 def test_hand_worked_chain(fc):
-    # base at (1, 2) heading +y (theta = 90 deg); cable 0.5 m out; rotation unit turned +90 deg:
-    # the sensor faces -x. A point 0.1 m along sensor X and 0.02 m along sensor Y:
+    # base at (1, 2) heading +y (theta = 90 deg); cable 0.5 m out; rotation unit turned -90 deg
+    # (about the downward cable: counter-clockwise from above): the sensor faces -x. A point 0.1 m along sensor X and 0.02 m along sensor Y:
     # winch exit (1, 2.3); sensor origin 0.06 m under the cable end at z = -0.56;
     # sensor X -> world -x, sensor Y -> world -y.
-    w = fc.to_world([0.1, 0.02, 0.0], [1.0, 2.0, np.pi / 2], 0.5, np.pi / 2)
+    w = fc.to_world([0.1, 0.02, 0.0], [1.0, 2.0, np.pi / 2], 0.5, -np.pi / 2)
     assert np.allclose(w, [0.9, 2.28, -0.56])
     # the sensor Z axis (the lower sub-array) stays vertical whatever the yaw
     d = fc.directions_to_world([0, 0, 1.0], [1.0, 2.0, 0.7], 0.5, 2.1)
     assert np.allclose(d, [0, 0, 1])
 
 
-def test_clockwise_sign_and_zero_from_config(tmp_path):
-    text = SHIPPED.read_text().replace("sign = 1", "sign = -1")
+def test_counter_clockwise_sign_and_zero_from_config(tmp_path):
+    text = SHIPPED.read_text().replace("sign = -1", "sign = 1")
     text = text.replace("zero = 0.0", "zero = 0.5")
     p = tmp_path / "cw.toml"
     p.write_text(text)
-    cw = load_frame_chain(p)
-    assert cw.yaw_sign == -1 and cw.yaw_zero == 0.5
-    d = cw.directions_to_world([1.0, 0, 0], [0, 0, 0.0], 0.0, 0.5)     # zero + sign * angle = 0
+    ccw = load_frame_chain(p)
+    assert ccw.yaw_sign == 1 and ccw.yaw_zero == 0.5
+    d = ccw.directions_to_world([1.0, 0, 0], [0, 0, 0.0], 0.0, -0.5)     # zero + sign * angle = 0
     assert np.allclose(d, [1, 0, 0])
+    d = ccw.directions_to_world([1.0, 0, 0], [0, 0, 0.0], 0.0, np.pi / 2 - 0.5)
+    assert np.allclose(d, [0, 1, 0])                                     # counter-clockwise: +y
 
 
 def test_round_trip_and_broadcasting(fc):
@@ -133,7 +135,7 @@ def test_bad_inputs_are_refused(fc):
 
 @pytest.mark.parametrize("old,new,msg", [
     ("offset_x = 0.30", "offset_x = 9.0", r"offset_x = 9.0 m is outside the allowed range \[-5, 5\]"),
-    ("sign = 1", "sign = 0", "sign = 0 must be 1 or -1"),
+    ("sign = -1", "sign = 0", "sign = 0 must be 1 or -1"),
     ("z_axis = [0.0, 0.0, 1.0]", "z_axis = [0.0, 1.0, 1.0]", "z_axis"),
     ("z_axis = [0.0, 0.0, 1.0]", "z_axis = [1.0, 0.0, 0.0]", "orthogonal"),
     ('probe = "rhinous-dual-4mhz"', 'probe = "no-such-probe"', "no-such-probe"),
