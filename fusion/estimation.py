@@ -13,7 +13,8 @@ Base pose
     ``z - h(x) + H x``. Theta is continuous (unwrapped) throughout.
 
 Depth
-    A constant-velocity filter ``[d, d_dot]`` on the passive-roller depth, smoothed by RTS. The
+    A constant-velocity filter ``[d, d_dot]`` on the passive-roller depth (white-noise
+    acceleration), smoothed by RTS. The
     drum-derived length is the cross-check: a robust (Theil-Sen) line drum = a + b d maps
     the drum onto the smoothed depth (the drum reads long or short by its winding diameter),
     and samples whose residual exceeds ``drum_tolerance`` are flagged (slip, a slack cable).
@@ -27,7 +28,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 from scipy import stats
 
@@ -469,14 +469,15 @@ def filter_depth(t_ns, roller, *, roller_std: float = 5e-4, drum=None, drum_tole
         else:
             h = dt[k - 1]
             fs[k] = [[1.0, h], [0.0, 1.0]]
-            qs[k] = Q_discrete_white_noise(dim=2, dt=h, var=accel_std ** 2)
+            # white-noise acceleration (filterpy's Q_discrete_white_noise, dim=2), written out
+            qs[k] = accel_std ** 2 * np.array([[h ** 4 / 4, h ** 3 / 2], [h ** 3 / 2, h ** 2]])
             kf.predict(F=fs[k], Q=qs[k])
         s = float(kf.P[0, 0] + roller_std ** 2)
         nis[k] = (z[k] - kf.x[0]) ** 2 / s
         kf.update(np.array([z[k]]))
         xs[k], ps[k] = kf.x, kf.P
     if smooth:
-        xsm, psm, _, _ = kf.rts_smoother(xs, ps, Fs=fs, Qs=qs, inv=np.linalg.pinv)
+        xsm, psm, _, _ = kf.rts_smoother(xs, ps, Fs=fs, Qs=qs, inv=np.linalg.inv)
     else:
         xsm, psm = xs, ps
     depth = xsm[:, 0].copy()
