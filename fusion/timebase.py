@@ -257,7 +257,8 @@ def estimate_latency(t_a, x_a, t_b, x_b, *, max_lag: float = 0.5, resolution: fl
     if not overlap >= 4 * max_lag:
         raise DataError(f"the streams overlap for {max(overlap, 0.0):.3g} s after cropping by max_lag = "
                         f"{max_lag} s; need >= {4 * max_lag:.3g} s of shared motion")
-    grid = np.arange(lo, hi, resolution)
+    m = int(math.floor(overlap / resolution)) + 1
+    grid = lo + np.arange(m) * resolution
     ga = np.interp(grid, ta, xa)
     ga = ga - ga.mean()
     sa = ga.std()
@@ -265,11 +266,10 @@ def estimate_latency(t_a, x_a, t_b, x_b, *, max_lag: float = 0.5, resolution: fl
         raise DataError("x_a is constant over the common span")
     ga /= sa
     n_lag = int(math.floor(max_lag / resolution))
-    ext = np.arange(lo - n_lag * resolution, grid[-1] + (n_lag + 0.5) * resolution, resolution)
+    ext = lo + (np.arange(m + 2 * n_lag) - n_lag) * resolution
     gb = np.interp(ext, tb, xb)
     # correlation of ga with gb shifted by k samples, k in [-n_lag, n_lag]
     num = signal.correlate(gb, ga, mode="valid")                # len = 2 n_lag + 1
-    m = ga.size
     c1 = np.concatenate([[0.0], np.cumsum(gb)])
     c2 = np.concatenate([[0.0], np.cumsum(gb * gb)])
     s1 = c1[m:m + num.size] - c1[:num.size]
