@@ -290,8 +290,8 @@ def estimate_latency(t_a, x_a, t_b, x_b, *, max_lag: float = 0.5, resolution: fl
 
     sol = optimize.minimize_scalar(neg, bounds=(lag0 - resolution, lag0 + resolution), method="bounded",
                                    options={"xatol": resolution * 1e-3})
-    lag = float(sol.x) if -sol.fun >= -neg(lag0) else lag0
-    return LatencyEstimate(lag=lag, correlation=-neg(lag), resolution=resolution, overlap=overlap)
+    lag = float(sol.x) if -sol.fun >= -neg(lag0) else float(lag0)
+    return LatencyEstimate(lag=lag, correlation=-neg(lag), resolution=resolution, overlap=float(overlap))
 
 
 # ------------------------------------------------------------------------------ SE(2)

@@ -217,3 +217,18 @@ def test_tracks_from_a_recording_refuse_its_gaps_and_align_offset_clocks(tmp_pat
         assert float(yaw.at(host0 + 1_007_000_000)) == pytest.approx(1.005, abs=1e-6)
     finally:
         run.close()
+
+
+def test_latency_of_the_winch_depth_against_the_floor_echo_range():
+    """The range to the floor echo falls as the depth rises: pass -range (the sign matters)."""
+    rng = np.random.default_rng(3)
+    t_echo = np.arange(0, 40, 0.05)                            # one range per 20 Hz ultrasound frame
+    t_winch = np.arange(0, 40, 0.01)                           # winch_depth at 100 Hz, stamped 35 ms late
+    depth = lambda t: 1.0 + 0.05 * np.sin(2 * np.pi * t / 6.0) + 0.02 * np.sin(2 * np.pi * t / 2.3)  # noqa: E731
+    rng_to_floor = 3.8 - depth(t_echo) + rng.normal(0, 2e-4, t_echo.size)
+    est = estimate_latency(t_echo, -rng_to_floor, t_winch + 0.035, depth(t_winch), max_lag=0.5,
+                           resolution=0.005, min_swing_a=0.008, min_swing_b=0.008)
+    assert abs(est.lag - 0.035) < 1e-3
+    # the wrong polarity puts the best (least negative) correlation on the window's edge: refused
+    with pytest.raises(DataError, match="edge"):
+        estimate_latency(t_echo, rng_to_floor, t_winch + 0.035, depth(t_winch), max_lag=0.5, resolution=0.005)
