@@ -428,11 +428,14 @@ class Track:
 
     # -- construction helpers
     @classmethod
-    def from_records(cls, records, kind="linear", *, columns=None, max_gap=1.0, latency=0.0, clock=None):
+    def from_records(cls, records, kind="linear", *, columns=None, variance_columns=None, max_gap=1.0,
+                     latency=0.0, clock=None):
         """Build a track from :class:`acquisition.records.Record`-like objects of one stream.
 
         ``columns`` selects payload columns (e.g. ``slice(0, 3)`` for a pose, ``0`` for the
-        roller depth); ``latency`` (s) is subtracted from the host times; with ``clock`` (a
+        roller depth); ``variance_columns`` the variance columns (for ``"se2"`` nine columns,
+        a row-major 3 x 3 covariance, e.g. ``slice(3, 12)`` of a ``wheel_odometry`` record);
+        ``latency`` (s) is subtracted from the host times; with ``clock`` (a
         :class:`ClockFit`) the device times are mapped to the host clock instead.
         """
         recs = list(records)
@@ -450,10 +453,24 @@ class Track:
         else:
             t = np.array([r.t_host_ns for r in recs], np.int64)
         vals = pay if columns is None else pay[:, columns]
-        return cls(name, t - int(round(latency * 1e9)), vals, kind=kind, max_gap=max_gap)
+        var = cls._variance_cols(name, pay, kind, variance_columns)
+        return cls(name, t - int(round(latency * 1e9)), vals, kind=kind, max_gap=max_gap, variance=var)
+
+    @staticmethod
+    def _variance_cols(name, pay, kind, variance_columns):
+        if variance_columns is None:
+            return None
+        var = pay[:, variance_columns]
+        if kind == "se2":
+            if var.ndim != 2 or var.shape[1] != 9:
+                raise ShapeError(f"stream {name!r}: an se2 covariance needs 9 columns (row-major 3 x 3), "
+                                 f"variance_columns selected {var.shape[1:] or 1}")
+            var = var.reshape(-1, 3, 3)
+        return var
 
     @classmethod
-    def from_view(cls, view, kind="linear", *, columns=None, max_gap=1.0, latency=0.0, clock=None):
+    def from_view(cls, view, kind="linear", *, columns=None, variance_columns=None, max_gap=1.0, latency=0.0,
+                  clock=None):
         """Build a track from a run file's stream (:class:`acquisition.runfile.StreamView`, or any
         object with ``name`` and ``read(key)`` for ``"data"``, ``"t_host_ns"``, ``"t_device"``,
         ``"gaps"``); the recorded gaps are refused on query. Arguments as :meth:`from_records`.
@@ -474,7 +491,8 @@ class Track:
         gt = view.read("gaps")
         gaps = np.column_stack([gt["t_start_ns"], gt["t_end_ns"]]).astype(np.int64) - shift if len(gt) else None
         vals = pay if columns is None else pay[:, columns]
-        return cls(name, t - shift, vals, kind=kind, max_gap=max_gap, gaps=gaps)
+        var = cls._variance_cols(name, pay, kind, variance_columns)
+        return cls(name, t - shift, vals, kind=kind, max_gap=max_gap, gaps=gaps, variance=var)
 
     def shifted(self, latency: float) -> "Track":
         """A copy with ``latency`` s subtracted from the time stamps (undoing a fixed delay)."""

@@ -155,6 +155,12 @@ def test_track_from_records_with_latency_and_clock():
     clock = fit_clock([r.t_device for r in recs], [r.t_host_ns for r in recs])
     tr2 = Track.from_records(recs, "linear", columns=0, clock=clock)
     assert np.all(np.abs(tr2.t_ns - np.array([r.t_host_ns for r in recs])) < 1000)
+    odo = [Record("wheel_odometry", k, k * S, None, np.concatenate([[0.1 * k, 0.0, 0.0], np.eye(3).ravel() * k]), {})
+           for k in range(5)]
+    tro = Track.from_records(odo, "se2", columns=slice(0, 3), variance_columns=slice(3, 12))
+    assert np.allclose(tro.variance_at(int(2.5 * S)), 2.5 * np.eye(3))
+    with pytest.raises(ShapeError, match="9 columns"):
+        Track.from_records(odo, "se2", columns=slice(0, 3), variance_columns=slice(3, 6))
     with pytest.raises(DataError, match="several streams"):
         Track.from_records(recs + [Record("sensor_yaw", 0, 0, None, np.zeros(2), {})])
 
