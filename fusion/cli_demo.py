@@ -1,0 +1,147 @@
+"""``rhinous demo [--quick] --out DIR`` and ``rhinous process RUN --out DIR``.
+
+``demo`` plays the simulated tank survey (:mod:`fusion.survey`) into a real recording in
+``DIR/run`` (``run.h5`` + the truth beside it), processes it (:mod:`fusion.pipeline`) into
+``DIR`` and prints and writes ``DIR/summary.json``: the outlet position error (mm) with its
+1-sigma, the debris accuracy / completeness at 20 mm and 5 mm, each stage's time, and the
+acceptance checks of issue 7 (exit code 1 if one fails). ``--quick`` runs the reduced survey
+(``fusion/configs/demo/survey-quick.toml``, under a minute; the tests run it).
+
+``process`` runs the processing alone on any recording (``run.h5`` or its directory).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+from ultrasound import ParameterError
+
+#: The acceptance bounds of issue 7 that the demo checks in its own summary.
+BOUNDS = {"outlet_error_exact_mm": 10.0, "outlet_error_mm": 30.0, "accuracy_5mm": 0.90, "completeness_5mm": 0.80}
+
+
+def checks(summary: dict) -> dict:
+    """The issue's acceptance checks evaluated on a demo summary: ``{name: {value, bound, pass}}``."""
+    out = {}
+    lk, lx = summary.get("leak"), summary.get("leak_exact_poses")
+    if lx is not None and "error_mm" in lx:
+        out["outlet_exact_poses_within_10mm"] = {"value": lx["error_mm"], "bound": BOUNDS["outlet_error_exact_mm"],
+                                                 "pass": bool(lx["detected"] and lx["error_mm"] <= 10.0)}
+    if lk is not None and "error_mm" in lk:
+        out["outlet_estimated_poses_within_30mm"] = {"value": lk["error_mm"], "bound": BOUNDS["outlet_error_mm"],
+                                                     "pass": bool(lk["detected"] and lk["error_mm"] <= 30.0)}
+        out["outlet_estimated_poses_inside_2_sigma"] = {"value": lk["mahalanobis_xy"], "bound": 2.0,
+                                                        "pass": bool(lk["within_2_sigma"])}
+    dx = summary.get("debris_exact_poses")
+    if dx is not None and "scores" in dx:
+        s = dx["scores"]["5mm"]
+        out["debris_exact_poses_accuracy_5mm"] = {"value": s["accuracy"], "bound": BOUNDS["accuracy_5mm"],
+                                                  "pass": bool(s["accuracy"] >= BOUNDS["accuracy_5mm"])}
+        out["debris_exact_poses_completeness_5mm"] = {"value": s["completeness"], "bound": BOUNDS["completeness_5mm"],
+                                                      "pass": bool(s["completeness"] >= BOUNDS["completeness_5mm"])}
+    return out
+
+
+def _print_summary(s: dict, out: Path) -> None:
+    lk = s.get("leak")
+    if lk:
+        sig = lk["sigma_xyz_mm"]
+        if "error_mm" in lk:
+            print(f"  outlet          error {lk['error_mm']:6.1f} mm (1-sigma x/y/z {sig[0]:.1f} / {sig[1]:.1f} / "
+                  f"{sig[2]:.1f} mm; {lk['mahalanobis_xy']:.2f} sigma in the top view), "
+                  f"Q = {lk['q_l_min']:.1f} +- {lk['q_std_l_min']:.1f} L/min"
+                  f"{'' if lk['detected'] else ' (NOT significant: no outlet)'}")
+        else:
+            print(f"  outlet          at {[round(v, 4) for v in lk['outlet_m']]} m (1-sigma {sig} mm), "
+                  f"detected {lk['detected']}")
+        lx = s.get("leak_exact_poses")
+        if lx and "error_mm" in lx:
+            print(f"  outlet (exact poses) error {lx['error_mm']:6.1f} mm")
+    for key, label in (("debris", "debris"), ("debris_exact_poses", "debris (exact poses)")):
+        d = s.get(key)
+        if d and "scores" in d:
+            a, b = d["scores"]["20mm"], d["scores"]["5mm"]
+            print(f"  {label:15s} Acc / Com at 20 mm {100 * a['accuracy']:5.1f} / {100 * a['completeness']:5.1f} %,"
+                  f" at 5 mm {100 * b['accuracy']:5.1f} / {100 * b['completeness']:5.1f} %")
+    if s.get("refused"):
+        print(f"  refused         {len(s['refused'])} acquisition(s): {s['refused'][0]['reason']}")
+    t = s.get("times_s", {})
+    print("  times           " + ", ".join(f"{k} {v:.2f} s" for k, v in t.items()))
+    for name, c in s.get("checks", {}).items():
+        print(f"  check           {name}: {c['value']:.4g} (bound {c['bound']:g}) {'PASS' if c['pass'] else 'FAIL'}")
+    print(f"  wrote {out / 'summary.json'} and the products in {out}")
+
+
+def run_demo(out, *, quick: bool = False, backend: str = "numba", progress=print) -> dict:
+    """Simulate the survey into ``out/run``, process it into ``out``; returns the summary."""
+    from .pipeline import process_run
+    from .survey import load_survey, run_survey
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    run_dir = out / "run"
+    if run_dir.exists():
+        shutil.rmtree(run_dir)           # the demo owns DIR/run: a fresh recording each time
+    cfg = load_survey("survey-quick" if quick else "survey")
+    t_all = time.perf_counter()
+    progress(f"[survey] {cfg.name}: {len(cfg.stations)} stations, recording into {run_dir}")
+    t0 = time.perf_counter()
+    sv = run_survey(cfg, run_dir, progress=lambda m: progress("  " + m))
+    t_survey = time.perf_counter() - t0
+    progress(f"[survey] {sv.records} records ({sv.n_uvp} UVP ensembles, {sv.n_fmc} full-matrix captures) "
+             f"in {t_survey:.1f} s")
+    progress("[process] " + str(sv.run_file))
+    summ = process_run(sv.run_file, out, backend=backend, progress=lambda m: progress("  " + m))
+    summary = {"demo": cfg.name, "quick": bool(quick), "survey_config": cfg.source, "run": str(sv.run_file),
+               **summ}
+    summary["times_s"] = {"survey": t_survey, **{f"survey_{k}": v for k, v in sv.times.items()},
+                          **summ["times_s"], "total": time.perf_counter() - t_all}
+    summary["checks"] = checks(summary)
+    summary["all_checks_pass"] = all(c["pass"] for c in summary["checks"].values())
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def _demo(args) -> int:
+    print(f"rhinous demo{' --quick' if args.quick else ''}: simulated tank survey -> recording -> "
+          "UVP + TFM -> leak and debris maps")
+    s = run_demo(Path(args.out), quick=args.quick, backend=args.backend)
+    _print_summary(s, Path(args.out))
+    if not s["all_checks_pass"]:
+        failed = [k for k, c in s["checks"].items() if not c["pass"]]
+        print(f"rhinous demo: {len(failed)} acceptance check(s) failed: {', '.join(failed)}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _process(args) -> int:
+    from .pipeline import DEFAULT_FRAMES, process_run
+    run = Path(args.run)
+    if not run.exists():
+        raise ParameterError(f"recording {str(run)!r} does not exist (give run.h5 or its run directory)")
+    out = Path(args.out)
+    print(f"rhinous process: {run}")
+    s = process_run(run, out, frames=args.frames or DEFAULT_FRAMES, backend=args.backend,
+                    progress=lambda m: print("  " + m))
+    (out / "summary.json").write_text(json.dumps(s, indent=2) + "\n")
+    _print_summary(s, out)
+    return 0
+
+
+def register(subparsers) -> None:
+    """Add ``rhinous demo`` and ``rhinous process`` to the command line."""
+    d = subparsers.add_parser("demo", help="the simulated tank survey end to end: leak and debris maps, summary")
+    d.add_argument("--quick", action="store_true", help="the reduced survey (under a minute)")
+    d.add_argument("--out", default="demo-output", help="output folder (default demo-output)")
+    d.add_argument("--backend", default="numba", choices=("numpy", "numba"), help="compute back end")
+    d.set_defaults(func=_demo)
+    p = subparsers.add_parser("process", help="process a recording (run.h5): leak and debris maps, summary")
+    p.add_argument("run", help="run.h5 or its run directory")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--frames", default=None, help="frame-chain TOML (default: the demo rig's)")
+    p.add_argument("--backend", default="numba", choices=("numpy", "numba"), help="compute back end")
+    p.set_defaults(func=_process)

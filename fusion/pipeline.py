@@ -1,0 +1,720 @@
+"""Processing of a survey recording: read the run file, align the streams, UVP + TFM, fusion products.
+
+Stages, each a function of arrays and records (the run file is read once, by
+:func:`read_recording`):
+
+1. :func:`read_recording` -> :class:`Recording`: every stream's host / device times, metadata
+   and stream attributes; payloads stay in the file until a stage asks for them. A stream the
+   processing needs and the file lacks is refused (:class:`fusion.timebase.MissingStreamError`).
+2. :func:`align` -> :class:`Alignment`: the pulser clock fitted onto the host clock
+   (:func:`fusion.timebase.fit_clock`, lower envelope), the VO latency against the wheel
+   odometry by cross-correlating the shared motion (:func:`fusion.timebase.estimate_latency`),
+   the base pose fused from VO and wheel-odometry increments with an RTS smoother
+   (:func:`fusion.estimation.fuse_base_pose`), the roller depth filtered and cross-checked
+   against the drum (:func:`fusion.estimation.filter_depth`), the rotation-unit angle unwrapped.
+3. :func:`sensor_poses` -> the pose, depth and angle (with variances) of every acquisition at
+   its host time; acquisitions whose time falls outside a stream or inside a gap, or during
+   which the sensor moved (which is what a clock offset between streams looks like: the survey
+   stops to measure), are *refused* and listed with the reason, never placed.
+4. :func:`process_uvp` (:func:`ultrasound.uvp.process_line` per ensemble) and
+   :func:`process_fmc` (:func:`ultrasound.imaging.tfm` per capture), in the sensor frame.
+5. :func:`leak_map` (world-frame components through :class:`fusion.frames.FrameChain` with
+   position covariance, :func:`fusion.leak.fit_sink`, :func:`fusion.leak.grid_flow`) and
+   :func:`debris_products` (:func:`fusion.debris.debris_map`).
+
+:func:`process_run` chains them, writes the products (``products.h5``, VTK, PNG) and returns
+the summary; when the recording has a ``truth.npz`` beside it (a simulated survey), the
+summary also holds the errors against the truth, for the estimated poses and for the exact
+(true) poses.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ultrasound.errors import DataError, ParameterError
+
+__all__ = ["Recording", "StreamData", "read_recording", "Alignment", "align", "sensor_poses",
+           "process_uvp", "process_fmc", "leak_map", "debris_products", "process_run", "REQUIRED",
+           "DEFAULT_FRAMES"]
+
+#: Streams the processing needs (the RF ones only when present: a run may hold flow or shape only).
+REQUIRED = ("vo_pose", "wheel_odometry", "winch_depth", "sensor_yaw")
+#: Frame chain of the demo rig.
+DEFAULT_FRAMES = str(Path(__file__).resolve().parent / "configs" / "demo" / "frames.toml")
+
+#: The sensor must be still during an acquisition (the survey stops to measure): above these
+#: speeds the acquisition is refused (m/s for the base and the cable, rad/s for the rotation).
+STILL_SPEED = 0.005
+STILL_YAW_RATE = 0.02
+
+
+# ------------------------------------------------------------------------------ reading
+@dataclass
+class StreamData:
+    """One stream of a run file: times, metadata, attributes; the payload is read on demand."""
+
+    name: str
+    t_host_ns: np.ndarray
+    t_device: np.ndarray
+    metadata: list
+    attrs: dict
+    units: str
+    gaps: np.ndarray
+    view: object = field(repr=False, default=None)
+
+    def __len__(self) -> int:
+        return int(self.t_host_ns.size)
+
+    def payload(self, sel=slice(None)) -> np.ndarray:
+        """Payload rows ``sel`` (read from the file now)."""
+        return self.view.read("data", sel)
+
+
+@dataclass
+class Recording:
+    """A run file opened for processing (use as a context manager, or call :meth:`close`)."""
+
+    path: Path
+    metadata: dict
+    streams: dict
+    _run: object = field(repr=False, default=None)
+
+    def require(self, *names: str) -> None:
+        from .timebase import MissingStreamError
+        missing = [n for n in names if n not in self.streams]
+        if missing:
+            raise MissingStreamError(f"{self.path}: stream{'s' if len(missing) > 1 else ''} "
+                                     f"{', '.join(map(repr, missing))} missing from the recording "
+                                     f"(present: {', '.join(sorted(self.streams)) or 'none'})")
+
+    def __getitem__(self, name: str) -> StreamData:
+        self.require(name)
+        return self.streams[name]
+
+    def __contains__(self, name) -> bool:
+        return name in self.streams
+
+    def close(self) -> None:
+        if self._run is not None:
+            self._run.close()
+            self._run = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def read_recording(path) -> Recording:
+    """Open a run file (``run.h5`` or its run directory) and read every stream's times and metadata.
+
+    Raises
+    ------
+    acquisition.FormatError
+        Not a readable run file.
+    fusion.timebase.MissingStreamError
+        One of :data:`REQUIRED` is absent, or neither ``uvp_rf`` nor ``fmc`` is present.
+
+    Example
+    -------
+    >>> with read_recording("demo/run/run.h5") as rec:          # doctest: +SKIP
+    ...     print(len(rec["uvp_rf"]), rec["uvp_rf"].attrs["prf_hz"])
+    """
+    from acquisition import open_run
+
+    p = Path(path)
+    if p.is_dir():
+        p = p / "run.h5"
+    run = open_run(p)
+    try:
+        streams = {}
+        for name in run.streams:
+            v = run[name]
+            n = len(v)
+            off = v.read("meta_offsets")
+            blob = v.read("meta_json").tobytes()
+            meta = [json.loads(blob[off[i]:off[i + 1]]) if off[i + 1] > off[i] else {} for i in range(n)]
+            streams[name] = StreamData(name, v.read("t_host_ns").astype(np.int64), v.read("t_device"), meta,
+                                       json.loads(v.group.attrs.get("attrs_json", "{}")), v.units, v.gaps, v)
+        rec = Recording(p, run.metadata, streams, run)
+        rec.require(*REQUIRED)
+        if "uvp_rf" not in streams and "fmc" not in streams:
+            rec.require("uvp_rf")
+        return rec
+    except BaseException:
+        run.close()
+        raise
+
+
+# ------------------------------------------------------------------------------ alignment
+@dataclass
+class Alignment:
+    """Streams on the host clock: the pulser clock fit, latencies, pose / depth / angle tracks."""
+
+    clock: object                 # ClockFit of the pulser (None without RF streams)
+    vo_latency: object            # LatencyEstimate of vo_pose against wheel_odometry (or None)
+    base: object                  # se2 Track with covariance (fused, smoothed)
+    odometry: object              # se2 Track of the wheel odometry (smooth: the stillness check)
+    depth: object                 # linear Track with variance
+    depth_rate: object            # linear Track, m/s
+    yaw: object                   # angle Track
+    yaw_var: float
+    drum_disagreement: bool
+    times: dict
+
+
+def _pose_track(sd: StreamData, name, latency=0.0, max_gap=0.5):
+    from .timebase import Track
+    pay = sd.payload()
+    return Track(name, sd.t_host_ns - int(round(latency * 1e9)), pay[:, :3], kind="se2", max_gap=max_gap,
+                 variance=pay[:, 3:12].reshape(-1, 3, 3))
+
+
+def _smoothed(src, grid, window):
+    """The source with its step covariances averaged over ``window`` s.
+
+    Odometry and VO state a step's variance in proportion to the step's own length
+    (``k |ds|``); weighting each step by it favours the steps that came out short and biases
+    the fused path short (2 % on the demo's drives). The running mean keeps the stated
+    uncertainty per unit time but makes the weight independent of the step's own noise.
+    """
+    from scipy.ndimage import uniform_filter1d
+
+    from .estimation import IncrementSource
+    dt = float(np.median(np.diff(grid))) * 1e-9
+    n = max(1, int(round(window / dt)) | 1)
+    cov = uniform_filter1d(src.covariances, n, axis=0, mode="nearest") + np.eye(3) * 1e-14
+    return IncrementSource(src.name, src.increments, cov, src.valid)
+
+
+def align(rec: Recording, *, max_gap: float = 0.5, max_lag: float = 0.5, yaw_std: float = 1e-3,
+          cov_window: float = 1.0) -> Alignment:
+    """Put every stream on the host clock and build the pose, depth and angle tracks.
+
+    Parameters
+    ----------
+    rec : Recording
+    max_gap : float
+        Longest sample interval of a pose stream that may be interpolated across, s.
+    max_lag : float
+        Largest VO latency searched, s.
+    yaw_std : float
+        1-sigma of the rotation-unit angle, rad (encoder + mount play).
+    cov_window : float
+        Running-mean window of the step covariances of VO and odometry, s (see :func:`_smoothed`).
+
+    Returns
+    -------
+    Alignment
+    """
+    from .estimation import filter_depth, fuse_base_pose, source_from_track
+    from .timebase import Track, estimate_latency, fit_clock
+
+    times = {}
+    t0 = time.perf_counter()
+    clock = None
+    rf = [rec[n] for n in ("uvp_rf", "fmc") if n in rec and len(rec[n])]
+    if rf:
+        td = np.concatenate([s.t_device for s in rf])
+        th = np.concatenate([s.t_host_ns for s in rf])
+        if not np.all(np.isfinite(td)):
+            raise DataError("the RF records lack device times: the pulser clock cannot be fitted")
+        order = np.argsort(td)
+        clock = fit_clock(td[order], th[order], method="lower")
+    times["clock"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    odo = _pose_track(rec["wheel_odometry"], "wheel_odometry", max_gap=max_gap)
+    vo_sd = rec["vo_pose"]
+    vo_raw = vo_sd.payload()
+    lat = None
+    swing = float(np.ptp(odo.values[:, 0]))
+    if swing > 0.05:
+        t_o = odo.t_ns * 1e-9
+        lat = estimate_latency(t_o, odo.values[:, 0], vo_sd.t_host_ns * 1e-9, vo_raw[:, 0], max_lag=max_lag,
+                               resolution=5e-3, min_swing_a=0.05, min_swing_b=0.05)
+    vo = _pose_track(vo_sd, "vo_pose", latency=0.0 if lat is None else lat.lag, max_gap=max_gap)
+    times["latency"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    lo = max(odo.span_ns[0], vo.span_ns[0])
+    hi = min(odo.span_ns[1], vo.span_ns[1])
+    if hi <= lo:
+        raise DataError("vo_pose and wheel_odometry do not overlap in time: their clocks disagree or a "
+                        "stream is truncated")
+    grid = odo.t_ns[(odo.t_ns >= lo) & (odo.t_ns <= hi)]
+    # the grid must not cross a gap of either stream (those times stay unestimated and are refused)
+    from .timebase import GapError
+    ok = np.ones(grid.size, bool)
+    for tr in (odo, vo):
+        try:
+            tr.at(grid)
+        except GapError:
+            for i, tq in enumerate(grid):
+                try:
+                    tr.at(tq)
+                except GapError:
+                    ok[i] = False
+    grid = grid[ok]
+    srcs = [_smoothed(source_from_track(tr, grid), grid, cov_window) for tr in (vo, odo)]
+    est = fuse_base_pose(grid, srcs, start=tuple(vo.at(grid[0])))
+    base = est.track("base_pose", max_gap=max_gap)
+    times["base_pose"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    wd = rec["winch_depth"]
+    wp = wd.payload()
+    dep = filter_depth(wd.t_host_ns, wp[:, 0], drum=wp[:, 1])
+    depth = Track("winch_depth", dep.t_ns, dep.depth, kind="linear", max_gap=max_gap, variance=dep.variance)
+    rate = Track("winch_rate", dep.t_ns, dep.rate, kind="linear", max_gap=max_gap)
+    sy = rec["sensor_yaw"]
+    yaw = Track("sensor_yaw", sy.t_host_ns, sy.payload()[:, 0], kind="angle", max_gap=max_gap)
+    times["depth_yaw"] = time.perf_counter() - t0
+    return Alignment(clock, lat, base, odo, depth, rate, yaw, float(yaw_std) ** 2, dep.any_disagreement, times)
+
+
+def sensor_poses(al: Alignment, t_ns, *, window: float = 0.05):
+    """Pose, depth and angle (with variances) at each host time, or the reason it is refused.
+
+    Returns a list with, per time, either a dict ``pose (3,), pose_cov (3, 3), depth, depth_var,
+    angle, angle_var`` or a string (why the time cannot be placed: outside a stream, inside a
+    gap, or the sensor moving, i.e. streams whose clocks disagree).
+    """
+    from .timebase import GapError, OutOfSpanError
+    out = []
+    dt = int(window * 1e9)
+    for t in np.asarray(t_ns, np.int64).ravel():
+        try:
+            pose = al.base.at(t)
+            cov = al.base.variance_at(t)
+            d = float(al.depth.at(t))
+            dv = float(al.depth.variance_at(t))
+            a = float(al.yaw.at(t))
+            v_base = np.linalg.norm(al.odometry.at(t + dt)[:2] - al.odometry.at(t - dt)[:2]) / (2 * window)
+            v_cable = abs(float(al.depth_rate.at(t)))
+            w = abs(float(al.yaw.at(t + dt)) - float(al.yaw.at(t - dt))) / (2 * window)
+        except (OutOfSpanError, GapError) as exc:
+            out.append(f"cannot be placed: {exc}")
+            continue
+        if v_base > STILL_SPEED or v_cable > STILL_SPEED or w > STILL_YAW_RATE:
+            out.append(f"the sensor moved during the acquisition (base {v_base * 1e3:.1f} mm/s, cable "
+                       f"{v_cable * 1e3:.1f} mm/s, yaw {w:.3f} rad/s; the survey stops to measure, so the "
+                       "streams' clocks disagree): refused")
+            continue
+        out.append({"pose": pose, "pose_cov": cov, "depth": d, "depth_var": dv, "angle": a,
+                    "angle_var": al.yaw_var})
+    return out
+
+
+# ------------------------------------------------------------------------------ sensor-frame stages
+def _groups(sd: StreamData):
+    acq = np.array([m.get("acq", -1) for m in sd.metadata])
+    out = {}
+    for i, a in enumerate(acq):
+        out.setdefault(int(a), []).append(i)
+    return out
+
+
+def _probe(rec: Recording, sd: StreamData):
+    from ultrasound.array import load_probe
+    return load_probe(sd.attrs.get("probe", "rhinous-dual-4mhz"))
+
+
+def process_uvp(rec: Recording, al: Alignment, *, backend: str = "numba") -> list:
+    """Run the UVP chain on every ensemble of ``uvp_rf``.
+
+    Returns a list of dicts: ``acq`` (index), ``t_ns`` (host time of the ensemble's middle pulse,
+    from the pulser clock), ``line`` (:class:`ultrasound.uvp.MeasurementLine`), ``result``
+    (:class:`ultrasound.uvp.LineResult`, sensor frame), ``subarray``, ``station``.
+    """
+    from ultrasound.uvp import MeasurementLine, process_line
+
+    if "uvp_rf" not in rec:
+        return []
+    sd = rec["uvp_rf"]
+    probe = _probe(rec, sd)
+    fs, prf, c = sd.attrs["fs_hz"], sd.attrs["prf_hz"], sd.attrs["c_m_s"]
+    t0 = sd.attrs.get("t0_s", 0.0)
+    out = []
+    for acq, idx in sorted(_groups(sd).items()):
+        meta = [sd.metadata[i] for i in idx]
+        m0 = meta[0]
+        n_exp = int(m0.get("n_pulses", len(idx)))
+        pulses = [m["pulse"] for m in meta]
+        if len(idx) != n_exp or pulses != list(range(n_exp)):
+            out.append({"acq": acq, "refused": f"ensemble {acq} has {len(idx)} of {n_exp} pulses "
+                        "(records lost or out of order): refused"})
+            continue
+        td = sd.t_device[idx]
+        if np.any(np.abs(np.diff(td) - 1.0 / prf) > 0.05 / prf):
+            out.append({"acq": acq, "refused": f"ensemble {acq}: pulse times are not uniform at the PRF"})
+            continue
+        rf = sd.payload(slice(idx[0], idx[-1] + 1)).astype(np.float32)
+        rf *= np.array([m["scale"] for m in meta], np.float32)[:, None, None]
+        ln = m0["line"]
+        line = MeasurementLine(probe.subarray(m0["subarray"]), theta=m0["theta"], first_gate=ln["first_gate"],
+                               gate_spacing=ln["gate_spacing"], gate_length=ln["gate_length"], n_gates=ln["n_gates"])
+        n_p = rf.shape[0]
+        res = process_line(rf, line, prf=prf, c=c, fs=fs, t0=t0, cutoff=max(1.0, 0.45 * prf / n_p), backend=backend)
+        t_mid = al.clock.to_host_ns(td[len(td) // 2]) if al.clock is not None else sd.t_host_ns[idx[len(idx) // 2]]
+        out.append({"acq": acq, "t_ns": int(t_mid), "line": line, "result": res, "subarray": m0["subarray"],
+                    "station": m0.get("station", -1)})
+    return out
+
+
+def process_fmc(rec: Recording, al: Alignment, *, backend: str = "numba", lateral_step=None,
+                depth_step=None, half_width=None) -> list:
+    """TFM (envelope, coherence-weighted) of every full-matrix capture of ``fmc``.
+
+    The image spans ``half_width`` m either side of the sub-array centre (default the stream's
+    ``image_half_width_m``, else 12 mm: about the 17.5 mm aperture, beyond which the sparse
+    7-element array's side and grating lobes of a bright echo dominate) and the recorded ranges.
+
+    Returns a list of dicts: ``acq``, ``t_ns``, ``subarray``, ``image`` (n_depth, n_lateral),
+    ``grid`` (n_depth, n_lateral, 3) sensor-frame pixel positions, m.
+    """
+    from ultrasound.imaging import tfm
+
+    if "fmc" not in rec:
+        return []
+    sd = rec["fmc"]
+    probe = _probe(rec, sd)
+    fs, c, t0 = sd.attrs["fs_hz"], sd.attrs["c_m_s"], sd.attrs.get("t0_s", 0.0)
+    n = sd.view.data.shape[-1]
+    out = []
+    for i, m in enumerate(sd.metadata):
+        sub = probe.subarray(m["subarray"])
+        lam = sub.wavelength(c)
+        r_lo = max(0.005, c * t0 / 2 + 2e-3)
+        r_hi = c * (t0 + n / fs) / 2 - 3e-3
+        hw = float(half_width if half_width is not None else sd.attrs.get("image_half_width_m", 0.012))
+        lat = np.arange(-hw, hw + 1e-12, lateral_step or lam / 2)
+        dep = np.arange(r_lo, r_hi, depth_step or lam / 4)
+        grid = sub.plane_grid(lat, dep)
+        data = sd.payload(i).astype(np.float32) * np.float32(m["scale"])
+        env = tfm(data, sub, grid, c=c, fs=fs, t0=t0, envelope=True, coherence=True, backend=backend)
+        t = al.clock.to_host_ns(sd.t_device[i]) if al.clock is not None else sd.t_host_ns[i]
+        out.append({"acq": int(m.get("acq", i)), "t_ns": int(t), "subarray": m["subarray"], "image": env,
+                    "grid": grid, "station": m.get("station", -1), "slab": float(sd.attrs.get("slab_m", 1.5e-3))})
+    return out
+
+
+# ------------------------------------------------------------------------------ world-frame products
+def _place(chain, items, poses):
+    """Pair sensor-frame items with their pose dicts; split off the refused ones."""
+    placed, refused = [], []
+    for it, ps in zip(items, poses):
+        if isinstance(ps, str):
+            refused.append({"acq": it["acq"], "reason": ps})
+        else:
+            placed.append((it, ps))
+    return placed, refused
+
+
+def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.01):
+    """World-frame components of every placed UVP line, the outlet fit and the gridded field.
+
+    Parameters
+    ----------
+    uvp : list
+        From :func:`process_uvp` (refused entries are skipped).
+    poses : list
+        One entry per ``uvp`` item: the dict of :func:`sensor_poses` or a refusal string.
+    chain : fusion.frames.FrameChain
+    component : {"principal", "axial"}
+        Which measured component goes into the fit (the sparse seed probe determines the
+        principal one; see ``docs/uvp.md``).
+    model : {"wall", "point"}
+
+    Returns
+    -------
+    dict with ``data`` (LeakData), ``fit`` (SinkFit), ``grid`` (FlowGrid), ``refused`` (list)
+    """
+    from .leak import concat, fit_sink, from_line_result, grid_flow
+
+    placed, refused = _place(chain, uvp, poses)
+    datas = []
+    for it, ps in placed:
+        res = it["result"]
+        origin, R = chain.sensor_pose(ps["pose"], ps["depth"], ps["angle"])
+        _, cov = chain.to_world_cov(res.centroids, ps["pose"], ps["depth"], ps["angle"], pose_cov=ps["pose_cov"],
+                                    depth_var=ps["depth_var"], angle_var=ps["angle_var"])
+        try:
+            datas.append(from_line_result(res, R, origin, position_cov=cov, group=it["acq"], component=component))
+        except DataError as exc:
+            refused.append({"acq": it["acq"], "reason": f"no usable gate: {exc}"})
+    if not datas:
+        raise DataError("no UVP acquisition could be placed in the world: "
+                        + "; ".join(f"{r['acq']}: {r['reason']}" for r in refused[:3]))
+    data = concat(datas)
+    fit = fit_sink(data, model=model, level=level)
+    grid = grid_flow(data, 0.02, top_view=True)
+    return {"data": data, "fit": fit, "grid": grid, "refused": refused}
+
+
+#: Isosurface level of the debris map as a fraction of the robust maximum: -10 dB. The sparse
+#: seed probe (7 elements at 6.8 wavelengths pitch) leaves grating and side lobes of a bright
+#: facet at -12 to -18 dB beside it even with the coherence factor; at the -20 dB default of
+#: :func:`fusion.debris.surface_level` they become surface (5 mm accuracy 0.79 on the quick
+#: survey, 0.98 at -10 dB with unchanged completeness).
+LEVEL_FRACTION = 0.3
+
+
+def debris_products(fmc, poses, chain, *, truth=None, c=None, views_truth=None, spacing=1e-3,
+                    level_fraction=LEVEL_FRACTION):
+    """Compound every placed TFM image into the world voxel grid; surface; scores against a truth.
+
+    ``truth`` is ``(points, normals)`` of the truth surface and ``views_truth`` the
+    :class:`fusion.debris.View` of each image at its true pose (completeness is computed against
+    the part they insonify); both optional.
+    """
+    from .debris import debris_map, image_weight
+
+    placed, refused = _place(chain, fmc, poses)
+    if not placed:
+        raise DataError("no TFM image could be placed in the world: "
+                        + "; ".join(f"{r['acq']}: {r['reason']}" for r in refused[:3]))
+    imgs, pix, w = [], [], []
+    for it, ps in placed:
+        g = it["grid"]
+        centre = g[g.shape[0] // 2, g.shape[1] // 2]
+        _, cov = chain.to_world_cov(centre, ps["pose"], ps["depth"], ps["angle"], pose_cov=ps["pose_cov"],
+                                    depth_var=ps["depth_var"], angle_var=ps["angle_var"])
+        imgs.append(it["image"])
+        pix.append(chain.to_world(g, ps["pose"], ps["depth"], ps["angle"]))
+        w.append(image_weight(None, cov, resolution=spacing))
+    views = None
+    if views_truth is not None:
+        placed_acq = {it["acq"] for it, _ in placed}
+        views = [v for a, v in views_truth if a in placed_acq]
+    m = debris_map(imgs, pix, w, spacing=spacing, truth=truth, views=views, c=c, level_fraction=level_fraction)
+    return {"map": m, "refused": refused, "n_images": len(imgs)}
+
+
+# ------------------------------------------------------------------------------ the whole run
+def _truth(run_dir: Path):
+    f = run_dir / "truth.npz"
+    if not f.exists():
+        return None
+    with np.load(f) as z:
+        return {k: z[k] for k in z.files}
+
+
+def _true_poses(truth, items):
+    """Exact poses (dicts as :func:`sensor_poses`, zero variances) of acquisitions from the truth."""
+    index = {int(a): k for k, a in enumerate(truth["acq_index"])}
+    out = []
+    for it in items:
+        k = index.get(int(it["acq"]))
+        if k is None:
+            out.append("no truth for this acquisition")
+            continue
+        out.append({"pose": truth["acq_base"][k], "pose_cov": np.eye(3) * 1e-14, "depth": float(truth["acq_cable"][k]),
+                    "depth_var": 1e-14, "angle": float(truth["acq_yaw"][k]), "angle_var": 1e-14})
+    return out
+
+
+def _fit_summary(fit, truth_outlet):
+    s = {"detected": bool(fit.detected), "outlet_m": fit.outlet.tolist(), "q_m3_s": float(fit.q),
+         "q_l_min": float(fit.q) * 6e4, "q_std_l_min": float(fit.q_std) * 6e4, "z_q": float(fit.z_q),
+         "p_wald": float(fit.p_wald), "p_lr": float(fit.p_lr), "background_m_s": fit.background.tolist(),
+         "sigma_axes_mm": (np.asarray(fit.axes) * 1e3).tolist(),
+         "sigma_xyz_mm": (np.sqrt(np.maximum(np.diag(fit.outlet_cov), 0.0)) * 1e3).tolist(),
+         "n_rows": int(fit.n_rows), "chi2_per_dof": float(fit.chi2 / max(fit.dof, 1))}
+    if truth_outlet is not None:
+        err = fit.outlet - truth_outlet
+        s["error_mm"] = float(np.linalg.norm(err) * 1e3)
+        s["error_xyz_mm"] = (err * 1e3).tolist()
+        s["mahalanobis_3d"] = fit.mahalanobis(truth_outlet)
+        cxy = np.asarray(fit.outlet_cov)[:2, :2]
+        dxy = err[:2]
+        s["mahalanobis_xy"] = float(math.sqrt(max(dxy @ np.linalg.pinv(cxy, hermitian=True) @ dxy, 0.0)))
+        # the top-view ellipse of the leak-map PNG: the x-y marginal at 2 sigma
+        s["within_2_sigma"] = bool(s["mahalanobis_xy"] <= 2.0)
+    return s
+
+
+def process_run(run, out, *, frames=DEFAULT_FRAMES, backend: str = "numba", progress=None,
+                exact_poses: bool = True) -> dict:
+    """Process a recording end to end and write the products into ``out``.
+
+    Parameters
+    ----------
+    run : path
+        ``run.h5`` or its run directory (a ``truth.npz`` beside it enables the error figures).
+    out : path
+        Output folder: ``products.h5`` (leak map and debris map), ``leak_map.png``,
+        ``leak_gates.vtp``, ``leak_grid.vtp``, ``debris_volume.vti``, ``debris_surface.vtp``,
+        ``debris_surface.png``.
+    frames : str
+        Frame-chain TOML (:func:`fusion.frames.load_frame_chain`).
+    backend : {"numba", "numpy"}
+    progress : callable, optional
+    exact_poses : bool
+        With a truth, also map the same sensor-frame results with the exact poses.
+
+    Returns
+    -------
+    dict
+        The summary (also the ``process`` part of ``summary.json``).
+    """
+    from .frames import load_frame_chain
+
+    say = progress or (lambda m: None)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    times = {}
+    chain = load_frame_chain(frames)
+    t0 = time.perf_counter()
+    rec = read_recording(run)
+    times["read"] = time.perf_counter() - t0
+    summary = {"run": str(rec.path), "frames": str(frames)}
+    c = next((float(rec[n].attrs["c_m_s"]) for n in ("fmc", "uvp_rf") if n in rec), None)
+    truth = _truth(rec.path.parent)
+    try:
+        say(f"aligning {len(rec.streams)} streams ({', '.join(sorted(rec.streams))})")
+        t0 = time.perf_counter()
+        al = align(rec)
+        times["align"] = time.perf_counter() - t0
+        summary["alignment"] = {
+            "pulser_clock": None if al.clock is None else {"offset_s": al.clock.offset, "drift": al.clock.drift,
+                                                           "jitter_s": al.clock.residual_std},
+            "vo_latency_s": None if al.vo_latency is None else al.vo_latency.lag,
+            "drum_roller_disagreement": al.drum_disagreement}
+        say("UVP: flow estimation per ensemble")
+        t0 = time.perf_counter()
+        uvp = process_uvp(rec, al, backend=backend)
+        times["uvp"] = time.perf_counter() - t0
+        say("TFM: imaging per full-matrix capture")
+        t0 = time.perf_counter()
+        fmc = process_fmc(rec, al, backend=backend)
+        times["tfm"] = time.perf_counter() - t0
+    finally:
+        rec.close()
+    refused = [{"acq": u["acq"], "reason": u["refused"]} for u in uvp if "refused" in u]
+    uvp = [u for u in uvp if "refused" not in u]
+
+    t0 = time.perf_counter()
+    uvp_poses = sensor_poses(al, [u["t_ns"] for u in uvp])
+    fmc_poses = sensor_poses(al, [f["t_ns"] for f in fmc])
+    times["poses"] = time.perf_counter() - t0
+    h5 = out / "products.h5"
+    tmp_h5 = out / "products.h5.partial"
+    if tmp_h5.exists():
+        tmp_h5.unlink()
+    truth_outlet = None if truth is None else truth["outlet"]
+    if uvp:
+        say(f"leak map: {len(uvp)} UVP lines in the world frame, outlet fit")
+        t0 = time.perf_counter()
+        lk = leak_map(uvp, uvp_poses, chain)
+        times["leak_fit"] = time.perf_counter() - t0
+        summary["leak"] = _fit_summary(lk["fit"], truth_outlet)
+        summary["leak"]["lines"] = len(uvp)
+        refused += lk["refused"]
+        if truth is not None and exact_poses:
+            ex = leak_map(uvp, _true_poses(truth, uvp), chain)
+            summary["leak_exact_poses"] = _fit_summary(ex["fit"], truth_outlet)
+        t0 = time.perf_counter()
+        _write_leak(out, tmp_h5, lk, truth_outlet)
+        times["leak_products"] = time.perf_counter() - t0
+    if fmc:
+        say(f"debris map: compounding {len(fmc)} TFM images")
+        t0 = time.perf_counter()
+        tr = views = None
+        if truth is not None:
+            tr, views = _debris_truth(truth, fmc, chain, al)
+        db = debris_products(fmc, fmc_poses, chain, truth=tr, c=c, views_truth=views)
+        times["debris"] = time.perf_counter() - t0
+        summary["debris"] = _debris_summary(db)
+        refused += db["refused"]
+        if truth is not None and exact_poses:
+            dx = debris_products(fmc, _true_poses(truth, fmc), chain, truth=tr, c=c, views_truth=views)
+            summary["debris_exact_poses"] = _debris_summary(dx)
+        t0 = time.perf_counter()
+        from .debris import write_products
+        tank = None
+        if truth is not None:
+            tank = _tank_bounds(rec.metadata)
+        files = write_products(out, db["map"], h5_path=tmp_h5, tank_bounds=tank,
+                               truth_points=None if tr is None else tr[0])
+        summary["debris"]["renderer"] = files.get("renderer")
+        times["debris_products"] = time.perf_counter() - t0
+    if tmp_h5.exists():
+        import h5py
+        with h5py.File(tmp_h5, "a") as f:
+            f.attrs["schema"] = "rhinous.products"
+            f.attrs["schema_version"] = 1
+            f.attrs["run"] = str(rec.path)
+            f.attrs["summary_json"] = json.dumps(_jsonable(summary))
+        tmp_h5.replace(h5)
+    summary["refused"] = refused
+    summary["times_s"] = times
+    return _jsonable(summary)
+
+
+
+def _tank_bounds(meta):
+    sv = (meta.get("metadata") or {}).get("survey")
+    if not sv:
+        return None
+    (sx, sy), (cx, cy) = sv["tank_size"], sv["tank_centre"]
+    return (cx - sx / 2, cx + sx / 2, cy - sy / 2, cy + sy / 2, sv["floor_z"], 0.0)
+
+
+def _debris_truth(truth, fmc, chain, al):
+    """Truth surface samples and, per image, the View at its true pose (for the insonified part)."""
+    from ultrasound.array import load_probe
+
+    from .debris import View, truth_samples
+    tp, tn = truth_samples(truth["debris_vertices"], truth["debris_faces"], spacing=1e-3)
+    probe = load_probe(chain.probe_name)
+    exact = _true_poses(truth, fmc)
+    views = []
+    for it, ps in zip(fmc, exact):
+        if isinstance(ps, str):
+            continue
+        origin, R = chain.sensor_pose(ps["pose"], ps["depth"], ps["angle"])
+        px = chain.to_world(it["grid"], ps["pose"], ps["depth"], ps["angle"])
+        views.append((it["acq"], View(probe.subarray(it["subarray"]), R, origin, px, it["slab"])))
+    return (tp, tn), views
+
+
+def _debris_summary(db):
+    m = db["map"]
+    s = m.summary()
+    s["images"] = db["n_images"]
+    return s
+
+
+def _write_leak(out, h5, lk, truth_outlet):
+    from .leak import save_leak_png, write_gates_vtp, write_grid_vtp, write_leak_hdf5
+    save_leak_png(out / "leak_map.png", lk["grid"], lk["data"], lk["fit"], truth=truth_outlet,
+                  title="Leak map (top view): UVP components, outlet estimate with 1- and 2-sigma ellipses")
+    write_gates_vtp(out / "leak_gates.vtp", lk["data"])
+    write_grid_vtp(out / "leak_grid.vtp", lk["grid"])
+    write_leak_hdf5(h5, lk["data"], lk["grid"], lk["fit"], truth=truth_outlet)
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.floating, float)):
+        v = float(x)
+        return v if math.isfinite(v) else None
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (np.bool_,)):
+        return bool(x)
+    return x

@@ -1,0 +1,696 @@
+"""The simulated tank survey behind ``rhinous demo``: scene, robot drive, winch, acquisition, recording.
+
+:func:`run_survey` plays a survey configured in TOML (``fusion/configs/demo/survey.toml``;
+:func:`load_survey`) on the project's simulated robots and writes a real recording with
+:class:`acquisition.Recorder`, plus the ground truth beside it:
+
+* the scene in the world frame (the grating floor, x forward, y left, z up; origin at the
+  robot's start pose): a tank with an outlet at the centre of its bottom through which
+  ``q`` m^3/s leave (:class:`ultrasound.simulate.WallSink` plus the pump's uniform return
+  current), and a rugged slug (:func:`ultrasound.simulate.debris_slug`) resting on the floor;
+* the robot (:class:`robots.sim.BaseSim`, emulated EPOS2 drives, real odometry) drives on the
+  grating to each station; a VO-like pose stream (distance scale error, heading random walk,
+  white noise, growing covariance) is derived from its true path;
+* at each station the rotation unit aligns the sensor with the lattice opening and the winch
+  lowers it (:func:`robots.winch.lower_through_lattice` on :class:`robots.sim.WinchSim`);
+  below the grating the sensor turns to each survey yaw and depth and acquires UVP pulse
+  ensembles (one measurement line per steering angle, :func:`ultrasound.simulate.ensemble`
+  with the flow field carried into the sensor frame) and full-matrix captures for TFM
+  (:func:`ultrasound.simulate.full_matrix` of the slug's surface within the sub-array's
+  insonified slice), then it comes back up before the robot moves on;
+* every record carries the host monotonic time (simulated: ``HOST_T0_NS`` + simulated time);
+  the RF records also carry the pulser's own clock (offset and drift) and arrive with a
+  random transport delay.
+
+Streams (payloads; all with units in the stream attributes):
+
+``uvp_rf``          int16 (7, n) counts, one record per pulse; metadata: acquisition index,
+                    pulse, sub-array, steering angle, gates, counts scale.
+``fmc``             int16 (7, 7, n) counts, one full-matrix capture per record.
+``vo_pose``         float64 (12,): x, y, theta (m, m, rad) then the 3 x 3 covariance.
+``wheel_odometry``  float64 (12,): as :meth:`robots.base.RhinoBase.pose_record`.
+``winch_depth``     float64 (2,): roller depth, drum length (m), as ``Winch.depth_record``.
+``sensor_yaw``      float64 (2,): unwrapped, wrapped (rad), as ``RotationUnit.angle_record``
+                    (about the cable, z down).
+
+The truth is written to ``truth.npz`` + ``truth.json`` in the run directory: outlet, flow
+rate and current, the slug mesh, the surface samples each capture insonified (world frame),
+and per acquisition the true base pose, cable length and yaw.
+
+Simplifications (stated, not hidden): the RF comes from the forward model directly (the
+embedded :class:`acquisition.SimulatedArrayDevice` moves particles at one uniform velocity
+and fires delay laws, not full-matrix captures), in the same int16 record form; the tank
+floor is anechoic in the captures (only the slug echoes); each station is at a lattice
+opening's centre.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from ultrasound.config import TomlChecker, read_toml
+from ultrasound.errors import ConfigError, ParameterError
+
+__all__ = ["SurveyConfig", "Station", "load_survey", "run_survey", "sensor_pose", "SurveyResult",
+           "HOST_T0_NS", "STREAMS", "debris_mesh"]
+
+#: Host monotonic time of simulated time 0, ns (an arbitrary, realistic-looking origin).
+HOST_T0_NS = 5_000_000_000_000
+#: The streams a survey recording holds.
+STREAMS = ("uvp_rf", "fmc", "vo_pose", "wheel_odometry", "winch_depth", "sensor_yaw")
+
+_CONFIGS = resources.files("fusion") / "configs" / "demo"
+
+
+@dataclass(frozen=True)
+class Station:
+    """One stop of the robot: winch exit (world x, y, m), depths (m), yaws (rad), what to acquire."""
+
+    exit: tuple
+    depths: tuple
+    yaws: tuple
+    flow: bool = False
+    fmc: tuple = ()
+
+
+@dataclass
+class SurveyConfig:
+    """A validated survey (see :func:`load_survey`); every length in m, angle in rad."""
+
+    name: str
+    source: str
+    seed: int
+    water_temperature: float
+    tank_size: tuple
+    tank_centre: tuple
+    floor_z: float
+    q: float
+    background: tuple
+    outlet_radius: float
+    debris_size: tuple
+    debris_centre: tuple
+    debris_roughness: float
+    debris_seed: int
+    exit_offset: tuple
+    mount_offset: tuple
+    true_wheel_diameter: float
+    true_roller_diameter: float
+    acquisition: dict
+    errors: dict
+    stations: list = field(default_factory=list)
+
+    @property
+    def c(self) -> float:
+        from ultrasound.medium import sound_speed_water
+        return float(sound_speed_water(self.water_temperature))
+
+    @property
+    def outlet(self) -> np.ndarray:
+        """The outlet (centre of the tank bottom), world frame, m."""
+        return np.array([self.tank_centre[0], self.tank_centre[1], self.floor_z])
+
+    def to_dict(self) -> dict:
+        d = {k: v for k, v in self.__dict__.items() if k != "stations"}
+        d["stations"] = [s.__dict__ for s in self.stations]
+        return json.loads(json.dumps(d))
+
+
+def load_survey(name_or_path="survey") -> SurveyConfig:
+    """Load and check a survey TOML (shipped names: ``survey``, ``survey-quick``).
+
+    Raises
+    ------
+    ConfigError
+        Naming the file, table, key and the allowed range.
+
+    Example
+    -------
+    >>> cfg = load_survey("survey-quick")
+    >>> cfg.tank_size, round(cfg.q * 60e3, 3), len(cfg.stations) > 0
+    ((1.16, 0.72), 14.0, True)
+    """
+    doc, where = read_toml(name_or_path, _CONFIGS, what="survey", label=None)
+    ck = TomlChecker(where)
+    ck.known(doc, "", {"survey", "tank", "flow", "debris", "rig", "acquisition", "errors", "station"})
+    sv, tk, fl, db = (ck.table(doc, s) for s in ("survey", "tank", "flow", "debris"))
+    rg, aq, er = (ck.table(doc, s) for s in ("rig", "acquisition", "errors"))
+    ck.known(sv, "survey", {"name", "seed", "water_temperature"})
+    ck.known(tk, "tank", {"size", "centre", "floor_z"})
+    ck.known(fl, "flow", {"q", "background", "outlet_radius"})
+    ck.known(db, "debris", {"size", "centre", "roughness", "seed"})
+    ck.known(rg, "rig", {"exit_offset", "mount_offset", "true_wheel_diameter", "true_roller_diameter"})
+
+    def pair(t, sect, key, lo, hi):
+        v = t.get(key)
+        if not (isinstance(v, list) and len(v) == 2 and all(
+                isinstance(x, (int, float)) and not isinstance(x, bool) and lo <= x <= hi for x in v)):
+            raise ck.err(f"[{sect}] {key}", f"= {v!r} must be 2 numbers in [{lo:g}, {hi:g}] m")
+        return tuple(float(x) for x in v)
+
+    cfg = SurveyConfig(
+        name=ck.string(sv, "survey", "name", default="survey"), source=where,
+        seed=ck.number(sv, "survey", "seed", int, 0, 2**31 - 1, 0),
+        water_temperature=ck.number(sv, "survey", "water_temperature", float, 0.0, 95.0, 20.0, "degC"),
+        tank_size=pair(tk, "tank", "size", 0.1, 20.0), tank_centre=pair(tk, "tank", "centre", -20.0, 20.0),
+        floor_z=ck.number(tk, "tank", "floor_z", float, -3.8, -0.05, None, "m"),
+        q=ck.number(fl, "flow", "q", float, 0.0, 0.1, None, "m^3/s"),
+        background=tuple(ck.vec3(fl, "flow", "background", 1.0, (0.0, 0.0, 0.0))),
+        outlet_radius=ck.number(fl, "flow", "outlet_radius", float, 1e-3, 0.1, 5e-3, "m"),
+        debris_size=tuple(ck.vec3(db, "debris", "size", 1.0)),
+        debris_centre=pair(db, "debris", "centre", -20.0, 20.0),
+        debris_roughness=ck.number(db, "debris", "roughness", float, 0.0, 0.01, 2e-3, "m"),
+        debris_seed=ck.number(db, "debris", "seed", int, 0, 2**31 - 1, 0),
+        exit_offset=tuple(ck.vec3(rg, "rig", "exit_offset", 2.0)),
+        mount_offset=tuple(ck.vec3(rg, "rig", "mount_offset", 0.5)),
+        true_wheel_diameter=ck.number(rg, "rig", "true_wheel_diameter", float, 0.05, 1.0, 0.3, "m"),
+        true_roller_diameter=ck.number(rg, "rig", "true_roller_diameter", float, 0.005, 0.5, 0.04, "m"),
+        acquisition={}, errors={})
+    if any(s <= 0 for s in cfg.debris_size):
+        raise ck.err("[debris] size", f"= {list(cfg.debris_size)} must be 3 positive lengths in m")
+    a = {
+        "probe": ck.string(aq, "acquisition", "probe", default="rhinous-dual-4mhz"),
+        "fs": ck.number(aq, "acquisition", "fs", float, 2e6, 200e6, 16e6, "Hz"),
+        "prf": ck.number(aq, "acquisition", "prf", float, 10.0, 20e3, 1e3, "Hz"),
+        "n_pulses": ck.number(aq, "acquisition", "n_pulses", int, 8, 4096, 64),
+        "density": ck.number(aq, "acquisition", "density", float, 1e6, 1e11, 2e8, "1/m^3"),
+        "snr_db": ck.number(aq, "acquisition", "snr_db", float, -10.0, 120.0, 20.0, "dB"),
+        "first_gate": ck.number(aq, "acquisition", "first_gate", float, 5e-3, 1.0, 0.03, "m"),
+        "gate_spacing": ck.number(aq, "acquisition", "gate_spacing", float, 2e-4, 0.1, 4e-3, "m"),
+        "gate_length": ck.number(aq, "acquisition", "gate_length", float, 2e-4, 0.1, 3e-3, "m"),
+        "fmc_fs": ck.number(aq, "acquisition", "fmc_fs", float, 2e6, 200e6, 20e6, "Hz"),
+        "fmc_snr_db": ck.number(aq, "acquisition", "fmc_snr_db", float, -10.0, 120.0, 30.0, "dB"),
+        "fmc_slab": ck.number(aq, "acquisition", "fmc_slab", float, 2e-4, 0.02, 1.5e-3, "m"),
+        "fmc_half_width": ck.number(aq, "acquisition", "fmc_half_width", float, 5e-3, 0.2, 0.03, "m"),
+        "fmc_image_half_width": ck.number(aq, "acquisition", "fmc_image_half_width", float, 2e-3, 0.2, 0.012, "m"),
+    }
+    ck.known(aq, "acquisition", set(a) | {"thetas"})
+    th = aq.get("thetas", [0.0])
+    if not (isinstance(th, list) and th and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                 and abs(x) <= 0.6 for x in th)):
+        raise ck.err("[acquisition] thetas", f"= {th!r} must be a non-empty list of angles in [-0.6, 0.6] rad")
+    a["thetas"] = [float(x) for x in th]
+    cfg.acquisition = a
+    e = {
+        "vo_scale": ck.number(er, "errors", "vo_scale", float, -0.2, 0.2, 0.0),
+        "vo_heading_walk": ck.number(er, "errors", "vo_heading_walk", float, 0.0, 0.5, 0.0, "rad/sqrt(m)"),
+        "vo_noise": ck.number(er, "errors", "vo_noise", float, 0.0, 0.1, 0.0, "m/sqrt(m)"),
+        "vo_rate": ck.number(er, "errors", "vo_rate", float, 1.0, 200.0, 20.0, "Hz"),
+        "pose_rate": ck.number(er, "errors", "pose_rate", float, 1.0, 500.0, 20.0, "Hz"),
+        "device_clock_offset": ck.number(er, "errors", "device_clock_offset", float, -1e6, 1e6, 0.0, "s"),
+        "device_clock_drift": ck.number(er, "errors", "device_clock_drift", float, -1e-3, 1e-3, 0.0),
+    }
+    ck.known(er, "errors", set(e) | {"host_latency"})
+    e["host_latency"] = pair(er, "errors", "host_latency", 0.0, 1.0) if "host_latency" in er else (0.0, 0.0)
+    if e["host_latency"][1] < e["host_latency"][0]:
+        raise ck.err("[errors] host_latency", f"= {list(e['host_latency'])} must be [min, max] with min <= max")
+    cfg.errors = e
+    sts = doc.get("station", [])
+    if not isinstance(sts, list) or not sts:
+        raise ck.err("[[station]]", "must be a non-empty list of tables")
+    for i, t in enumerate(sts):
+        sect = f"station {i}"
+        ck.known(t, sect, {"exit", "depths", "yaws", "flow", "fmc"})
+        deps, yaws = t.get("depths"), t.get("yaws")
+        if not (isinstance(deps, list) and deps and all(
+                isinstance(x, (int, float)) and 0.01 <= x <= 3.8 for x in deps)):
+            raise ck.err(f"[{sect}] depths", f"= {deps!r} must be a non-empty list of depths in [0.01, 3.8] m")
+        if not (isinstance(yaws, list) and yaws and all(
+                isinstance(x, (int, float)) and abs(x) <= 720 for x in yaws)):
+            raise ck.err(f"[{sect}] yaws", f"= {yaws!r} must be a non-empty list of angles in [-720, 720] deg")
+        fmc = t.get("fmc", [])
+        if not (isinstance(fmc, list) and all(s in ("upper", "lower") for s in fmc)):
+            raise ck.err(f"[{sect}] fmc", f"= {fmc!r} must list sub-arrays 'upper' / 'lower'")
+        flow = t.get("flow", False)
+        if not isinstance(flow, bool):
+            raise ck.err(f"[{sect}] flow", f"= {flow!r} must be true or false")
+        st = Station(pair(t, sect, "exit", -20.0, 20.0), tuple(float(d) for d in deps),
+                     tuple(math.radians(float(y)) for y in yaws), flow, tuple(fmc))
+        for d in st.depths:
+            if -d <= cfg.floor_z + 0.02:
+                raise ck.err(f"[{sect}] depths", f"= {d} m puts the sensor within 20 mm of the tank floor "
+                             f"(z = {cfg.floor_z} m); the sensor must stay above z = {cfg.floor_z + 0.02:g} m")
+        cfg.stations.append(st)
+    return cfg
+
+
+# ------------------------------------------------------------------------------ geometry (truth)
+def _rz(phi: float) -> np.ndarray:
+    c, s = math.cos(phi), math.sin(phi)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+#: Sensor axes in the rotation-unit frame: the face looks down (sensor x = -z), the upper
+#: sub-array's axis (sensor y) is the rotation unit's x.
+R_SENSOR_IN_ROT = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]])
+
+
+def sensor_pose(cfg: SurveyConfig, base_pose, depth: float, yaw: float) -> tuple[np.ndarray, np.ndarray]:
+    """World rotation and origin of the sensor frame: ``p_world = R @ p_sensor + t``.
+
+    The chain of the simulated rig (the truth the processing is checked against): the
+    base at ``(x, y, theta)``; the rotation unit at ``exit_offset`` on the base, lowered by
+    ``depth`` (the cable hangs vertically); its yaw turns about the cable pointing *down*
+    (the robots' convention, so +yaw is clockwise seen from above); the sensor at
+    ``mount_offset`` in the rotation-unit frame, face down.
+
+    Example
+    -------
+    >>> cfg = load_survey("survey-quick")
+    >>> R, t = sensor_pose(cfg, (0.0, 0.0, 0.0), 0.5, 0.0)
+    >>> np.round(R @ [1.0, 0.0, 0.0], 6).tolist(), np.round(t, 4).tolist()
+    ([0.0, 0.0, -1.0], [0.325, 0.0, -0.5])
+    """
+    x, y, th = (float(v) for v in base_pose)
+    rb = _rz(th)
+    ex = np.array([x, y, 0.0]) + rb @ np.asarray(cfg.exit_offset)
+    rot_origin = ex - np.array([0.0, 0.0, float(depth)])
+    rr = rb @ _rz(-float(yaw))
+    return rr @ R_SENSOR_IN_ROT, rot_origin + rr @ np.asarray(cfg.mount_offset)
+
+
+def debris_mesh(cfg: SurveyConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The slug's closed mesh in the world frame (long side along x, resting on the floor)."""
+    from ultrasound.simulate import debris_slug
+    v, f = debris_slug(size=cfg.debris_size, position=(0.0, 0.0, 0.0), roughness=cfg.debris_roughness,
+                       seed=cfg.debris_seed)
+    v = v + np.array([cfg.debris_centre[0], cfg.debris_centre[1], cfg.floor_z - v[:, 2].min()])
+    return v, f
+
+
+# ------------------------------------------------------------------------------ simulated rig
+class _Sampler:
+    """A plant on the simulation clock: records the truth and the pose streams at fixed rates."""
+
+    def __init__(self, survey, base_sim, winch_sim):
+        self.s = survey
+        self.base_sim, self.winch_sim = base_sim, winch_sim
+        self.dt = 1.0 / survey.cfg.errors["pose_rate"]
+        self.next = 0.0
+        self.rows = []          # t, truth x y th, cable, yaw, odo(12), roller, drum, yaw_meas
+        w = winch_sim
+        self._drum0 = w.drum_emu.position_qc
+        self._rot0 = None
+
+    def advance_to(self, t: float) -> None:
+        while t >= self.next - 1e-12:
+            self._sample(self.next)
+            self.next += self.dt
+
+    def _sample(self, t):
+        b, w = self.base_sim, self.winch_sim
+        if self._rot0 is None:
+            self._rot0 = w.rot_emu.position_qc
+        odo = np.concatenate([b.base.odometry.pose, b.base.odometry.cov.ravel()])
+        wc = w.cfg
+        roller = math.floor(w._roller_counts()) * math.pi * wc.roller_diameter / wc.roller_counts_per_rev
+        drum = (w.drum_emu.position_qc - self._drum0) / wc.drum_counts_per_metre
+        yaw = (w.rot_emu.position_qc - self._rot0) / w.rcfg.counts_per_rad
+        self.rows.append(np.concatenate([[t], b.truth, [w.cable_length, w.sensor_yaw], odo, [roller, drum, yaw]]))
+
+
+@dataclass
+class SurveyResult:
+    """What :func:`run_survey` wrote: the run file, the truth files, counts and times (s)."""
+
+    run_dir: Path
+    run_file: Path
+    truth_file: Path
+    n_uvp: int
+    n_fmc: int
+    records: int
+    times: dict
+
+
+def _vo_track(t, truth, err, rng):
+    """VO-like poses from the true path: a distance scale error, and per step of length ``d`` a
+    heading error ``N(0, h**2 d)`` and a position error ``N(0, p**2 d)`` along and across (random
+    walks in travelled distance: VO does not drift while the robot stands still). The covariance
+    is the running sum of the step variances carried through the heading error (first order),
+    plus the scale error's share ``scale**2 D D^T`` (``D`` the displacement from the start)."""
+    n = t.size
+    d = np.r_[0.0, np.linalg.norm(np.diff(truth[:, :2], axis=0), axis=1)]
+    dth = np.r_[0.0, np.diff(np.unwrap(truth[:, 2]))]
+    h2, p2 = err["vo_heading_walk"] ** 2, err["vo_noise"] ** 2
+    est = np.zeros((n, 3))
+    est[0] = truth[0]
+    cov = np.zeros((n, 3, 3))
+    cov[0] = np.eye(3) * 1e-12
+    f = 1.0 + err["vo_scale"]
+    for k in range(1, n):
+        c, s = math.cos(truth[k - 1, 2]), math.sin(truth[k - 1, 2])
+        dx, dy = truth[k, 0] - truth[k - 1, 0], truth[k, 1] - truth[k - 1, 1]
+        fwd, lat = c * dx + s * dy, -s * dx + c * dy
+        e_fwd, e_lat, e_th = rng.standard_normal(3) * np.sqrt([p2 * d[k], p2 * d[k], h2 * d[k]])
+        h = est[k - 1, 2] + 0.5 * dth[k]
+        bx, by = f * fwd + e_fwd, f * lat + e_lat
+        ch, sh = math.cos(h), math.sin(h)
+        est[k, 0] = est[k - 1, 0] + ch * bx - sh * by
+        est[k, 1] = est[k - 1, 1] + sh * bx + ch * by
+        est[k, 2] = est[k - 1, 2] + dth[k] + e_th
+        # P <- F P F^T + G Q G^T for the increment (bx, by) applied at heading h
+        F = np.array([[1.0, 0.0, -sh * bx - ch * by], [0.0, 1.0, ch * bx - sh * by], [0.0, 0.0, 1.0]])
+        G = np.array([[ch, -sh, 0.0], [sh, ch, 0.0], [0.0, 0.0, 1.0]])
+        Q = np.diag([p2 * d[k], p2 * d[k], h2 * d[k]])
+        cov[k] = F @ cov[k - 1] @ F.T + G @ Q @ G.T
+    # the scale error is a bias on the whole displacement: its variance (scale * D)(scale * D)^T
+    disp = est[:, :2] - est[0, :2]
+    sc = max(abs(err["vo_scale"]), 1e-4)
+    out = cov.copy()
+    out[:, :2, :2] += sc**2 * disp[:, :, None] * disp[:, None, :]
+    return est, out
+
+
+def _counts(x: np.ndarray) -> tuple[np.ndarray, float]:
+    """Quantise to int16 with 3 dB of headroom; returns (counts, units per count)."""
+    peak = float(np.max(np.abs(x))) or 1.0
+    scale = peak * 1.41 / 32767.0
+    return np.clip(np.rint(x / scale), -32767, 32767).astype(np.int16), scale
+
+
+class _Survey:
+    def __init__(self, cfg: SurveyConfig, run_dir: Path, progress):
+        from acquisition import Recorder
+        from robots.base import load_base_config
+        from robots.clock import SimClock
+        from robots.sim import BaseSim, WinchSim
+        from robots.winch import load_winch_config
+        from ultrasound.array import load_probe
+
+        self.cfg = cfg
+        self.progress = progress
+        self.rng = np.random.default_rng(cfg.seed)
+        self.probe = load_probe(cfg.acquisition["probe"])
+        self.c = cfg.c
+        self.clock = SimClock(max_step=0.002)
+        bcfg = load_base_config()
+        self.base_sim = BaseSim(bcfg, true_wheel_diameter=cfg.true_wheel_diameter, clock=self.clock)
+        wcfg, rcfg, self.lattice = load_winch_config(str(_CONFIGS / "winch.toml"))
+        self.winch_sim = WinchSim(wcfg, rcfg, true_roller_diameter=cfg.true_roller_diameter, clock=self.clock)
+        self.sampler = _Sampler(self, self.base_sim, self.winch_sim)
+        self.clock.register(self.sampler)
+        a = cfg.acquisition
+        self.n_uvp_samples = self._uvp_samples()
+        self.n_fmc_samples, self.fmc_t0 = self._fmc_window()
+        meta = {"survey": cfg.to_dict(), "simulated": True, "host_t0_ns": HOST_T0_NS,
+                "world_frame": "grating floor: x forward, y left, z up; origin at the robot's start pose",
+                "sensor_mount": "face down: sensor x = -z; sensor y = rotation-unit x; yaw about the cable (z down)"}
+        self.rec = Recorder(run_dir, metadata=meta, fsync_every=256, fsync_interval=0.5)
+        common = {"probe": a["probe"], "c_m_s": self.c}
+        self.rec.add_stream("uvp_rf", dtype="i2", shape=(7, self.n_uvp_samples), units="counts",
+                            description="UVP RF of the firing sub-array, one record per pulse",
+                            attrs={**common, "fs_hz": a["fs"], "prf_hz": a["prf"], "t0_s": 0.0,
+                                   "n_pulses": a["n_pulses"], "device_clock": "pulser (s)"})
+        self.rec.add_stream("fmc", dtype="i2", shape=(7, 7, self.n_fmc_samples), units="counts",
+                            description="full-matrix capture (tx, rx, sample) of one sub-array",
+                            attrs={**common, "fs_hz": a["fmc_fs"], "t0_s": self.fmc_t0, "half_width_m": a["fmc_half_width"],
+                                   "image_half_width_m": a["fmc_image_half_width"],
+                                   "slab_m": a["fmc_slab"],
+                                   "device_clock": "pulser (s)"})
+        pose_units = "x, y (m), theta (rad), then the 3 x 3 covariance row-major (m^2, m rad, rad^2)"
+        self.rec.add_stream("vo_pose", dtype="f8", shape=(12,), units=pose_units,
+                            description="visual-odometry base pose, grating frame")
+        self.rec.add_stream("wheel_odometry", dtype="f8", shape=(12,), units=pose_units,
+                            description="wheel odometry base pose, grating frame")
+        self.rec.add_stream("winch_depth", dtype="f8", shape=(2,), units="m",
+                            description="[depth from the passive roller, cable length from the drum]; "
+                                        "positive down from the grating")
+        self.rec.add_stream("sensor_yaw", dtype="f8", shape=(2,), units="rad",
+                            description="rotation-unit angle [unwrapped, wrapped], about the cable (z down)")
+        self.acqs = []            # truth per acquisition
+        self.insonified = []
+        self.seq = {"uvp_rf": 0, "fmc": 0}
+        self.n_uvp = self.n_fmc = 0
+        self.t_sim = {"robots": 0.0, "uvp": 0.0, "fmc": 0.0}
+
+    # -- windows
+    def _gate_max(self, depth):
+        a = self.cfg.acquisition
+        h = (self.cfg.floor_z + depth) * -1.0    # sensor height above the floor, m
+        n = int((h - 0.015 - a["first_gate"]) // a["gate_spacing"]) + 1
+        return max(1, n)
+
+    def _uvp_samples(self):
+        a = self.cfg.acquisition
+        hmax = max(-(self.cfg.floor_z + d) for s in self.cfg.stations for d in s.depths)
+        return int(math.ceil((2 * (hmax + 0.01) / self.c + 6e-6) * a["fs"]))
+
+    def _fmc_window(self):
+        a = self.cfg.acquisition
+        v, _ = debris_mesh(self.cfg)
+        top = float(v[:, 2].max())
+        ds = [d for s in self.cfg.stations if s.fmc for d in s.depths] or [0.5]
+        r_min = min(-d - top for d in ds) - 0.01
+        r_max = max(-d - self.cfg.floor_z for d in ds) + 0.005
+        r_max = math.hypot(r_max, a["fmc_half_width"] + 0.01)
+        t0 = max(0.0, 2 * r_min / self.c - 2e-6)
+        return int(math.ceil((2 * r_max / self.c + 4e-6 - t0) * a["fmc_fs"])), t0
+
+    # -- clocks
+    def host_ns(self, t):
+        return HOST_T0_NS + int(round(t * 1e9))
+
+    def device_time(self, t):
+        e = self.cfg.errors
+        return e["device_clock_offset"] + (1.0 + e["device_clock_drift"]) * t
+
+    def latency(self):
+        lo, hi = self.cfg.errors["host_latency"]
+        return float(self.rng.uniform(lo, hi))
+
+    # -- motion
+    def drive_to(self, x_target: float):
+        """Drive straight along x until the odometry says the base is at ``x_target``."""
+        base = self.base_sim.base
+        for _ in range(20000):
+            err = x_target - base.odometry.pose[0]
+            if abs(err) < 5e-4:
+                break
+            v = float(np.clip(1.5 * err, -0.2, 0.2))
+            if abs(v) < 0.01:
+                v = math.copysign(0.01, err)
+            base.command(v, 0.0)
+            self.clock.sleep(0.02)
+            base.heartbeat()
+            base.update()
+        base.command(0.0, 0.0)
+        for _ in range(25):
+            self.clock.sleep(0.02)
+            base.heartbeat()
+            base.update()
+
+    def truth_state(self):
+        return self.base_sim.truth.copy(), float(self.winch_sim.cable_length), float(self.winch_sim.sensor_yaw)
+
+    # -- acquisitions
+    def acquire_uvp(self, station_index, sub_name):
+        from ultrasound.simulate import WallSink, ensemble
+        a = self.cfg.acquisition
+        base, cable, yaw = self.truth_state()
+        R, t = sensor_pose(self.cfg, base, cable, yaw)
+        sub = self.probe.subarray(sub_name)
+        # the flow field in the sensor frame (rigid motion of the outlet, the floor normal, the current)
+        field = WallSink(self.cfg.q, outlet=tuple(R.T @ (self.cfg.outlet - t)),
+                         wall_normal=tuple(R.T @ np.array([0.0, 0.0, 1.0])),
+                         background=tuple(R.T @ np.asarray(self.cfg.background)),
+                         r_min=self.cfg.outlet_radius)
+        h = -(self.cfg.floor_z - t[2])
+        n_gates = self._gate_max(-t[2])
+        o, ax, nr = np.asarray(sub.origin), np.asarray(sub.axis), np.asarray(sub.normal)
+        el = np.cross(nr, ax)
+        corners = []
+        for rng_ in (0.015, min(h - 0.003, a["first_gate"] + n_gates * a["gate_spacing"] + 0.01)):
+            for lat in (-0.035, 0.035):
+                for e in (-0.0015, 0.0015):
+                    corners.append(o + rng_ * nr + lat * ax + e * el)
+        corners = np.array(corners)
+        region = (corners.min(axis=0), corners.max(axis=0))
+        for theta in a["thetas"]:
+            t_start = self.clock.now()
+            t0 = time.perf_counter()
+            ens = ensemble(sub, field, n_pulses=a["n_pulses"], prf=a["prf"], c=self.c, fs=a["fs"],
+                           n_samples=self.n_uvp_samples, region=region, density=a["density"], theta=theta,
+                           snr_db=a["snr_db"], rng=self.rng)
+            self.t_sim["uvp"] += time.perf_counter() - t0
+            counts = [_counts(ens.rf[i]) for i in range(ens.rf.shape[0])]
+            acq = len(self.acqs)
+            line = {"first_gate": a["first_gate"], "gate_spacing": a["gate_spacing"],
+                    "gate_length": a["gate_length"], "n_gates": n_gates}
+            for i, (cts, scale) in enumerate(counts):
+                tp = t_start + i / a["prf"]
+                meta = {"acq": acq, "pulse": i, "n_pulses": a["n_pulses"], "station": station_index,
+                        "subarray": sub_name, "theta": theta, "line": line, "scale": scale}
+                from acquisition import Record
+                self.rec.append(Record("uvp_rf", self.seq["uvp_rf"], self.host_ns(tp + self.latency()),
+                                       self.device_time(tp), cts, meta))
+                self.seq["uvp_rf"] += 1
+            self.acqs.append({"kind": "uvp", "acq": acq, "station": station_index, "subarray": sub_name,
+                              "theta": theta, "t_start": t_start, "base": base.tolist(), "cable": cable,
+                              "yaw": yaw, "n_gates": n_gates})
+            self.n_uvp += 1
+            self.clock.sleep(a["n_pulses"] / a["prf"])
+
+    def acquire_fmc(self, station_index, sub_name, mesh):
+        from acquisition import Record
+        from ultrasound.simulate import SurfaceScatterers, full_matrix, mesh_scatterers
+        a = self.cfg.acquisition
+        base, cable, yaw = self.truth_state()
+        R, t = sensor_pose(self.cfg, base, cable, yaw)
+        sub = self.probe.subarray(sub_name)
+        o, ax, nr = np.asarray(sub.origin), np.asarray(sub.axis), np.asarray(sub.normal)
+        el = np.cross(nr, ax)
+        v = (mesh[0] - t) @ R                      # world -> sensor
+        faces = mesh[1]
+        cent = v[faces].mean(axis=1)
+        near = (np.abs((cent - o) @ el) < a["fmc_slab"] + 4e-3) & (np.abs((cent - o) @ ax) < a["fmc_half_width"] + 4e-3)
+        t_start = self.clock.now()
+        t0 = time.perf_counter()
+        if np.any(near):
+            lam = sub.wavelength(self.c)
+            surf = mesh_scatterers(v, faces[near], spacing=lam / 2, visible_from=sub.positions)
+            p = surf.positions
+            keep = (np.abs((p - o) @ el) < a["fmc_slab"]) & (np.abs((p - o) @ ax) < a["fmc_half_width"])
+            surf = SurfaceScatterers(p[keep], surf.normals[keep], surf.areas[keep], surf.reflection,
+                                     surf.roughness, surf.diffuse)
+        else:
+            surf = None
+        acq = len(self.acqs)
+        if surf is not None and len(surf):
+            fmc = full_matrix(sub, surf, c=self.c, fs=a["fmc_fs"], n_samples=self.n_fmc_samples, t0=self.fmc_t0,
+                              snr_db=a["fmc_snr_db"], rng=self.rng)
+            self.insonified.append(np.column_stack([surf.positions @ R.T + t, np.full(len(surf), acq)]))
+        else:
+            fmc = self.rng.standard_normal((7, 7, self.n_fmc_samples)).astype(np.float32) * 1e-6
+        self.t_sim["fmc"] += time.perf_counter() - t0
+        cts, scale = _counts(fmc)
+        meta = {"acq": acq, "station": station_index, "subarray": sub_name, "scale": scale,
+                "n_scatterers": 0 if surf is None else len(surf)}
+        self.rec.append(Record("fmc", self.seq["fmc"], self.host_ns(t_start + self.latency()),
+                               self.device_time(t_start), cts, meta))
+        self.seq["fmc"] += 1
+        self.acqs.append({"kind": "fmc", "acq": acq, "station": station_index, "subarray": sub_name,
+                          "t_start": t_start, "base": base.tolist(), "cable": cable, "yaw": yaw})
+        self.n_fmc += 1
+        self.clock.sleep(7.0 / self.cfg.acquisition["prf"])
+
+    # -- the survey
+    def run(self):
+        from robots.winch import lower_through_lattice
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        self.base_sim.base.enable()
+        self.winch_sim.winch.enable()
+        self.winch_sim.rotation.enable()
+        self.clock.sleep(0.5)
+        mesh = debris_mesh(cfg) if any(s.fmc for s in cfg.stations) else None
+        for k, st in enumerate(cfg.stations):
+            x_base = st.exit[0] - cfg.exit_offset[0]
+            self.progress(f"station {k + 1}/{len(cfg.stations)}: drive to x = {x_base:.3f} m, lower through "
+                          f"the lattice, {len(st.depths)} depth(s) x {len(st.yaws)} yaw(s)"
+                          f"{', UVP' if st.flow else ''}{', FMC ' + '+'.join(st.fmc) if st.fmc else ''}")
+            self.drive_to(x_base)
+            w, rot = self.winch_sim.winch, self.winch_sim.rotation
+            # a station sits at a lattice opening's centre (offset 0): align, then lower
+            lower_through_lattice(w, rot, st.depths[0], (0.0, 0.0), self.lattice)
+            for d in st.depths:
+                w.lower_to(d)
+                for yaw in st.yaws:
+                    rot.rotate_to(yaw)
+                    self.clock.sleep(0.3)          # let the sensor settle
+                    t1 = time.perf_counter()
+                    if st.flow:
+                        self.acquire_uvp(k, "upper")
+                    for sub in st.fmc:
+                        self.acquire_fmc(k, sub, mesh)
+                    self.clock.sleep(0.3)          # still while the data are read out
+                    self.t_sim["robots"] -= time.perf_counter() - t1
+            # back up through the lattice before the robot moves on
+            from robots.winch import plan_yaw
+            rot.rotate_to(plan_yaw(rot.angle(), (0.0, 0.0), self.lattice))
+            w.lower_to(0.0)
+        self.clock.sleep(0.5)
+        self.t_sim["robots"] += time.perf_counter() - t0
+        self.write_pose_streams()
+
+    def write_pose_streams(self):
+        from acquisition import Record
+        rows = np.array(self.sampler.rows)
+        t = rows[:, 0]
+        truth = rows[:, 1:4]
+        vo, vo_cov = _vo_track(t, truth, self.cfg.errors, self.rng)
+        # VO frames at their own rate (a subset of the sampler's ticks)
+        step = max(1, int(round(self.cfg.errors["pose_rate"] / self.cfg.errors["vo_rate"])))
+        for j, i in enumerate(range(0, t.size, step)):
+            self.rec.append(Record("vo_pose", j, self.host_ns(t[i]), None,
+                                   np.concatenate([vo[i], vo_cov[i].ravel()]), {}))
+        for i in range(t.size):
+            ns = self.host_ns(t[i])
+            self.rec.append(Record("wheel_odometry", i, ns, None, rows[i, 6:18].copy(), {}))
+            self.rec.append(Record("winch_depth", i, ns, None, rows[i, 18:20].copy(), {}))
+            self.rec.append(Record("sensor_yaw", i, ns, None,
+                                   np.array([rows[i, 20], math.remainder(rows[i, 20], 2 * math.pi)]), {}))
+        self.truth_track = {"t_host_ns": np.array([self.host_ns(v) for v in t], np.int64), "base": truth,
+                            "cable": rows[:, 4], "yaw": rows[:, 5], "vo": vo}
+
+
+def run_survey(cfg, run_dir, *, progress=None) -> SurveyResult:
+    """Play a survey on the simulated robots and record it (``run_dir/run.h5`` + truth).
+
+    Parameters
+    ----------
+    cfg : SurveyConfig or str
+        A loaded survey or a name / path for :func:`load_survey`.
+    run_dir : path
+        New run directory (it must not hold a journal yet).
+    progress : callable, optional
+        ``progress(message)`` for each station.
+
+    Returns
+    -------
+    SurveyResult
+
+    Example
+    -------
+    >>> res = run_survey("survey-quick", "/tmp/demo-run")     # doctest: +SKIP
+    >>> res.run_file.name                                      # doctest: +SKIP
+    'run.h5'
+    """
+    cfg = cfg if isinstance(cfg, SurveyConfig) else load_survey(cfg)
+    run_dir = Path(run_dir)
+    sv = _Survey(cfg, run_dir, progress or (lambda m: None))
+    ok = False
+    try:
+        sv.run()
+        ok = True
+    finally:
+        sv.base_sim.close()
+        sv.winch_sim.close()
+        report = sv.rec.close(finalize=ok)
+    t0 = time.perf_counter()
+    mesh = debris_mesh(cfg)
+    ins = np.concatenate(sv.insonified) if sv.insonified else np.zeros((0, 4))
+    acq = sv.acqs
+    truth_file = run_dir / "truth.npz"
+    tmp = run_dir / "truth.tmp.npz"
+    np.savez_compressed(
+        tmp, outlet=cfg.outlet, q=np.float64(cfg.q), background=np.asarray(cfg.background),
+        debris_vertices=mesh[0], debris_faces=mesh[1], insonified=ins[:, :3], insonified_acq=ins[:, 3].astype(int),
+        acq_index=np.array([a["acq"] for a in acq], int),
+        acq_base=np.array([a["base"] for a in acq]).reshape(-1, 3),
+        acq_cable=np.array([a["cable"] for a in acq]), acq_yaw=np.array([a["yaw"] for a in acq]),
+        track_t_host_ns=sv.truth_track["t_host_ns"], track_base=sv.truth_track["base"],
+        track_cable=sv.truth_track["cable"], track_yaw=sv.truth_track["yaw"])
+    tmp.replace(truth_file)
+    (run_dir / "truth.json").write_text(json.dumps({
+        "survey": cfg.to_dict(), "outlet_m": cfg.outlet.tolist(), "q_m3_s": cfg.q,
+        "background_m_s": list(cfg.background), "acquisitions": acq,
+        "device_clock": {"offset_s": cfg.errors["device_clock_offset"], "drift": cfg.errors["device_clock_drift"]},
+        "units": "m, s, rad; poses (x, y, theta) in the world (grating) frame"}, indent=1) + "\n")
+    sv.t_sim["truth"] = time.perf_counter() - t0
+    return SurveyResult(run_dir, report.out, truth_file, sv.n_uvp, sv.n_fmc, report.records, dict(sv.t_sim))
