@@ -1,0 +1,340 @@
+"""Leak map (fusion.leak): outlet localisation against known sinks, the gridded field, products.
+
+Synthetic along-beam data: a survey of sensor poses around an outlet on the floor (z = 0)
+of the world frame; at each pose a horizontal and a vertical fan of beams (the two
+sub-array planes), gates every 5 mm from 30 to 150 mm; along-beam values from the exact
+sink model plus Gaussian noise of a stated standard deviation. The end-to-end test runs
+the simulator's WallSink ensembles through the UVP chain from four poses.
+"""
+
+import math
+
+import h5py
+import numpy as np
+import pytest
+from scipy import stats
+
+from fusion.leak import (concat, fit_sink, flow_line_intersection, from_line_result, grid_flow,
+                         leak_data, save_leak_png, sink_velocity, write_gates_vtp, write_grid_vtp,
+                         write_leak_hdf5)
+from ultrasound import DataError, GeometryError, ParameterError, ShapeError
+
+Q14 = 14e-3 / 60.0                       # 14 L/min in m**3/s
+OUTLET = np.array([0.0, 0.0, 0.0])
+FLOOR = (OUTLET, (0.0, 0.0, 1.0))
+UP = np.array([0.0, 0.0, 1.0])
+
+
+def rot_z(a):
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def survey(q=Q14, *, outlet=OUTLET, background=(1e-3, -0.5e-3, 0.0), sigma=0.3e-3, model="wall", seed=0,
+           n_poses=6, radius=0.13, pose_sigma=0.0, gate_sigma=0.0):
+    """Along-beam data from ``n_poses`` sensor poses on a ring at 90..160 mm height.
+
+    ``pose_sigma``: each pose's position error (m, isotropic, shared by its gates);
+    ``gate_sigma``: independent per-gate position error. Returns (LeakData, true positions).
+    """
+    rng = np.random.default_rng(seed)
+    pos, dirs, grp = [], [], []
+    ranges = np.arange(0.03, 0.1501, 0.005)
+    for k in range(n_poses):
+        phi = 2 * math.pi * k / n_poses + 0.3
+        t = np.array([radius * math.cos(phi), radius * math.sin(phi), 0.09 + 0.07 * (k % 3) / 2])
+        yaw = phi + math.pi                                       # facing the centre
+        R = rot_z(yaw)
+        for a in np.deg2rad([-20.0, -10.0, 0.0, 10.0, 20.0]):
+            b = R @ np.array([math.cos(a), math.sin(a), 0.0])                     # X-Y fan
+            pos.append(t + ranges[:, None] * b)
+            dirs.append(np.broadcast_to(b, (ranges.size, 3)))
+            grp.append(np.full(ranges.size, k))
+            tilt = -0.6 + a                                                   # X-Z fan, looking down
+            b = R @ np.array([math.cos(tilt), 0.0, math.sin(tilt)])
+            pos.append(t + ranges[:, None] * b)
+            dirs.append(np.broadcast_to(b, (ranges.size, 3)))
+            grp.append(np.full(ranges.size, k))
+    p = np.concatenate(pos)
+    e = np.concatenate(dirs)
+    g = np.concatenate(grp)
+    # gates in the water above the floor, and no closer to the outlet than 20 mm (where the 14 L/min
+    # sink reaches 93 mm/s, the Nyquist velocity of the 4 MHz probe at PRF 1 kHz: UVP aliases there)
+    keep = (p[:, 2] > 0.005) & (np.linalg.norm(p - outlet, axis=1) > 0.02)
+    p, e, g = p[keep], e[keep], g[keep]
+    v = np.einsum("ij,ij->i", sink_velocity(p, outlet, q, background, model=model), e)
+    v = v + sigma * rng.standard_normal(v.shape)
+    measured_p = p.copy()
+    cov = np.zeros((p.shape[0], 3, 3))
+    if pose_sigma:
+        measured_p += (pose_sigma * rng.standard_normal((n_poses, 3)))[g]
+        cov += pose_sigma**2 * np.eye(3)
+    if gate_sigma:
+        measured_p += gate_sigma * rng.standard_normal(p.shape)
+        cov += gate_sigma**2 * np.eye(3)
+    data = leak_data(measured_p, e, v, np.full(v.shape, sigma**2), position_cov=cov if (pose_sigma or gate_sigma)
+                     else None, group=g if pose_sigma else None)
+    return data, p
+
+
+def test_sink_model_speeds():
+    r = 0.1
+    pts = np.array([[r, 0.0, 0.0], [0.0, 0.0, 2 * r]])
+    vw = sink_velocity(pts, OUTLET, Q14, model="wall")
+    vp = sink_velocity(pts, OUTLET, Q14, model="point")
+    assert vw[0] == pytest.approx([-Q14 / (2 * math.pi * r**2), 0.0, 0.0])
+    assert vp[1] == pytest.approx([0.0, 0.0, -Q14 / (4 * math.pi * (2 * r) ** 2)])
+    # the flux through any hemisphere around the wall outlet is Q
+    assert 2 * math.pi * (2 * r) ** 2 * np.linalg.norm(vw[1]) == pytest.approx(Q14)
+
+
+def test_outlet_within_10_mm_with_exact_positions():
+    data, _ = survey(seed=1)
+    for wall in (FLOOR, None):
+        fit = fit_sink(data, model="wall", wall=wall)
+        assert fit.detected and fit.success
+        assert np.linalg.norm(fit.outlet - OUTLET) < 0.010
+        assert fit.q == pytest.approx(Q14, rel=0.05)
+        assert fit.background == pytest.approx([1e-3, -0.5e-3, 0.0], abs=1e-4)
+        assert fit.mahalanobis(OUTLET) < 4.0         # a sanity bound; calibration is tested below
+    # the point-sink model on point-sink data, off-centre outlet, without a wall
+    x0 = np.array([0.03, -0.02, 0.06])
+    data, _ = survey(model="point", outlet=x0, seed=2)
+    fit = fit_sink(data, model="point")
+    assert fit.detected and np.linalg.norm(fit.outlet - x0) < 0.010
+    assert fit.q == pytest.approx(Q14, rel=0.05)
+
+
+def test_flow_line_intersection_is_exact_for_vectors_and_starts_the_fit():
+    rng = np.random.default_rng(3)
+    p = rng.uniform([-0.1, -0.1, 0.02], [0.1, 0.1, 0.15], (40, 3))
+    x0 = np.array([0.01, 0.02, 0.0])
+    vec = sink_velocity(p, x0, Q14, model="wall")
+    cov = np.broadcast_to(np.eye(3) * 1e-8, (40, 3, 3))
+    d = leak_data(p, np.tile([1.0, 0, 0], (40, 1)), vec[:, 0], 1e-8, vectors=vec, vector_cov=cov)
+    assert d.n == 120 and d.from_vector.all()                   # 3 components per vector
+    back = np.zeros((40, 3))
+    np.add.at(back, d.gate, d.values[:, None] * d.directions)   # sum_k u_k (u_k . V) = V
+    assert back == pytest.approx(vec, abs=1e-15)
+    # a vector measured only in a plane (rank-2 covariance) gives 2 components
+    flat = leak_data(p[:1], [[1.0, 0, 0]], [0.0], 1.0, vectors=vec[:1], vector_cov=np.diag([1e-8, 1e-8, 0.0])[None])
+    assert flat.n == 2 and np.allclose(flat.directions[:, 2], 0.0)
+    # lines along the measured vectors (one component per gate along the vector)
+    dv = leak_data(p, vec, np.linalg.norm(vec, axis=1), 1e-8)
+    x, _ = flow_line_intersection(dv)
+    assert x == pytest.approx(x0, abs=1e-9)
+    fit = fit_sink(dv, model="wall", background=False)
+    assert fit.init_method == "flow lines"
+    assert fit.outlet == pytest.approx(x0, abs=1e-6)
+    with pytest.raises(GeometryError, match="parallel"):
+        flow_line_intersection(leak_data(p, np.tile([0, 0, 1.0], (40, 1)), np.ones(40), 1.0))
+
+
+def test_outlet_inside_two_sigma_with_pose_errors_and_coverage_is_calibrated():
+    # one instance: 8 mm pose errors shared by each pose's gates
+    data, _ = survey(seed=4, pose_sigma=8e-3)
+    fit = fit_sink(data, model="wall", wall=FLOOR)
+    assert fit.detected
+    assert fit.mahalanobis(OUTLET) <= 2.0
+    assert np.linalg.norm(fit.outlet - OUTLET) < 0.030
+    # calibration over Monte-Carlo surveys: d**2 of the truth follows chi2(2) in the floor plane
+    d2, d2_naive = [], []
+    for s in range(16):
+        data, _ = survey(seed=100 + s, pose_sigma=8e-3, n_poses=4)
+        fit = fit_sink(data, model="wall", wall=FLOOR, n_grid=0)
+        d2.append(fit.mahalanobis(OUTLET) ** 2)
+        naive = fit_sink(data._replace(position_cov=np.zeros_like(data.position_cov)), model="wall",
+                         wall=FLOOR, n_grid=0)
+        d2_naive.append(naive.mahalanobis(OUTLET) ** 2)
+    d2 = np.asarray(d2)
+    inside = np.mean(d2 <= stats.chi2.ppf(0.95, 2))
+    assert inside >= 0.8                                         # nominal 95 %
+    assert 0.8 < np.mean(d2) < 4.0                               # nominal 2
+    # ignoring the pose errors gives overconfident ellipses: the folding matters
+    assert np.mean(d2_naive) > 1.5 * np.mean(d2)
+
+
+def test_built_in_solver_reaches_scipy_least_squares_minimum():
+    data, _ = survey(seed=13, pose_sigma=5e-3, n_poses=3)
+    for loss in ("soft_l1", "huber"):
+        a = fit_sink(data, model="wall", wall=FLOOR, loss=loss, n_grid=0)
+        b = fit_sink(data, model="wall", wall=FLOOR, loss=loss, n_grid=0, solver="scipy")
+        assert a.success and b.success
+        assert a.outlet == pytest.approx(b.outlet, abs=1e-5)
+        assert a.q == pytest.approx(b.q, rel=1e-3)
+        assert a.chi2 == pytest.approx(b.chi2, rel=1e-4)
+        assert a.outlet_cov == pytest.approx(b.outlet_cov, rel=1e-2)
+
+
+def test_independent_gate_position_errors_are_folded_in():
+    data, _ = survey(seed=5, gate_sigma=5e-3, sigma=0.1e-3)
+    fit = fit_sink(data, model="wall", wall=FLOOR)
+    assert fit.detected and fit.mahalanobis(OUTLET) <= 3.0
+    assert np.linalg.norm(fit.outlet - OUTLET) < 0.010
+
+
+def test_zero_flow_rate_reports_no_outlet():
+    false_alarms = 0
+    for s in range(20):
+        data, _ = survey(q=0.0, seed=200 + s, n_poses=4)
+        fit = fit_sink(data, model="wall", wall=FLOOR, level=0.01)
+        false_alarms += fit.detected
+        if not fit.detected:
+            assert fit.p_wald >= 0.01 or fit.p_lr >= 0.01
+    assert false_alarms <= 2                                     # expected 0.2 at level 0.01
+    # a weak but real sink at the same noise is still found
+    data, _ = survey(q=Q14 / 10, seed=7)
+    fit = fit_sink(data, model="wall", wall=FLOOR)
+    assert fit.detected and fit.z_q > 5
+
+
+def test_outliers_do_not_move_the_outlet():
+    data, _ = survey(seed=8)
+    v = data.values.copy()
+    rng = np.random.default_rng(9)
+    bad = rng.choice(v.size, v.size // 20, replace=False)      # 5 % aliased gates
+    v[bad] = -v[bad] - 0.05
+    fit = fit_sink(data._replace(values=v), model="wall", wall=FLOOR)
+    assert fit.detected and np.linalg.norm(fit.outlet - OUTLET) < 0.010
+    assert fit.n_outliers >= bad.size // 2
+    lin = fit_sink(data._replace(values=v), model="wall", wall=FLOOR, loss="linear")
+    assert np.linalg.norm(lin.outlet - OUTLET) > np.linalg.norm(fit.outlet - OUTLET)
+
+
+def test_grid_mean_field_against_a_known_field():
+    u = np.array([3e-3, -2e-3, 1e-3])
+    data, _ = survey(q=0.0, background=u, sigma=0.3e-3, seed=10)
+    g = grid_flow(data, 0.02)
+    assert g.counts.sum() == data.n
+    full = g.rank == 3
+    assert full.sum() > 20
+    # each voxel's mean vector is the uniform current within its stated covariance (chi2, 3 dof)
+    d = g.velocity[full] - u
+    m2 = np.einsum("ni,nij,nj->n", d, np.linalg.inv(g.covariance[full]), d)
+    assert np.mean(m2) == pytest.approx(3.0, rel=0.35)
+    assert np.mean(m2 > stats.chi2.ppf(0.999, 3)) < 0.02
+    # voxels seen along fewer directions solve only those; the rest stay 0 with rank < 3
+    part = (g.rank > 0) & (g.rank < 3)
+    if part.any():
+        assert np.all(np.isfinite(g.velocity[part]))
+    # the top view: one z layer spanning the box, every component counted once
+    top = grid_flow(data, (0.03, 0.03, 0.02), top_view=True)
+    assert top.shape[2] == 1 and top.counts.sum() == data.n
+    ok = top.rank[..., 0] == 3
+    assert np.allclose(top.velocity[..., 0, :][ok], u, atol=5 * np.sqrt(np.max(top.covariance[..., 0, :, :][ok])))
+    with pytest.raises(ParameterError, match="voxels"):
+        grid_flow(data, 1e-4)
+
+
+def test_bad_input_is_refused():
+    p = np.zeros((3, 3))
+    e = np.tile([1.0, 0, 0], (3, 1))
+    with pytest.raises(ShapeError, match=r"\(3,\)"):
+        leak_data(p, e, np.zeros(2), 1.0)
+    with pytest.raises(DataError, match="variance"):
+        leak_data(p, e, np.zeros(3), 0.0)
+    with pytest.raises(DataError, match="NaN"):
+        leak_data(p, e, [0.0, np.nan, 0.0], 1.0)
+    with pytest.raises(GeometryError, match="zero-length"):
+        leak_data(p, np.zeros((3, 3)), np.zeros(3), 1.0)
+    with pytest.raises(ShapeError, match=r"\(3, 3, 3\)"):
+        leak_data(p, e, np.zeros(3), 1.0, position_cov=np.zeros((2, 3, 3)))
+    with pytest.raises(DataError, match="covariance"):
+        leak_data(p, e, np.zeros(3), 1.0, position_cov=-np.eye(3))
+    d = leak_data(p, e, np.zeros(3), 1.0)
+    with pytest.raises(ShapeError, match="cannot determine"):
+        fit_sink(d)
+    data, _ = survey(seed=11, n_poses=2)
+    with pytest.raises(ParameterError, match="model"):
+        fit_sink(data, model="line")
+    with pytest.raises(ParameterError, match="level"):
+        fit_sink(data, level=0.7)
+    with pytest.raises(ParameterError, match="loss"):
+        fit_sink(data, loss="l2")
+
+
+def test_products(tmp_path):
+    data, _ = survey(seed=12)
+    fit = fit_sink(data, model="wall", wall=FLOOR)
+    g = grid_flow(data, 0.02, top_view=True)
+    png = save_leak_png(tmp_path / "leak.png", g, data, fit, truth=OUTLET)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    import pyvista
+    v = write_gates_vtp(tmp_path / "gates.vtp", data)
+    m = pyvista.read(v)
+    assert m.n_points == data.n
+    assert np.allclose(m.point_data["component_vector"], data.values[:, None] * data.directions)
+    gv = pyvista.read(write_grid_vtp(tmp_path / "grid.vtp", g))
+    assert gv.n_points == int((g.counts > 0).sum()) and gv.active_vectors_name == "velocity"
+    h5 = write_leak_hdf5(tmp_path / "leak.h5", data, g, fit, truth=OUTLET)
+    with h5py.File(h5, "r") as f:
+        o = f["leak_map/outlet"]
+        assert bool(o.attrs["detected"]) and o["position"].attrs["unit"] == "m"
+        assert np.allclose(o["position"][()], fit.outlet)
+        assert f["leak_map/grid/velocity"].attrs["unit"] == "m/s"
+        assert f["leak_map/components/values"].shape == (data.n,)
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["gates.vtp", "grid.vtp", "leak.h5", "leak.png"]
+
+
+# ------------------------------------------------------------------- end to end through the UVP chain
+def _aim(t, target):
+    """World-from-sensor rotation: sensor x along the beam toward target, z horizontal."""
+    b = target - t
+    b = b / np.linalg.norm(b)
+    z = np.cross(b, UP)
+    z /= np.linalg.norm(z)
+    return np.stack([b, np.cross(z, b), z], axis=1)
+
+
+@pytest.fixture(scope="module")
+def uvp_survey():
+    """WallSink (14 L/min, outlet on the floor) ensembles through process_line from four poses."""
+    from ultrasound.array import LinearArray
+    from ultrasound.simulate import WallSink, ensemble
+    from ultrasound.uvp import MeasurementLine, process_line
+
+    c, fs, prf = 1480.0, 16e6, 1e3
+    probe = LinearArray(1, 1e-3, 4e6, element_width=5e-3, name="uvp-5mm")   # narrow-beam UVP transducer
+    shots = [((0.12, 0.0, 0.10), (0.0, 0.0, 0.01)), ((-0.05, 0.12, 0.12), (0.02, -0.02, 0.0)),
+             ((-0.08, -0.10, 0.08), (-0.02, 0.03, 0.0)), ((0.02, -0.13, 0.14), (0.03, 0.0, 0.0))]
+    parts, results = [], []
+    for i, (t, aim) in enumerate(shots):
+        t = np.asarray(t)
+        R = _aim(t, np.asarray(aim))
+        dist = float(np.linalg.norm(OUTLET - t))
+        sink = WallSink(Q14, outlet=tuple(R.T @ (OUTLET - t)), wall_normal=tuple(R.T @ UP))
+        line = MeasurementLine(probe, first_gate=0.04, gate_spacing=5e-3, gate_length=1.5e-3,
+                               n_gates=int((dist - 0.05) / 5e-3))
+        n_samples = int(2 * (line.ranges[-1] + 0.01) / c * fs) + 200
+        ens = ensemble(probe, sink, n_pulses=256, prf=prf, c=c, fs=fs, n_samples=n_samples,
+                       region=([0.02, -0.025, -0.001], [dist + 0.01, 0.025, 0.001]), density=5e8,
+                       rng=10 + i, snr_db=20)
+        res = process_line(ens.rf, line, prf=prf, c=c, fs=fs, cutoff=1.8)
+        results.append((res, R, t))
+        parts.append(from_line_result(res, R, t, group=i))
+    return concat(parts), results
+
+
+def test_end_to_end_wall_sink_through_the_uvp_chain(uvp_survey, tmp_path):
+    data, results = uvp_survey
+    res, R, t = results[0]
+    # world placement: gate positions and directions are the sensor-frame ones rotated and shifted
+    first = from_line_result(res, R, t)
+    assert np.allclose(first.positions, res.centroids[res.valid] @ R.T + t)
+    assert np.allclose(first.directions @ R, res.direction)
+    fit = fit_sink(data, model="wall", wall=FLOOR)
+    assert fit.detected
+    assert np.linalg.norm(fit.outlet - OUTLET) < 0.010
+    assert fit.q == pytest.approx(Q14, rel=0.10)
+    free = fit_sink(data, model="wall")
+    assert free.detected and np.linalg.norm(free.outlet - OUTLET) < 0.010
+    save_leak_png(tmp_path / "uvp_leak.png", grid_flow(data, 0.02, top_view=True), data, fit, truth=OUTLET)
+
+
+def test_docstring_examples():
+    import doctest
+
+    import fusion.leak
+
+    result = doctest.testmod(fusion.leak, optionflags=doctest.NORMALIZE_WHITESPACE)
+    assert result.attempted >= 4 and result.failed == 0
