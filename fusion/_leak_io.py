@@ -136,7 +136,8 @@ def write_grid_vtp(path, grid) -> Path:
 
 def _ds(g, name, value, unit, desc):
     d = g.create_dataset(name, data=value)
-    d.attrs["unit"] = unit
+    d.attrs["units"] = unit
+    d.attrs["unit"] = unit              # the same string; early readers of the leak map used this name
     d.attrs["description"] = desc
     return d
 
@@ -148,7 +149,7 @@ def write_leak_hdf5(target, data=None, grid=None, fit=None, *, truth=None, group
     ``components/`` (positions, directions, values, std, group, gate), ``grid/`` (origin,
     spacing, counts, velocity, covariance, rank) and ``outlet/`` (attributes detected,
     q, q_std, z_q, p_wald, p_lr, level, model; datasets position, covariance, axes,
-    axes_dirs, background, background_cov, truth). Every dataset has a ``unit`` attribute.
+    axes_dirs, background, background_cov, truth). Every dataset has a ``units`` attribute.
     A path is written to a temporary file and renamed when complete.
     """
     import h5py
@@ -182,7 +183,7 @@ def write_leak_hdf5(target, data=None, grid=None, fit=None, *, truth=None, group
             for k in ("detected", "q", "q_std", "z_q", "deviance", "p_wald", "p_lr", "level", "chi2", "dof",
                       "scale", "n_rows", "n_outliers", "model", "init_method", "success"):
                 o.attrs[k] = getattr(fit, k)
-            o.attrs["q_unit"] = "m^3/s"
+            o.attrs["q_units"] = "m^3/s"
             _ds(o, "position", fit.outlet, "m", "estimated outlet (3,)")
             _ds(o, "covariance", fit.outlet_cov, "m^2", "outlet 1-sigma covariance (3, 3)")
             _ds(o, "axes", fit.axes, "m", "1-sigma ellipsoid semi-axes, descending (3,)")

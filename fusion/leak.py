@@ -389,7 +389,9 @@ class SinkFit(NamedTuple):
     p_wald, p_lr : one-sided Wald and likelihood-ratio p-values; level : the test level.
     chi2 : whitened residual sum of squares; dof; scale : the sqrt(max(1, chi2 / dof)) applied;
     n_rows; n_outliers (|whitened residual| > 3); init : (3,) the start point and
-    init_method ("flow lines" or "grid"); model; success; message.
+    init_method ("flow lines", "grid" or "given"); model; success; message;
+    at_bound : the outlet ended on the boundary of the search box (the sink the data
+    want lies outside it: treat the position as a bearing, not a location).
     """
 
     detected: bool
@@ -417,6 +419,7 @@ class SinkFit(NamedTuple):
     model: str
     success: bool
     message: str
+    at_bound: bool = False
 
     def mahalanobis(self, point) -> float:
         """Mahalanobis distance of ``point`` (3,) m from the outlet (within the fitted subspace)."""
@@ -795,7 +798,8 @@ def fit_sink(data: LeakData, *, model="point", wall=None, background=True, loss=
     return SinkFit(detected, x0, float(q), np.asarray(u, dtype=np.float64), ocov, q_std, bcov, cov, axes,
                    vec[:, order], z_q, float(dev), p_wald, p_lr, level, chi2, int(dof), float(math.sqrt(s2)), n,
                    int(np.sum(np.abs(rw[:n]) > 3.0)), np.asarray(x_init, dtype=np.float64), method, model,
-                   bool(ok), msg)
+                   bool(ok), msg, bool(np.any(np.isclose(th[: prob.n_pos], lb_pos, rtol=0, atol=1e-6) |
+                                              np.isclose(th[: prob.n_pos], ub_pos, rtol=0, atol=1e-6))))
 
 
 def ellipse_2d(cov, n_sigma=1.0, n_points=73):

@@ -92,7 +92,7 @@ def test_outlet_within_10_mm_with_exact_positions():
     data, _ = survey(seed=1)
     for wall in (FLOOR, None):
         fit = fit_sink(data, model="wall", wall=wall)
-        assert fit.detected and fit.success
+        assert fit.detected and fit.success and not fit.at_bound
         assert np.linalg.norm(fit.outlet - OUTLET) < 0.010
         assert fit.q == pytest.approx(Q14, rel=0.05)
         assert fit.background == pytest.approx([1e-3, -0.5e-3, 0.0], abs=1e-4)
@@ -188,6 +188,13 @@ def test_zero_flow_rate_reports_no_outlet():
     assert fit.detected and fit.z_q > 5
 
 
+def test_outlet_outside_the_search_box_is_flagged():
+    data, _ = survey(seed=14)
+    fit = fit_sink(data, model="wall", wall=FLOOR, search=([0.05, 0.05, -0.01], [0.2, 0.2, 0.01]))
+    assert fit.at_bound
+    assert fit.outlet[0] == pytest.approx(0.05, abs=1e-5) or fit.outlet[1] == pytest.approx(0.05, abs=1e-5)
+
+
 def test_outliers_do_not_move_the_outlet():
     data, _ = survey(seed=8)
     v = data.values.copy()
@@ -269,9 +276,9 @@ def test_products(tmp_path):
     h5 = write_leak_hdf5(tmp_path / "leak.h5", data, g, fit, truth=OUTLET)
     with h5py.File(h5, "r") as f:
         o = f["leak_map/outlet"]
-        assert bool(o.attrs["detected"]) and o["position"].attrs["unit"] == "m"
+        assert bool(o.attrs["detected"]) and o["position"].attrs["units"] == "m"
         assert np.allclose(o["position"][()], fit.outlet)
-        assert f["leak_map/grid/velocity"].attrs["unit"] == "m/s"
+        assert f["leak_map/grid/velocity"].attrs["units"] == "m/s"
         assert f["leak_map/components/values"].shape == (data.n,)
     assert sorted(x.name for x in tmp_path.iterdir()) == ["gates.vtp", "grid.vtp", "leak.h5", "leak.png"]
 
