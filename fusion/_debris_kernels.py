@@ -10,10 +10,10 @@ from numba import njit
 
 @njit(cache=True)
 def scatter_add(idx, val, w, sum_w, sum_wv, vmax, count):  # pragma: no cover - compiled
-    """Add pixels (flat voxel index ``idx``, -1 = outside) into the running sums in place."""
+    """Add pixels (flat voxel index ``idx``, -1 = outside; weight 0 = masked) into the sums in place."""
     for k in range(idx.shape[0]):
         i = idx[k]
-        if i < 0:
+        if i < 0 or not w[k] > 0.0:
             continue
         v = val[k]
         sum_w[i] += w[k]

@@ -42,7 +42,7 @@ from ultrasound.errors import DataError, GeometryError, ParameterError, ShapeErr
 from ultrasound._validate import finite_array, in_range, points, positive
 
 __all__ = ["VoxelGrid", "DebrisVolume", "DebrisMap", "View", "debris_map", "write_products", "compound", "merge", "fill_holes", "image_weight",
-           "surface_level", "isosurface", "first_echo_points", "truth_samples", "insonified_truth",
+           "surface_level", "isosurface", "first_echo_points", "grating_ghost_mask", "truth_samples", "insonified_truth",
            "score_surface", "simulate_view", "write_vti", "write_vtp", "write_hdf5", "render_png",
            "yaw_pose"]
 
@@ -200,7 +200,7 @@ def _as_image(k, img, pos, w):
 
 
 def _scatter_numpy(idx, val, w, n, sum_w, sum_wv, vmax, count):
-    ok = idx >= 0
+    ok = (idx >= 0) & (w > 0)
     idx, val, w = idx[ok], val[ok], w[ok]
     if idx.size == 0:
         return
@@ -230,7 +230,8 @@ def compound(images, positions, weights=None, *, grid: VoxelGrid, backend: str =
 
     Each pixel goes to the voxel whose centre is nearest to its world position; per voxel the
     weighted mean ``sum(w v) / sum(w)``, the maximum, ``sum(w)`` and the pixel count are kept.
-    Pixels outside the grid are dropped (count them with ``grid.index(p) < 0`` if needed).
+    Pixels outside the grid are dropped (count them with ``grid.index(p) < 0`` if needed), and so
+    are pixels of weight 0 (masked: they count nowhere, not even in the maximum).
 
     Parameters
     ----------
@@ -413,6 +414,98 @@ def image_weight(snr_db=None, position_covariance=None, *, resolution: float) ->
             raise ParameterError(f"position_covariance has a negative trace {3 * var:g} m^2")
         wp = r * r / (r * r + var)
     return float(ws * wp)
+
+
+def grating_ghost_mask(envelope, array, grid, *, c: float, ratio: float = 0.7, orders=(1,),
+                       bandwidth: float | None = None, range_tolerance: float | None = None) -> np.ndarray:
+    """Pixels of a TFM image that are not grating-lobe ghosts of a brighter echo (True = keep).
+
+    A linear array of pitch ``p`` focused at a point also images it at the grating angles
+    ``sin(theta) = sin(theta_s) +- k lambda / p`` at the same range from the array centre
+    (k = 1, 2, ...; 6.7 wavelengths of pitch at 4 MHz puts the first at 8.5 deg). The pulse's
+    band spreads each ghost over ``u = sin(theta)`` offsets ``k lambda0 / p * (1 -+ bw / 2)``. A
+    pixel is masked when some pixel at about its range (+-``range_tolerance``, default one
+    wavelength, plus 1.5 bins of lambda/2: the ghost is as long as the pulse) and at such an offset
+    (+-lambda / 4D in ``u``, D = aperture) is brighter than ``envelope / ratio``: with
+    ``ratio = 1`` only the brightest of a ghost pair survives (a ghost is never brighter than its
+    source); the default 0.7 (-3 dB) keeps true echoes up to 1.4 times weaker than their partner
+    (measured trade-off in ``docs/debris_map.md``). Use the mask as (a factor of) the pixel
+    weights in :func:`compound`.
+
+    Parameters
+    ----------
+    envelope : (n_depth, n_lateral) array_like
+        TFM envelope image.
+    array : ultrasound.array.LinearArray
+        The sub-array that made it (sensor frame).
+    grid : (n_depth, n_lateral, 3) array_like
+        The image's sensor-frame pixel positions (``array.plane_grid(lateral, depth)``), m.
+    c : float
+        Speed of sound, m/s.
+    ratio : float
+        In (0, 1] (default 0.7).
+    orders : sequence of int
+        Grating orders to test (default (1,)).
+    bandwidth : float, optional
+        Fractional bandwidth (default ``array.bandwidth``).
+    range_tolerance : float, optional
+        Range window, m (default lambda at f0).
+
+    Returns
+    -------
+    ndarray of bool, image shape
+
+    Example
+    -------
+    >>> from ultrasound.array import LinearArray
+    >>> a = LinearArray(7, 2.5e-3, 4e6)
+    >>> u = np.linspace(-0.3, 0.3, 601)                 # one arc at 40 mm from the centre
+    >>> g = (0.04 * np.stack([np.sqrt(1 - u**2), u, 0 * u], axis=-1))[None]
+    >>> env = np.exp(-(u / 0.01) ** 2) + 0.5 * np.exp(-((u - 1480 / 4e6 / 2.5e-3) / 0.01) ** 2)
+    >>> keep = grating_ghost_mask(env[None, :], a, g, c=1480.0)
+    >>> bool(keep[0, 300]), bool(keep[0, 448])          # the source (u = 0), its ghost (u = 0.148)
+    (True, False)
+    """
+    from scipy import ndimage
+
+    env = finite_array("envelope", envelope, dtype=np.float64)
+    if env.ndim != 2:
+        raise ShapeError(f"envelope must be a 2-D image (n_depth, n_lateral), got shape {env.shape}")
+    g = np.asarray(grid, dtype=np.float64)
+    if g.shape != env.shape + (3,):
+        raise ShapeError(f"grid must have shape {env.shape + (3,)} (the image's shape + (3,)), got {g.shape}")
+    cc = positive("c", c, "m/s")
+    rat = in_range("ratio", ratio, 1e-6, 1.0)
+    bw = array.bandwidth if bandwidth is None else in_range("bandwidth", bandwidth, 0.0, 2.0)
+    ords = [int(k) for k in orders]
+    if not ords or any(k < 1 or k > 10 for k in ords):
+        raise ParameterError(f"orders = {orders!r} must be integers in [1, 10]")
+    centre = array.positions.mean(axis=0)
+    d = g - centre
+    r = np.linalg.norm(d, axis=-1)
+    if np.any(r <= 0):
+        raise GeometryError("a pixel lies at the array centre; ghost angles are undefined there")
+    u = np.clip((d @ np.asarray(array.axis, dtype=np.float64)) / r, -1.0, 1.0)
+    lam = cc / array.f0
+    tol = lam if range_tolerance is None else in_range("range_tolerance", range_tolerance, 0.0, 0.1, "m")
+    dr = lam / 2.0
+    du = lam / (4.0 * array.aperture)
+    ri = np.floor((r - r.min()) / dr).astype(np.int64)
+    ui = np.floor((u + 1.0) / du).astype(np.int64)
+    polar = np.zeros((int(ri.max()) + 2, int(ui.max()) + 2))
+    np.maximum.at(polar, (ri.ravel(), ui.ravel()), env.ravel())
+    n_r = int(math.ceil(tol / dr))
+    polar = ndimage.maximum_filter(polar, size=(2 * n_r + 3, 3), mode="constant", cval=0.0)
+    source = np.zeros_like(polar)
+    nu = polar.shape[1]
+    for k in ords:
+        ug = k * lam / array.pitch
+        lo = max(1, int(math.floor(ug * (1.0 - bw / 2.0) / du)))
+        hi = int(math.ceil(ug * (1.0 + bw / 2.0) / du))
+        for s in range(lo, min(hi, nu - 1) + 1):
+            np.maximum(source[:, :-s], polar[:, s:], out=source[:, :-s])     # partner at u + s du
+            np.maximum(source[:, s:], polar[:, :-s], out=source[:, s:])      # partner at u - s du
+    return env >= rat * source[ri, ui]
 
 
 # --------------------------------------------------------------------------------------------

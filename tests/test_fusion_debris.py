@@ -58,7 +58,7 @@ def _random_images(seed=0, n_img=4):
         shape = (13, 11) if k % 2 == 0 else (90,)
         imgs.append(rng.random(shape))
         pos.append(rng.uniform(-1e-3, 9e-3, shape + (3,)))      # some fall outside
-        w.append(rng.uniform(0.1, 2.0) if k < 2 else rng.uniform(0.0, 1.0, shape))
+        w.append(rng.uniform(0.1, 2.0) if k < 2 else rng.uniform(0.0, 1.0, shape) * (rng.random(shape) > 0.3))
     return g, imgs, pos, w
 
 
@@ -70,7 +70,7 @@ def _brute(g, imgs, pos, w):
     for img, p, wk in zip(imgs, pos, w):
         wk = np.broadcast_to(wk, img.shape).ravel()
         for v, q, ww in zip(img.ravel(), p.reshape(-1, 3), wk):
-            if np.any(q < lo) or np.any(q >= hi):
+            if np.any(q < lo) or np.any(q >= hi) or ww == 0:
                 continue
             i = int(np.argmin(np.linalg.norm(centres - q, axis=1)))
             sw[i] += ww
@@ -213,6 +213,35 @@ def test_first_echo_points_picks_the_first_echo_peak():
         D.first_echo_points(env, pos, threshold_db=5.0)
 
 
+def test_grating_ghost_mask_removes_the_predicted_ghost():
+    from ultrasound.imaging import tfm
+    from ultrasound.simulate import full_matrix
+
+    a = load_probe("rhinous-dual-4mhz").upper
+    lam, fs = a.wavelength(C), 40e6
+    centre = a.positions.mean(axis=0)
+    src = centre + 0.040 * np.asarray(a.normal)
+    fmc = full_matrix(a, src[None], c=C, fs=fs, n_samples=int((2 * 0.05 / C + 4e-6) * fs), snr_db=40, rng=0)
+    grid = a.plane_grid(np.arange(-0.015, 0.015, lam / 2), np.arange(0.030, 0.050, lam / 4))
+    env = tfm(fmc, a, grid, c=C, fs=fs, envelope=True)
+    db = 20 * np.log10(env / env.max())
+    theta_g = math.asin(lam / a.pitch)                       # analytic first grating lobe, 8.5 deg
+    ghosts = [centre + 0.040 * (math.cos(theta_g) * np.asarray(a.normal) + sgn * math.sin(theta_g)
+                                * np.asarray(a.axis)) for sgn in (1, -1)]
+    near_ghost = np.min([np.linalg.norm(grid - g, axis=-1) for g in ghosts], axis=0) < 1.5e-3
+    assert db[near_ghost].max() > -16.0                      # the ghost is there before masking
+    keep = D.grating_ghost_mask(env, a, grid, c=C)
+    assert keep.dtype == bool and keep.shape == env.shape
+    assert keep[np.unravel_index(np.argmax(env), env.shape)]  # the true point stays
+    assert not np.any(near_ghost & keep & (db > -20.0))     # ... and is gone after it
+    with pytest.raises(ShapeError):
+        D.grating_ghost_mask(env, a, grid[:, :-1], c=C)
+    with pytest.raises(ParameterError, match="ratio"):
+        D.grating_ghost_mask(env, a, grid, c=C, ratio=1.5)
+    with pytest.raises(ParameterError, match="orders"):
+        D.grating_ghost_mask(env, a, grid, c=C, orders=(0,))
+
+
 def test_insonified_truth_region_facing_directivity_occlusion():
     a = load_probe("rhinous-dual-4mhz").upper
     R, t = D.yaw_pose(0.0, (0.0, 0.0, 0.0))
@@ -296,6 +325,13 @@ def test_acceptance_slug_surface_exact_poses(slug_survey):
                          for e, p in zip(s["imgs"], s["pix"])])
     sfe = D.score_surface(fe, s["tp"], s["ins"])
     assert sfe["5mm"]["accuracy"] >= 0.90 and sfe["5mm"]["completeness"] >= 0.80, sfe
+    # masking grating-lobe ghosts (pixel weight 0) makes the surface more accurate, not less complete
+    masks = [D.grating_ghost_mask(e, v.array, v.to_sensor(v.pixels).reshape(e.shape + (3,)), c=C)
+             for e, v in zip(s["imgs"], s["views"])]
+    vol_g = D.compound(s["imgs"], s["pix"], [wk * mk for wk, mk in zip(w, masks)], grid=s["grid"])
+    sg = D.score_surface(np.asarray(D.isosurface(vol_g).points), s["tp"], s["ins"])
+    assert sg["5mm"]["accuracy"] > score["5mm"]["accuracy"] and sg["5mm"]["accuracy"] >= 0.97, sg
+    assert sg["5mm"]["completeness"] >= 0.95, sg
 
 
 def test_acceptance_fails_with_misplaced_images(slug_survey):
