@@ -31,20 +31,23 @@ def rot_z(a):
 
 
 def survey(q=Q14, *, outlet=OUTLET, background=(1e-3, -0.5e-3, 0.0), sigma=0.3e-3, model="wall", seed=0,
-           n_poses=6, radius=0.13, pose_sigma=0.0, gate_sigma=0.0):
+           n_poses=6, radius=0.13, pose_sigma=0.0, gate_sigma=0.0, yaw_sigma=0.0):
     """Along-beam data from ``n_poses`` sensor poses on a ring at 90..160 mm height.
 
     ``pose_sigma``: each pose's position error (m, isotropic, shared by its gates);
-    ``gate_sigma``: independent per-gate position error. Returns (LeakData, true positions).
+    ``gate_sigma``: independent per-gate position error; ``yaw_sigma``: each pose's heading
+    error (rad) about its sensor origin (gates and beam directions turn with it; the
+    position covariance gets the lever-arm term). Returns (LeakData, true positions).
     """
     rng = np.random.default_rng(seed)
-    pos, dirs, grp = [], [], []
+    pos, dirs, grp, origins = [], [], [], []
     ranges = np.arange(0.03, 0.1501, 0.005)
     for k in range(n_poses):
         phi = 2 * math.pi * k / n_poses + 0.3
         t = np.array([radius * math.cos(phi), radius * math.sin(phi), 0.09 + 0.07 * (k % 3) / 2])
         yaw = phi + math.pi                                       # facing the centre
         R = rot_z(yaw)
+        origins.append(t)
         for a in np.deg2rad([-20.0, -10.0, 0.0, 10.0, 20.0]):
             b = R @ np.array([math.cos(a), math.sin(a), 0.0])                     # X-Y fan
             pos.append(t + ranges[:, None] * b)
@@ -66,14 +69,23 @@ def survey(q=Q14, *, outlet=OUTLET, background=(1e-3, -0.5e-3, 0.0), sigma=0.3e-
     v = v + sigma * rng.standard_normal(v.shape)
     measured_p = p.copy()
     cov = np.zeros((p.shape[0], 3, 3))
+    if yaw_sigma:
+        o = np.asarray(origins)[g]
+        dpsi = yaw_sigma * rng.standard_normal(n_poses)
+        rz = np.stack([rot_z(a) for a in dpsi])[g]
+        measured_p = o + np.einsum("nij,nj->ni", rz, p - o)
+        e = np.einsum("nij,nj->ni", rz, e)                         # the believed beam directions
+        arm = np.cross(UP, measured_p - o)
+        cov += yaw_sigma**2 * arm[:, :, None] * arm[:, None, :]
     if pose_sigma:
-        measured_p += (pose_sigma * rng.standard_normal((n_poses, 3)))[g]
+        measured_p = measured_p + (pose_sigma * rng.standard_normal((n_poses, 3)))[g]
         cov += pose_sigma**2 * np.eye(3)
     if gate_sigma:
         measured_p += gate_sigma * rng.standard_normal(p.shape)
         cov += gate_sigma**2 * np.eye(3)
-    data = leak_data(measured_p, e, v, np.full(v.shape, sigma**2), position_cov=cov if (pose_sigma or gate_sigma)
-                     else None, group=g if pose_sigma else None)
+    errors = pose_sigma or gate_sigma or yaw_sigma
+    data = leak_data(measured_p, e, v, np.full(v.shape, sigma**2), position_cov=cov if errors else None,
+                     group=g if (pose_sigma or yaw_sigma) else None)
     return data, p
 
 
@@ -152,6 +164,11 @@ def test_outlet_inside_two_sigma_with_pose_errors_and_coverage_is_calibrated():
     assert 0.8 < np.mean(d2) < 4.0                               # nominal 2
     # ignoring the pose errors gives overconfident ellipses: the folding matters
     assert np.mean(d2_naive) > 1.5 * np.mean(d2)
+    # VO-like errors: 5 mm and 1.5 deg of heading per pose (lever arm up to 150 mm)
+    d2 = [fit_sink(survey(seed=400 + s, pose_sigma=5e-3, yaw_sigma=math.radians(1.5), n_poses=4)[0],
+                   model="wall", wall=FLOOR, n_grid=0).mahalanobis(OUTLET) ** 2 for s in range(10)]
+    assert np.mean(np.asarray(d2) <= stats.chi2.ppf(0.95, 2)) >= 0.8
+    assert 0.7 < np.mean(d2) < 4.0
 
 
 def test_built_in_solver_reaches_scipy_least_squares_minimum():
