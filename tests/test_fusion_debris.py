@@ -424,3 +424,17 @@ def test_render_falls_back_to_matplotlib_and_says_so(tmp_path, monkeypatch):
     assert D.render_png(png, surf, sensors=[[0.0, 0.0, 0.01]]) == "matplotlib"
     assert png.read_bytes()[:4] == b"\x89PNG"
     assert any("matplotlib fallback" in t and "RuntimeError" in t for t in titles)
+
+
+def test_simulate_view_with_nothing_in_view_gives_noise_only(slug_survey):
+    probe = load_probe("rhinous-dual-4mhz")
+    v, f = debris_slug(size=(0.10, 0.04, 0.03), position=(0.0, 0.0, -0.40), seed=3)
+    R, t = D.yaw_pose(0.0, (0.0, 0.5, -0.40))           # looking along +x, the slug 0.5 m to the left
+    env, px, view = D.simulate_view(probe.upper, v, f, R, t, c=C, lateral=np.linspace(-0.01, 0.01, 21),
+                                    depth=np.linspace(0.03, 0.05, 41))
+    assert env.shape == (41, 21) and px.shape == (41, 21, 3)
+    np.testing.assert_allclose(px, probe.upper.plane_grid(np.linspace(-0.01, 0.01, 21),
+                                                          np.linspace(0.03, 0.05, 41)) + t)
+    ref = max(float(e.max()) for e in slug_survey["imgs"])
+    assert env.max() < 1e-3 * ref
+    assert D.first_echo_points(env, px, threshold_db=-40.0, reference=ref)[0].shape == (0, 3)
