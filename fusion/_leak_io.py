@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +29,8 @@ def save_leak_png(path, grid=None, data=None, fit=None, *, truth=None, title="Le
     """Top-view PNG of the leak map (matplotlib Agg), x forward to the right, y left up.
 
     Draws the gridded mean field as a quiver (``grid``, a :class:`fusion.leak.FlowGrid`;
-    horizontal components averaged over its z layers, count-weighted), the gate positions
+    horizontal components averaged over its z layers, count-weighted, in the voxels where
+    both horizontal directions are measured), the gate positions
     (``data``), the estimated outlet with its 1- and 2-sigma ellipses (marginal x-y
     covariance of ``fit``, or "no outlet" in the title) and the true outlet ``truth``
     (3,) m when given. ``bounds`` ((xmin, xmax), (ymin, ymax)) in m sets the axes.
@@ -46,7 +48,14 @@ def save_leak_png(path, grid=None, data=None, fit=None, *, truth=None, title="Le
         ax.plot(p[:, 0], p[:, 1], ".", color="0.6", ms=1.5, label=f"gates ({data.n} components)")
     if grid is not None:
         c = grid.centres()
-        cnt = grid.counts.astype(np.float64)
+        # only voxels whose measured directions include both horizontal ones: elsewhere the
+        # horizontal components are unmeasured (0 in the grid), not still water
+        cov = np.where(np.isfinite(grid.covariance), grid.covariance, 0.0)
+        lam, u = np.linalg.eigh(cov)
+        keep = lam > 1e-9 * np.maximum(lam[..., -1:], 1e-300)
+        proj = np.einsum("...ik,...k,...jk->...ij", u, keep.astype(np.float64), u)
+        horiz = np.linalg.eigvalsh(proj[..., :2, :2])[..., 0] > 0.5
+        cnt = np.where(horiz & (grid.counts > 0), grid.counts, 0).astype(np.float64)
         v = np.where(np.isfinite(grid.velocity), grid.velocity, 0.0)
         wsum = cnt.sum(axis=2)
         vx = (v[..., 0] * cnt).sum(axis=2) / np.maximum(wsum, 1)
@@ -56,7 +65,7 @@ def save_leak_png(path, grid=None, data=None, fit=None, *, truth=None, title="Le
             sp = np.hypot(vx[m], vy[m]) * 1e3
             q = ax.quiver(c[..., 0, 0][m] * 1e3, c[..., 0, 1][m] * 1e3, vx[m], vy[m], sp, cmap="viridis",
                           angles="xy", pivot="mid")
-            fig.colorbar(q, ax=ax, label="horizontal speed (mm/s)")
+            fig.colorbar(q, ax=ax, label="horizontal mean speed (mm/s)")
     if fit is not None:
         o = fit.outlet * 1e3
         c2 = fit.outlet_cov[:2, :2] * 1e6
@@ -79,7 +88,7 @@ def save_leak_png(path, grid=None, data=None, fit=None, *, truth=None, title="Le
     ax.set_aspect("equal")
     ax.set_xlabel("x (mm, forward)")
     ax.set_ylabel("y (mm, left)")
-    ax.set_title(title, fontsize=9)
+    ax.set_title(textwrap.fill(title, 70), fontsize=9)
     ax.legend(loc="best", fontsize=7)
     fig.tight_layout()
     try:
