@@ -7,7 +7,7 @@ left, z up), independent of how they were measured: for each gate its position `
 gate's along-beam velocity is one component; a full vector ``V`` with covariance ``C``
 (:func:`ultrasound.vector.reconstruct`) is expanded into the components along the
 eigenvectors of ``C`` (values ``u_k . V``, variances ``lambda_k``; directions the fit did
-not solve, ``lambda_k`` zero or not finite, are dropped), which carries exactly the same
+not solve, ``lambda_k`` zero to rounding, are dropped), which carries exactly the same
 Gaussian information.
 
 Outlet model (:func:`sink_velocity`): a point sink ``Q / (4 pi r**2)`` or a wall
@@ -125,8 +125,10 @@ def leak_data(positions, directions, velocity, variance, *, position_cov=None, g
         the along-beam values of the same gates (they come from the same channels);
         rows with a NaN vector keep the along-beam value.
     rank_tol : float
-        Vector-covariance eigenvalues above ``1 / rank_tol`` times the smallest kept
-        one, zero ones, and non-finite ones are directions the vector does not measure.
+        Vector-covariance eigenvalues below 1e-10 of the largest (the zero variance a
+        pseudo-inverse gives the directions it did not solve) and those above
+        ``1 / rank_tol`` times the smallest kept one are directions the vector does not
+        measure; they are dropped.
 
     Returns
     -------
@@ -187,8 +189,10 @@ def leak_data(positions, directions, velocity, variance, *, position_cov=None, g
         idx = np.flatnonzero(has)
         if idx.size:
             lam, u = np.linalg.eigh(0.5 * (cv[idx] + np.swapaxes(cv[idx], 1, 2)))
-            lam_min = np.where(lam > 0, lam, np.inf).min(axis=1, keepdims=True)
-            keep = (lam > 0) & (lam <= lam_min / rank_tol)
+            # a pseudo-inverse covariance is 0 (to rounding) across the directions it did not solve
+            seen = lam > 1e-10 * np.maximum(lam[:, -1:], 1e-300)
+            lam_min = np.where(seen, lam, np.inf).min(axis=1, keepdims=True)
+            keep = seen & (lam <= lam_min / rank_tol)
             gi, ki = np.nonzero(keep)
             src = idx[gi]
             dirs = np.swapaxes(u, 1, 2)[gi, ki]                     # eigenvectors as rows

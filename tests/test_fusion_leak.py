@@ -346,6 +346,15 @@ def test_end_to_end_wall_sink_through_the_uvp_chain(uvp_survey, tmp_path):
     first = from_line_result(res, R, t)
     assert np.allclose(first.positions, res.centroids[res.valid] @ R.T + t)
     assert np.allclose(first.directions @ R, res.direction)
+    princ = from_line_result(res, R, t, component="principal")
+    assert np.allclose(princ.directions, res.principal_direction[res.valid] @ R.T)
+    vec = from_line_result(res, R, t, use_vectors=True)       # one receiver: a rank-1 vector per gate
+    assert vec.from_vector.all() and vec.n == int(res.valid.sum())
+    assert np.allclose(np.abs(np.einsum("ij,ij->i", vec.directions, first.directions)), 1.0, atol=1e-6)
+    with pytest.raises(ParameterError, match="component"):
+        from_line_result(res, R, t, component="lateral")
+    with pytest.raises(GeometryError, match="rotation"):
+        from_line_result(res, 2 * R, t)
     fit = fit_sink(data, model="wall", wall=FLOOR)
     assert fit.detected
     assert np.linalg.norm(fit.outlet - OUTLET) < 0.010
