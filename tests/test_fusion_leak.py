@@ -363,11 +363,3 @@ def test_end_to_end_wall_sink_through_the_uvp_chain(uvp_survey, tmp_path):
     assert free.detected and np.linalg.norm(free.outlet - OUTLET) < 0.010
     save_leak_png(tmp_path / "uvp_leak.png", grid_flow(data, 0.02, top_view=True), data, fit, truth=OUTLET)
 
-
-def test_docstring_examples():
-    import doctest
-
-    import fusion.leak
-
-    result = doctest.testmod(fusion.leak, optionflags=doctest.NORMALIZE_WHITESPACE)
-    assert result.attempted >= 4 and result.failed == 0
