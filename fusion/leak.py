@@ -383,7 +383,9 @@ def _wall_frame(wall):
 class SinkFit(NamedTuple):
     """Result of :func:`fit_sink`.
 
-    detected : bool, the outlet is significant at ``level`` (otherwise "no outlet").
+    detected : bool, the sink is significant at ``level`` and localised (its 1-sigma major
+    axis is shorter than the search box); otherwise "no outlet" (see ``p_wald``, ``p_lr`` and
+    ``axes`` for which).
     outlet : (3,) m; q : m**3/s; background : (3,) m/s.
     outlet_cov : (3, 3) m**2; q_std : m**3/s; background_cov : (3, 3) (m/s)**2;
     covariance : full parameter covariance (outlet 3 or 2 in-wall coordinates, q, background).
@@ -773,7 +775,10 @@ def fit_sink(data: LeakData, *, model="point", wall=None, background=True, loss=
     colnorm = np.sqrt(np.einsum("i,ij,ij->j", w, J, J))
     colnorm = np.where(colnorm > 0, colnorm, 1.0)
     Js = J / colnorm
-    cov = np.linalg.pinv(Js.T @ (w[:, None] * Js), rcond=1e-10, hermitian=True) / np.outer(colnorm, colnorm)
+    # directions the data do not determine get a huge variance (eigenvalue floored), never zero
+    lam_n, u_n = np.linalg.eigh(Js.T @ (w[:, None] * Js))
+    lam_n = np.maximum(lam_n, 1e-12 * max(float(lam_n[-1]), 1e-300))
+    cov = (u_n / lam_n) @ u_n.T / np.outer(colnorm, colnorm)
     cov = (cov * s2)[:nm, :nm]
     cost1 = _cost(rw, loss, f_scale)
     # background-only model with the same whitening (linear, robust; no position dependence)
@@ -792,13 +797,14 @@ def fit_sink(data: LeakData, *, model="point", wall=None, background=True, loss=
     z_q = float(q / q_std) if q_std > 0 else (math.inf if q > 0 else 0.0)
     p_wald = float(stats.norm.sf(z_q))
     p_lr = float(stats.chi2.sf(dev, df=prob.n_pos + 1))
-    detected = bool(q > 0 and p_wald < level and p_lr < level)
     T = prob.T
     ocov = T @ cov[: prob.n_pos, : prob.n_pos] @ T.T
     bcov = cov[iq + 1:, iq + 1:] if background else np.zeros((3, 3))
     lam, vec = np.linalg.eigh(ocov)
     order = np.argsort(lam)[::-1]
     axes = np.sqrt(np.maximum(lam[order], 0.0))
+    # significant, and localised: the 1-sigma ellipsoid is smaller than the search box
+    detected = bool(q > 0 and p_wald < level and p_lr < level and axes[0] < float(np.max(hi - lo)))
     return SinkFit(detected, x0, float(q), np.asarray(u, dtype=np.float64), ocov, q_std, bcov, cov, axes,
                    vec[:, order], z_q, float(dev), p_wald, p_lr, level, chi2, int(dof), float(math.sqrt(s2)), n,
                    int(np.sum(np.abs(rw[:n]) > 3.0)), np.asarray(x_init, dtype=np.float64), method, model,

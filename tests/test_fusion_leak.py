@@ -205,6 +205,18 @@ def test_zero_flow_rate_reports_no_outlet():
     assert fit.detected and fit.z_q > 5
 
 
+def test_one_beam_does_not_localise_an_outlet():
+    r = np.arange(0.03, 0.15, 0.005)
+    b = np.array([-0.6, 0.0, -0.8])
+    p = np.array([0.1, 0.0, 0.1]) + r[:, None] * b            # one beam pointing at the outlet
+    v = sink_velocity(p, OUTLET, Q14, model="wall") @ b + 1e-4 * np.random.default_rng(0).standard_normal(r.size)
+    for wall in (None, FLOOR):
+        fit = fit_sink(leak_data(p, np.tile(b, (r.size, 1)), v, 1e-8), model="wall", wall=wall)
+        assert fit.z_q > 10                                     # a strong sink...
+        assert fit.axes[0] > 1.0                                # ...that one bearing cannot place
+        assert not fit.detected
+
+
 def test_outlet_outside_the_search_box_is_flagged():
     data, _ = survey(seed=14)
     fit = fit_sink(data, model="wall", wall=FLOOR, search=([0.05, 0.05, -0.01], [0.2, 0.2, 0.01]))
