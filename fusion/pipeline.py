@@ -436,12 +436,17 @@ def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.
 
     Returns
     -------
-    dict with ``data`` (LeakData), ``fit`` (SinkFit), ``grid`` (FlowGrid), ``refused`` (list)
+    dict with ``data`` (LeakData), ``fit`` (SinkFit), ``grid`` (FlowGrid), ``refused`` (list of
+    acquisitions that could not be placed, with the reason) and ``no_flow`` (placed lines without
+    a single valid gate); when no line has a valid gate, ``fit`` is None: no outlet.
     """
     from .leak import concat, fit_sink, from_line_result, grid_flow
 
     placed, refused = _place(chain, uvp, poses)
-    datas = []
+    if not placed:
+        raise DataError("no UVP acquisition could be placed in the world: "
+                        + "; ".join(f"{r['acq']}: {r['reason']}" for r in refused[:3]))
+    datas, no_flow = [], []
     for it, ps in placed:
         res = it["result"]
         origin, R = chain.sensor_pose(ps["pose"], ps["depth"], ps["angle"])
@@ -449,15 +454,15 @@ def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.
                                     depth_var=ps["depth_var"], angle_var=ps["angle_var"])
         try:
             datas.append(from_line_result(res, R, origin, position_cov=cov, group=it["acq"], component=component))
-        except DataError as exc:
-            refused.append({"acq": it["acq"], "reason": f"no usable gate: {exc}"})
+        except DataError:
+            no_flow.append(it["acq"])            # every gate invalid: noise, no measurable flow
     if not datas:
-        raise DataError("no UVP acquisition could be placed in the world: "
-                        + "; ".join(f"{r['acq']}: {r['reason']}" for r in refused[:3]))
+        # placed, but no gate saw a flow (all channels incoherent): there is no outlet to find
+        return {"data": None, "fit": None, "grid": None, "refused": refused, "no_flow": no_flow}
     data = concat(datas)
     fit = fit_sink(data, model=model, level=level)
     grid = grid_flow(data, 0.02, top_view=True)
-    return {"data": data, "fit": fit, "grid": grid, "refused": refused}
+    return {"data": data, "fit": fit, "grid": grid, "refused": refused, "no_flow": no_flow}
 
 
 #: Isosurface level of the debris map as a fraction of the robust maximum: -10 dB. The sparse
@@ -616,15 +621,22 @@ def process_run(run, out, *, frames=DEFAULT_FRAMES, backend: str = "numba", prog
         t0 = time.perf_counter()
         lk = leak_map(uvp, uvp_poses, chain)
         times["leak_fit"] = time.perf_counter() - t0
-        summary["leak"] = _fit_summary(lk["fit"], truth_outlet)
-        summary["leak"]["lines"] = len(uvp)
         refused += lk["refused"]
-        if truth is not None and exact_poses:
-            ex = leak_map(uvp, _true_poses(truth, uvp), chain)
-            summary["leak_exact_poses"] = _fit_summary(ex["fit"], truth_outlet)
-        t0 = time.perf_counter()
-        _write_leak(out, tmp_h5, lk, truth_outlet)
-        times["leak_products"] = time.perf_counter() - t0
+        n_lines = len(uvp) - len(lk["refused"])
+        if lk["fit"] is None:
+            summary["leak"] = {"detected": False, "lines": n_lines, "lines_without_flow": len(lk["no_flow"]),
+                               "reason": "no gate of any line measured a flow (all channels incoherent): no outlet"}
+        else:
+            summary["leak"] = _fit_summary(lk["fit"], truth_outlet)
+            summary["leak"]["lines"] = n_lines
+            summary["leak"]["lines_without_flow"] = len(lk["no_flow"])
+            if truth is not None and exact_poses:
+                ex = leak_map(uvp, _true_poses(truth, uvp), chain)
+                if ex["fit"] is not None:
+                    summary["leak_exact_poses"] = _fit_summary(ex["fit"], truth_outlet)
+            t0 = time.perf_counter()
+            _write_leak(out, tmp_h5, lk, truth_outlet)
+            times["leak_products"] = time.perf_counter() - t0
     if fmc:
         say(f"debris map: compounding {len(fmc)} TFM images")
         t0 = time.perf_counter()
