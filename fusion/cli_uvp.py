@@ -143,10 +143,10 @@ def write_hdf5(path: Path, fm, truth, meta) -> None:
         f.attrs["axial_sign"] = "positive away from the probe"
         for name, unit in units.items():
             d = f.create_dataset(name, data=np.asarray(getattr(fm, name)))
-            d.attrs["unit"] = unit
+            d.attrs["units"] = unit
         g = f.create_group("truth")
         for name, unit in (("velocity", "m/s"), ("principal", "m/s"), ("axial", "m/s")):
-            g.create_dataset(name, data=truth[name]).attrs["unit"] = unit
+            g.create_dataset(name, data=truth[name]).attrs["units"] = unit
     tmp.replace(path)
 
 

@@ -265,7 +265,7 @@ def test_cli_simulated_sink(tmp_path, warm):
     assert summ["scenario"] == "sink" and summ["n_valid"] == summ["n_gates"] == 21
     assert summ["principal_max_error_rel"] < 0.5          # relative to the RMS speed over 50-150 mm
     with h5py.File(out / "flow_map.h5") as f:
-        assert f["velocity"].attrs["unit"] == "m/s" and f["positions"].attrs["unit"] == "m"
+        assert f["velocity"].attrs["units"] == "m/s" and f["positions"].attrs["units"] == "m"
         assert f["covariance"].shape == (21, 3, 3)
         truth = f["truth/principal"][()]
         assert np.all(np.abs(f["principal"][()] / truth - 1) <= 0.10)
