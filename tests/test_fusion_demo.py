@@ -175,6 +175,20 @@ def test_gap_refuses_the_acquisitions_inside_it_and_keeps_the_rest(quick_demo, t
     assert p["leak"]["error_mm"] <= 30.0
 
 
+def test_ensemble_with_lost_pulses_is_refused(quick_demo, tmp_path):
+    _, out, s = quick_demo
+    src = out / "run" / "run.h5"
+    with read_recording(src) as rec:
+        acq = np.array([m["acq"] for m in rec["uvp_rf"].metadata])
+    keep = np.ones(acq.size, bool)
+    keep[np.flatnonzero(acq == 1)[5:8]] = False                 # three pulses of ensemble 1 lost
+    run = tmp_path / "run.h5"
+    _rewrite(src, run, "uvp_rf", keep=keep)
+    p = process_run(run, tmp_path / "out", exact_poses=False)
+    assert [r["acq"] for r in p["refused"]] == [1] and "pulses" in p["refused"][0]["reason"]
+    assert p["leak"]["lines"] == s["leak"]["lines"] - 1 and p["leak"]["error_mm"] <= 30.0
+
+
 def test_constant_vo_latency_is_estimated_and_removed(quick_demo, tmp_path):
     _, out, s = quick_demo
     run = tmp_path / "run.h5"
