@@ -15,6 +15,7 @@ from ultrasound import RhinousError, __version__
 
 #: Modules that contribute subcommands, in the order they appear in ``rhinous --help``.
 COMMAND_MODULES = [
+    "fusion.cli_demo",
     "fusion.cli_info",
     "fusion.cli_image",
     "acquisition.cli",

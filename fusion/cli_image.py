@@ -1,4 +1,4 @@
-"""``rhinous image`` (and, until the tank survey lands, ``rhinous demo``): simulate, image, report.
+"""``rhinous image``: simulate a scene, image it with total focusing, report its figures.
 
 The work is split into plain functions of arrays (:func:`point_scene`,
 :func:`debris_scene`) that return the image and its figures, and a thin command that
@@ -204,29 +204,13 @@ def _image(args) -> int:
     return 0
 
 
-def _demo(args) -> int:
-    print("rhinous demo: the full simulated tank survey (acquisition -> HDF5 -> UVP + imaging -> fusion) "
-          "arrives with the fusion milestone; running the imaging demo now.")
-    out = Path(args.out)
-    summary = {"demo": "imaging", "note": "full tank survey not yet implemented; imaging demo only"}
-    for scene in SCENES:
-        print(f"[{scene}] simulating and imaging with rhinous-dual-8mhz (upper sub-array) ...")
-        f = run_scene(scene, out / scene, probe="rhinous-dual-8mhz", plane="upper", backend=args.backend,
-                      snr_db=30.0, temperature=20.0, seed=0)
-        _print_summary(f, out / scene)
-        summary[scene] = f
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    print(f"rhinous demo: done; summary in {out / 'summary.json'}")
-    return 0
-
-
 def _common(p):
     p.add_argument("--backend", default="numba", choices=("numpy", "numba", "opencl"),
                    help="imaging back end (default numba)")
 
 
 def register(subparsers) -> None:
-    """Add ``rhinous image`` and ``rhinous demo`` to the command line."""
+    """Add ``rhinous image`` to the command line."""
     p = subparsers.add_parser("image", help="simulate and image a scene (TFM), write PNG/NPZ/summary.json")
     p.add_argument("--simulate", choices=SCENES, help="simulated scene")
     p.add_argument("--out", required=True, help="output folder")
@@ -238,7 +222,3 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0, help="random seed")
     _common(p)
     p.set_defaults(func=_image)
-    d = subparsers.add_parser("demo", help="the main job: a simulated survey (today: the imaging demo)")
-    d.add_argument("--out", default="demo-output", help="output folder (default demo-output)")
-    _common(d)
-    d.set_defaults(func=_demo)
