@@ -1,14 +1,21 @@
 """Real-time factor of the UVP chain: 7 channels x 256 gates x 64-pulse ensembles at PRF 4 kHz.
 
-Chain per ensemble (what :func:`ultrasound.uvp.process_line` runs): gated quadrature
-demodulation of the RF, regression wall filter, Loupas 2D autocorrelation, validity and
-the weighted least-squares vector fit. The measurement-volume sensitivities
-(:func:`ultrasound.uvp.effective_rows`) depend only on the geometry; they are computed once
-per line and timed separately.
+Chain per ensemble: gated quadrature demodulation of the RF, regression wall filter
+(order 2), Loupas 2D autocorrelation, validity and the weighted least-squares vector fit
+with covariance. Three implementations, timed in the same run on the same data:
 
-Real time = n_pulses / PRF (16 ms for 64 pulses at 4 kHz). Prints the real-time factor of
-the numba chain and of the plain numpy chain measured in the same run and their ratio, and
-writes ``benchmarks/results/uvp.json``.
+* ``fused``: :class:`ultrasound.uvp.LineProcessor` (numba), set up once per line, called
+  on int16 RF as the acquisition device delivers it (and on float32);
+* ``process_line`` numba: the general chain (demodulated IQ cube, then the filter and
+  estimators; accepts every option);
+* ``numpy``: the same chain in plain numpy (``process_line(..., backend="numpy")``), the
+  reference the speed-ups are quoted against.
+
+The measurement-volume sensitivities (:func:`ultrasound.uvp.effective_rows`) depend only on
+the geometry; they are computed once per line and timed separately. Real time = n_pulses /
+PRF (16 ms for 64 pulses at 4 kHz). Writes ``benchmarks/results/uvp.json`` with the
+median and best times, the real-time factors, the ratios to numpy, the agreement of the
+fused chain with numpy and the load average during the run.
 
 Run: ``.venv/bin/python benchmarks/uvp.py [--repeat N]``
 """
@@ -25,26 +32,23 @@ from pathlib import Path
 import numpy as np
 
 from ultrasound.array import load_probe
-from ultrasound.uvp import MeasurementLine, effective_rows, gate_iq, max_depth, process_line
+from ultrasound.uvp import LineProcessor, MeasurementLine, effective_rows, max_depth, process_line
 
 C, FS, PRF, N_PULSES, N_GATES = 1480.0, 16e6, 4e3, 64, 256
 
 
 def timed(fn, repeat):
-    best = np.inf
     times = []
     for _ in range(repeat):
         t = time.perf_counter()
         fn()
-        dt = time.perf_counter() - t
-        times.append(dt)
-        best = min(best, dt)
-    return best, float(np.median(times))
+        times.append(time.perf_counter() - t)
+    return float(np.min(times)), float(np.median(times))
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeat", type=int, default=20)
+    ap.add_argument("--repeat", type=int, default=200)
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "uvp.json"))
     args = ap.parse_args(argv)
 
@@ -54,39 +58,66 @@ def main(argv=None):
     assert line.ranges[-1] < max_depth(PRF, C)
     n_samples = int(2 * (line.ranges[-1] + 0.01) / C * FS)
     rng = np.random.default_rng(0)
-    rf = rng.standard_normal((N_PULSES, arr.n_elements, n_samples)).astype(np.float32)
+    rf16 = (1000.0 * rng.standard_normal((N_PULSES, arr.n_elements, n_samples))).astype(np.int16)
+    rf32 = rf16.astype(np.float32)
+    load0 = os.getloadavg()
     t = time.perf_counter()
-    rows = effective_rows(line, C)
+    rows = effective_rows(line, C, return_centroids=True)
     t_rows = time.perf_counter() - t
-    kw = dict(prf=PRF, c=C, fs=FS, clutter="regression", clutter_order=2, estimator="loupas", rows=rows)
-    process_line(rf, line, backend="numba", **kw)                 # JIT warm-up / cache load
+    kw = dict(prf=PRF, c=C, fs=FS, clutter="regression", clutter_order=2, estimator="loupas")
+    t = time.perf_counter()
+    fused = LineProcessor(line, n_samples=n_samples, n_pulses=N_PULSES, rows=rows, **kw)
+    t_setup = time.perf_counter() - t
+    ref = LineProcessor(line, n_samples=n_samples, n_pulses=N_PULSES, rows=rows, backend="numpy", **kw)
+    a, b = fused(rf16), ref(rf16)                                   # JIT warm-up / cache load + agreement
+    fused(rf32)
+    process_line(rf32, line, backend="numba", rows=rows, **kw)
+    agree = {
+        "f_doppler_max_abs_hz": float(np.max(np.abs(a.f_doppler - b.f_doppler))),
+        "velocity_max_abs_m_s": float(np.max(np.abs(a.velocity - b.velocity))),
+        "channel_valid_equal": bool(np.array_equal(a.channel_valid, b.channel_valid)),
+    }
     realtime = N_PULSES / PRF
-    best_nb, med_nb = timed(lambda: process_line(rf, line, backend="numba", **kw), args.repeat)
-    _, med_demod = timed(lambda: gate_iq(rf, line, c=C, fs=FS, backend="numba"), args.repeat)
-    best_np, med_np = timed(lambda: process_line(rf, line, backend="numpy", **kw), max(3, args.repeat // 4))
+    best_f16, med_f16 = timed(lambda: fused(rf16), args.repeat)
+    best_f32, med_f32 = timed(lambda: fused(rf32), args.repeat)
+    best_pl, med_pl = timed(lambda: process_line(rf32, line, backend="numba", rows=rows, **kw),
+                            max(5, args.repeat // 20))
+    best_np, med_np = timed(lambda: ref(rf16), max(3, args.repeat // 40))
+    load1 = os.getloadavg()
+    rf_rate = arr.n_elements * n_samples * PRF
+    lo, hi = fused.samples_used
     res = {
-        "benchmark": "uvp chain: gated demodulation + regression wall filter + Loupas + WLS vector fit",
+        "benchmark": "uvp chain: gated demodulation + regression wall filter (order 2) + Loupas + WLS vector fit",
         "channels": arr.n_elements, "gates": N_GATES, "pulses": N_PULSES, "prf_hz": PRF, "fs_hz": FS,
-        "rf_samples_per_pulse": n_samples, "real_time_s": realtime,
-        "numba_best_s": best_nb, "numba_median_s": med_nb,
+        "rf_samples_per_pulse": n_samples, "rf_samples_read_per_pulse": hi - lo, "real_time_s": realtime,
+        "fused_int16_best_s": best_f16, "fused_int16_median_s": med_f16,
+        "fused_float32_best_s": best_f32, "fused_float32_median_s": med_f32,
+        "process_line_numba_best_s": best_pl, "process_line_numba_median_s": med_pl,
         "numpy_best_s": best_np, "numpy_median_s": med_np,
-        "real_time_factor_numba": realtime / med_nb, "real_time_factor_numpy": realtime / med_np,
-        "speedup_numba_vs_numpy": med_np / med_nb,
-        "numba_demodulation_median_s": med_demod,
-        "real_time_factor_after_demodulation": realtime / max(med_nb - med_demod, 1e-9),
-        "rf_input_rate_samples_per_s": arr.n_elements * n_samples * PRF,
-        "effective_rows_once_s": t_rows,
+        "real_time_factor_fused_int16": realtime / med_f16,
+        "real_time_factor_fused_float32": realtime / med_f32,
+        "real_time_factor_process_line_numba": realtime / med_pl,
+        "real_time_factor_numpy": realtime / med_np,
+        "speedup_fused_int16_vs_numpy": med_np / med_f16,
+        "speedup_process_line_numba_vs_numpy": med_np / med_pl,
+        "agreement_fused_vs_numpy": agree,
+        "rf_input_rate_samples_per_s": rf_rate,
+        "effective_rows_once_s": t_rows, "line_processor_setup_once_s": t_setup,
         "target_real_time_factor": 50.0,
+        "load_average_before_after": [load0[0], load1[0]],
         "cpus": os.cpu_count(), "machine": platform.processor() or platform.machine(),
         "numba_threads": int(os.environ.get("NUMBA_NUM_THREADS", os.cpu_count() or 1)),
     }
     print(f"UVP chain, {arr.n_elements} ch x {N_GATES} gates x {N_PULSES} pulses at {PRF:g} Hz "
-          f"(real time {realtime * 1e3:.1f} ms, {n_samples} RF samples/pulse)")
-    print(f"  numba : {med_nb * 1e3:8.2f} ms  -> {realtime / med_nb:7.1f} x real time")
-    print(f"  numpy : {med_np * 1e3:8.2f} ms  -> {realtime / med_np:7.1f} x real time")
-    print(f"  numba demodulation alone {med_demod * 1e3:.2f} ms; the rest of the chain "
-          f"{(med_nb - med_demod) * 1e3:.2f} ms -> {realtime / max(med_nb - med_demod, 1e-9):.1f} x real time")
-    print(f"  numba / numpy speed-up {med_np / med_nb:.1f} x; geometry (effective_rows, once) {t_rows * 1e3:.0f} ms")
+          f"(real time {realtime * 1e3:.1f} ms, {n_samples} RF samples/pulse, {rf_rate / 1e6:.0f} M samples/s)")
+    print(f"  fused int16   : {med_f16 * 1e3:8.3f} ms  -> {realtime / med_f16:7.1f} x real time "
+          f"(best {realtime / best_f16:.1f} x)")
+    print(f"  fused float32 : {med_f32 * 1e3:8.3f} ms  -> {realtime / med_f32:7.1f} x real time")
+    print(f"  process_line  : {med_pl * 1e3:8.3f} ms  -> {realtime / med_pl:7.1f} x real time (numba)")
+    print(f"  numpy         : {med_np * 1e3:8.3f} ms  -> {realtime / med_np:7.1f} x real time")
+    print(f"  fused / numpy speed-up {med_np / med_f16:.0f} x; agreement {agree}")
+    print(f"  once per line: geometry {t_rows * 1e3:.0f} ms, tables {t_setup * 1e3:.0f} ms; "
+          f"load average {load0[0]:.1f} -> {load1[0]:.1f} on {os.cpu_count()} CPUs")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=2) + "\n")

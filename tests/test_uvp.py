@@ -11,11 +11,12 @@ import math
 import numpy as np
 import pytest
 
-from ultrasound import ConfigError, ParameterError, ShapeError
+from ultrasound import ConfigError, DataError, ParameterError, ShapeError
 from ultrasound.array import LinearArray, load_probe
 from ultrasound.simulate import PoiseuillePipe, SolidBodyRotation, Uniform, WallSink, ensemble
-from ultrasound.uvp import (MeasurementLine, check_configuration, depth_velocity_product, effective_rows,
-                            flow_map, gate_iq, max_depth, nyquist_velocity, process_line, pulse_length)
+from ultrasound.uvp import (LineProcessor, MeasurementLine, check_configuration, depth_velocity_product,
+                            effective_rows, flow_map, gate_iq, max_depth, nyquist_velocity, process_line,
+                            pulse_length)
 from ultrasound.vector import design_matrix
 
 C, FS = 1480.0, 16e6
@@ -199,6 +200,56 @@ def test_numba_and_numpy_agree(warm):
         assert np.allclose(ra.f_doppler, rb.f_doppler, atol=1e-3)
         assert np.array_equal(ra.channel_valid, rb.channel_valid)
         assert np.allclose(ra.axial, rb.axial, atol=1e-5)
+
+
+def test_fused_line_processor_equals_the_numpy_chain(warm):
+    """LineProcessor (fused numba kernels, int16 or float32 RF) = process_line(backend="numpy")."""
+    prf = 2e3
+    line = upper_line(n_gates=16)
+    ens = ensemble(UPPER, Uniform((0.05, 0.02, 0.0)), n_pulses=32, prf=prf, c=C, fs=FS, n_samples=1600,
+                   region=BOX, density=1e8, rng=10, snr_db=20)
+    rf16 = np.round(ens.rf * (8000.0 / np.abs(ens.rf).max())).astype(np.int16)   # as the ADC delivers it
+    rows = effective_rows(line, C, return_centroids=True)
+    for est, order in (("loupas", 2), ("kasai", 0)):
+        proc = LineProcessor(line, prf=prf, c=C, fs=FS, n_samples=1600, n_pulses=32, estimator=est,
+                             clutter_order=order, rows=rows)
+        ref = process_line(rf16.astype(np.float32), line, prf=prf, c=C, fs=FS, backend="numpy", estimator=est,
+                           clutter_order=order, rows=rows)
+        for rf in (rf16, rf16.astype(np.float32)):
+            res = proc(rf)
+            assert res.valid.all() and np.array_equal(res.channel_valid, ref.channel_valid)
+            assert np.array_equal(res.flagged, ref.flagged)
+            assert np.allclose(res.f_doppler, ref.f_doppler, atol=2e-3)              # Hz, float32 sums
+            assert np.allclose(res.var_doppler, ref.var_doppler, rtol=1e-3)
+            assert np.allclose(res.f_mean, ref.f_mean, rtol=1e-6)
+            assert np.allclose(res.axial, ref.axial, atol=1e-6)
+            assert np.allclose(res.velocity, ref.velocity, atol=1e-5)
+            assert np.allclose(res.covariance, ref.covariance, rtol=1e-3, atol=1e-3 * np.abs(ref.covariance).max())
+            assert np.allclose(res.condition, ref.condition, rtol=1e-6)
+            assert np.allclose(res.principal_direction, ref.principal_direction, atol=1e-6)
+            assert np.allclose(res.principal, ref.principal, atol=1e-6)
+        assert np.allclose(proc(rf16).power, ref.power, rtol=1e-4)
+    # refusals: wrong shape, NaN inside a gate (outside the gates it is never read), bad options
+    with pytest.raises(ShapeError):
+        proc(rf16[:, :, :1500])
+    bad = ens.rf.copy()
+    bad[3, 2, proc.samples_used[1] + 5:] = np.nan
+    proc(bad)
+    bad[3, 2, proc.samples_used[0] + 200] = np.nan
+    with pytest.raises(DataError, match="receiver 2"):
+        proc(bad)
+    with pytest.raises(ParameterError):
+        LineProcessor(line, prf=prf, c=C, fs=FS, n_samples=1600, n_pulses=32, clutter="iir")
+    with pytest.raises(ConfigError, match="record"):
+        LineProcessor(line, prf=prf, c=C, fs=FS, n_samples=800, n_pulses=32)
+    # other sampling rates (window length != 8) take the generic FIR
+    line10 = upper_line(n_gates=4)
+    rf = np.random.default_rng(3).standard_normal((16, 7, 2000)).astype(np.float32)
+    p10 = LineProcessor(line10, prf=prf, c=C, fs=20e6, n_samples=2000, n_pulses=16, geometry="point", clutter="none")
+    r10 = process_line(rf, line10, prf=prf, c=C, fs=20e6, backend="numpy", geometry="point", clutter="none")
+    assert np.allclose(p10(rf).power, r10.power, rtol=1e-4)
+    assert np.allclose(p10(rf).coherence, r10.coherence, atol=1e-5)
+    assert not p10(rf).valid.any()                                   # white noise is never flow
 
 
 def test_measurement_volume_model_matches_the_simulator(warm):

@@ -44,12 +44,12 @@ from . import clutter as _clutter
 from . import doppler as _doppler
 from ._validate import finite_array, in_range, positive
 from .array import LinearArray
-from .errors import BackendError, ConfigError, ParameterError, ShapeError
+from .errors import BackendError, ConfigError, DataError, ParameterError, ShapeError
 from .vector import design_matrix, solve, unit_vectors
 
 __all__ = ["nyquist_velocity", "max_depth", "max_prf", "depth_velocity_product", "pulse_length",
            "MeasurementLine", "check_configuration", "gate_iq", "LineResult", "process_line",
-           "FlowMap", "flow_map", "effective_rows"]
+           "FlowMap", "flow_map", "effective_rows", "LineProcessor"]
 
 
 def nyquist_velocity(prf, f0, c) -> float:
@@ -799,3 +799,210 @@ def flow_map(ensembles, lines, **kwargs) -> FlowMap:
     return FlowMap(cat("positions"), cat("velocity"), cat("covariance"), cat("axial"), cat("axial_std"),
                    cat("valid"), cat("flagged"), cat("condition"), idx, th, cat("principal_direction"),
                    cat("principal"), cat("principal_std"), cat("centroids"))
+
+
+class LineProcessor:
+    """The UVP chain of one measurement line, set up once and run on every ensemble (real time).
+
+    Precomputes, for a fixed line, PRF, record length and ensemble length, everything
+    that does not depend on the echoes: the gate windows of every receiver, the mixing
+    table ``w[s] exp(-2j pi f0 t[s])`` of each IQ sub-sample (two-period Hann window times
+    the carrier, as :func:`gate_iq`), the regression wall-filter basis and the vector-fit
+    sensitivities (:func:`effective_rows`). Calling it on an RF ensemble runs two fused
+    numba kernels (see :mod:`ultrasound._uvp_fused`): gated demodulation straight from the
+    acquisition dtype (int16 or float32) over the samples the gates cover only, wall
+    filter and correlations in the same pass, then estimator, validity and the weighted
+    least-squares vector per gate. The result equals :func:`process_line` with the same
+    arguments (``backend="numpy"`` runs exactly that, the reference).
+
+    Parameters
+    ----------
+    line : MeasurementLine
+    prf, c, fs : float
+        PRF (Hz), speed of sound (m/s), RF sampling rate (Hz).
+    n_samples, n_pulses : int
+        RF samples per pulse and pulses per ensemble the processor will be called with.
+    t0 : float
+        Time of sample 0 (s).
+    cutoff : float, optional
+        Regression wall-filter cut-off (Hz); or ``clutter_order`` (default 0: mean removal).
+    clutter : {"regression", "none"}
+    estimator : {"loupas", "kasai"}
+    lag, min_coherence, max_condition, geometry, rows
+        As in :func:`process_line`.
+    backend : {"numba", "numpy"}
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from ultrasound.array import load_probe
+    >>> line = MeasurementLine(load_probe("rhinous-dual-4mhz").upper, first_gate=0.03, n_gates=4,
+    ...                        gate_length=1.5e-3, gate_spacing=2e-3)
+    >>> proc = LineProcessor(line, prf=2e3, c=1480.0, fs=16e6, n_samples=1200, n_pulses=16, geometry="point")
+    >>> rf = np.random.default_rng(0).integers(-2000, 2000, (16, 7, 1200)).astype(np.int16)
+    >>> res = proc(rf)
+    >>> res.velocity.shape, bool(res.valid.any())      # white noise: never reported as flow
+    ((4, 3), False)
+    """
+
+    def __init__(self, line: MeasurementLine, *, prf, c, fs, n_samples, n_pulses, t0=0.0, cutoff=None,
+                 clutter="regression", clutter_order=None, estimator="loupas", lag=1, min_coherence=0.5,
+                 max_condition=100.0, geometry="volume", rows=None, backend="numba"):
+        if not isinstance(line, MeasurementLine):
+            raise ParameterError(f"line must be a MeasurementLine, got {type(line).__name__}")
+        if clutter not in ("regression", "none"):
+            raise ParameterError(f"clutter = {clutter!r}; LineProcessor runs 'regression' or 'none' "
+                                 f"(use process_line for 'iir')")
+        if estimator not in ("kasai", "loupas"):
+            raise ParameterError(f"estimator = {estimator!r}; choose 'kasai' or 'loupas'")
+        if backend not in ("numba", "numpy"):
+            raise BackendError(f"backend = {backend!r}; choose 'numba' or 'numpy'")
+        self.line = line
+        self.prf = positive("prf", prf, "Hz")
+        self.c = positive("c", c, "m/s")
+        self.fs = positive("fs", fs, "Hz")
+        self.t0 = float(t0)
+        for name, v in (("n_samples", n_samples), ("n_pulses", n_pulses)):
+            if isinstance(v, bool) or int(v) != v or int(v) < 1:
+                raise ParameterError(f"{name} = {v!r} must be a positive integer")
+        self.n_samples, self.n_pulses = int(n_samples), int(n_pulses)
+        self.lag = _doppler._lag(lag)
+        if self.lag >= self.n_pulses:
+            raise ConfigError(f"lag = {self.lag} needs more than {self.lag} pulses, got n_pulses = {self.n_pulses}")
+        in_range("min_coherence", min_coherence, 0.0, 1.0, lo_open=True, hi_open=True)
+        self.min_coherence = float(min_coherence)
+        self.max_condition = positive("max_condition", max_condition)
+        self.estimator, self.clutter, self.backend = estimator, clutter, backend
+        check_configuration(line, prf=self.prf, c=self.c, fs=self.fs, n_samples=self.n_samples,
+                            n_pulses=self.n_pulses, t0=self.t0, cutoff=cutoff, clutter=clutter)
+        f0 = float(line.array.f0)
+        self.f0 = f0
+        if clutter == "regression":
+            if clutter_order is not None:
+                order = int(clutter_order)
+            elif cutoff is not None:
+                order = _clutter.regression_order(cutoff, self.n_pulses, prf=self.prf)
+            else:
+                order = 0
+            self.clutter_order = order
+            self._q = np.ascontiguousarray(_clutter.regression_basis(self.n_pulses, order, prf=self.prf),
+                                           dtype=np.float64)
+        else:
+            self.clutter_order = None
+            self._q = np.zeros((self.n_pulses, 0))
+        self._kw = dict(prf=self.prf, c=self.c, fs=self.fs, t0=self.t0, cutoff=cutoff, clutter=clutter,
+                        clutter_order=self.clutter_order if clutter == "regression" else None,
+                        estimator=estimator, lag=self.lag, min_coherence=self.min_coherence,
+                        max_condition=self.max_condition)
+        n_sub = _n_sub(line, f0, self.c)
+        start, length = _gate_starts(line, c=self.c, fs=self.fs, t0=self.t0, n_sub=n_sub)
+        if start.min() < 0 or start.max() + length > self.n_samples:
+            raise ConfigError(f"the gates need RF samples {int(start.min())}..{int(start.max() + length)}, the "
+                              f"record has 0..{self.n_samples}; move the gates, change t0 or record longer")
+        cos_t, sin_t = _mixer(self.n_samples, self.fs, f0, self.t0)
+        win = _window(length)
+        self._start = np.ascontiguousarray(start.transpose(1, 0, 2))              # (I, G, M)
+        self._lo = np.ascontiguousarray(self._start.min(axis=(1, 2)))
+        self._hi = np.ascontiguousarray(self._start.max(axis=(1, 2)) + length)
+        self._rel = np.ascontiguousarray((self._start - self._lo[:, None, None]).reshape(self._start.shape[0], -1))
+        self._cos, self._sin, self._win = cos_t, sin_t, win
+        self._length = length
+        self.samples_used = (int(start.min()), int(start.max() + length))
+        centroids = None
+        if rows is None:
+            if geometry == "volume":
+                rows, centroids = effective_rows(line, self.c, return_centroids=True)
+            elif geometry == "point":
+                rows = design_matrix(line.e_tx(), line.e_rx(), f0=f0, c=self.c)
+            else:
+                raise ParameterError(f"geometry = {geometry!r}; choose 'volume' or 'point'")
+        elif isinstance(rows, tuple):
+            rows, centroids = rows
+        G, I = line.n_gates, line.array.n_elements
+        r = finite_array("rows", rows, dtype=np.float64)
+        try:
+            r = np.broadcast_to(r, (G, I, 3))
+        except ValueError:
+            raise ShapeError(f"rows must broadcast to ({G}, {I}, 3), got {r.shape}") from None
+        self._rows = np.ascontiguousarray(r)
+        self._centroids = np.asarray(line.positions if centroids is None else centroids, dtype=np.float64)
+        m_eff = _independent_subsamples(line, self.c, n_sub)
+        self._m_eff = m_eff
+        self._n_pairs = (self.n_pulses - self.lag) * m_eff
+        self._n_sub = n_sub
+        self._iq = None                                   # scratch IQ cube, allocated on first call
+        self._qt = np.ascontiguousarray(self._q.T, dtype=np.float32)            # (P, N)
+
+    def __call__(self, rf) -> LineResult:
+        """Process one RF ensemble ``(n_pulses, n_rx, n_samples)`` (int16, or floats) into a :class:`LineResult`.
+
+        Raises
+        ------
+        ShapeError
+            If ``rf`` does not have the configured shape.
+        DataError
+            If a sample inside a gate window is NaN or infinite (samples outside the
+            gates are not read).
+        """
+        line = self.line
+        G, I, M = line.n_gates, line.array.n_elements, self._n_sub
+        shape = (self.n_pulses, I, self.n_samples)
+        x = np.asarray(rf)
+        if x.shape != shape:
+            raise ShapeError(f"rf must have shape {shape} (n_pulses, n_rx, n_samples) as configured, got {x.shape}")
+        if self.backend == "numpy":
+            return process_line(np.asarray(x, dtype=np.float32), line, rows=(self._rows, self._centroids),
+                                backend="numpy", check=False, **self._kw)
+        if x.dtype != np.int16 and x.dtype != np.float32:
+            if not (np.issubdtype(x.dtype, np.number) and not np.iscomplexobj(x)):
+                raise DataError(f"rf must hold real numbers (int16 or float32 preferred), got dtype {x.dtype}")
+            x = x.astype(np.float32)
+        if not x.flags.c_contiguous:
+            x = np.ascontiguousarray(x)
+        k = _fused_kernels()
+        r0 = np.empty((G, I))
+        rk = np.empty((G, I), dtype=np.complex128)
+        r10 = np.empty((G, I), dtype=np.complex128)
+        rkm = np.empty((G, I, M), dtype=np.complex128)
+        r0m = np.empty((G, I, M))
+        if self._iq is None:
+            self._iq = (np.empty((I, self.n_pulses, G * M), dtype=np.float32),
+                        np.empty((I, self.n_pulses, G * M), dtype=np.float32))
+        k["chain"](x, self._lo, self._hi, self._rel, G, self._cos, self._sin, self._win, self._qt, self.lag,
+                   self._iq[0], self._iq[1], r0, rk, r10, rkm, r0m, _numba_threads())
+        if not np.isfinite(r0).all():
+            g, i = np.argwhere(~np.isfinite(r0))[0]
+            raise DataError(f"rf holds NaN or inf inside gate {g} of receiver {i} (samples "
+                            f"{int(self._start[i, g].min())}..{int(self._start[i, g].max()) + self._length})")
+        fd = np.empty((G, I))
+        var_fd = np.empty((G, I))
+        rho = np.empty((G, I))
+        f_mean = np.empty((G, I))
+        ch_valid = np.empty((G, I), dtype=np.bool_)
+        vel = np.empty((G, 3))
+        cov = np.empty((G, 3, 3))
+        cond = np.empty(G)
+        flagged = np.empty(G, dtype=np.bool_)
+        valid = np.empty(G, dtype=np.bool_)
+        axial = np.empty(G)
+        axial_std = np.empty(G)
+        pdir = np.empty((G, 3))
+        princ = np.empty(G)
+        princ_std = np.empty(G)
+        u = np.ascontiguousarray(line.direction, dtype=np.float64)
+        k["estimate"](r0, rk, r10, rkm, r0m, self._rows, u, self.prf, self.lag, self.f0,
+                      self.estimator == "loupas", self._m_eff, self._n_pairs, self.min_coherence,
+                      self.max_condition, fd, var_fd, rho, f_mean, ch_valid, vel, cov, cond, flagged, valid,
+                      axial, axial_std, pdir, princ, princ_std)
+        return LineResult(line.positions, fd, var_fd, r0, rho, ch_valid, vel, cov, cond, flagged, valid, axial,
+                          axial_std, u, f_mean, pdir, princ, princ_std, self._centroids)
+
+
+def _numba_threads():
+    import numba
+    return int(numba.get_num_threads())
+
+
+def _fused_kernels():
+    from ._uvp_fused import kernels
+    return kernels()

@@ -287,7 +287,7 @@ class Ensemble(NamedTuple):
 
 def ensemble(array, field: FlowField, *, n_pulses, c, fs, n_samples, region, density=None,
              n_particles=None, prf=None, stagger=None, t0=0.0, theta=0.0, transmit_element=None,
-             snr_db=None, noise_only=False, spreading=False, substeps=2, rng=None,
+             focus_range=None, apodization=None, snr_db=None, noise_only=False, spreading=False, substeps=2, rng=None,
              max_particles=200_000) -> Ensemble:
     """Simulate an RF pulse ensemble of tracer particles moving with ``field``.
 
@@ -312,6 +312,12 @@ def ensemble(array, field: FlowField, *, n_pulses, c, fs, n_samples, region, den
     theta : float
         Steering angle (rad) of the transmit plane wave (``allow_grating_lobes``: the
         2.5 mm pitch probes are sparse). Ignored with ``transmit_element``.
+    focus_range : float, optional
+        Focus the steered transmit at this range (m) from the array centre along the
+        beam (as :class:`ultrasound.uvp.MeasurementLine` ``focus_range``).
+    apodization : (n_el,) array_like, optional
+        Transmit weights of the steered law (default all 1); e.g. a Hann taper, which
+        suppresses the edge waves of a short-pulse aperture.
     transmit_element : int, optional
         Fire this single element instead of a steered law.
     snr_db : float, optional
@@ -377,9 +383,19 @@ def ensemble(array, field: FlowField, *, n_pulses, c, fs, n_samples, region, den
     amps = 0.5 + gen.random(n_p)                                # scattering strengths
     if transmit_element is None:
         from ..steering import delay_law
-        delays = delay_law(array, c=c, theta=theta, allow_grating_lobes=True)
-        apod = np.ones(array.n_elements)
+        delays = delay_law(array, c=c, theta=theta, focus_range=focus_range, allow_grating_lobes=True)
+        if apodization is None:
+            apod = np.ones(array.n_elements)
+        else:
+            apod = finite_array("apodization", apodization, dtype=np.float64).reshape(-1)
+            if apod.shape != (array.n_elements,) or np.any(apod < 0) or not np.any(apod > 0):
+                raise ShapeError(f"apodization must be {array.n_elements} weights >= 0, not all zero; "
+                                 f"got shape {np.shape(apodization)}")
     else:
+        if focus_range is not None:
+            raise ParameterError("focus_range needs the steered (all-element) transmit; drop transmit_element")
+        if apodization is not None:
+            raise ParameterError("apodization applies to the steered (all-element) transmit; drop transmit_element")
         e = int(transmit_element)
         if e != transmit_element or not 0 <= e < array.n_elements:
             raise ParameterError(f"transmit_element = {transmit_element!r} must be an integer in "
