@@ -137,6 +137,28 @@ def _pulse_params(L, f0, sigma_f, att_a2, att_fixed):
     return amp, fc, st
 
 
+@njit(cache=True, inline="always")
+def _emit(out, row0, row1, delay, wgt, ri, rj, uix, uiy, uiz, ujx, ujy, ujz, nx, ny, nz, surface,
+          rough_inv2s2, diffuse, use_spread, inv_c, f0, sigma_f, att_a2, att_fixed, t0, fs, n_sigma):
+    """One scatterer's echo on one (tx, rx) pair, written into out[row0, row1].
+
+    ``wgt`` holds amplitude x apodisation x both directivities; this adds the surface lobe
+    (Kirchhoff factor 1 / (2 pi c) and the derivative pulse for surfaces), the spherical
+    spreading and the attenuated pulse, arriving at ``delay + (ri + rj) / c``. Both kernels
+    call it, so the echo model lives in one place.
+    """
+    if surface:
+        wgt *= _pair_weight(True, nx, ny, nz, uix, uiy, uiz, ujx, ujy, ujz, rough_inv2s2,
+                            diffuse) * inv_c / _TWO_PI
+        if wgt == 0.0:
+            return
+    if use_spread:
+        wgt /= ri * rj
+    L = ri + rj
+    pa, fc, st = _pulse_params(L, f0, sigma_f, att_a2, att_fixed)
+    _add_echo(out, row0, row1, delay + L * inv_c, wgt * pa, fc, st, t0, fs, n_sigma, surface)
+
+
 @njit(cache=True, parallel=True)
 def fmc_kernel(el_pos, el_nrm, el_ax, el_w, inv_lam, use_dir, scat, amp, nrm, surface,
                rough_inv2s2, diffuse, c, fs, t0, f0, sigma_f, att_a2, att_fixed, use_spread,
@@ -151,7 +173,6 @@ def fmc_kernel(el_pos, el_nrm, el_ax, el_w, inv_lam, use_dir, scat, amp, nrm, su
     pi, pj = np.triu_indices(n_el)
     n_pairs = pi.shape[0]
     inv_c = 1.0 / c
-    deriv = surface
     for p in prange(n_pairs):
         i = pi[p]
         j = pj[p]
@@ -170,17 +191,10 @@ def fmc_kernel(el_pos, el_nrm, el_ax, el_w, inv_lam, use_dir, scat, amp, nrm, su
                                                      inv_lam, use_dir)
             if dj == 0.0:
                 continue
-            wgt = a * di * dj
-            if surface:
-                wgt *= _pair_weight(True, nrm[k, 0], nrm[k, 1], nrm[k, 2], uix, uiy, uiz,
-                                    ujx, ujy, ujz, rough_inv2s2, diffuse) * inv_c / _TWO_PI
-                if wgt == 0.0:
-                    continue
-            if use_spread:
-                wgt /= ri * rj
-            L = ri + rj
-            pa, fc, st = _pulse_params(L, f0, sigma_f, att_a2, att_fixed)
-            _add_echo(out, i, j, L * inv_c, wgt * pa, fc, st, t0, fs, n_sigma, deriv)
+            kn = k if surface else 0          # point scatterers pass one dummy normal
+            _emit(out, i, j, 0.0, a * di * dj, ri, rj, uix, uiy, uiz, ujx, ujy, ujz,
+                  nrm[kn, 0], nrm[kn, 1], nrm[kn, 2], surface, rough_inv2s2, diffuse, use_spread,
+                  inv_c, f0, sigma_f, att_a2, att_fixed, t0, fs, n_sigma)
         if j != i:
             for n in range(out.shape[2]):
                 out[j, i, n] = out[i, j, n]
@@ -203,7 +217,6 @@ def shots_kernel(el_pos, el_nrm, el_ax, el_w, inv_lam, use_dir, scat, amp, nrm, 
     n_scat_sets = scat.shape[0]
     n_law_sets = delays.shape[0]
     inv_c = 1.0 / c
-    deriv = surface
     for row in prange(n_shots * n_rx):
         s = row // n_rx
         j = row - s * n_rx
@@ -228,15 +241,7 @@ def shots_kernel(el_pos, el_nrm, el_ax, el_w, inv_lam, use_dir, scat, amp, nrm, 
                                                          el_w, inv_lam, use_dir)
                 if di == 0.0:
                     continue
-                wgt = ap * a * di * dj
-                if surface:
-                    wgt *= _pair_weight(True, nrm[k, 0], nrm[k, 1], nrm[k, 2], uix, uiy, uiz,
-                                        ujx, ujy, ujz, rough_inv2s2, diffuse) * inv_c / _TWO_PI
-                    if wgt == 0.0:
-                        continue
-                if use_spread:
-                    wgt /= ri * rj
-                L = ri + rj
-                pa, fc, st = _pulse_params(L, f0, sigma_f, att_a2, att_fixed)
-                _add_echo(out, s, j, delays[sl, i] + L * inv_c, wgt * pa, fc, st, t0, fs,
-                          n_sigma, deriv)
+                kn = k if surface else 0      # point scatterers pass one dummy normal
+                _emit(out, s, j, delays[sl, i], ap * a * di * dj, ri, rj, uix, uiy, uiz, ujx, ujy,
+                      ujz, nrm[kn, 0], nrm[kn, 1], nrm[kn, 2], surface, rough_inv2s2, diffuse,
+                      use_spread, inv_c, f0, sigma_f, att_a2, att_fixed, t0, fs, n_sigma)
