@@ -108,3 +108,86 @@ def test_angle_spread():
     valid = np.zeros(7, bool)
     valid[2:5] = True
     assert angle_spread(e_rx, valid) < angle_spread(e_rx)
+
+
+# -- vector acceptance on simulated ensembles (issue 3: magnitude <= 5 %, direction <= 3 deg where the
+#    channel-angle spread is >= 10 deg, SNR 20 dB, 0.6 v_Ny) -------------------------------------------
+# Measured numbers and the reasoning: docs/uvp.md, "Vector velocity: what works and what does not".
+
+import math  # noqa: E402
+
+from ultrasound.array import LinearArray  # noqa: E402
+from ultrasound.simulate import SolidBodyRotation, Uniform, ensemble  # noqa: E402
+from ultrasound.uvp import MeasurementLine, effective_rows, nyquist_velocity, process_line  # noqa: E402
+
+FS, PRF = 16e6, 2e3
+SEED_UPPER = load_probe("rhinous-dual-4mhz").upper
+ZU = SEED_UPPER.origin[2]
+# a dense probe of the seed's aperture: 32 x 0.45 mm elements at 0.5 mm pitch (16 mm, as the seed's 7 x 2.5 mm)
+DENSE = LinearArray(32, 0.5e-3, 4e6, element_width=0.45e-3, origin=tuple(SEED_UPPER.origin), name="dense-32")
+
+
+def vector_errors(fit_v, true_v):
+    mag = np.linalg.norm(fit_v, axis=-1) / np.linalg.norm(true_v, axis=-1) - 1.0
+    cosang = np.sum(fit_v * true_v, -1) / np.linalg.norm(fit_v, axis=-1) / np.linalg.norm(true_v, axis=-1)
+    ang = np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
+    return float(np.sqrt(np.mean(mag**2))), float(np.sqrt(np.mean(ang**2)))
+
+
+def dense_run(field, n_pulses, seed):
+    line = MeasurementLine(DENSE, first_gate=0.029, gate_spacing=3e-3, gate_length=3e-3, n_gates=6, focus_range=0.037)
+    box = ([0.021, -0.03, ZU - 0.0015], [0.055, 0.03, ZU + 0.0015])
+    ens = ensemble(DENSE, field, n_pulses=n_pulses, prf=PRF, c=C, fs=FS, n_samples=1250, region=box, density=2e8,
+                   rng=seed, snr_db=20, focus_range=0.037)
+    return line, process_line(ens.rf, line, prf=PRF, c=C, fs=FS, rows=effective_rows(line, C, return_centroids=True))
+
+
+def test_vector_acceptance_uniform_flow_dense_focused_probe():
+    """Met with an honest configuration: a dense aperture (no grating lobes), a transmit focused on the
+    gates, every element receiving its own bistatic gate, measurement-volume sensitivities, 3 mm gates,
+    128 pulses (64 ms at 2 kHz): magnitude 2.4 % and direction 2.0 deg RMS over the gates."""
+    v = 0.6 * nyquist_velocity(PRF, DENSE.f0, C) * np.array([math.cos(0.5), math.sin(0.5), 0.0])
+    line, res = dense_run(Uniform(v), 128, 1)
+    spread = np.degrees(angle_spread(line.e_rx()))
+    assert np.all(spread >= 10.0)                                   # where the issue's bound applies
+    assert res.valid.all() and not res.flagged.any() and np.all(res.condition < 25)
+    mag, ang = vector_errors(res.velocity, np.broadcast_to(v, res.velocity.shape))
+    assert mag <= 0.05 and ang <= 3.0
+    assert np.sqrt(np.mean((res.axial / (v @ line.direction) - 1) ** 2)) <= 0.02
+
+
+def test_vector_limit_of_the_seed_probe_is_pinned():
+    """The seed probe (7 x 1 mm at 2.5 mm = 6.8 wavelengths) cannot: its per-element short pulses spread the
+    transmit over a +-20 mm shell, the receivers' volumes differ, the across-array Doppler slope collapses.
+    Plane-wave or focused transmit alike: conditioning >= 300 (all gates flagged); fitting the point-gate
+    Eq. A.2 instead gives a biased vector (measured: magnitude -12 %, direction 29-30 deg RMS)."""
+    v = 0.6 * nyquist_velocity(PRF, SEED_UPPER.f0, C) * np.array([math.cos(0.5), math.sin(0.5), 0.0])
+    box = ([0.022, -0.03, ZU - 0.0015], [0.054, 0.03, ZU + 0.0015])
+    for focus in (None, 0.037):
+        line = MeasurementLine(SEED_UPPER, first_gate=0.03, gate_spacing=2e-3, gate_length=1.5e-3, n_gates=8,
+                               focus_range=focus)
+        assert np.all(np.degrees(angle_spread(line.e_rx())) >= 10.0)
+        ens = ensemble(SEED_UPPER, Uniform(v), n_pulses=64, prf=PRF, c=C, fs=FS, n_samples=1250, region=box,
+                       density=2e8, rng=1, snr_db=20, focus_range=focus)
+        vol = process_line(ens.rf, line, prf=PRF, c=C, fs=FS)
+        assert vol.valid.all() and vol.flagged.all() and np.all(vol.condition >= 300)
+        pt = process_line(ens.rf, line, prf=PRF, c=C, fs=FS, geometry="point")
+        assert not pt.flagged.any()                                  # well conditioned on paper ...
+        mag, ang = vector_errors(pt.velocity, np.broadcast_to(v, pt.velocity.shape))
+        assert mag >= 0.08 and ang >= 20.0                           # ... and wrong in fact
+        assert np.mean(np.linalg.norm(pt.velocity, axis=1)) < np.linalg.norm(v)   # lateral slope flattened
+
+
+def test_vector_limit_in_solid_body_rotation_is_pinned():
+    """Not met in a rotation (omega = 3.1 rad/s, along-beam 0.5 v_Ny) even with the dense focused probe: the
+    along-beam component stays within 2 % but the lateral one is biased by tens of mm/s (direction error
+    measured 19 deg RMS at 64 pulses, 15 deg at 128), far outside the stated covariance."""
+    vny = nyquist_velocity(PRF, DENSE.f0, C)
+    field = SolidBodyRotation(0.5 * vny / 0.03, center=(0.038, 0.03, ZU))
+    line, res = dense_run(field, 64, 3)
+    truth = field(res.positions)
+    assert np.sqrt(np.mean((res.axial / (truth @ line.direction) - 1) ** 2)) <= 0.02
+    mag, ang = vector_errors(res.velocity, truth)
+    assert 10.0 <= ang <= 30.0 and mag <= 0.12
+    lat_err = np.abs(res.velocity[:, 1] - truth[:, 1])
+    assert np.sqrt(np.mean(lat_err**2)) > 5 * np.sqrt(np.mean(res.covariance[:, 1, 1]))
