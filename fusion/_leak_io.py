@@ -146,7 +146,6 @@ def write_grid_vtp(path, grid) -> Path:
 def _ds(g, name, value, unit, desc):
     d = g.create_dataset(name, data=value)
     d.attrs["units"] = unit
-    d.attrs["unit"] = unit              # the same string; early readers of the leak map used this name
     d.attrs["description"] = desc
     return d
 

@@ -69,7 +69,7 @@ def test_quick_demo_writes_its_products(quick_demo):
         assert f.attrs["schema"] == "rhinous.products"
         assert "leak_map" in f and "debris" in f
         pos = f["leak_map/outlet/position"]
-        assert pos.attrs["unit"] == "m"
+        assert pos.attrs["units"] == "m"
         np.testing.assert_allclose(pos[()], s["leak"]["outlet_m"])
     with open(out / "leak_map.png", "rb") as fh:
         assert fh.read(8) == b"\x89PNG\r\n\x1a\n"
