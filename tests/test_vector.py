@@ -125,6 +125,10 @@ SEED_UPPER = load_probe("rhinous-dual-4mhz").upper
 ZU = SEED_UPPER.origin[2]
 # a dense probe of the seed's aperture: 32 x 0.45 mm elements at 0.5 mm pitch (16 mm, as the seed's 7 x 2.5 mm)
 DENSE = LinearArray(32, 0.5e-3, 4e6, element_width=0.45e-3, origin=tuple(SEED_UPPER.origin), name="dense-32")
+# the same probe driven with a ~5-cycle burst (20 % bandwidth) and a Hann transmit taper: a clean focused beam
+DENSE_BURST = LinearArray(32, 0.5e-3, 4e6, element_width=0.45e-3, bandwidth=0.2, origin=tuple(SEED_UPPER.origin),
+                          name="dense-32-burst")
+HANN32 = tuple(np.hanning(34)[1:-1])
 
 
 def vector_errors(fit_v, true_v):
@@ -134,26 +138,47 @@ def vector_errors(fit_v, true_v):
     return float(np.sqrt(np.mean(mag**2))), float(np.sqrt(np.mean(ang**2)))
 
 
-def dense_run(field, n_pulses, seed):
-    line = MeasurementLine(DENSE, first_gate=0.029, gate_spacing=3e-3, gate_length=3e-3, n_gates=6, focus_range=0.037)
+def dense_run(array, field, n_pulses, seed, apodization=None):
+    """6 gates of 3 mm at 29-44 mm, transmit focused at 37 mm, every element receiving its own gate."""
+    line = MeasurementLine(array, first_gate=0.029, gate_spacing=3e-3, gate_length=3e-3, n_gates=6,
+                           focus_range=0.037, apodization=apodization)
     box = ([0.021, -0.03, ZU - 0.0015], [0.055, 0.03, ZU + 0.0015])
-    ens = ensemble(DENSE, field, n_pulses=n_pulses, prf=PRF, c=C, fs=FS, n_samples=1250, region=box, density=2e8,
-                   rng=seed, snr_db=20, focus_range=0.037)
-    return line, process_line(ens.rf, line, prf=PRF, c=C, fs=FS, rows=effective_rows(line, C, return_centroids=True))
+    ens = ensemble(array, field, n_pulses=n_pulses, prf=PRF, c=C, fs=FS, n_samples=1250, region=box, density=2e8,
+                   rng=seed, snr_db=20, focus_range=0.037, apodization=apodization)
+    res = process_line(ens.rf, line, prf=PRF, c=C, fs=FS, rows=effective_rows(line, C, return_centroids=True))
+    assert np.all(np.degrees(angle_spread(line.e_rx())) >= 10.0)   # where the issue's bound applies
+    return line, res
 
 
-def test_vector_acceptance_uniform_flow_dense_focused_probe():
-    """Met with an honest configuration: a dense aperture (no grating lobes), a transmit focused on the
-    gates, every element receiving its own bistatic gate, measurement-volume sensitivities, 3 mm gates,
-    128 pulses (64 ms at 2 kHz): magnitude 2.4 % and direction 2.0 deg RMS over the gates."""
+def rotation():
+    vny = nyquist_velocity(PRF, DENSE.f0, C)
+    return SolidBodyRotation(0.5 * vny / 0.03, center=(0.038, 0.03, ZU))        # omega = 3.1 rad/s
+
+
+def test_vector_acceptance_uniform_flow():
+    """Met with an honest configuration (dense aperture, focused Hann-tapered ~5-cycle burst, per-receiver
+    gates, measurement-volume sensitivities, 64 pulses): measured magnitude 1.3 %, direction 1.1 deg RMS."""
     v = 0.6 * nyquist_velocity(PRF, DENSE.f0, C) * np.array([math.cos(0.5), math.sin(0.5), 0.0])
-    line, res = dense_run(Uniform(v), 128, 1)
-    spread = np.degrees(angle_spread(line.e_rx()))
-    assert np.all(spread >= 10.0)                                   # where the issue's bound applies
+    line, res = dense_run(DENSE_BURST, Uniform(v), 64, 1, HANN32)
     assert res.valid.all() and not res.flagged.any() and np.all(res.condition < 25)
     mag, ang = vector_errors(res.velocity, np.broadcast_to(v, res.velocity.shape))
     assert mag <= 0.05 and ang <= 3.0
     assert np.sqrt(np.mean((res.axial / (v @ line.direction) - 1) ** 2)) <= 0.02
+
+
+def test_vector_acceptance_solid_body_rotation():
+    """Same configuration in a rotation (lateral -28..+19 mm/s along the line, along-beam 92 mm/s):
+    measured magnitude 0.7 %, direction 1.9 deg RMS (seeds 3 and 4; this test runs seed 3)."""
+    field = rotation()
+    line, res = dense_run(DENSE_BURST, field, 64, 3, HANN32)
+    truth = field(res.positions)
+    assert res.valid.all() and not res.flagged.any()
+    mag, ang = vector_errors(res.velocity, truth)
+    assert mag <= 0.05 and ang <= 3.0
+    assert np.sqrt(np.mean((res.axial / (truth @ line.direction) - 1) ** 2)) <= 0.02
+    # the lateral component really is resolved along the line (not a constant): slope d V_y / d x = omega
+    slope = np.polyfit(line.ranges, res.velocity[:, 1], 1)[0]
+    assert slope == pytest.approx(field.omega, rel=0.15)
 
 
 def test_vector_limit_of_the_seed_probe_is_pinned():
@@ -176,15 +201,22 @@ def test_vector_limit_of_the_seed_probe_is_pinned():
         mag, ang = vector_errors(pt.velocity, np.broadcast_to(v, pt.velocity.shape))
         assert mag >= 0.08 and ang >= 20.0                           # ... and wrong in fact
         assert np.mean(np.linalg.norm(pt.velocity, axis=1)) < np.linalg.norm(v)   # lateral slope flattened
+    # the burst + Hann taper that rescues the dense probe does not rescue the sparse one (grating lobes at
+    # +-8.5 deg of a narrow-band beam): measured conditioning about 600
+    burst = LinearArray(7, 2.5e-3, 4e6, element_width=1e-3, bandwidth=0.2, origin=tuple(SEED_UPPER.origin))
+    hann7 = tuple(np.hanning(9)[1:-1])
+    line, res = dense_run(burst, Uniform(v), 16, 1, hann7)
+    assert res.flagged.all() and np.all(res.condition >= 300)
 
 
-def test_vector_limit_in_solid_body_rotation_is_pinned():
-    """Not met in a rotation (omega = 3.1 rad/s, along-beam 0.5 v_Ny) even with the dense focused probe: the
-    along-beam component stays within 2 % but the lateral one is biased by tens of mm/s (direction error
-    measured 19 deg RMS at 64 pulses, 15 deg at 128), far outside the stated covariance."""
-    vny = nyquist_velocity(PRF, DENSE.f0, C)
-    field = SolidBodyRotation(0.5 * vny / 0.03, center=(0.038, 0.03, ZU))
-    line, res = dense_run(field, 64, 3)
+def test_vector_limit_of_a_short_untapered_pulse_in_rotation_is_pinned():
+    """The same dense probe with the short pulse (60 % bandwidth) and no taper fails in the rotation: the
+    aperture's edge waves put each receiver's volume elsewhere, so the along-beam shear dV_x/dy = -omega
+    leaks into the across-array slope (a pure shear with no lateral flow reads 10-70 mm/s lateral).
+    Measured: direction 19 deg RMS at 64 pulses (15 deg at 128), far outside the stated covariance;
+    the along-beam component stays within 2 %."""
+    field = rotation()
+    line, res = dense_run(DENSE, field, 64, 3)
     truth = field(res.positions)
     assert np.sqrt(np.mean((res.axial / (truth @ line.direction) - 1) ** 2)) <= 0.02
     mag, ang = vector_errors(res.velocity, truth)

@@ -124,6 +124,10 @@ class MeasurementLine:
     focus_range : float, optional
         Focus the steered transmit at this range (m) along the line; a narrow transmit
         beam is what makes the lateral velocity observable (see :func:`effective_rows`).
+    apodization : (n_el,) array_like, optional
+        Transmit weights of the steered law (default all 1). A taper (e.g. Hann) removes
+        the edge waves of the aperture that otherwise give every receiver a differently
+        placed measurement volume (docs/uvp.md, vector velocity).
     """
 
     array: LinearArray
@@ -134,6 +138,7 @@ class MeasurementLine:
     gate_length: float = 1e-3
     n_gates: int = 64
     focus_range: float | None = None
+    apodization: tuple | None = None
     origin: np.ndarray = field(init=False, repr=False)
     direction: np.ndarray = field(init=False, repr=False)
 
@@ -153,6 +158,15 @@ class MeasurementLine:
                 raise ParameterError("focus_range needs the steered (all-element) transmit; "
                                      "drop transmit_element")
         a = self.array
+        if self.apodization is not None:
+            if self.transmit_element is not None:
+                raise ParameterError("apodization applies to the steered (all-element) transmit; "
+                                     "drop transmit_element")
+            ap = finite_array("apodization", self.apodization, dtype=np.float64).reshape(-1)
+            if ap.shape != (a.n_elements,) or np.any(ap < 0) or not np.any(ap > 0):
+                raise ShapeError(f"apodization must be {a.n_elements} weights >= 0, not all zero; got shape "
+                                 f"{np.shape(self.apodization)}")
+            object.__setattr__(self, "apodization", tuple(float(w) for w in ap))
         u = math.cos(self.theta) * np.asarray(a.normal) + math.sin(self.theta) * np.asarray(a.axis)
         if self.transmit_element is None:
             o = np.asarray(a.origin, dtype=np.float64)
@@ -180,8 +194,9 @@ class MeasurementLine:
         from .steering import delay_law
         n = self.array.n_elements
         if self.transmit_element is None:
+            ap = np.ones(n) if self.apodization is None else np.asarray(self.apodization, dtype=np.float64)
             return delay_law(self.array, c=c, theta=self.theta, focus_range=self.focus_range,
-                             allow_grating_lobes=True), np.ones(n)
+                             allow_grating_lobes=True), ap
         ap = np.zeros(n)
         ap[self.transmit_element] = 1.0
         return np.zeros(n), ap
@@ -190,11 +205,11 @@ class MeasurementLine:
         """Time (s) at which the transmitted wave reaches each gate, (n_gates,)."""
         c = positive("c", c, "m/s")
         if self.transmit_element is None:
-            d, _ = self.transmit_law(c)
+            d, ap = self.transmit_law(c)
             if self.focus_range is None:
-                return float(np.mean(d)) + self.ranges / c  # plane wave through the array centre
+                return float(np.average(d, weights=ap)) + self.ranges / c  # plane wave through the centre
             r = np.linalg.norm(self.positions[:, None, :] - self.array.positions[None, :, :], axis=-1)
-            return np.mean(d[None, :] + r / c, axis=1)      # centre of the element pulse train
+            return np.average(d[None, :] + r / c, axis=1, weights=ap)   # centre of the element pulse train
         return self.ranges / c
 
     def e_tx(self) -> np.ndarray:
