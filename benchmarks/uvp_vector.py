@@ -76,7 +76,8 @@ def case(name, array, field, n_pulses, seeds, *, focus=0.037, apod=None, geometr
            "lateral_std_stated_m_s": float(np.median(np.concatenate(lat_std))),
            "lateral_error_rms_m_s": float(np.sqrt(np.mean(np.concatenate(lat_err) ** 2))),
            "seconds": time.perf_counter() - t}
-    print(f"{name:44s} N={n_pulses:3d} cond {out['condition_median']:6.0f}  magnitude {100 * out['magnitude_rms']:6.1f} %"
+    print(f"{name:44s} N={n_pulses:3d} cond {out['condition_median']:6.0f}  "
+          f"magnitude {100 * out['magnitude_rms']:6.1f} %"
           f"  direction {out['direction_rms_deg']:5.1f} deg  lateral err/std "
           f"{1e3 * out['lateral_error_rms_m_s']:.1f}/{1e3 * out['lateral_std_stated_m_s']:.1f} mm/s", flush=True)
     return out

@@ -10,10 +10,12 @@ Two kernels, both compiled once (``cache=True``):
     sample (a contiguous FIR, which vectorises; the same sums as
     :func:`ultrasound.uvp.gate_iq`) and pick the gates' sub-samples into a small
     (receiver, pulse, gate x sub) IQ cube (7 x 64 x 768 for the benchmark), written
-    contiguously (scattered stores with pulses contiguous were 5x slower). Computing the FIR at every sample does ~4x the multiply-adds of the
-    sub-samples alone but runs in SIMD; picking 8-tap sums one by one was 3x slower. (2) One
-    task per (receiver, gate): remove the regression wall-filter polynomials along slow
-    time and accumulate R(0), R(lag) and the fast-time R(1, 0) of the Loupas estimator.
+    contiguously (scattered stores with pulses contiguous were 4x slower). The FIR at
+    every sample does ~4x the multiply-adds of the sub-samples alone but runs in SIMD;
+    8-tap sums picked one by one were 2x slower. (2) One task per (receiver, block of
+    gates): remove the regression wall-filter polynomials along slow time and accumulate
+    R(0), R(lag) and the fast-time R(1, 0) of the Loupas estimator, every loop along the
+    block's sub-samples (contiguous), so it vectorises too.
 ``estimate``
     One task per gate: Kasai/Loupas frequencies, the variance of each channel, validity,
     and the weighted least-squares vector with covariance, conditioning and principal
