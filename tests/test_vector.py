@@ -168,7 +168,7 @@ def test_vector_acceptance_uniform_flow():
 
 def test_vector_acceptance_solid_body_rotation():
     """Same configuration in a rotation (lateral -28..+19 mm/s along the line, along-beam 92 mm/s):
-    measured magnitude 0.7 %, direction 1.9 deg RMS (seeds 3 and 4; this test runs seed 3)."""
+    measured for this seed (3) magnitude 0.5 %, direction 2.2 deg RMS; seeds 4 and 5: 1.4 and 2.1 deg."""
     field = rotation()
     line, res = dense_run(DENSE_BURST, field, 64, 3, HANN32)
     truth = field(res.positions)
@@ -185,7 +185,7 @@ def test_vector_limit_of_the_seed_probe_is_pinned():
     """The seed probe (7 x 1 mm at 2.5 mm = 6.8 wavelengths) cannot: its per-element short pulses spread the
     transmit over a +-20 mm shell, the receivers' volumes differ, the across-array Doppler slope collapses.
     Plane-wave or focused transmit alike: conditioning >= 300 (all gates flagged); fitting the point-gate
-    Eq. A.2 instead gives a biased vector (measured: magnitude -12 %, direction 29-30 deg RMS)."""
+    Eq. A.2 instead gives a biased vector (measured: magnitude about -12 %, direction about 30 deg RMS)."""
     v = 0.6 * nyquist_velocity(PRF, SEED_UPPER.f0, C) * np.array([math.cos(0.5), math.sin(0.5), 0.0])
     box = ([0.022, -0.03, ZU - 0.0015], [0.054, 0.03, ZU + 0.0015])
     for focus in (None, 0.037):
