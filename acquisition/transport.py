@@ -16,6 +16,8 @@ Errors: :class:`~acquisition.errors.TransportTimeout` when nothing arrives in ti
 
 from __future__ import annotations
 
+import abc
+
 import os
 import select
 import threading
@@ -29,22 +31,22 @@ __all__ = ["Transport", "SerialTransport", "FdTransport", "VirtualTransport", "v
            "pty_pair", "open_transport"]
 
 
-class Transport:
+class Transport(abc.ABC):
     """Base class: a bidirectional byte stream with timeouts."""
 
     name = "transport"
 
+    @abc.abstractmethod
     def read(self, n: int, timeout: float) -> bytes:
         """Return 1..n bytes, waiting at most ``timeout`` s; raise TransportTimeout if none came."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def write(self, data: bytes) -> None:
         """Write all of ``data``."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def close(self) -> None:
         """Release the transport (idempotent)."""
-        raise NotImplementedError
 
     def read_exactly(self, n: int, timeout: float) -> bytes:
         """Read exactly ``n`` bytes within ``timeout`` s in total."""

@@ -40,6 +40,8 @@ Examples
 
 from __future__ import annotations
 
+import abc
+
 import math
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -70,14 +72,15 @@ def _unit3(name, v) -> np.ndarray:
     return a / n
 
 
-class FlowField:
+class FlowField(abc.ABC):
     """Base class: a steady velocity field ``V(points)`` in m/s, points (..., 3) in m."""
 
     def __call__(self, pts) -> np.ndarray:
         return self.velocity(points("points", pts))
 
-    def velocity(self, p: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abc.abstractmethod
+    def velocity(self, p: np.ndarray) -> np.ndarray:
+        """Velocity (..., 3) in m/s at the validated points ``p`` (..., 3) in m."""
 
     def inside(self, p: np.ndarray) -> np.ndarray:
         """Where particles may live (default everywhere)."""
