@@ -820,15 +820,17 @@ class LineProcessor:
     """The UVP chain of one measurement line, set up once and run on every ensemble (real time).
 
     Precomputes, for a fixed line, PRF, record length and ensemble length, everything
-    that does not depend on the echoes: the gate windows of every receiver, the mixing
-    table ``w[s] exp(-2j pi f0 t[s])`` of each IQ sub-sample (two-period Hann window times
-    the carrier, as :func:`gate_iq`), the regression wall-filter basis and the vector-fit
-    sensitivities (:func:`effective_rows`). Calling it on an RF ensemble runs two fused
-    numba kernels (see :mod:`ultrasound._uvp_fused`): gated demodulation straight from the
-    acquisition dtype (int16 or float32) over the samples the gates cover only, wall
-    filter and correlations in the same pass, then estimator, validity and the weighted
-    least-squares vector per gate. The result equals :func:`process_line` with the same
-    arguments (``backend="numpy"`` runs exactly that, the reference).
+    that does not depend on the echoes: the gate windows of every receiver (in blocks of
+    up to 32 gates), the demodulation table ``w[s] exp(-2j pi f0 s / fs)`` (two-period Hann
+    window times the carrier, as :func:`gate_iq`, with the carrier phase of each window's
+    start factored out), the regression wall-filter basis and the vector-fit sensitivities
+    (:func:`effective_rows`). Calling it on an RF ensemble runs one fused, parallel numba
+    kernel (see :mod:`ultrasound._uvp_fused`), one task per gate block: gated demodulation
+    straight from the acquisition dtype (int16 or float32) over the samples the block's
+    gates cover only, wall filter and correlations, then estimator, validity and the
+    weighted least-squares vector of each of the block's gates. The result equals
+    :func:`process_line` with the same arguments (``backend="numpy"`` runs exactly that,
+    the reference).
 
     Parameters
     ----------
@@ -914,14 +916,35 @@ class LineProcessor:
         if start.min() < 0 or start.max() + length > self.n_samples:
             raise ConfigError(f"the gates need RF samples {int(start.min())}..{int(start.max() + length)}, the "
                               f"record has 0..{self.n_samples}; move the gates, change t0 or record longer")
-        cos_t, sin_t = _mixer(self.n_samples, self.fs, f0, self.t0)
         win = _window(length)
-        self._start = np.ascontiguousarray(start.transpose(1, 0, 2))              # (I, G, M)
-        self._lo = np.ascontiguousarray(self._start.min(axis=(1, 2)))
-        self._hi = np.ascontiguousarray(self._start.max(axis=(1, 2)) + length)
-        self._rel = np.ascontiguousarray((self._start - self._lo[:, None, None]).reshape(self._start.shape[0], -1))
-        self._cos, self._sin, self._win = cos_t, sin_t, win
+        st = np.ascontiguousarray(start.transpose(1, 0, 2))                       # (I, G, M)
+        self._start = st
         self._length = length
+        G_, I_, M_ = start.shape
+        # demodulation table W[s] = w[s] exp(-2j pi f0 s / fs) (see ultrasound._uvp_fused); taps zero to
+        # rounding (half of them for fs = 4 f0) are dropped
+        w_c = win.astype(np.float64) * np.exp(-2j * np.pi * f0 * np.arange(length) / self.fs)
+        tol = 1e-6 * float(np.abs(w_c).max())
+        ri = np.flatnonzero(np.abs(w_c.real) > tol)
+        ii = np.flatnonzero(np.abs(w_c.imag) > tol)
+        self._taps = (ri.astype(np.int64), w_c.real[ri].astype(np.float32),
+                      ii.astype(np.int64), w_c.imag[ii].astype(np.float32))
+        # gate blocks (one thread task each), the RF samples each block's windows of each receiver cover
+        n_bl = max(1, -(-G_ // 32))
+        bounds = (np.arange(n_bl + 1) * G_) // n_bl
+        seg_lo = np.empty((I_, n_bl), dtype=np.int64)
+        seg_hi = np.empty((I_, n_bl), dtype=np.int64)
+        rel = np.empty((I_, G_ * M_), dtype=np.int64)
+        for b in range(n_bl):
+            blk = st[:, bounds[b]:bounds[b + 1]]
+            seg_lo[:, b] = blk.min(axis=(1, 2))
+            seg_hi[:, b] = blk.max(axis=(1, 2)) + length
+            rel[:, bounds[b] * M_:bounds[b + 1] * M_] = (blk - seg_lo[:, b, None, None]).reshape(I_, -1)
+        self._bounds, self._seg_lo, self._seg_hi, self._rel = bounds.astype(np.int64), seg_lo, seg_hi, rel
+        # carrier phase step between neighbouring sub-samples, exp(-2j pi f0 (a_{m+1} - a_m) / fs)
+        step = np.zeros((I_, G_, M_), dtype=np.complex128)
+        step[:, :, :-1] = np.exp(-2j * np.pi * f0 * np.diff(st, axis=2) / self.fs)
+        self._dph = (np.ascontiguousarray(step.real.reshape(I_, -1)), np.ascontiguousarray(step.imag.reshape(I_, -1)))
         self.samples_used = (int(start.min()), int(start.max() + length))
         centroids = None
         if rows is None:
@@ -945,7 +968,7 @@ class LineProcessor:
         self._m_eff = m_eff
         self._n_pairs = (self.n_pulses - self.lag) * m_eff
         self._n_sub = n_sub
-        self._iq = None                                   # scratch IQ cube, allocated on first call
+        self._u = np.ascontiguousarray(line.direction, dtype=np.float64)
         self._qt = np.ascontiguousarray(self._q.T, dtype=np.float32)            # (P, N)
 
     def __call__(self, rf) -> LineResult:
@@ -974,21 +997,11 @@ class LineProcessor:
             x = x.astype(np.float32)
         if not x.flags.c_contiguous:
             x = np.ascontiguousarray(x)
-        k = _fused_kernels()
         r0 = np.empty((G, I))
         rk = np.empty((G, I), dtype=np.complex128)
         r10 = np.empty((G, I), dtype=np.complex128)
         rkm = np.empty((G, I, M), dtype=np.complex128)
         r0m = np.empty((G, I, M))
-        if self._iq is None:
-            self._iq = (np.empty((I, self.n_pulses, G * M), dtype=np.float32),
-                        np.empty((I, self.n_pulses, G * M), dtype=np.float32))
-        k["chain"](x, self._lo, self._hi, self._rel, G, self._cos, self._sin, self._win, self._qt, self.lag,
-                   self._iq[0], self._iq[1], r0, rk, r10, rkm, r0m, _numba_threads())
-        if not np.isfinite(r0).all():
-            g, i = np.argwhere(~np.isfinite(r0))[0]
-            raise DataError(f"rf holds NaN or inf inside gate {g} of receiver {i} (samples "
-                            f"{int(self._start[i, g].min())}..{int(self._start[i, g].max()) + self._length})")
         fd = np.empty((G, I))
         var_fd = np.empty((G, I))
         rho = np.empty((G, I))
@@ -1004,18 +1017,19 @@ class LineProcessor:
         pdir = np.empty((G, 3))
         princ = np.empty(G)
         princ_std = np.empty(G)
-        u = np.ascontiguousarray(line.direction, dtype=np.float64)
-        k["estimate"](r0, rk, r10, rkm, r0m, self._rows, u, self.prf, self.lag, self.f0,
-                      self.estimator == "loupas", self._m_eff, self._n_pairs, self.min_coherence,
-                      self.max_condition, fd, var_fd, rho, f_mean, ch_valid, vel, cov, cond, flagged, valid,
-                      axial, axial_std, pdir, princ, princ_std)
+        u = self._u
+        ri, rv, ii, iv = self._taps
+        _fused_kernels()["line"](
+            x, self._bounds, self._seg_lo, self._seg_hi, self._rel, M, self._length, ri, rv, ii, iv, self._qt,
+            self.lag, self._dph[0], self._dph[1], r0, rk, r10, rkm, r0m, self._rows, u, self.prf, self.f0,
+            self.estimator == "loupas", self._m_eff, self._n_pairs, self.min_coherence, self.max_condition, fd,
+            var_fd, rho, f_mean, ch_valid, vel, cov, cond, flagged, valid, axial, axial_std, pdir, princ, princ_std)
+        if not np.isfinite(r0).all():
+            g, i = np.argwhere(~np.isfinite(r0))[0]
+            raise DataError(f"rf holds NaN or inf inside gate {g} of receiver {i} (samples "
+                            f"{int(self._start[i, g].min())}..{int(self._start[i, g].max()) + self._length})")
         return LineResult(line.positions, fd, var_fd, r0, rho, ch_valid, vel, cov, cond, flagged, valid, axial,
                           axial_std, u, f_mean, pdir, princ, princ_std, self._centroids)
-
-
-def _numba_threads():
-    import numba
-    return int(numba.get_num_threads())
 
 
 def _fused_kernels():
