@@ -18,7 +18,7 @@ import numpy as np
 from ultrasound.config import TomlChecker, read_toml
 from ultrasound.errors import ConfigError  # noqa: F401  (documented as raised here)
 
-__all__ = ["Scene", "Shot", "load_scene", "available_scenes", "SCENE_DIR"]
+__all__ = ["Scene", "Shot", "load_scene", "available_scenes", "device_defaults", "SCENE_DIR"]
 
 SCENE_DIR = Path(__file__).with_name("scenes")
 
@@ -31,6 +31,18 @@ _DEVICE_KEYS = {  # key: (type, lo, hi, default, unit)
     "snr_db": (float, -20.0, 120.0, 40.0, "dB"),
     "full_scale": (float, 1e-6, 1e6, 1.0, "simulator units at 0 dB"),
 }
+
+
+def device_defaults() -> dict:
+    """The default ``[device]`` settings (a fresh dict; units as in ``docs/acquisition.md``).
+
+    Example
+    -------
+    >>> d = device_defaults()
+    >>> d["fs"], d["n_samples"], d["gain_db"]
+    (40000000.0, 2000, 20.0)
+    """
+    return {k: v[0](v[3]) for k, v in _DEVICE_KEYS.items()}
 
 
 @dataclass(frozen=True)

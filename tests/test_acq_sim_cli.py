@@ -127,6 +127,130 @@ def test_particles_move_between_pulses(small_scene):
     assert not np.array_equal(a[0], a[2])        # same shot, particles advected by 0.1 m/s * 2 ms
 
 
+def _region():
+    return np.array([[0.020, -0.010, 0.004], [0.045, 0.010, 0.013]])
+
+
+def test_fire_ensemble_is_the_simulator_truth_quantised():
+    """fire_ensemble of a wall sink = ultrasound.simulate.ensemble with the same seed, at the
+    device's gain and full scale, on the device clock (offset, drift) and the host stamps."""
+    from ultrasound.simulate import WallSink, ensemble
+    from ultrasound.steering import delay_law
+
+    field = WallSink(2e-4, outlet=(0.06, 0.0, 0.0085), wall_normal=(-1.0, 0.0, 0.0), background=(0.0, 0.001, 0.0))
+    t_now = [3.0]
+    dev = SimulatedArrayDevice(None, fs=20e6, n_samples=1400, snr_db=30.0, gain_db=6.0, full_scale=40.0, prf=2000.0,
+                               clock=lambda: t_now[0], host_ns=lambda t: int(1e12 + t * 1e9) + 7,
+                               clock_offset=12.5, clock_drift=2e-5, rng=11)
+    with pytest.raises(Exception, match="not armed"):
+        dev.fire_ensemble(field, n_pulses=8, region=_region(), n_particles=40)
+    dev.arm()
+    apod = np.hanning(9)[1:-1]
+    recs = dev.fire_ensemble(field, n_pulses=10, region=_region(), n_particles=300, theta=0.1, focus_range=0.04,
+                             apodization=apod, metadata={"acq": 4})
+    ens = ensemble(dev.probe.upper, field, n_pulses=10, prf=2000.0, c=dev.c, fs=20e6, n_samples=1400,
+                   region=_region(), n_particles=300, theta=0.1, focus_range=0.04, apodization=apod, snr_db=30.0,
+                   rng=np.random.default_rng(11))
+    scale = 40.0 / 10 ** (6.0 / 20) / 32767
+    assert dev.scale == pytest.approx(scale)
+    assert len(recs) == 10
+    for i, r in enumerate(recs):
+        assert r.stream == "uvp_rf" and r.seq == i and r.payload.shape == (7, 1400) and r.payload.dtype == np.int16
+        np.testing.assert_array_equal(r.payload, np.clip(np.rint(ens.rf[i].astype(np.float64) / scale), -32768, 32767))
+        t = 3.0 + i / 2000.0
+        assert r.t_device == pytest.approx(12.5 + (1 + 2e-5) * t, abs=1e-12)
+        assert r.t_host_ns == int(1e12 + t * 1e9) + 7
+        m = r.metadata
+        assert (m["pulse"], m["n_pulses"], m["acq"], m["subarray"], m["theta"], m["focus_range"]) == \
+            (i, 10, 4, "upper", 0.1, 0.04)
+        assert m["scale"] == pytest.approx(scale) and m["clipped"] == 0
+    np.testing.assert_allclose(recs[0].metadata["delays_s"], delay_law(dev.probe.upper, c=dev.c, theta=0.1,
+                                                                        focus_range=0.04, allow_grating_lobes=True))
+    np.testing.assert_allclose(recs[0].metadata["apodization"], apod)
+    # particles moved between pulses: the RF changes
+    assert not np.array_equal(recs[0].payload, recs[5].payload)
+    # the next acquisition continues the stream's sequence numbers
+    assert dev.fire_ensemble(field, n_pulses=8, region=_region(), n_particles=30, subarray="lower")[0].seq == 10
+
+
+def test_fire_ensemble_refuses_bad_input():
+    from ultrasound.simulate import Uniform
+    dev = SimulatedArrayDevice(None, fs=20e6, n_samples=800)
+    dev.arm()
+    f = Uniform((0.01, 0.0, 0.0))
+    with pytest.raises(ParameterError, match="subarray = 'both'"):
+        dev.fire_ensemble(f, subarray="both", n_pulses=8, region=_region(), n_particles=10)
+    with pytest.raises(ParameterError, match=r"n_pulses = 4 must be an integer in \[8, 4096\]"):
+        dev.fire_ensemble(f, n_pulses=4, region=_region(), n_particles=10)
+    with pytest.raises(ParameterError, match="FlowField"):
+        dev.fire_ensemble("uniform", n_pulses=8, region=_region(), n_particles=10)
+    with pytest.raises(ParameterError, match="no scene shots"):
+        dev.read()
+
+
+def test_capture_fmc_is_the_simulator_truth_quantised():
+    from ultrasound.simulate import full_matrix, mesh_scatterers, plane_mesh
+
+    dev = SimulatedArrayDevice(None, fs=20e6, n_samples=900, t0=20e-6, snr_db=120.0, gain_db=0.0, full_scale=2000.0)
+    dev.arm()
+    pts = np.array([[0.035, 0.002, -0.0085], [0.040, -0.004, -0.0085]])
+    r = dev.capture_fmc(pts, [1.0, 0.7], subarray="lower", metadata={"acq": 2})
+    ref = full_matrix(dev.probe.lower, pts, [1.0, 0.7], c=dev.c, fs=20e6, n_samples=900, t0=20e-6)
+    np.testing.assert_array_equal(r.payload, np.clip(np.rint(ref.astype(np.float64) * 32767 / 2000), -32768, 32767))
+    assert r.payload.shape == (7, 7, 900) and r.stream == "fmc" and r.seq == 0
+    assert r.metadata["subarray"] == "lower" and r.metadata["acq"] == 2 and r.metadata["echo"]
+    assert r.metadata["n_scatterers"] == 2 and r.metadata["clipped"] == 0
+    # the centre element's pulse-echo of the nearer point peaks at 2 r / c
+    el = dev.probe.lower.positions[3]
+    t_peak = 20e-6 + np.argmax(np.abs(r.payload[3, 3].astype(float))) / 20e6
+    assert t_peak == pytest.approx(2 * np.linalg.norm(pts[0] - el) / dev.c, abs=0.2e-6)
+    np.testing.assert_array_equal(r.payload, r.payload.transpose(1, 0, 2))   # reciprocity survives quantisation
+    # a surface (a plate facing the upper sub-array) through the same path, 30 dB more gain
+    dev.configure(gain_db=30.0)
+    v, f = plane_mesh((0.03, 0.0, 0.0085), (-1.0, 0.0, 0.0), (0.01, 0.004))
+    surf = mesh_scatterers(v, f, spacing=2e-4)
+    rs = dev.capture_fmc(surf)
+    ref_s = full_matrix(dev.probe.upper, surf, c=dev.c, fs=20e6, n_samples=900, t0=20e-6)
+    fs_units = 2000 / 10 ** 1.5
+    assert rs.metadata["scale"] == pytest.approx(fs_units / 32767) and rs.metadata["clipped"] == 0
+    np.testing.assert_array_equal(rs.payload, np.clip(np.rint(ref_s.astype(np.float64) / (fs_units / 32767)),
+                                                      -32768, 32767))
+    # too much gain: the clipped samples are counted, the counts saturate
+    dev.configure(gain_db=60.0)
+    rc = dev.capture_fmc(pts)
+    assert rc.metadata["clipped"] > 0 and int(np.abs(rc.payload.astype(int)).max()) >= 32767
+
+
+def test_capture_fmc_of_empty_water_and_device_time():
+    t_now = [0.5]
+    dev = SimulatedArrayDevice(None, fs=20e6, n_samples=400, snr_db=30.0, rng=1, clock=lambda: t_now[0],
+                               clock_offset=-2.0)
+    dev.arm()
+    r = dev.capture_fmc(None)
+    assert not r.metadata["echo"] and r.metadata["n_scatterers"] == 0
+    assert np.std(r.payload.astype(float)) == pytest.approx(1.0, rel=0.1)     # 1 count RMS receiver noise
+    assert r.t_device == pytest.approx(-1.5)
+    quiet = SimulatedArrayDevice(None, fs=20e6, n_samples=400, snr_db=120.0)
+    quiet.arm()
+    assert not np.any(quiet.capture_fmc(np.zeros((0, 3))).payload)
+    with pytest.raises(ParameterError, match="scatterers must be"):
+        quiet.capture_fmc(np.float64(1.0))
+
+
+def test_device_settings_are_checked_all_or_nothing():
+    dev = SimulatedArrayDevice(None)
+    before = dict(dev.settings)
+    with pytest.raises(ParameterError, match="pulse period"):
+        dev.configure(n_samples=60000, fs=20e6)            # 3 ms record at 1 kHz PRF
+    assert dev.settings == before
+    with pytest.raises(ParameterError, match="fs = 5e\\+06 Hz must exceed"):
+        dev.configure(fs=5e6)
+    with pytest.raises(ParameterError, match="clock_drift"):
+        SimulatedArrayDevice(None, clock_drift=0.5)
+    with pytest.raises(ParameterError, match="without a scene"):
+        SimulatedArrayDevice("demo-tank", probe="rhinous-dual-8mhz")
+
+
 def test_encoder_counts():
     enc = SimulatedEncoder(speed=0.05, metres_per_count=1e-4, rate=250.0)
     vals = [int(enc.read().payload) for _ in range(6)]
