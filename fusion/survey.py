@@ -13,11 +13,14 @@
   white noise, growing covariance) is derived from its true path;
 * at each station the rotation unit aligns the sensor with the lattice opening and the winch
   lowers it (:func:`robots.winch.lower_through_lattice` on :class:`robots.sim.WinchSim`);
-  below the grating the sensor turns to each survey yaw and depth and acquires UVP pulse
-  ensembles (one measurement line per steering angle, :func:`ultrasound.simulate.ensemble`
+  below the grating the sensor turns to each survey yaw and depth and acquires, through the
+  simulated pulser-receiver :class:`acquisition.SimulatedArrayDevice`, UVP pulse ensembles
+  (one measurement line per steering angle, :meth:`~acquisition.SimulatedArrayDevice.fire_ensemble`
   with the flow field carried into the sensor frame) and full-matrix captures for TFM
-  (:func:`ultrasound.simulate.full_matrix` of the slug's surface within the sub-array's
-  insonified slice), then it comes back up before the robot moves on;
+  (:meth:`~acquisition.SimulatedArrayDevice.capture_fmc` of the slug's surface within the
+  sub-array's insonified slice), then it comes back up before the robot moves on; the device
+  applies its receiver gain (``gain_db`` for UVP, ``fmc_gain_db`` for FMC; full scale
+  :data:`FULL_SCALE` simulator units at 0 dB) and int16 quantisation, and stamps the records;
 * every record carries the host monotonic time (simulated: ``HOST_T0_NS`` + simulated time);
   the RF records also carry the pulser's own clock (offset and drift) and arrive with a
   random transport delay.
@@ -25,8 +28,10 @@
 Streams (payloads; all with units in the stream attributes):
 
 ``uvp_rf``          int16 (7, n) counts, one record per pulse; metadata: acquisition index,
-                    pulse, sub-array, steering angle, gates, counts scale.
-``fmc``             int16 (7, 7, n) counts, one full-matrix capture per record.
+                    pulse, sub-array, steering angle, gates, counts scale (simulator units
+                    per count) and the device's transmit law, gain and clipped samples.
+``fmc``             int16 (7, 7, n) counts, one full-matrix capture per record (metadata
+                    as above, plus the number of surface samples).
 ``vo_pose``         float64 (12,): x, y, theta (m, m, rad) then the 3 x 3 covariance.
 ``wheel_odometry``  float64 (12,): as :meth:`robots.base.RhinoBase.pose_record`.
 ``winch_depth``     float64 (2,): roller depth, drum length (m), as ``Winch.depth_record``.
@@ -37,11 +42,10 @@ The truth is written to ``truth.npz`` + ``truth.json`` in the run directory: out
 rate and current, the slug mesh, the surface samples each capture insonified (world frame),
 and per acquisition the true base pose, cable length and yaw.
 
-Simplifications (stated, not hidden): the RF comes from the forward model directly (the
-embedded :class:`acquisition.SimulatedArrayDevice` moves particles at one uniform velocity
-and fires delay laws, not full-matrix captures), in the same int16 record form; the tank
-floor is anechoic in the captures (only the slug echoes); each station is at a lattice
-opening's centre.
+Simplifications (stated, not hidden): the tank floor is anechoic in the captures (only
+the slug echoes); each station is at a lattice opening's centre; the receiver gain is fixed
+per mode (no time-gain control: the weakest FMC echoes of the quick survey peak at a few
+tens of counts (the full survey's weakest: 17), above the 1-count quantisation step).
 """
 
 from __future__ import annotations
@@ -67,6 +71,15 @@ HOST_T0_NS = 5_000_000_000_000
 STREAMS = ("uvp_rf", "fmc", "vo_pose", "wheel_odometry", "winch_depth", "sensor_yaw")
 
 _CONFIGS = resources.files("fusion") / "configs" / "demo"
+
+#: Input full scale of the simulated pulser-receiver at 0 dB gain, simulator units.
+FULL_SCALE = 10.0
+#: Default receiver gains (full scale at gain g: ``FULL_SCALE * 10**(-g / 20)`` units). UVP
+#: echoes (no spreading: an ideal TGC) peak at 8-19 units in the demo surveys: -10 dB (full
+#: scale 31.6 units) puts them at 0.25-0.6 of full scale. The slug's FMC echoes peak at
+#: 0.0007-1.07 units: +17 dB (full scale 1.41 units) keeps the strongest at 0.76 of full scale.
+UVP_GAIN_DB = -10.0
+FMC_GAIN_DB = 17.0
 
 
 @dataclass(frozen=True)
@@ -189,6 +202,8 @@ def load_survey(name_or_path="survey") -> SurveyConfig:
         "fmc_slab": ck.number(aq, "acquisition", "fmc_slab", float, 2e-4, 0.02, 1.5e-3, "m"),
         "fmc_half_width": ck.number(aq, "acquisition", "fmc_half_width", float, 5e-3, 0.2, 0.03, "m"),
         "fmc_image_half_width": ck.number(aq, "acquisition", "fmc_image_half_width", float, 2e-3, 0.2, 0.012, "m"),
+        "gain_db": ck.number(aq, "acquisition", "gain_db", float, -20.0, 80.0, UVP_GAIN_DB, "dB"),
+        "fmc_gain_db": ck.number(aq, "acquisition", "fmc_gain_db", float, -20.0, 80.0, FMC_GAIN_DB, "dB"),
     }
     ck.known(aq, "acquisition", set(a) | {"thetas"})
     th = aq.get("thetas", [0.0])
@@ -326,6 +341,7 @@ class SurveyResult:
     n_fmc: int
     records: int
     times: dict
+    clipped_records: int = 0
 
 
 def _vo_track(t, truth, err, rng):
@@ -367,16 +383,9 @@ def _vo_track(t, truth, err, rng):
     return est, out
 
 
-def _counts(x: np.ndarray) -> tuple[np.ndarray, float]:
-    """Quantise to int16 with 3 dB of headroom; returns (counts, units per count)."""
-    peak = float(np.max(np.abs(x))) or 1.0
-    scale = peak * 1.41 / 32767.0
-    return np.clip(np.rint(x / scale), -32767, 32767).astype(np.int16), scale
-
-
 class _Survey:
     def __init__(self, cfg: SurveyConfig, run_dir: Path, progress):
-        from acquisition import Recorder
+        from acquisition import Recorder, SimulatedArrayDevice
         from robots.base import load_base_config
         from robots.clock import SimClock
         from robots.sim import BaseSim, WinchSim
@@ -401,17 +410,33 @@ class _Survey:
         meta = {"survey": cfg.to_dict(), "simulated": True, "host_t0_ns": HOST_T0_NS,
                 "world_frame": "grating floor: x forward, y left, z up; origin at the robot's start pose",
                 "sensor_mount": "face down: sensor x = -z; sensor y = rotation-unit x; yaw about the cable (z down)"}
+        e = cfg.errors
+        # the pulser-receiver: its clock runs on the simulation clock with the configured offset
+        # and drift; its records reach the host after a random transport delay
+        self.device = SimulatedArrayDevice(
+            None, probe=a["probe"], water_temperature=cfg.water_temperature, clock=self.clock.now,
+            host_ns=lambda t: self.host_ns(t + self.latency()), clock_offset=e["device_clock_offset"],
+            clock_drift=e["device_clock_drift"], rng=self.rng, prf=a["prf"], full_scale=FULL_SCALE)
+        self.uvp_settings = dict(fs=a["fs"], n_samples=self.n_uvp_samples, t0=0.0, snr_db=a["snr_db"],
+                                 gain_db=a["gain_db"])
+        self.fmc_settings = dict(fs=a["fmc_fs"], n_samples=self.n_fmc_samples, t0=self.fmc_t0,
+                                 snr_db=a["fmc_snr_db"], gain_db=a["fmc_gain_db"])
+        for st in (self.uvp_settings, self.fmc_settings):      # refuse a bad setting before recording
+            self.device.configure(**st)
+        self.device.arm()
         self.rec = Recorder(run_dir, metadata=meta, fsync_every=256, fsync_interval=0.5)
-        common = {"probe": a["probe"], "c_m_s": self.c}
+        common = {"probe": a["probe"], "c_m_s": self.c, "device": "acquisition.SimulatedArrayDevice",
+                  "counts_full_scale": 32767}
         self.rec.add_stream("uvp_rf", dtype="i2", shape=(7, self.n_uvp_samples), units="counts",
                             description="UVP RF of the firing sub-array, one record per pulse",
                             attrs={**common, "fs_hz": a["fs"], "prf_hz": a["prf"], "t0_s": 0.0,
-                                   "n_pulses": a["n_pulses"], "device_clock": "pulser (s)"})
+                                   "n_pulses": a["n_pulses"], "gain_db": a["gain_db"],
+                                   "device_clock": "pulser (s)"})
         self.rec.add_stream("fmc", dtype="i2", shape=(7, 7, self.n_fmc_samples), units="counts",
                             description="full-matrix capture (tx, rx, sample) of one sub-array",
                             attrs={**common, "fs_hz": a["fmc_fs"], "t0_s": self.fmc_t0, "half_width_m": a["fmc_half_width"],
                                    "image_half_width_m": a["fmc_image_half_width"],
-                                   "slab_m": a["fmc_slab"],
+                                   "slab_m": a["fmc_slab"], "gain_db": a["fmc_gain_db"],
                                    "device_clock": "pulser (s)"})
         pose_units = "x, y (m), theta (rad), then the 3 x 3 covariance row-major (m^2, m rad, rad^2)"
         self.rec.add_stream("vo_pose", dtype="f8", shape=(12,), units=pose_units,
@@ -425,8 +450,8 @@ class _Survey:
                             description="rotation-unit angle [unwrapped, wrapped], about the cable (z down)")
         self.acqs = []            # truth per acquisition
         self.insonified = []
-        self.seq = {"uvp_rf": 0, "fmc": 0}
         self.n_uvp = self.n_fmc = 0
+        self.clipped_records = 0
         self.t_sim = {"robots": 0.0, "uvp": 0.0, "fmc": 0.0}
 
     # -- windows
@@ -490,7 +515,7 @@ class _Survey:
 
     # -- acquisitions
     def acquire_uvp(self, station_index, sub_name):
-        from ultrasound.simulate import WallSink, ensemble
+        from ultrasound.simulate import WallSink
         a = self.cfg.acquisition
         base, cable, yaw = self.truth_state()
         R, t = sensor_pose(self.cfg, base, cable, yaw)
@@ -511,25 +536,20 @@ class _Survey:
                     corners.append(o + rng_ * nr + lat * ax + e * el)
         corners = np.array(corners)
         region = (corners.min(axis=0), corners.max(axis=0))
+        self.device.configure(**self.uvp_settings)
         for theta in a["thetas"]:
             t_start = self.clock.now()
             t0 = time.perf_counter()
-            ens = ensemble(sub, field, n_pulses=a["n_pulses"], prf=a["prf"], c=self.c, fs=a["fs"],
-                           n_samples=self.n_uvp_samples, region=region, density=a["density"], theta=theta,
-                           snr_db=a["snr_db"], rng=self.rng)
-            self.t_sim["uvp"] += time.perf_counter() - t0
-            counts = [_counts(ens.rf[i]) for i in range(ens.rf.shape[0])]
             acq = len(self.acqs)
             line = {"first_gate": a["first_gate"], "gate_spacing": a["gate_spacing"],
                     "gate_length": a["gate_length"], "n_gates": n_gates}
-            for i, (cts, scale) in enumerate(counts):
-                tp = t_start + i / a["prf"]
-                meta = {"acq": acq, "pulse": i, "n_pulses": a["n_pulses"], "station": station_index,
-                        "subarray": sub_name, "theta": theta, "line": line, "scale": scale}
-                from acquisition import Record
-                self.rec.append(Record("uvp_rf", self.seq["uvp_rf"], self.host_ns(tp + self.latency()),
-                                       self.device_time(tp), cts, meta))
-                self.seq["uvp_rf"] += 1
+            recs = self.device.fire_ensemble(field, subarray=sub_name, n_pulses=a["n_pulses"], region=region,
+                                             density=a["density"], theta=theta, stream="uvp_rf",
+                                             metadata={"acq": acq, "station": station_index, "line": line})
+            self.t_sim["uvp"] += time.perf_counter() - t0
+            for r in recs:
+                self._check_clipped(r)
+                self.rec.append(r)
             self.acqs.append({"kind": "uvp", "acq": acq, "station": station_index, "subarray": sub_name,
                               "theta": theta, "t_start": t_start, "base": base.tolist(), "cable": cable,
                               "yaw": yaw, "n_gates": n_gates})
@@ -537,8 +557,7 @@ class _Survey:
             self.clock.sleep(a["n_pulses"] / a["prf"])
 
     def acquire_fmc(self, station_index, sub_name, mesh):
-        from acquisition import Record
-        from ultrasound.simulate import SurfaceScatterers, full_matrix, mesh_scatterers
+        from ultrasound.simulate import SurfaceScatterers, mesh_scatterers
         a = self.cfg.acquisition
         base, cable, yaw = self.truth_state()
         R, t = sensor_pose(self.cfg, base, cable, yaw)
@@ -561,23 +580,27 @@ class _Survey:
         else:
             surf = None
         acq = len(self.acqs)
+        self.device.configure(**self.fmc_settings)
+        rec = self.device.capture_fmc(surf if surf is not None and len(surf) else None, subarray=sub_name,
+                                      stream="fmc", metadata={"acq": acq, "station": station_index})
         if surf is not None and len(surf):
-            fmc = full_matrix(sub, surf, c=self.c, fs=a["fmc_fs"], n_samples=self.n_fmc_samples, t0=self.fmc_t0,
-                              snr_db=a["fmc_snr_db"], rng=self.rng)
             self.insonified.append(np.column_stack([surf.positions @ R.T + t, np.full(len(surf), acq)]))
-        else:
-            fmc = self.rng.standard_normal((7, 7, self.n_fmc_samples)).astype(np.float32) * 1e-6
         self.t_sim["fmc"] += time.perf_counter() - t0
-        cts, scale = _counts(fmc)
-        meta = {"acq": acq, "station": station_index, "subarray": sub_name, "scale": scale,
-                "n_scatterers": 0 if surf is None else len(surf)}
-        self.rec.append(Record("fmc", self.seq["fmc"], self.host_ns(t_start + self.latency()),
-                               self.device_time(t_start), cts, meta))
-        self.seq["fmc"] += 1
+        self._check_clipped(rec)
+        self.rec.append(rec)
         self.acqs.append({"kind": "fmc", "acq": acq, "station": station_index, "subarray": sub_name,
                           "t_start": t_start, "base": base.tolist(), "cable": cable, "yaw": yaw})
         self.n_fmc += 1
         self.clock.sleep(7.0 / self.cfg.acquisition["prf"])
+
+    def _check_clipped(self, r):
+        """Count (and say) records the receiver saturated: the gain is too high for them."""
+        if r.metadata["clipped"]:
+            self.clipped_records += 1
+            if self.clipped_records == 1:
+                self.progress(f"  warning: {r.stream} record {r.seq} has {r.metadata['clipped']} samples at full "
+                              f"scale (gain {r.metadata['gain_db']:g} dB); lower [acquisition] "
+                              f"{'gain_db' if r.stream == 'uvp_rf' else 'fmc_gain_db'}")
 
     # -- the survey
     def run(self):
@@ -693,4 +716,5 @@ def run_survey(cfg, run_dir, *, progress=None) -> SurveyResult:
         "device_clock": {"offset_s": cfg.errors["device_clock_offset"], "drift": cfg.errors["device_clock_drift"]},
         "units": "m, s, rad; poses (x, y, theta) in the world (grating) frame"}, indent=1) + "\n")
     sv.t_sim["truth"] = time.perf_counter() - t0
-    return SurveyResult(run_dir, report.out, truth_file, sv.n_uvp, sv.n_fmc, report.records, dict(sv.t_sim))
+    return SurveyResult(run_dir, report.out, truth_file, sv.n_uvp, sv.n_fmc, report.records, dict(sv.t_sim),
+                        sv.clipped_records)
