@@ -252,6 +252,22 @@ def test_fused_line_processor_equals_the_numpy_chain(warm):
     assert not p10(rf).valid.any()                                   # white noise is never flow
 
 
+def test_fused_atan2_equals_libm():
+    """The inlined atan2 of the fused estimator = math.atan2 to rounding, every quadrant and edge."""
+    from ultrasound._uvp_fused import atan2
+    rng = np.random.default_rng(5)
+    y = rng.standard_normal(3000) * 10.0 ** rng.uniform(-8, 8, 3000)
+    x = rng.standard_normal(3000) * 10.0 ** rng.uniform(-8, 8, 3000)
+    edges = [(0.0, 1.0), (-0.0, -1.0), (0.0, -1.0), (1.0, 0.0), (-1.0, 0.0), (0.0, 0.0), (-0.0, -0.0),
+             (1.0, 1.0), (-1.0, -1.0), (math.tan(0.66), 1.0), (1e-300, -1.0), (math.inf, 1.0), (1.0, -math.inf),
+             (math.nan, 1.0)]
+    for yy, xx in list(zip(y, x)) + edges:
+        want = math.atan2(yy, xx)
+        got = atan2(yy, xx)
+        assert (math.isnan(got) and math.isnan(want)) or (abs(got - want) <= 4e-16 * max(abs(want), 1e-300)
+                                                          and math.copysign(1, got) == math.copysign(1, want))
+
+
 def test_measurement_volume_model_matches_the_simulator(warm):
     """The sparse probe's receive volumes flatten the across-array Doppler slope; the model predicts it."""
     prf = 2e3

@@ -195,6 +195,39 @@ def line(rf, bounds, seg_lo, seg_hi, rel, m_n, l_n, ri, rv, ii, iv, qt, lag, dre
                           axial_std, pdir, princ, princ_std, ws)
 
 
+# Cephes atan rational approximation (relative error ~1e-16 on [0, 0.66] after reduction)
+_AP = (-8.750608600031904122785e-1, -1.615753718733365076637e1, -7.500855792314704667340e1,
+       -1.228866684490136173410e2, -6.485021904942025371773e1)
+_AQ = (2.485846490142306297962e1, 1.650270098316988542046e2, 4.328810604912902668951e2,
+       4.853903996359136964868e2, 1.945506571482613964425e2)
+
+
+@nb.njit(cache=True, fastmath=False)
+def atan2(y, x):
+    """``math.atan2`` to rounding (tested), inlined: a third of the libm call's time here."""
+    ax = abs(x)
+    ay = abs(y)
+    if not (ax < math.inf and ay < math.inf) or (ax == 0.0 and ay == 0.0):
+        return math.atan2(y, x)                          # inf, NaN, (0, 0): libm's conventions
+    swap = ay > ax
+    t = ax / ay if swap else ay / ax
+    base = 0.0
+    extra = 0.0
+    if t > 0.66:                                         # atan t = pi/4 + atan((t - 1) / (t + 1))
+        base = math.pi / 4.0
+        extra = 0.5 * 6.123233995736765886130e-17
+        t = (t - 1.0) / (t + 1.0)
+    z = t * t
+    p = (((_AP[0] * z + _AP[1]) * z + _AP[2]) * z + _AP[3]) * z + _AP[4]
+    q = ((((z + _AQ[0]) * z + _AQ[1]) * z + _AQ[2]) * z + _AQ[3]) * z + _AQ[4]
+    a = base + (t * (z * p / q) + t + extra)
+    if swap:
+        a = math.pi / 2.0 - a
+    if x < 0:
+        a = math.pi - a
+    return math.copysign(a, y)
+
+
 @nb.njit(cache=True, fastmath=False)
 def eig3(a, lam, vec, m):
     # cyclic Jacobi on a symmetric 3 x 3; lam ascending, vec columns; m (3, 3) scratch
@@ -265,12 +298,12 @@ def gate_estimate(g, r0, rk, r10, rkm, r0m, rows, u, prf, lag, f0, loupas, m_eff
     n_use = 0
     for i in range(i_n):
         z = rk[g, i]
-        phi = math.atan2(z.imag, z.real)
+        phi = atan2(z.imag, z.real)
         f = kf * phi
         fm = f0
         if loupas:
             z1 = r10[g, i]
-            fm = f0 + f0 * math.atan2(z1.imag, z1.real) / (2.0 * math.pi)
+            fm = f0 + f0 * atan2(z1.imag, z1.real) / (2.0 * math.pi)
             if not fm > 0:
                 fm = f0
             f = f * f0 / fm
@@ -285,7 +318,7 @@ def gate_estimate(g, r0, rk, r10, rkm, r0m, rows, u, prf, lag, f0, loupas, m_eff
         acc = 0.0
         for m in range(m_n):
             zz = rkm[g, i, m] * z.conjugate()
-            dv = math.atan2(zz.imag, zz.real)
+            dv = atan2(zz.imag, zz.real)
             acc += r0m[g, i, m] * dv * dv
             wsum += r0m[g, i, m]
         v2 = min(acc / max(wsum, 1e-300) / max(m_eff, 1.0), pi2_3)
