@@ -444,10 +444,13 @@ class _Problem:
     variance through the model gradient (effective variance).
     """
 
-    def __init__(self, data, k, wall, background, r_core):
+    def __init__(self, data, k, wall, background, r_core, background_sigma=None):
         self.d = data
         self.k = k
         self.bg = background
+        # weak zero-mean prior on U (3 rows): only the components no beam sees feel it
+        self.u_prior = 0.0 if (not background or background_sigma is None) else 1.0 / background_sigma
+        self.n_prior = 3 if self.u_prior > 0 else 0
         self.r_core = r_core
         if wall is not None:
             self.o, self.nrm, self.T = _wall_frame(wall)
@@ -514,12 +517,13 @@ class _Problem:
 
     def resid(self, th):
         m, _, _ = self.parts(th)
-        return np.concatenate([self.w * (m - self.d.values), th[self.n_main:]])
+        prior = th[self.n_pos + 1: self.n_main] * self.u_prior if self.n_prior else np.zeros(0)
+        return np.concatenate([self.w * (m - self.d.values), th[self.n_main:], prior])
 
     def jac(self, th):
         _, g_x0, h = self.parts(th)
         n = self.d.n
-        J = np.zeros((n + 3 * self.n_groups, self.n_par))
+        J = np.zeros((n + 3 * self.n_groups + self.n_prior, self.n_par))
         J[:n, : self.n_pos] = g_x0 @ self.T
         J[:n, self.n_pos] = h
         if self.bg:
@@ -529,9 +533,18 @@ class _Problem:
             for j in range(self.n_groups):
                 i = self.row_group == j
                 J[:n][i, self.n_main + 3 * j: self.n_main + 3 * j + 3] = gz[i]
-            J[n:, self.n_main:] = np.eye(3 * self.n_groups)
+            J[n: n + 3 * self.n_groups, self.n_main:] = np.eye(3 * self.n_groups)
+        if self.n_prior:
+            J[n + 3 * self.n_groups:, self.n_pos + 1: self.n_main] = self.u_prior * np.eye(3)
         J[:n] *= self.w[:, None]
         return J
+
+    def prior_rows(self, n_cols):
+        """Rows (n_prior, n_cols) of the U prior for a linear system [q, U] (q column first)."""
+        P = np.zeros((self.n_prior, n_cols))
+        if self.n_prior:
+            P[:, 1:4] = self.u_prior * np.eye(3)
+        return P
 
     def linear_qu(self, x0s):
         """Best (q >= 0, U) and chi2 at fixed candidate outlets (n_c, 3), plain variances."""
@@ -544,10 +557,13 @@ class _Problem:
             r = np.maximum(np.linalg.norm(dv, axis=1), self.r_core)
             h = -self.k * np.einsum("ij,ij->i", e, dv) / r**3
             A = np.concatenate([h[:, None], e], axis=1) if self.bg else h[:, None]
-            sol, *_ = np.linalg.lstsq(A * sw[:, None], y, rcond=None)
+            Aw = np.concatenate([A * sw[:, None], self.prior_rows(A.shape[1])])
+            yw = np.concatenate([y, np.zeros(self.n_prior)])
+            sol, *_ = np.linalg.lstsq(Aw, yw, rcond=None)
             if sol[0] < 0:                                          # a source, not a sink: q = 0
-                A, sol = A[:, 1:], np.linalg.lstsq(A[:, 1:] * sw[:, None], y, rcond=None)[0]
-            out[j] = np.sum((y - (A * sw[:, None]) @ sol) ** 2) if A.shape[1] else np.sum(y**2)
+                Aw = Aw[:, 1:]
+                sol = np.linalg.lstsq(Aw, yw, rcond=None)[0]
+            out[j] = np.sum((yw - Aw @ sol) ** 2) if Aw.shape[1] else np.sum(y**2)
         return out
 
 
@@ -626,8 +642,9 @@ def _lm(fun, jac, x, lb, ub, loss, f_scale, max_iter=200):
     return x, False, f"stopped after {max_iter} iterations"
 
 
-def fit_sink(data: LeakData, *, model="point", wall=None, background=True, loss="soft_l1", f_scale=2.0,
-             level=0.01, r_core=2e-3, init=None, n_grid=7, search=None, max_passes=4, solver="lm") -> SinkFit:
+def fit_sink(data: LeakData, *, model="point", wall=None, background=True, background_sigma=0.1,
+             loss="soft_l1", f_scale=2.0, level=0.01, r_core=2e-3, init=None, n_grid=7, search=None,
+             max_passes=4, solver="lm") -> SinkFit:
     """Locate an outlet by robust nonlinear least squares of a sink model.
 
     Parameters
@@ -641,6 +658,11 @@ def fit_sink(data: LeakData, *, model="point", wall=None, background=True, loss=
         is free in 3-D.
     background : bool
         Fit a uniform background current ``U`` (3 components).
+    background_sigma : float or None
+        Standard deviation (m/s) of a weak zero-mean prior on each component of ``U``
+        (default 0.1 m/s, far above any current in still vessel water). It only matters
+        for components that no beam sees: they stay at 0 with this uncertainty instead
+        of running off to arbitrary values. None: no prior.
     loss : {"soft_l1", "huber", "cauchy", "linear"}
         Robust loss on the whitened residuals (``f_scale`` in standard deviations).
     level : float
@@ -682,7 +704,9 @@ def fit_sink(data: LeakData, *, model="point", wall=None, background=True, loss=
     if solver not in ("lm", "scipy"):
         raise ParameterError(f"solver = {solver!r}; choose 'lm' or 'scipy'")
     _solve = _lm if solver == "lm" else _scipy
-    prob = _Problem(data, k, wall, bool(background), r_core)
+    if background_sigma is not None:
+        background_sigma = positive("background_sigma", background_sigma, "m/s")
+    prob = _Problem(data, k, wall, bool(background), r_core, background_sigma)
     n, npar = data.n, prob.n_par
     if n <= prob.n_main:
         raise ShapeError(f"{n} components cannot determine {prob.n_main} parameters; need more than {prob.n_main}")
@@ -738,7 +762,8 @@ def fit_sink(data: LeakData, *, model="point", wall=None, background=True, loss=
     h = -k * np.einsum("ij,ij->i", e, dv) / r**3
     A = np.concatenate([h[:, None], e], axis=1) if background else h[:, None]
     sw = 1.0 / np.sqrt(data.variances)
-    sol = np.linalg.lstsq(A * sw[:, None], data.values * sw, rcond=None)[0]
+    sol = np.linalg.lstsq(np.concatenate([A * sw[:, None], prob.prior_rows(A.shape[1])]),
+                          np.concatenate([data.values * sw, np.zeros(prob.n_prior)]), rcond=None)[0]
     th = np.concatenate([to_local(x_init) if wall is not None else x_init, [max(sol[0], 0.0)], sol[1:],
                          np.zeros(3 * prob.n_groups)])
     q_scale = max(abs(th[prob.n_pos]), 1e-6)
@@ -784,10 +809,11 @@ def fit_sink(data: LeakData, *, model="point", wall=None, background=True, loss=
     # background-only model with the same whitening (linear, robust; no position dependence)
     y = -prob.w * data.values
     if background:
-        E = prob.w[:, None] * e
-        u0, _, _ = _lm(lambda u: E @ u + y, lambda u: E, np.zeros(3), np.full(3, -np.inf), np.full(3, np.inf),
+        E = np.concatenate([prob.w[:, None] * e, prob.prior_rows(4)[:, 1:]])
+        y0 = np.concatenate([y, np.zeros(prob.n_prior)])
+        u0, _, _ = _lm(lambda u: E @ u + y0, lambda u: E, np.zeros(3), np.full(3, -np.inf), np.full(3, np.inf),
                        loss, f_scale)
-        cost0 = _cost(E @ u0 + y, loss, f_scale)
+        cost0 = _cost(E @ u0 + y0, loss, f_scale)
     else:
         cost0 = _cost(y, loss, f_scale)
     dev = max(2.0 * (cost0 - cost1) / s2, 0.0)

@@ -375,3 +375,22 @@ def test_end_to_end_wall_sink_through_the_uvp_chain(uvp_survey, tmp_path):
     assert free.detected and np.linalg.norm(free.outlet - OUTLET) < 0.010
     save_leak_png(tmp_path / "uvp_leak.png", grid_flow(data, 0.02, top_view=True), data, fit, truth=OUTLET)
 
+
+
+def test_unseen_background_component_stays_at_zero_with_its_prior_uncertainty():
+    """Beams that all lie in planes containing the y axis see no y current: U_y must stay 0
+    with the prior's standard deviation, not run off, and the outlet is unaffected."""
+    data, _ = survey(n_poses=4, background=(1e-3, 0.0, 0.0))
+    e = data.directions.copy()
+    e[:, 1] = 0.0
+    e /= np.linalg.norm(e, axis=1, keepdims=True)
+    p = data.positions
+    v = np.einsum("ij,ij->i", sink_velocity(p, OUTLET, Q14, (1e-3, 0.0, 0.0), model="wall"), e)
+    flat = leak_data(p, e, v + 0.3e-3 * np.random.default_rng(3).standard_normal(v.shape), data.variances)
+    fit = fit_sink(flat, model="wall", wall=FLOOR, background_sigma=0.1)
+    assert abs(fit.background[1]) < 1e-9
+    assert math.sqrt(fit.background_cov[1, 1]) == pytest.approx(0.1, rel=0.05)
+    assert abs(fit.background[0] - 1e-3) < 2e-4
+    assert np.linalg.norm(fit.outlet - OUTLET) < 0.01
+    with pytest.raises(ParameterError, match="background_sigma"):
+        fit_sink(flat, model="wall", wall=FLOOR, background_sigma=-1.0)
