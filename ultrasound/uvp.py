@@ -821,7 +821,7 @@ class LineProcessor:
 
     Precomputes, for a fixed line, PRF, record length and ensemble length, everything
     that does not depend on the echoes: the gate windows of every receiver (in blocks of
-    up to 32 gates), the demodulation table ``w[s] exp(-2j pi f0 s / fs)`` (two-period Hann
+    up to 64 gates), the demodulation table ``w[s] exp(-2j pi f0 s / fs)`` (two-period Hann
     window times the carrier, as :func:`gate_iq`, with the carrier phase of each window's
     start factored out), the regression wall-filter basis and the vector-fit sensitivities
     (:func:`effective_rows`). Calling it on an RF ensemble runs one fused, parallel numba
@@ -930,7 +930,7 @@ class LineProcessor:
         self._taps = (ri.astype(np.int64), w_c.real[ri].astype(np.float32),
                       ii.astype(np.int64), w_c.imag[ii].astype(np.float32))
         # gate blocks (one thread task each), the RF samples each block's windows of each receiver cover
-        n_bl = max(1, -(-G_ // 32))
+        n_bl = max(1, -(-G_ // 64))
         bounds = (np.arange(n_bl + 1) * G_) // n_bl
         seg_lo = np.empty((I_, n_bl), dtype=np.int64)
         seg_hi = np.empty((I_, n_bl), dtype=np.int64)
