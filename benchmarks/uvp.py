@@ -5,7 +5,10 @@ Chain per ensemble: gated quadrature demodulation of the RF, regression wall fil
 with covariance. Three implementations, timed in the same run on the same data:
 
 * ``fused``: :class:`ultrasound.uvp.LineProcessor` (numba), set up once per line, called
-  on int16 RF as the acquisition device delivers it (and on float32);
+  on int16 RF as the acquisition device delivers it (and on float32), on all numba
+  threads and on one (the one-thread figure is the steadier one on a shared machine: a
+  parallel call waits for its slowest thread, and a thread that loses its core to another
+  process costs a scheduler time slice, several ms);
 * ``process_line`` numba: the general chain (demodulated IQ cube, then the filter and
   estimators; accepts every option);
 * ``numpy``: the same chain in plain numpy (``process_line(..., backend="numpy")``), the
@@ -29,6 +32,7 @@ import platform
 import time
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from ultrasound.array import load_probe
@@ -80,6 +84,10 @@ def main(argv=None):
     realtime = N_PULSES / PRF
     best_f16, med_f16 = timed(lambda: fused(rf16), args.repeat)
     best_f32, med_f32 = timed(lambda: fused(rf32), args.repeat)
+    n_threads = numba.get_num_threads()
+    numba.set_num_threads(1)
+    best_f1, med_f1 = timed(lambda: fused(rf16), args.repeat)
+    numba.set_num_threads(n_threads)
     best_pl, med_pl = timed(lambda: process_line(rf32, line, backend="numba", rows=rows, **kw),
                             max(5, args.repeat // 20))
     best_np, med_np = timed(lambda: ref(rf16), max(3, args.repeat // 40))
@@ -92,10 +100,12 @@ def main(argv=None):
         "rf_samples_per_pulse": n_samples, "rf_samples_read_per_pulse": hi - lo, "real_time_s": realtime,
         "fused_int16_best_s": best_f16, "fused_int16_median_s": med_f16,
         "fused_float32_best_s": best_f32, "fused_float32_median_s": med_f32,
+        "fused_int16_1thread_best_s": best_f1, "fused_int16_1thread_median_s": med_f1,
         "process_line_numba_best_s": best_pl, "process_line_numba_median_s": med_pl,
         "numpy_best_s": best_np, "numpy_median_s": med_np,
         "real_time_factor_fused_int16": realtime / med_f16,
         "real_time_factor_fused_float32": realtime / med_f32,
+        "real_time_factor_fused_int16_1thread": realtime / med_f1,
         "real_time_factor_process_line_numba": realtime / med_pl,
         "real_time_factor_numpy": realtime / med_np,
         "speedup_fused_int16_vs_numpy": med_np / med_f16,
@@ -106,13 +116,15 @@ def main(argv=None):
         "target_real_time_factor": 50.0,
         "load_average_before_after": [load0[0], load1[0]],
         "cpus": os.cpu_count(), "machine": platform.processor() or platform.machine(),
-        "numba_threads": int(os.environ.get("NUMBA_NUM_THREADS", os.cpu_count() or 1)),
+        "numba_threads": n_threads, "numba_threading_layer": numba.threading_layer(),
     }
     print(f"UVP chain, {arr.n_elements} ch x {N_GATES} gates x {N_PULSES} pulses at {PRF:g} Hz "
           f"(real time {realtime * 1e3:.1f} ms, {n_samples} RF samples/pulse, {rf_rate / 1e6:.0f} M samples/s)")
     print(f"  fused int16   : {med_f16 * 1e3:8.3f} ms  -> {realtime / med_f16:7.1f} x real time "
-          f"(best {realtime / best_f16:.1f} x)")
+          f"(best {realtime / best_f16:.1f} x; {n_threads} numba threads, {numba.threading_layer()})")
     print(f"  fused float32 : {med_f32 * 1e3:8.3f} ms  -> {realtime / med_f32:7.1f} x real time")
+    print(f"  fused int16, 1 thread: {med_f1 * 1e3:8.3f} ms  -> {realtime / med_f1:7.1f} x real time "
+          f"(best {realtime / best_f1:.1f} x)")
     print(f"  process_line  : {med_pl * 1e3:8.3f} ms  -> {realtime / med_pl:7.1f} x real time (numba)")
     print(f"  numpy         : {med_np * 1e3:8.3f} ms  -> {realtime / med_np:7.1f} x real time")
     print(f"  fused / numpy speed-up {med_np / med_f16:.0f} x; agreement {agree}")
