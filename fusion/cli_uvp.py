@@ -1,7 +1,9 @@
 """``rhinous uvp``: UVP flow maps from simulated ensembles (HDF5, quiver PNG, error summary).
 
-``rhinous uvp --simulate uniform|rotation|pipe|sink --out DIR`` simulates tracer-particle
-ensembles for a known flow field, runs the UVP chain (:mod:`ultrasound.uvp`) and writes
+``rhinous uvp RECORDING --out DIR`` processes a recording of ``rhinous acquire`` (one line per
+shot of the device's sequence); ``rhinous uvp --simulate uniform|rotation|pipe|sink --out DIR``
+simulates tracer-particle ensembles for a known flow field. Both run the UVP chain
+(:mod:`ultrasound.uvp`) and write
 
 * ``DIR/flow_map.h5``: datasets ``positions`` (nominal gates, m), ``centroids``
   (measurement-volume centres, m; the truth is evaluated there), ``velocity`` (m/s), ``covariance``
@@ -93,6 +95,89 @@ def run_simulation(name: str, *, snr_db: float = 20.0, seed: int = 0, n_pulses: 
     return fm, truth, meta
 
 
+def process_recording(path, *, stream: str = "rf", gate_length: float = 1.5e-3, min_pulses: int = 16,
+                      cutoff=None) -> tuple:
+    """Flow map of a recording made by ``rhinous acquire`` (the simulated or a real array device).
+
+    Each shot of the device's transmit sequence fires every ``n_shots``-th pulse, so the records of
+    one shot form that line's ensemble (PRF = device PRF / n_shots); the firing sub-array's seven
+    channels are processed with :func:`ultrasound.uvp.flow_map`. Gates of ``gate_length`` m tile the
+    recorded range, minus half the aperture and a pulse length at each end. Shots firing both
+    sub-arrays at once are skipped (no single-plane line model) and listed in ``meta["skipped"]``.
+
+    Returns ``(flow_map, truth, meta)``; ``truth`` holds NaN unless the recording's scene states a
+    uniform particle velocity, which then is the truth at every gate.
+    """
+    from acquisition import open_run
+
+    from ultrasound.array import DualPlaneArray
+
+    run = open_run(path)
+    if stream not in run.streams:
+        raise ParameterError(f"{path}: no stream {stream!r}; the recording holds {', '.join(run.streams) or 'none'}")
+    view = run[stream]
+    attrs = json.loads(view.group.attrs.get("attrs_json", "{}"))
+    settings = attrs.get("settings")
+    if not settings or "probe" not in attrs or "c_m_s" not in attrs:
+        raise ParameterError(f"{path}: stream {stream!r} does not describe its device (fs, t0, PRF, probe, c); "
+                             "record it with rhinous acquire")
+    probe = load_probe(attrs["probe"])
+    if not isinstance(probe, DualPlaneArray):
+        raise ParameterError(f"{path}: probe {attrs['probe']!r} is not a dual-plane probe")
+    fs, t0, c = float(settings["fs"]), float(settings["t0"]), float(attrs["c_m_s"])
+    n = len(view)
+    shots = attrs.get("scene", {}).get("shots") or [{"subarray": "upper", "theta": 0.0, "focus_range": None}]
+    data = view.read()
+    t_dev = view.read("t_device")
+    meta_rows = [view.metadata(i) for i in range(n)]
+    shot_of = np.array([m.get("shot_index", 0) for m in meta_rows])
+    scale = np.array([m.get("scale", 1.0) for m in meta_rows], dtype=np.float64)
+    ens, lines, prfs, skipped = [], [], [], []
+    for k, shot in enumerate(shots):
+        idx = np.flatnonzero(shot_of == k)
+        sub = shot.get("subarray", "upper")
+        if sub == "both":
+            skipped.append({"shot": k, "reason": "fires both sub-arrays"})
+            continue
+        if idx.size < min_pulses:
+            skipped.append({"shot": k, "reason": f"{idx.size} pulses < min_pulses = {min_pulses}"})
+            continue
+        dt = np.diff(t_dev[idx])
+        if not np.all(np.isfinite(dt)) or np.ptp(dt) > 0.01 * np.median(dt):
+            skipped.append({"shot": k, "reason": "pulse intervals are not uniform (gap or stagger)"})
+            continue
+        arr = probe.subarray(sub)
+        ch = slice(0, 7) if sub == "upper" else slice(probe.upper.n_elements, probe.n_channels)
+        rf = data[idx][:, ch, :].astype(np.float64) * scale[idx, None, None]
+        r_lo = c * t0 / 2 + arr.aperture / 2 + 4 * c / arr.f0
+        r_hi = c * (t0 + data.shape[-1] / fs) / 2 - arr.aperture / 2 - 4 * c / arr.f0
+        n_gates = int((r_hi - r_lo) // gate_length)
+        if n_gates < 1:
+            skipped.append({"shot": k, "reason": "the recorded range holds no gate"})
+            continue
+        lines.append(MeasurementLine(arr, theta=float(shot.get("theta", 0.0)),
+                                     focus_range=shot.get("focus_range"), first_gate=r_lo + gate_length / 2,
+                                     gate_spacing=gate_length, gate_length=gate_length, n_gates=n_gates))
+        ens.append(rf)
+        prfs.append(1.0 / float(np.median(dt)))
+    if not lines:
+        raise ParameterError(f"{path}: no shot gives a usable ensemble: {skipped}")
+    if np.ptp(prfs) > 1e-6 * max(prfs):
+        raise ParameterError(f"{path}: the shots' ensembles have different PRFs {prfs}; process them separately")
+    fm = flow_map(ens, lines, prf=prfs[0], c=c, fs=fs, t0=t0, cutoff=cutoff)
+    v = (attrs.get("scene", {}).get("particles") or {}).get("velocity")
+    v_true = (np.broadcast_to(np.asarray(v, dtype=np.float64), fm.positions.shape) if v is not None
+              else np.full(fm.positions.shape, np.nan))
+    truth = {"velocity": np.array(v_true), "principal": np.einsum("gk,gk->g", v_true, fm.principal_direction),
+             "axial": np.array([v_true[i] @ lines[fm.line_index[i]].direction for i in range(len(v_true))])}
+    meta = {"scenario": f"recording {Path(path).name}", "stream": stream, "probe": probe.name,
+            "f0_hz": float(probe.upper.f0), "prf_hz": prfs[0], "fs_hz": fs, "c_m_s": c,
+            "n_pulses": int(min(e.shape[0] for e in ens)), "n_lines": len(lines),
+            "nyquist_velocity_m_s": nyquist_velocity(prfs[0], probe.upper.f0, c),
+            "skipped": json.dumps(skipped)}
+    return fm, truth, meta
+
+
 def summary(fm, truth, meta) -> dict:
     """Error figures of a simulated flow map against its known field."""
     ok = fm.valid
@@ -102,19 +187,24 @@ def summary(fm, truth, meta) -> dict:
     out["fraction_flagged"] = float(np.mean(fm.flagged))
     t = truth["principal"][ok]
     m = fm.principal[ok]
-    if ok.any():
-        scale = float(np.sqrt(np.mean(t**2))) or 1.0
-        out["principal_rms_error_rel"] = float(np.sqrt(np.mean((m - t) ** 2)) / scale)
-        out["principal_max_error_rel"] = float(np.max(np.abs(m - t)) / scale)
-        out["principal_std_predicted_rel"] = float(np.median(fm.principal_std[ok]) / scale)
+    if ok.any() and np.all(np.isfinite(t)):
+        out["principal_rms_error_m_s"] = float(np.sqrt(np.mean((m - t) ** 2)))
+        ta = truth["axial"][ok]
+        out["along_beam_rms_error_m_s"] = float(np.sqrt(np.mean((fm.axial[ok] - ta) ** 2)))
+        scale = float(np.sqrt(np.mean(t**2)))
+        if scale > 1e-9:                      # relative figures only against a moving truth
+            out["principal_rms_error_rel"] = float(np.sqrt(np.mean((m - t) ** 2)) / scale)
+            out["principal_max_error_rel"] = float(np.max(np.abs(m - t)) / scale)
+            out["principal_std_predicted_rel"] = float(np.median(fm.principal_std[ok]) / scale)
         line0 = fm.theta[ok] == 0.0
         if line0.any():
             ta, ma = truth["axial"][ok][line0], fm.axial[ok][line0]
-            out["along_beam_rms_error_rel_theta0"] = float(np.sqrt(np.mean((ma - ta) ** 2)) /
-                                                          (float(np.sqrt(np.mean(ta**2))) or 1.0))
+            ref = float(np.sqrt(np.mean(ta**2)))
+            if ref > 1e-9:
+                out["along_beam_rms_error_rel_theta0"] = float(np.sqrt(np.mean((ma - ta) ** 2)) / ref)
     good = ok & ~fm.flagged
     out["n_vector_gates_well_conditioned"] = int(good.sum())
-    if good.any():
+    if good.any() and np.all(np.isfinite(truth["velocity"][good])):
         vt, vm = truth["velocity"][good], fm.velocity[good]
         mag_t = np.linalg.norm(vt, axis=1)
         out["vector_magnitude_error_rel_rms"] = float(np.sqrt(np.mean((np.linalg.norm(vm, axis=1) / mag_t - 1) ** 2)))
@@ -163,11 +253,13 @@ def quiver_png(path: Path, fm, truth, meta) -> None:
     true = truth["principal"][:, None] * d * 1e3
     ok = fm.valid
     fig, ax = plt.subplots(figsize=(7, 5), dpi=110)
-    vmax = float(np.max(np.abs(truth["principal"]))) * 1e3 or 1.0
+    ref = truth["principal"] if np.all(np.isfinite(truth["principal"])) else fm.principal[ok]
+    vmax = (float(np.max(np.abs(ref))) * 1e3 if np.size(ref) else 0.0) or 1.0
     spacing = float(np.median(np.linalg.norm(np.diff(p, axis=0), axis=1))) if len(p) > 1 else 1.0
     scale = vmax / (0.8 * spacing) * 40.0          # the longest arrow spans 0.8 gate spacing
-    ax.quiver(p[:, 0], p[:, 1], true[:, 0], true[:, 1], color="0.7", angles="xy", scale_units="xy",
-              scale=scale / 40.0, width=0.006, label="truth (component)")
+    if np.all(np.isfinite(true)):
+        ax.quiver(p[:, 0], p[:, 1], true[:, 0], true[:, 1], color="0.7", angles="xy", scale_units="xy",
+                  scale=scale / 40.0, width=0.006, label="truth (component)")
     ax.quiver(p[ok, 0], p[ok, 1], meas[ok, 0], meas[ok, 1], color="C0", angles="xy", scale_units="xy",
               scale=scale / 40.0, width=0.003, label="measured")
     if (~ok).any():
@@ -185,30 +277,39 @@ def quiver_png(path: Path, fm, truth, meta) -> None:
 
 
 def _run(args) -> int:
-    if args.recording:
-        raise ParameterError("rhinous uvp RECORDING needs the acquisition readers (issue pending); "
-                             "use --simulate for now")
-    if not args.simulate:
-        raise ParameterError("give --simulate uniform|rotation|pipe|sink")
+    if bool(args.recording) == bool(args.simulate):
+        raise ParameterError("give a RECORDING (run.h5 from rhinous acquire) or --simulate "
+                             "uniform|rotation|pipe|sink, not both")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    fm, truth, meta = run_simulation(args.simulate, snr_db=args.snr, seed=args.seed, n_pulses=args.pulses)
+    if args.recording:
+        path = Path(args.recording)
+        fm, truth, meta = process_recording(path / "run.h5" if path.is_dir() else path, stream=args.stream)
+    else:
+        fm, truth, meta = run_simulation(args.simulate, snr_db=args.snr, seed=args.seed, n_pulses=args.pulses)
     summ = summary(fm, truth, meta)
     write_hdf5(out / "flow_map.h5", fm, truth, meta)
     quiver_png(out / "flow_map.png", fm, truth, meta)
     (out / "summary.json").write_text(json.dumps(summ, indent=2) + "\n")
     err = summ.get("principal_rms_error_rel")
-    print(f"rhinous uvp: {args.simulate}: {summ['n_valid']}/{summ['n_gates']} valid gates, "
-          f"RMS error of the measured component {100 * err:.2f} %" if err is not None else
-          f"rhinous uvp: {args.simulate}: no valid gate")
+    what = args.simulate or meta["scenario"]
+    if err is not None and args.simulate:
+        print(f"rhinous uvp: {what}: {summ['n_valid']}/{summ['n_gates']} valid gates, "
+              f"RMS error of the measured component {100 * err:.2f} %")
+    elif "along_beam_rms_error_m_s" in summ:
+        print(f"rhinous uvp: {what}: {summ['n_valid']}/{summ['n_gates']} valid gates, RMS error along the beams "
+              f"{summ['along_beam_rms_error_m_s'] * 1e3:.2f} mm/s against the scene's particle velocity")
+    else:
+        print(f"rhinous uvp: {what}: {summ['n_valid']}/{summ['n_gates']} valid gates")
     print(f"wrote {out / 'flow_map.h5'}, {out / 'flow_map.png'}, {out / 'summary.json'}")
     return 0
 
 
 def register(subparsers) -> None:
     """Add ``rhinous uvp`` to the command line."""
-    p = subparsers.add_parser("uvp", help="UVP flow map from simulated ensembles (HDF5, PNG, summary.json)")
-    p.add_argument("recording", nargs="?", help="a recording (once the acquisition readers land)")
+    p = subparsers.add_parser("uvp", help="UVP flow map of a recording or of simulated ensembles (HDF5, PNG, summary.json)")
+    p.add_argument("recording", nargs="?", help="a recording: run.h5 or its run directory (rhinous acquire)")
+    p.add_argument("--stream", default="rf", help="RF stream of the recording (default rf)")
     p.add_argument("--simulate", choices=SCENARIOS, help="simulate a known flow field")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--snr", type=float, default=20.0, help="SNR in dB (default 20)")

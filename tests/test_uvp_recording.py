@@ -1,0 +1,69 @@
+"""rhinous uvp RECORDING: a recording of the simulated device processed into a flow map."""
+
+import json
+
+import numpy as np
+import pytest
+
+from fusion.cli import main
+from fusion.cli_uvp import process_recording
+from ultrasound import ParameterError
+
+SCENE = """
+[scene]
+name = "drift-along-x"
+water_temperature = 20.0
+seed = 3
+
+[device]
+probe = "rhinous-dual-4mhz"
+fs = 20e6
+n_samples = 1000
+t0 = 40e-6
+prf = 2000.0
+gain_db = 0.0
+snr_db = 30.0
+full_scale = 50.0
+allow_grating_lobes = true
+
+[[shot]]
+subarray = "upper"
+theta = 0.0
+
+[particles]
+count = 600
+region_min = [0.030, -0.012, 0.0055]
+region_max = [0.060, 0.012, 0.0115]
+velocity = [0.03, 0.0, 0.0]
+amplitude = 0.05
+"""
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    d = tmp_path_factory.mktemp("uvp_rec")
+    scene = d / "scene.toml"
+    scene.write_text(SCENE)
+    run = d / "run"
+    assert main(["acquire", "--scene", str(scene), "--out", str(run), "--records", "48", "--quiet"]) == 0
+    return run
+
+
+def test_recording_flow_matches_the_scene_velocity(recording, tmp_path, capsys):
+    out = tmp_path / "uvp"
+    assert main(["uvp", str(recording), "--out", str(out)]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["n_lines"] == 1 and s["n_pulses"] == 48 and s["prf_hz"] == pytest.approx(2000.0)
+    assert s["n_gates"] >= 8 and s["n_valid"] >= 0.8 * s["n_gates"]
+    # 30 mm/s along the beam (x); the chain's along-beam estimate against the scene's truth
+    assert s["along_beam_rms_error_m_s"] < 0.05 * 0.03
+    assert (out / "flow_map.h5").stat().st_size > 0 and (out / "flow_map.png").stat().st_size > 0
+    assert "RMS error along the beams" in capsys.readouterr().out
+
+
+def test_recording_errors_are_clear(recording, tmp_path):
+    with pytest.raises(ParameterError, match="no stream 'nope'"):
+        process_recording(recording / "run.h5", stream="nope")
+    with pytest.raises(ParameterError, match="min_pulses"):
+        process_recording(recording / "run.h5", min_pulses=100)
+    assert main(["uvp", "--out", str(tmp_path)]) == 1
