@@ -137,18 +137,30 @@ class IncrementSource:
                             "covariance(s) are not positive definite")
 
 
-def source_from_track(track: Track, t_ns) -> IncrementSource:
+def source_from_track(track: Track, t_ns, *, cov_window: float | None = None) -> IncrementSource:
     """Increments of a pose stream (a ``"se2"`` :class:`Track` with cumulative covariances) on
     the grid ``t_ns``: the pose is interpolated on SE(2) at the grid times, the covariance
     linearly, and both differenced (:func:`body_increments`, :func:`increment_covariances`).
+
+    ``cov_window`` (s): replace each step's covariance by its running mean over that window.
+    Odometry and VO state a step's variance in proportion to the step's own measured length
+    (``k |ds|``); weighting each step by it favours the steps that came out short and biases
+    the fused path short (2 % on the demo's drives). The running mean keeps the stated
+    uncertainty per unit time but makes a step's weight independent of its own noise.
     """
     if track.kind != "se2":
         raise ParameterError(f"stream {track.name!r} is a {track.kind!r} track; pose increments need 'se2'")
     if track.variance is None or track.variance.shape[1:] != (3, 3):
         raise DataError(f"stream {track.name!r} needs (n, 3, 3) covariances for its increments")
     poses = track.at(t_ns)
-    covs = track.variance_at(t_ns)
-    return IncrementSource(track.name, body_increments(poses), increment_covariances(poses, covs))
+    covs = increment_covariances(poses, track.variance_at(t_ns))
+    if cov_window is not None:
+        from scipy.ndimage import uniform_filter1d
+
+        dt = float(np.median(np.diff(np.asarray(t_ns, dtype=np.float64)))) * 1e-9
+        n = max(1, int(round(positive("cov_window", cov_window, "s") / dt)) | 1)
+        covs = uniform_filter1d(covs, n, axis=0, mode="nearest") + np.eye(3) * 1e-14
+    return IncrementSource(track.name, body_increments(poses), covs)
 
 
 def dead_reckon(increments, start=(0.0, 0.0, 0.0)) -> np.ndarray:

@@ -178,23 +178,6 @@ def _pose_track(sd: StreamData, name, latency=0.0, max_gap=0.5):
                  variance=pay[:, 3:12].reshape(-1, 3, 3))
 
 
-def _smoothed(src, grid, window):
-    """The source with its step covariances averaged over ``window`` s.
-
-    Odometry and VO state a step's variance in proportion to the step's own length
-    (``k |ds|``); weighting each step by it favours the steps that came out short and biases
-    the fused path short (2 % on the demo's drives). The running mean keeps the stated
-    uncertainty per unit time but makes the weight independent of the step's own noise.
-    """
-    from scipy.ndimage import uniform_filter1d
-
-    from .estimation import IncrementSource
-    dt = float(np.median(np.diff(grid))) * 1e-9
-    n = max(1, int(round(window / dt)) | 1)
-    cov = uniform_filter1d(src.covariances, n, axis=0, mode="nearest") + np.eye(3) * 1e-14
-    return IncrementSource(src.name, src.increments, cov, src.valid)
-
-
 def align(rec: Recording, *, max_gap: float = 0.5, max_lag: float = 0.5, yaw_std: float = 1e-3,
           cov_window: float = 1.0) -> Alignment:
     """Put every stream on the host clock and build the pose, depth and angle tracks.
@@ -209,7 +192,8 @@ def align(rec: Recording, *, max_gap: float = 0.5, max_lag: float = 0.5, yaw_std
     yaw_std : float
         1-sigma of the rotation-unit angle, rad (encoder + mount play).
     cov_window : float
-        Running-mean window of the step covariances of VO and odometry, s (see :func:`_smoothed`).
+        Running-mean window of the step covariances of VO and odometry, s (see
+        :func:`fusion.estimation.source_from_track`).
 
     Returns
     -------
@@ -264,7 +248,7 @@ def align(rec: Recording, *, max_gap: float = 0.5, max_lag: float = 0.5, yaw_std
                 except GapError:
                     ok[i] = False
     grid = grid[ok]
-    srcs = [_smoothed(source_from_track(tr, grid), grid, cov_window) for tr in (vo, odo)]
+    srcs = [source_from_track(tr, grid, cov_window=cov_window) for tr in (vo, odo)]
     est = fuse_base_pose(grid, srcs, start=tuple(vo.at(grid[0])))
     base = est.track("base_pose", max_gap=max_gap)
     times["base_pose"] = time.perf_counter() - t0

@@ -280,3 +280,29 @@ def test_depth_inputs_are_checked(lowering):
         filter_depth(t, roller, roller_std=0.0)
     with pytest.raises(DataError, match="integer host times"):
         filter_depth(t * 1e-9, roller)
+
+
+def test_covariance_window_removes_the_short_step_bias():
+    """Odometry that states each step's variance in proportion to its own measured length
+    weights the steps that came out short more, so the fused path comes out short; averaging
+    the step covariances over a window (source_from_track(cov_window=...)) removes that."""
+    from fusion.estimation import fuse_base_pose, source_from_track
+    from fusion.timebase import Track
+
+    rng = np.random.default_rng(5)
+    n, dt, step, k = 400, 0.1, 0.02, 1.8e-3                 # 0.2 m/s; 6 mm (30 %) noise per step
+    meas = step + np.sqrt(k * step) * rng.standard_normal(n - 1)
+    x = np.concatenate([[0.0], np.cumsum(meas)])
+    poses = np.column_stack([x, np.zeros(n), np.zeros(n)])
+    var = np.concatenate([[0.0], np.cumsum(k * np.abs(meas))])
+    cov = np.zeros((n, 3, 3))
+    cov[:, 0, 0] = var
+    cov[:, 1, 1] = 1e-3 * var
+    cov[:, 2, 2] = 1e-4 * var
+    t_ns = (np.arange(n) * dt * 1e9).astype(np.int64)
+    track = Track("odo", t_ns, poses, kind="se2", variance=cov)
+    raw = fuse_base_pose(t_ns, [source_from_track(track, t_ns)]).pose[-1, 0]
+    smoothed = fuse_base_pose(t_ns, [source_from_track(track, t_ns, cov_window=1.0)]).pose[-1, 0]
+    truth_len = x[-1]                                          # the measured path, unbiased
+    assert raw < truth_len - 0.01 * truth_len                  # > 1 % short without the window
+    assert abs(smoothed - truth_len) < abs(raw - truth_len) / 3
