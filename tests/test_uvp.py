@@ -252,6 +252,27 @@ def test_fused_line_processor_equals_the_numpy_chain(warm):
     assert not p10(rf).valid.any()                                   # white noise is never flow
 
 
+def test_fused_line_processor_other_sampling_lag_and_filter_order(warm):
+    """The fused chain's general paths = the numpy chain: a non-integer carrier period (fs = 4.5 f0:
+    dense taps, sub-sample steps of 4 or 5 samples, so the carrier phase step applied to R(1, 0) is not 1),
+    lag 2, an odd ensemble, a 2-vector wall filter, and a line of 70 gates (two blocks, the last one short)."""
+    prf, fs = 2e3, 18e6
+    line = upper_line(n_gates=70, gate_spacing=0.6e-3)
+    ens = ensemble(UPPER, Uniform((0.05, 0.02, 0.0)), n_pulses=33, prf=prf, c=C, fs=fs, n_samples=1900,
+                   region=BOX, density=1e8, rng=12, snr_db=20)
+    proc = LineProcessor(line, prf=prf, c=C, fs=fs, n_samples=1900, n_pulses=33, clutter_order=1, lag=2,
+                         geometry="point")
+    assert len(proc._bounds) == 3 and not np.all(proc._dph[1] == 0.0)         # the paths this test is for
+    ref = process_line(ens.rf, line, prf=prf, c=C, fs=fs, backend="numpy", clutter_order=1, lag=2, geometry="point")
+    res = proc(ens.rf.astype(np.float32))
+    assert res.valid.mean() > 0.9 and np.array_equal(res.channel_valid, ref.channel_valid)
+    assert np.allclose(res.f_doppler, ref.f_doppler, atol=2e-3)
+    assert np.allclose(res.f_mean, ref.f_mean, rtol=1e-6)
+    assert np.allclose(res.power, ref.power, rtol=1e-4)
+    assert np.allclose(res.var_doppler, ref.var_doppler, rtol=1e-3)
+    assert np.allclose(res.velocity, ref.velocity, atol=1e-5)
+
+
 def test_fused_atan2_equals_libm():
     """The inlined atan2 of the fused estimator = math.atan2 to rounding, every quadrant and edge."""
     from ultrasound._uvp_fused import atan2
