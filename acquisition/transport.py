@@ -32,13 +32,22 @@ __all__ = ["Transport", "SerialTransport", "FdTransport", "VirtualTransport", "v
 
 
 class Transport(abc.ABC):
-    """Base class: a bidirectional byte stream with timeouts."""
+    """Base class: a bidirectional byte stream with timeouts.
+
+    A back end implements :meth:`_read` (the raw read), :meth:`write` and :meth:`close`;
+    :meth:`read` first returns bytes that :meth:`read_until` read past its terminator.
+    """
 
     name = "transport"
 
-    @abc.abstractmethod
     def read(self, n: int, timeout: float) -> bytes:
         """Return 1..n bytes, waiting at most ``timeout`` s; raise TransportTimeout if none came."""
+        pb = self._take_pushback(n)
+        return pb if pb else self._read(n, timeout)
+
+    @abc.abstractmethod
+    def _read(self, n: int, timeout: float) -> bytes:
+        """Read 1..n bytes from the device itself (no pushback), waiting at most ``timeout`` s."""
 
     @abc.abstractmethod
     def write(self, data: bytes) -> None:
@@ -131,10 +140,7 @@ class SerialTransport(Transport):
         except (serial.SerialException, ValueError, OSError) as exc:
             raise TransportError(f"cannot open serial port {port!r}: {exc}") from None
 
-    def read(self, n: int, timeout: float) -> bytes:
-        pb = self._take_pushback(n)
-        if pb:
-            return pb
+    def _read(self, n: int, timeout: float) -> bytes:
         s = self._s
         try:
             s.timeout = positive("timeout", timeout, "s")
@@ -176,10 +182,7 @@ class FdTransport(Transport):
         self.name = name
         self._closed = False
 
-    def read(self, n: int, timeout: float) -> bytes:
-        pb = self._take_pushback(n)
-        if pb:
-            return pb
+    def _read(self, n: int, timeout: float) -> bytes:
         if self._closed:
             raise TransportError(f"{self.name} is closed")
         try:
@@ -250,10 +253,7 @@ class VirtualTransport(Transport):
         self.name = name
         self._closed = False
 
-    def read(self, n: int, timeout: float) -> bytes:
-        pb = self._take_pushback(n)
-        if pb:
-            return pb
+    def _read(self, n: int, timeout: float) -> bytes:
         deadline = time.monotonic() + positive("timeout", timeout, "s")
         with self._rx.cond:
             while not self._rx.buf:
