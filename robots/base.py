@@ -29,6 +29,17 @@ __all__ = ["BaseConfig", "load_base_config", "wheel_speeds", "body_twist", "Diff
 _WHEELS = ("front_left", "rear_left", "front_right", "rear_right")
 
 
+def counts_per_metre(counts_per_rev: float, gear_ratio: float, diameter: float) -> float:
+    """Motor encoder counts per metre of surface travel of a wheel or drum of ``diameter`` m
+    behind a ``gear_ratio`` reduction (1 for an encoder on the wheel itself)."""
+    return counts_per_rev * gear_ratio / (math.pi * diameter)
+
+
+def motor_rpm(surface_speed: float, diameter: float, gear_ratio: float) -> float:
+    """Motor speed (rpm) that moves the surface of a wheel or drum of ``diameter`` m at ``surface_speed`` m/s."""
+    return surface_speed / (math.pi * diameter) * 60.0 * gear_ratio
+
+
 @dataclass(frozen=True)
 class BaseConfig:
     """Geometry, drive train and limits of the base (SI units)."""
@@ -51,11 +62,11 @@ class BaseConfig:
     @property
     def counts_per_metre(self) -> float:
         """Encoder counts per metre of wheel travel."""
-        return self.counts_per_rev * self.gear_ratio / (math.pi * self.wheel_diameter)
+        return counts_per_metre(self.counts_per_rev, self.gear_ratio, self.wheel_diameter)
 
     def motor_rpm(self, wheel_speed: float) -> float:
         """Motor speed (rpm) for a wheel surface speed (m/s)."""
-        return wheel_speed / (math.pi * self.wheel_diameter) * 60.0 * self.gear_ratio
+        return motor_rpm(wheel_speed, self.wheel_diameter, self.gear_ratio)
 
 
 def load_base_config(name_or_path="rhinous2-base") -> BaseConfig:

@@ -28,6 +28,7 @@ from ultrasound._validate import positive
 from ultrasound.errors import ConfigError, ParameterError
 
 from .clock import WallClock
+from .base import counts_per_metre, motor_rpm
 from .config import integer, load_config, number
 from .epos2.objects import Mode
 from .errors import LimitError, NoSafePassError, RobotError, SlipError
@@ -59,14 +60,14 @@ class WinchConfig:
 
     @property
     def drum_counts_per_metre(self) -> float:
-        return self.drum_counts_per_rev * self.drum_gear_ratio / (math.pi * self.drum_diameter)
+        return counts_per_metre(self.drum_counts_per_rev, self.drum_gear_ratio, self.drum_diameter)
 
     @property
     def roller_counts_per_metre(self) -> float:
-        return self.roller_counts_per_rev / (math.pi * self.roller_diameter)
+        return counts_per_metre(self.roller_counts_per_rev, 1.0, self.roller_diameter)
 
     def drum_rpm(self, cable_speed: float) -> float:
-        return cable_speed / (math.pi * self.drum_diameter) * 60.0 * self.drum_gear_ratio
+        return motor_rpm(cable_speed, self.drum_diameter, self.drum_gear_ratio)
 
 
 @dataclass(frozen=True)
