@@ -36,6 +36,8 @@ import numba
 import numpy as np
 
 from ultrasound.array import load_probe
+from ultrasound.simulate import ensemble
+from ultrasound.simulate.flow import Uniform
 from ultrasound.uvp import LineProcessor, MeasurementLine, effective_rows, max_depth, process_line
 
 C, FS, PRF, N_PULSES, N_GATES = 1480.0, 16e6, 4e3, 64, 256
@@ -61,8 +63,13 @@ def main(argv=None):
     line = MeasurementLine(arr, first_gate=0.01, gate_spacing=spacing, gate_length=0.6e-3, n_gates=N_GATES)
     assert line.ranges[-1] < max_depth(PRF, C)
     n_samples = int(2 * (line.ranges[-1] + 0.01) / C * FS)
-    rng = np.random.default_rng(0)
-    rf16 = (1000.0 * rng.standard_normal((N_PULSES, arr.n_elements, n_samples))).astype(np.int16)
+    # echoes of tracer particles in a uniform flow (SNR 20 dB), quantised as a 16-bit front end delivers
+    # them: every gate is valid, so the timing includes the vector fit of every gate (white noise would
+    # be invalid everywhere and skip most of it)
+    zu = float(arr.origin[2])
+    ens = ensemble(arr, Uniform((0.05, 0.02, 0.0)), n_pulses=N_PULSES, prf=PRF, c=C, fs=FS, n_samples=n_samples,
+                   region=([0.005, -0.06, zu - 0.0015], [0.18, 0.06, zu + 0.0015]), density=1e8, rng=0, snr_db=20)
+    rf16 = np.round(ens.rf * (20000.0 / np.abs(ens.rf).max())).astype(np.int16)
     rf32 = rf16.astype(np.float32)
     load0 = os.getloadavg()
     t = time.perf_counter()
@@ -80,6 +87,7 @@ def main(argv=None):
         "f_doppler_max_abs_hz": float(np.max(np.abs(a.f_doppler - b.f_doppler))),
         "velocity_max_abs_m_s": float(np.max(np.abs(a.velocity - b.velocity))),
         "channel_valid_equal": bool(np.array_equal(a.channel_valid, b.channel_valid)),
+        "gates_valid_fraction": float(np.mean(a.valid)),
     }
     realtime = N_PULSES / PRF
     best_f16, med_f16 = timed(lambda: fused(rf16), args.repeat)

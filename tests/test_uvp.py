@@ -254,7 +254,7 @@ def test_fused_line_processor_equals_the_numpy_chain(warm):
 
 def test_fused_line_processor_other_sampling_lag_and_filter_order(warm):
     """The fused chain's general paths = the numpy chain: a non-integer carrier period (fs = 4.5 f0:
-    dense taps, sub-sample steps of 4 or 5 samples, so the carrier phase step applied to R(1, 0) is not 1),
+    dense taps, a sub-sample grid of 4 samples, so the carrier phase step applied to R(1, 0) is not 1),
     lag 2, an odd ensemble, a 2-vector wall filter, and a line of 70 gates (two blocks, the last one short)."""
     prf, fs = 2e3, 18e6
     line = upper_line(n_gates=70, gate_spacing=0.6e-3)
@@ -262,7 +262,7 @@ def test_fused_line_processor_other_sampling_lag_and_filter_order(warm):
                    region=BOX, density=1e8, rng=12, snr_db=20)
     proc = LineProcessor(line, prf=prf, c=C, fs=fs, n_samples=1900, n_pulses=33, clutter_order=1, lag=2,
                          geometry="point")
-    assert len(proc._bounds) == 3 and not np.all(proc._dph[1] == 0.0)         # the paths this test is for
+    assert len(proc._bounds) == 3 and proc._ph[1] != 0.0 and proc._step == 4         # the paths this test is for
     ref = process_line(ens.rf, line, prf=prf, c=C, fs=fs, backend="numpy", clutter_order=1, lag=2, geometry="point")
     res = proc(ens.rf.astype(np.float32))
     assert res.valid.mean() > 0.9 and np.array_equal(res.channel_valid, ref.channel_valid)

@@ -42,155 +42,199 @@ _FM = {"contract", "reassoc", "nsz", "arcp", "afn"}
 
 
 @nb.njit(cache=True, fastmath=_FM)
-def _stencil44(xb, o_n, ri, rv, ii, iv, er, ei):
-    # 4 real + 4 imaginary taps (fs = 4 f0), unrolled
-    # (shifted views: a loop index plus a runtime offset would need a wrap-around test per load)
-    x0, x1, x2, x3 = xb[ri[0]:], xb[ri[1]:], xb[ri[2]:], xb[ri[3]:]
-    y0, y1, y2, y3 = xb[ii[0]:], xb[ii[1]:], xb[ii[2]:], xb[ii[3]:]
+def _grid44(xb, k_n, rv, iv, yr, yi, n):
+    # step 4 (fs = 4 f0): Re W on samples 0, 2, 4, 6 and Im W on 1, 3, 5, 7 of each window, unrolled
     v0, v1, v2, v3 = rv[0], rv[1], rv[2], rv[3]
     u0, u1, u2, u3 = iv[0], iv[1], iv[2], iv[3]
-    for t in range(o_n):
-        er[t] = v0 * x0[t] + v1 * x1[t] + v2 * x2[t] + v3 * x3[t]
-        ei[t] = u0 * y0[t] + u1 * y1[t] + u2 * y2[t] + u3 * y3[t]
+    for k in range(k_n):
+        b = 4 * k
+        yr[n, k] = v0 * xb[b] + v1 * xb[b + 2] + v2 * xb[b + 4] + v3 * xb[b + 6]
+        yi[n, k] = u0 * xb[b + 1] + u1 * xb[b + 3] + u2 * xb[b + 5] + u3 * xb[b + 7]
 
 
 @nb.njit(cache=True, fastmath=_FM)
-def _stencil(xb, o_n, ri, rv, ii, iv, er, ei):
-    # any taps: one contiguous pass per tap
-    for t in range(o_n):
-        er[t] = 0.0
-        ei[t] = 0.0
-    for k in range(ri.shape[0]):
-        xs = xb[ri[k]:]
-        v = rv[k]
-        for t in range(o_n):
-            er[t] += v * xs[t]
-    for k in range(ii.shape[0]):
-        xs = xb[ii[k]:]
-        v = iv[k]
-        for t in range(o_n):
-            ei[t] += v * xs[t]
+def _grid(xb, k_n, step, ri, rv, ii, iv, yr, yi, n):
+    # any step and taps: window k starts at sample step * k of xb
+    for k in range(k_n):
+        b = step * k
+        sr = np.float32(0.0)
+        for t in range(ri.shape[0]):
+            sr += rv[t] * xb[b + ri[t]]
+        si = np.float32(0.0)
+        for t in range(ii.shape[0]):
+            si += iv[t] * xb[b + ii[t]]
+        yr[n, k] = sr
+        yi[n, k] = si
 
 
 @nb.njit(cache=True, fastmath=_FM)
-def block(b, rf, bounds, seg_lo, seg_hi, rel, m_n, l_n, ri, rv, ii, iv, qt, lag, dre, dim,
-          r0, rk, r10, rkm, r0m, xb, er, ei):
-    # gates bounds[b]..bounds[b+1]-1, every receiver: demodulate, wall-filter, correlate
+def _project(qt, p, y, k_n, c):
+    # c[p, :k_n] = sum_n qt[p, n] y[n, :k_n], four pulses per pass (a quarter of the accumulator traffic)
+    n_p = y.shape[0]
+    for k in range(k_n):
+        c[p, k] = 0.0
+    n4 = n_p - n_p % 4
+    for n in range(0, n4, 4):
+        q0, q1, q2, q3 = qt[p, n], qt[p, n + 1], qt[p, n + 2], qt[p, n + 3]
+        for k in range(k_n):
+            c[p, k] += q0 * y[n, k] + q1 * y[n + 1, k] + q2 * y[n + 2, k] + q3 * y[n + 3, k]
+    for n in range(n4, n_p):
+        q0 = qt[p, n]
+        for k in range(k_n):
+            c[p, k] += q0 * y[n, k]
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def _subtract(qt, n, c, k_n, y):
+    # y[n, :k_n] -= sum_p qt[p, n] c[p, :k_n], one pass for up to three basis vectors
+    p_n = qt.shape[0]
+    p = 0
+    while p < p_n:
+        if p + 3 <= p_n:
+            q0, q1, q2 = qt[p, n], qt[p + 1, n], qt[p + 2, n]
+            for k in range(k_n):
+                y[n, k] -= q0 * c[p, k] + q1 * c[p + 1, k] + q2 * c[p + 2, k]
+            p += 3
+        else:
+            q0 = qt[p, n]
+            for k in range(k_n):
+                y[n, k] -= q0 * c[p, k]
+            p += 1
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def _correlate(yr, yi, k_n, lag, acc):
+    # per grid point k < k_n, over the pulses: acc[0] = sum |y|^2, acc[1] + 1j acc[2] = sum conj(y_{n-lag}) y_n,
+    # acc[3] + 1j acc[4] = sum conj(y_k) y_{k+1} (fast time); four pulses per pass
+    n_p = yr.shape[0]
+    for j in range(5):
+        for k in range(k_n):
+            acc[j, k] = 0.0
+    n4 = n_p - n_p % 4
+    for n in range(0, n4, 4):
+        for k in range(k_n):
+            acc[0, k] += (yr[n, k] * yr[n, k] + yi[n, k] * yi[n, k] + yr[n + 1, k] * yr[n + 1, k]
+                          + yi[n + 1, k] * yi[n + 1, k] + yr[n + 2, k] * yr[n + 2, k] + yi[n + 2, k] * yi[n + 2, k]
+                          + yr[n + 3, k] * yr[n + 3, k] + yi[n + 3, k] * yi[n + 3, k])
+        for k in range(k_n - 1):
+            acc[3, k] += (yr[n, k] * yr[n, k + 1] + yi[n, k] * yi[n, k + 1]
+                          + yr[n + 1, k] * yr[n + 1, k + 1] + yi[n + 1, k] * yi[n + 1, k + 1]
+                          + yr[n + 2, k] * yr[n + 2, k + 1] + yi[n + 2, k] * yi[n + 2, k + 1]
+                          + yr[n + 3, k] * yr[n + 3, k + 1] + yi[n + 3, k] * yi[n + 3, k + 1])
+        for k in range(k_n - 1):
+            acc[4, k] += (yr[n, k] * yi[n, k + 1] - yi[n, k] * yr[n, k + 1]
+                          + yr[n + 1, k] * yi[n + 1, k + 1] - yi[n + 1, k] * yr[n + 1, k + 1]
+                          + yr[n + 2, k] * yi[n + 2, k + 1] - yi[n + 2, k] * yr[n + 2, k + 1]
+                          + yr[n + 3, k] * yi[n + 3, k + 1] - yi[n + 3, k] * yr[n + 3, k + 1])
+    for n in range(n4, n_p):
+        for k in range(k_n):
+            acc[0, k] += yr[n, k] * yr[n, k] + yi[n, k] * yi[n, k]
+        for k in range(k_n - 1):
+            acc[3, k] += yr[n, k] * yr[n, k + 1] + yi[n, k] * yi[n, k + 1]
+        for k in range(k_n - 1):
+            acc[4, k] += yr[n, k] * yi[n, k + 1] - yi[n, k] * yr[n, k + 1]
+    n_l = n_p - lag                                      # pairs (n, n + lag)
+    n4 = n_l - n_l % 4
+    for n in range(0, n4, 4):
+        m = n + lag
+        for k in range(k_n):
+            acc[1, k] += (yr[n, k] * yr[m, k] + yi[n, k] * yi[m, k]
+                          + yr[n + 1, k] * yr[m + 1, k] + yi[n + 1, k] * yi[m + 1, k]
+                          + yr[n + 2, k] * yr[m + 2, k] + yi[n + 2, k] * yi[m + 2, k]
+                          + yr[n + 3, k] * yr[m + 3, k] + yi[n + 3, k] * yi[m + 3, k])
+        for k in range(k_n):
+            acc[2, k] += (yr[n, k] * yi[m, k] - yi[n, k] * yr[m, k]
+                          + yr[n + 1, k] * yi[m + 1, k] - yi[n + 1, k] * yr[m + 1, k]
+                          + yr[n + 2, k] * yi[m + 2, k] - yi[n + 2, k] * yr[m + 2, k]
+                          + yr[n + 3, k] * yi[m + 3, k] - yi[n + 3, k] * yr[m + 3, k])
+    for n in range(n4, n_l):
+        m = n + lag
+        for k in range(k_n):
+            acc[1, k] += yr[n, k] * yr[m, k] + yi[n, k] * yi[m, k]
+        for k in range(k_n):
+            acc[2, k] += yr[n, k] * yi[m, k] - yi[n, k] * yr[m, k]
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def block(b, rf, bounds, k_lo, k_hi, k0, m_n, step, l_n, ri, rv, ii, iv, qt, lag, ph_r, ph_i,
+          r0, rk, r10, rkm, r0m, xb, yr, yi, cr, ci, acc):
+    # gates bounds[b]..bounds[b+1]-1, every receiver: demodulate the block's grid points, wall-filter,
+    # correlate per grid point, then sum each gate's n_sub grid points
     n_p, i_n, _ = rf.shape
     p_n = qt.shape[0]
     g0 = bounds[b]
     g1 = bounds[b + 1]
-    j0 = g0 * m_n
-    jn = (g1 - g0) * m_n
-    yr = np.empty((n_p, jn), dtype=np.float32)
-    yi = np.empty((n_p, jn), dtype=np.float32)
-    cr = np.empty((p_n, jn), dtype=np.float32)
-    ci = np.empty((p_n, jn), dtype=np.float32)
-    a0 = np.empty(jn, dtype=np.float32)
-    akr = np.empty(jn, dtype=np.float32)
-    aki = np.empty(jn, dtype=np.float32)
-    bkr = np.empty(jn, dtype=np.float32)
-    bki = np.empty(jn, dtype=np.float32)
-    fast = ri.shape[0] == 4 and ii.shape[0] == 4
+    fast = step == 4 and ri.shape[0] == 4 and ii.shape[0] == 4 and ri[0] == 0 and ri[1] == 2 and \
+        ri[2] == 4 and ri[3] == 6 and ii[0] == 1 and ii[1] == 3 and ii[2] == 5 and ii[3] == 7
     for i in range(i_n):
-        a = seg_lo[i, b]
-        t_n = seg_hi[i, b] - a
-        o_n = t_n - l_n + 1
-        reli = rel[i, j0:j0 + jn]
-        cr[:, :] = 0.0
-        ci[:, :] = 0.0
+        kl = k_lo[i, b]
+        k_n = k_hi[i, b] - kl
+        a = step * kl
+        t_n = step * (k_n - 1) + l_n
         for n in range(n_p):
-            x = rf[n, i, a:a + t_n]
+            x = rf[n, i, a:a + t_n]                      # a view: a non-negative index vectorises
             for t in range(t_n):
                 xb[t] = np.float32(x[t])
             if fast:
-                _stencil44(xb, o_n, ri, rv, ii, iv, er, ei)
+                _grid44(xb, k_n, rv, iv, yr, yi, n)
             else:
-                _stencil(xb, o_n, ri, rv, ii, iv, er, ei)
-            yrn = yr[n]
-            yin = yi[n]
-            for k in range(jn):
-                yrn[k] = er[reli[k]]
-                yin[k] = ei[reli[k]]
-            for p in range(p_n):                         # projections Q^T y, as the rows arrive
-                q = qt[p, n]
-                crp = cr[p]
-                cip = ci[p]
-                for k in range(jn):
-                    crp[k] += q * yrn[k]
-                    cip[k] += q * yin[k]
-        a0[:] = 0.0
-        akr[:] = 0.0
-        aki[:] = 0.0
-        bkr[:] = 0.0
-        bki[:] = 0.0
-        for n in range(n_p):
-            yrn = yr[n]
-            yin = yi[n]
-            for p in range(p_n):                         # y <- y - Q Q^T y
-                q = qt[p, n]
-                crp = cr[p]
-                cip = ci[p]
-                for k in range(jn):
-                    yrn[k] -= q * crp[k]
-                    yin[k] -= q * cip[k]
-            for k in range(jn):
-                a0[k] += yrn[k] * yrn[k] + yin[k] * yin[k]
-            for k in range(jn - 1):                      # fast time: conj(x_m) x_{m+1}
-                bkr[k] += yrn[k] * yrn[k + 1] + yin[k] * yin[k + 1]
-                bki[k] += yrn[k] * yin[k + 1] - yin[k] * yrn[k + 1]
-            if n >= lag:                                 # slow time: conj(x_{n-lag}) x_n
-                ypr = yr[n - lag]
-                ypi = yi[n - lag]
-                for k in range(jn):
-                    akr[k] += ypr[k] * yrn[k] + ypi[k] * yin[k]
-                    aki[k] += ypr[k] * yin[k] - ypi[k] * yrn[k]
-        for gg in range(g1 - g0):
-            g = g0 + gg
+                _grid(xb, k_n, step, ri, rv, ii, iv, yr, yi, n)
+        for p in range(p_n):                             # projections Q^T y
+            _project(qt, p, yr, k_n, cr)
+            _project(qt, p, yi, k_n, ci)
+        if p_n > 0:
+            for n in range(n_p):                         # y <- y - Q Q^T y
+                _subtract(qt, n, cr, k_n, yr)
+                _subtract(qt, n, ci, k_n, yi)
+        _correlate(yr, yi, k_n, lag, acc)
+        for g in range(g0, g1):
+            k = k0[i, g] - kl
             s0 = 0.0
             skr = 0.0
             ski = 0.0
             s10r = 0.0
             s10i = 0.0
             for m in range(m_n):
-                k = gg * m_n + m
-                s0 += a0[k]
-                skr += akr[k]
-                ski += aki[k]
-                if m + 1 < m_n:                          # the carrier phase step between sub-samples
-                    d_r = dre[i, j0 + k]
-                    d_i = dim[i, j0 + k]
-                    s10r += d_r * bkr[k] - d_i * bki[k]
-                    s10i += d_r * bki[k] + d_i * bkr[k]
-                rkm[g, i, m] = complex(akr[k], aki[k]) / (n_p - lag)
-                r0m[g, i, m] = a0[k] / n_p
+                s0 += acc[0, k + m]
+                skr += acc[1, k + m]
+                ski += acc[2, k + m]
+                if m + 1 < m_n:
+                    s10r += acc[3, k + m]
+                    s10i += acc[4, k + m]
+                rkm[g, i, m] = complex(acc[1, k + m], acc[2, k + m]) / (n_p - lag)
+                r0m[g, i, m] = acc[0, k + m] / n_p
             r0[g, i] = s0 / (m_n * n_p)
             rk[g, i] = complex(skr, ski) / (m_n * (n_p - lag))
-            r10[g, i] = complex(s10r, s10i) / (max(m_n - 1, 1) * n_p)
+            # the carrier phase step between grid neighbours, exp(-2j pi f0 step / fs)
+            r10[g, i] = complex(ph_r * s10r - ph_i * s10i, ph_r * s10i + ph_i * s10r) / (max(m_n - 1, 1) * n_p)
 
 
 @nb.njit(parallel=True, cache=True, fastmath=_FM)
-def line(rf, bounds, seg_lo, seg_hi, rel, m_n, l_n, ri, rv, ii, iv, qt, lag, dre, dim, r0, rk, r10, rkm, r0m,
-         rows, u, prf, f0, loupas, m_eff, n_pairs, min_coh, max_cond, fd, var_fd, rho, f_mean, ch_valid, vel, cov,
+def line(rf, bounds, k_lo, k_hi, k0, m_n, step, l_n, ri, rv, ii, iv, qt, lag, ph_r, ph_i, r0, rk, r10, rkm, r0m,
+         rows, lam_all, vec_all, u, prf, f0, loupas, m_eff, n_pairs, min_coh, max_cond, fd, var_fd, rho, f_mean, ch_valid, vel, cov,
          cond, flagged, valid, axial, axial_std, pdir, princ, princ_std):
-    # rf (N, I, S) int16/float32; bounds (B + 1,) gate blocks; seg_lo, seg_hi (I, B) the RF samples block b's
-    # windows of receiver i cover; rel (I, G * M) window starts relative to seg_lo of their block; l_n window
-    # length; ri, rv / ii, iv (taps, offsets and float32 values) of Re W / Im W; qt (P, N) float32
-    # orthonormal wall-filter basis (P may be 0); dre, dim (I, G * M) exp(-2j pi f0 (a_{m+1} - a_m) / fs)
+    # rf (N, I, S) int16/float32; bounds (B + 1,) gate blocks; k_lo, k_hi (I, B) the grid points block b's
+    # gates of receiver i use (window k starts at RF sample step * k, l_n samples long); k0 (I, G) the first
+    # grid point of each gate; ri, rv / ii, iv (taps, offsets and float32 values) of Re W / Im W; qt (P, N)
+    # float32 orthonormal wall-filter basis (P may be 0); ph_r + 1j ph_i = exp(-2j pi f0 step / fs)
     n_bl = bounds.shape[0] - 1
-    t_max = 0
-    for i in range(seg_lo.shape[0]):
+    n_p = rf.shape[0]
+    k_max = 0
+    for i in range(k_lo.shape[0]):
         for b in range(n_bl):
-            t_max = max(t_max, seg_hi[i, b] - seg_lo[i, b])
+            k_max = max(k_max, k_hi[i, b] - k_lo[i, b])
     for b in nb.prange(n_bl):
-        xb = np.empty(t_max, dtype=np.float32)
-        er = np.empty(t_max, dtype=np.float32)
-        ei = np.empty(t_max, dtype=np.float32)
+        xb = np.empty(step * k_max + l_n, dtype=np.float32)
+        yr = np.empty((n_p, k_max), dtype=np.float32)
+        yi = np.empty((n_p, k_max), dtype=np.float32)
+        cr = np.empty((qt.shape[0], k_max), dtype=np.float32)
+        ci = np.empty((qt.shape[0], k_max), dtype=np.float32)
+        acc = np.empty((5, k_max), dtype=np.float32)
         ws = np.empty((8, 3, 3))
-        block(b, rf, bounds, seg_lo, seg_hi, rel, m_n, l_n, ri, rv, ii, iv, qt, lag, dre, dim,
-              r0, rk, r10, rkm, r0m, xb, er, ei)
+        block(b, rf, bounds, k_lo, k_hi, k0, m_n, step, l_n, ri, rv, ii, iv, qt, lag, ph_r, ph_i,
+              r0, rk, r10, rkm, r0m, xb, yr, yi, cr, ci, acc)
         for g in range(bounds[b], bounds[b + 1]):
-            gate_estimate(g, r0, rk, r10, rkm, r0m, rows, u, prf, lag, f0, loupas, m_eff, n_pairs, min_coh,
+            gate_estimate(g, r0, rk, r10, rkm, r0m, rows, lam_all, vec_all, u, prf, lag, f0, loupas, m_eff, n_pairs, min_coh,
                           max_cond, fd, var_fd, rho, f_mean, ch_valid, vel, cov, cond, flagged, valid, axial,
                           axial_std, pdir, princ, princ_std, ws)
 
@@ -280,7 +324,8 @@ def eig3(a, lam, vec, m):
 
 
 @nb.njit(cache=True, fastmath=False)
-def gate_estimate(g, r0, rk, r10, rkm, r0m, rows, u, prf, lag, f0, loupas, m_eff, n_pairs, min_coh, max_cond,
+def gate_estimate(g, r0, rk, r10, rkm, r0m, rows, lam_all, vec_all, u, prf, lag, f0, loupas, m_eff, n_pairs,
+                  min_coh, max_cond,
                   fd, var_fd, rho, f_mean, ch_valid, vel, cov, cond, flagged, valid, axial, axial_std, pdir,
                   princ, princ_std, ws):
     # gate g: Kasai/Loupas per channel, variances, validity, WLS vector, covariance, conditioning;
@@ -342,7 +387,13 @@ def gate_estimate(g, r0, rk, r10, rkm, r0m, rows, u, prf, lag, f0, loupas, m_eff
                     ng[k, l_] += ak * rows[g, i, l_]
     lam = ws[2, 1]
     vec = ws[3]
-    eig3(ng, lam, vec, ws[4])
+    if n_use == i_n:                                 # every channel valid: the line's geometry, solved once
+        for k in range(3):
+            lam[k] = lam_all[g, k]
+            for l_ in range(3):
+                vec[k, l_] = vec_all[g, k, l_]
+    else:
+        eig3(ng, lam, vec, ws[4])
     lmax = lam[2]
     n_dims = 0
     seen = ws[2, 2]                                  # 1.0: an observed direction

@@ -301,12 +301,16 @@ def _gate_starts(line, *, c, fs, t0, n_sub):
     at -15 dB for a 60 % band pulse, which biases slow velocities low by several %).
     """
     f0 = float(line.array.f0)
-    per = fs / f0
-    length = 2 * int(round(per))
+    step = int(round(fs / f0))                                # sub-sample spacing, samples
+    length = 2 * step
     tg = line.gate_times(c)                                   # (G, I)
     centre = (tg - float(t0)) * fs                            # fractional sample
-    m = np.arange(n_sub) - (n_sub - 1) / 2.0
-    start = np.round(centre[..., None] + m * per - length / 2.0).astype(np.int64)
+    # every window starts on the grid step * k (k integer), so that all gates of a receiver share
+    # one sub-sample grid (the real-time kernel demodulates each grid point once, see
+    # ultrasound._uvp_fused); the gate's sub-samples are the n_sub grid points centred on it
+    # (within half a carrier period of the exact centre)
+    k0 = np.round((centre - length / 2.0) / step - (n_sub - 1) / 2.0).astype(np.int64)
+    start = step * (k0[..., None] + np.arange(n_sub))
     return start, length
 
 
@@ -921,6 +925,8 @@ class LineProcessor:
         self._start = st
         self._length = length
         G_, I_, M_ = start.shape
+        step = int(round(self.fs / f0))                   # every window starts on the grid step * k
+        self._step = step
         # demodulation table W[s] = w[s] exp(-2j pi f0 s / fs) (see ultrasound._uvp_fused); taps zero to
         # rounding (half of them for fs = 4 f0) are dropped
         w_c = win.astype(np.float64) * np.exp(-2j * np.pi * f0 * np.arange(length) / self.fs)
@@ -929,22 +935,18 @@ class LineProcessor:
         ii = np.flatnonzero(np.abs(w_c.imag) > tol)
         self._taps = (ri.astype(np.int64), w_c.real[ri].astype(np.float32),
                       ii.astype(np.int64), w_c.imag[ii].astype(np.float32))
-        # gate blocks (one thread task each), the RF samples each block's windows of each receiver cover
+        # gate blocks (one thread task each) and the grid points each block's gates of each receiver use
         n_bl = max(1, -(-G_ // 64))
         bounds = (np.arange(n_bl + 1) * G_) // n_bl
-        seg_lo = np.empty((I_, n_bl), dtype=np.int64)
-        seg_hi = np.empty((I_, n_bl), dtype=np.int64)
-        rel = np.empty((I_, G_ * M_), dtype=np.int64)
+        k0 = np.ascontiguousarray(st[:, :, 0] // step)                            # (I, G)
+        k_lo = np.empty((I_, n_bl), dtype=np.int64)
+        k_hi = np.empty((I_, n_bl), dtype=np.int64)
         for b in range(n_bl):
-            blk = st[:, bounds[b]:bounds[b + 1]]
-            seg_lo[:, b] = blk.min(axis=(1, 2))
-            seg_hi[:, b] = blk.max(axis=(1, 2)) + length
-            rel[:, bounds[b] * M_:bounds[b + 1] * M_] = (blk - seg_lo[:, b, None, None]).reshape(I_, -1)
-        self._bounds, self._seg_lo, self._seg_hi, self._rel = bounds.astype(np.int64), seg_lo, seg_hi, rel
-        # carrier phase step between neighbouring sub-samples, exp(-2j pi f0 (a_{m+1} - a_m) / fs)
-        step = np.zeros((I_, G_, M_), dtype=np.complex128)
-        step[:, :, :-1] = np.exp(-2j * np.pi * f0 * np.diff(st, axis=2) / self.fs)
-        self._dph = (np.ascontiguousarray(step.real.reshape(I_, -1)), np.ascontiguousarray(step.imag.reshape(I_, -1)))
+            k_lo[:, b] = k0[:, bounds[b]:bounds[b + 1]].min(axis=1)
+            k_hi[:, b] = k0[:, bounds[b]:bounds[b + 1]].max(axis=1) + M_
+        self._bounds, self._k_lo, self._k_hi, self._k0 = bounds.astype(np.int64), k_lo, k_hi, k0
+        ph = np.exp(-2j * np.pi * f0 * step / self.fs)    # carrier phase step between grid neighbours
+        self._ph = (float(ph.real), float(ph.imag))
         self.samples_used = (int(start.min()), int(start.max() + length))
         centroids = None
         if rows is None:
@@ -963,6 +965,9 @@ class LineProcessor:
         except ValueError:
             raise ShapeError(f"rows must broadcast to ({G}, {I}, 3), got {r.shape}") from None
         self._rows = np.ascontiguousarray(r)
+        # eigen-decomposition of sum_i rows rows^T with every channel valid (the common case), once per line
+        lam, vec = np.linalg.eigh(np.einsum("gik,gil->gkl", self._rows, self._rows))
+        self._eig = (np.ascontiguousarray(lam), np.ascontiguousarray(vec))
         self._centroids = np.asarray(line.positions if centroids is None else centroids, dtype=np.float64)
         m_eff = _independent_subsamples(line, self.c, n_sub)
         self._m_eff = m_eff
@@ -970,6 +975,8 @@ class LineProcessor:
         self._n_sub = n_sub
         self._u = np.ascontiguousarray(line.direction, dtype=np.float64)
         self._qt = np.ascontiguousarray(self._q.T, dtype=np.float32)            # (P, N)
+        self._positions = line.positions
+        self._scratch = None
 
     def __call__(self, rf) -> LineResult:
         """Process one RF ensemble ``(n_pulses, n_rx, n_samples)`` (int16, or floats) into a :class:`LineResult`.
@@ -998,10 +1005,10 @@ class LineProcessor:
         if not x.flags.c_contiguous:
             x = np.ascontiguousarray(x)
         r0 = np.empty((G, I))
-        rk = np.empty((G, I), dtype=np.complex128)
-        r10 = np.empty((G, I), dtype=np.complex128)
-        rkm = np.empty((G, I, M), dtype=np.complex128)
-        r0m = np.empty((G, I, M))
+        if self._scratch is None:                  # correlations, not returned: kept between calls
+            self._scratch = (np.empty((G, I), dtype=np.complex128), np.empty((G, I), dtype=np.complex128),
+                             np.empty((G, I, M), dtype=np.complex128), np.empty((G, I, M)))
+        rk, r10, rkm, r0m = self._scratch
         fd = np.empty((G, I))
         var_fd = np.empty((G, I))
         rho = np.empty((G, I))
@@ -1020,16 +1027,17 @@ class LineProcessor:
         u = self._u
         ri, rv, ii, iv = self._taps
         _fused_kernels()["line"](
-            x, self._bounds, self._seg_lo, self._seg_hi, self._rel, M, self._length, ri, rv, ii, iv, self._qt,
-            self.lag, self._dph[0], self._dph[1], r0, rk, r10, rkm, r0m, self._rows, u, self.prf, self.f0,
+            x, self._bounds, self._k_lo, self._k_hi, self._k0, M, self._step, self._length, ri, rv, ii, iv,
+            self._qt, self.lag, self._ph[0], self._ph[1], r0, rk, r10, rkm, r0m, self._rows, self._eig[0],
+            self._eig[1], u, self.prf, self.f0,
             self.estimator == "loupas", self._m_eff, self._n_pairs, self.min_coherence, self.max_condition, fd,
             var_fd, rho, f_mean, ch_valid, vel, cov, cond, flagged, valid, axial, axial_std, pdir, princ, princ_std)
         if not np.isfinite(r0).all():
             g, i = np.argwhere(~np.isfinite(r0))[0]
             raise DataError(f"rf holds NaN or inf inside gate {g} of receiver {i} (samples "
                             f"{int(self._start[i, g].min())}..{int(self._start[i, g].max()) + self._length})")
-        return LineResult(line.positions, fd, var_fd, r0, rho, ch_valid, vel, cov, cond, flagged, valid, axial,
-                          axial_std, u, f_mean, pdir, princ, princ_std, self._centroids)
+        return LineResult(self._positions.copy(), fd, var_fd, r0, rho, ch_valid, vel, cov, cond, flagged, valid,
+                          axial, axial_std, u, f_mean, pdir, princ, princ_std, self._centroids)
 
 
 def _fused_kernels():
