@@ -31,7 +31,7 @@ from ._validate import in_range, positive
 from .config import TomlChecker, read_toml, shipped_names
 from .errors import ConfigError, GeometryError, ParameterError
 
-__all__ = ["LinearArray", "DualPlaneArray", "load_probe", "available_probes"]
+__all__ = ["LinearArray", "DualPlaneArray", "receive_subarrays", "load_probe", "available_probes"]
 
 
 def _unit(name: str, v) -> np.ndarray:
@@ -267,6 +267,77 @@ class DualPlaneArray:
 
     def __repr__(self) -> str:
         return f"DualPlaneArray({self.name!r}, upper={self.upper!r}, lower={self.lower!r})"
+
+
+def _same_array(a: LinearArray, b: LinearArray) -> bool:
+    """The same sub-array: the same object, or the same geometry and pulse (the label aside)."""
+    if a is b:
+        return True
+    da, db = a.to_dict(), b.to_dict()
+    da.pop("name")
+    db.pop("name")
+    return da == db
+
+
+def receive_subarrays(array: LinearArray, receivers=None) -> tuple[tuple, int]:
+    """The receiving sub-arrays of a transmit on ``array``, in receive-channel order.
+
+    Parameters
+    ----------
+    array : LinearArray
+        The transmitting sub-array.
+    receivers : LinearArray or DualPlaneArray, optional
+        What receives: ``None`` or ``array`` itself (its own elements, the monostatic
+        line), or a :class:`DualPlaneArray` one of whose sub-arrays is ``array`` (all its
+        elements receive, channels numbered as the acquisition device does: upper
+        ``0..n_upper-1``, then lower).
+
+    Returns
+    -------
+    subarrays : tuple of LinearArray
+        The receiving sub-arrays in channel order (``(array,)`` by default).
+    offset : int
+        Receive channel of the transmitting sub-array's first element.
+
+    Raises
+    ------
+    ParameterError
+        If ``receivers`` is of another type, if ``array`` is not one of its sub-arrays, or
+        if the receiving sub-arrays differ in ``f0`` or ``bandwidth`` (Hz, fraction).
+
+    Examples
+    --------
+    >>> sensor = load_probe("rhinous-dual-4mhz")
+    >>> subs, offset = receive_subarrays(sensor.lower, sensor)
+    >>> [s.name for s in subs], offset
+    (['rhinous-dual-4mhz/upper', 'rhinous-dual-4mhz/lower'], 7)
+    """
+    if not isinstance(array, LinearArray):
+        raise ParameterError(f"the transmitting array must be a LinearArray (one sub-array), "
+                             f"got {type(array).__name__}")
+    if receivers is None:
+        return (array,), 0
+    if isinstance(receivers, LinearArray):
+        if not _same_array(array, receivers):
+            raise ParameterError(f"receivers = {receivers!r} is not the transmitting array {array!r}; a "
+                                 f"LinearArray receiver must be the transmitting array itself (give a "
+                                 f"DualPlaneArray to receive on both sub-arrays)")
+        return (array,), 0
+    if not isinstance(receivers, DualPlaneArray):
+        raise ParameterError(f"receivers must be None, a LinearArray or a DualPlaneArray, "
+                             f"got {type(receivers).__name__}")
+    subs = (receivers.upper, receivers.lower)
+    for sub in subs:
+        if float(sub.f0) != float(array.f0) or float(sub.bandwidth) != float(array.bandwidth):
+            raise ParameterError(f"receiving sub-array {sub.name!r} has f0 = {sub.f0:g} Hz, bandwidth "
+                                 f"{sub.bandwidth:g}; it must equal the transmitting array's f0 = "
+                                 f"{array.f0:g} Hz, bandwidth {array.bandwidth:g}")
+    if array is subs[0] or (array is not subs[1] and _same_array(array, subs[0])):
+        return subs, 0
+    if array is subs[1] or _same_array(array, subs[1]):
+        return subs, subs[0].n_elements
+    raise ParameterError(f"the transmitting array {array!r} is not a sub-array of receivers {receivers!r} "
+                         f"(upper or lower); transmit on one of its sub-arrays")
 
 
 # -- probe files ---------------------------------------------------------------------

@@ -1,7 +1,8 @@
 """UVP: measurement lines, range gates and the chain from RF ensembles to velocity vectors.
 
 Chain (per measurement line, one transmit per pulse, all elements of the sub-array
-receive)::
+receive, or with ``MeasurementLine(..., receivers=dual_plane_array)`` all 14 elements of
+both sub-arrays, which makes the vector fit 3-D)::
 
     RF (n_pulses, n_rx, n_samples)
       -> gated quadrature demodulation: for gate g and receiver i, ``n_sub`` IQ samples
@@ -43,7 +44,7 @@ import numpy as np
 from . import clutter as _clutter
 from . import doppler as _doppler
 from ._validate import finite_array, in_range, positive
-from .array import LinearArray
+from .array import DualPlaneArray, LinearArray, receive_subarrays
 from .errors import BackendError, ConfigError, DataError, ParameterError, ShapeError
 from .vector import design_matrix, solve, unit_vectors
 
@@ -107,7 +108,7 @@ class MeasurementLine:
     Parameters
     ----------
     array : LinearArray
-        Transmitting and receiving sub-array.
+        Transmitting sub-array (and, by default, the receiving one).
     theta : float
         Steering angle (rad, in the array plane, from the normal toward ``axis``).
     transmit_element : int, optional
@@ -128,6 +129,23 @@ class MeasurementLine:
         Transmit weights of the steered law (default all 1). A taper (e.g. Hann) removes
         the edge waves of the aperture that otherwise give every receiver a differently
         placed measurement volume (docs/uvp.md, vector velocity).
+    receivers : LinearArray or DualPlaneArray, optional
+        What receives the echoes (default: ``array``, its own elements). A
+        :class:`~ultrasound.array.DualPlaneArray` that has ``array`` as one of its
+        sub-arrays receives on all its elements, in its channel order (upper elements
+        ``0..n_upper-1``, then lower, as the acquisition device numbers them): the gates
+        of the other sub-array are bistatic and see the velocity across the
+        transmitting plane, so the vector fit becomes 3-D. Each receiving element keeps
+        its own sub-array's normal, axis and element width (directivity). Anything else
+        raises :class:`~ultrasound.errors.ParameterError`.
+
+    Examples
+    --------
+    >>> from ultrasound.array import load_probe
+    >>> sensor = load_probe("rhinous-dual-4mhz")
+    >>> line = MeasurementLine(sensor.upper, first_gate=0.08, n_gates=3, receivers=sensor)
+    >>> line.n_rx, line.e_rx().shape, line.transmit_channels.tolist()
+    (14, (3, 14, 3), [0, 1, 2, 3, 4, 5, 6])
     """
 
     array: LinearArray
@@ -139,12 +157,23 @@ class MeasurementLine:
     n_gates: int = 64
     focus_range: float | None = None
     apodization: tuple | None = None
+    receivers: LinearArray | DualPlaneArray | None = None
     origin: np.ndarray = field(init=False, repr=False)
     direction: np.ndarray = field(init=False, repr=False)
+    rx_subarrays: tuple = field(init=False, repr=False)
+    rx_positions: np.ndarray = field(init=False, repr=False)
+    transmit_channels: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self):
         if not isinstance(self.array, LinearArray):
             raise ParameterError(f"array must be a LinearArray (one sub-array), got {type(self.array).__name__}")
+        subs, offset = receive_subarrays(self.array, self.receivers)
+        rxp = self.array.positions if len(subs) == 1 else np.concatenate([s.positions for s in subs])
+        object.__setattr__(self, "rx_subarrays", subs)
+        object.__setattr__(self, "rx_positions", rxp)
+        tch = np.arange(offset, offset + self.array.n_elements)
+        tch.setflags(write=False)
+        object.__setattr__(self, "transmit_channels", tch)
         in_range("theta", self.theta, -math.pi / 2, math.pi / 2, "rad", lo_open=True, hi_open=True)
         positive("first_gate", self.first_gate, "m")
         positive("gate_spacing", self.gate_spacing, "m")
@@ -178,6 +207,22 @@ class MeasurementLine:
             o = a.positions[int(e)].copy()
         object.__setattr__(self, "origin", o)
         object.__setattr__(self, "direction", u)
+
+    @property
+    def n_rx(self) -> int:
+        """Number of receive channels (the transmitting array's elements, or all the receivers')."""
+        return int(self.rx_positions.shape[0])
+
+    def receive_directivity(self, points, c) -> np.ndarray:
+        """Amplitude directivity of each receiving element toward ``points``, (n_rx, ...).
+
+        Each element uses its own sub-array's normal, axis and element width
+        (:meth:`ultrasound.array.LinearArray.directivity`); ``c`` in m/s.
+        """
+        subs = self.rx_subarrays
+        if len(subs) == 1:
+            return subs[0].directivity(points, c)
+        return np.concatenate([s.directivity(points, c) for s in subs], axis=0)
 
     @property
     def ranges(self) -> np.ndarray:
@@ -219,13 +264,13 @@ class MeasurementLine:
         return unit_vectors(self.positions, self.origin[None, :])
 
     def e_rx(self) -> np.ndarray:
-        """Unit vectors from each gate toward each element, (n_gates, n_el, 3)."""
-        return unit_vectors(self.positions[:, None, :], self.array.positions[None, :, :])
+        """Unit vectors from each gate toward each receiving element, (n_gates, n_rx, 3)."""
+        return unit_vectors(self.positions[:, None, :], self.rx_positions[None, :, :])
 
     def gate_times(self, c) -> np.ndarray:
-        """Two-way arrival time (s) of each gate at each receiver, (n_gates, n_el)."""
+        """Two-way arrival time (s) of each gate at each receiver, (n_gates, n_rx)."""
         c = positive("c", c, "m/s")
-        back = np.linalg.norm(self.positions[:, None, :] - self.array.positions[None, :, :], axis=-1) / c
+        back = np.linalg.norm(self.positions[:, None, :] - self.rx_positions[None, :, :], axis=-1) / c
         return self.transmit_times(c)[:, None] + back
 
 
@@ -411,7 +456,8 @@ def gate_iq(rf, line: MeasurementLine, *, c, fs, t0=0.0, margin=0, backend="numb
     Parameters
     ----------
     rf : (n_pulses, n_rx, n_samples) array_like
-        RF per pulse and receiver (``n_rx`` = the sub-array's elements).
+        RF per pulse and receiver (``n_rx`` = ``line.n_rx``: the sub-array's elements, or
+        all the receivers' in their channel order).
     line : MeasurementLine
     c, fs, t0 : float
         Speed of sound (m/s), sampling rate (Hz), time of sample 0 (s).
@@ -429,8 +475,8 @@ def gate_iq(rf, line: MeasurementLine, *, c, fs, t0=0.0, margin=0, backend="numb
         Sub-sample rate (Hz), ``fs / (fs / f0) = f0``.
     """
     x = finite_array("rf", rf)
-    if x.ndim != 3 or x.shape[1] != line.array.n_elements:
-        raise ShapeError(f"rf must have shape (n_pulses, {line.array.n_elements}, n_samples), got {x.shape}")
+    if x.ndim != 3 or x.shape[1] != line.n_rx:
+        raise ShapeError(f"rf must have shape (n_pulses, {line.n_rx}, n_samples), got {x.shape}")
     x = np.ascontiguousarray(x, dtype=np.float32)
     fs = positive("fs", fs, "Hz")
     c = positive("c", c, "m/s")
@@ -475,6 +521,13 @@ def effective_rows(line: MeasurementLine, c, *, n_angles=1201, max_angle=math.ra
     from the point toward the elements and ``sigma_t`` the Gaussian pulse envelope width.
     A point gate (:func:`ultrasound.vector.design_matrix`) is the narrow-beam limit.
 
+    The shell is sampled in the transmitting array's plane (the model, like the
+    simulator, has no elevation aperture; a thin seeding slab stands for the elevation
+    beam). With ``line.receivers`` a :class:`~ultrasound.array.DualPlaneArray`, the
+    other sub-array's elements look at that plane from outside it: their ``u_i`` has a
+    component across the plane (what makes the fit 3-D) and their ``D_i`` is their own
+    sub-array's directivity (its normal, axis and element width).
+
     Returns
     -------
     rows : (n_gates, n_rx, 3) ndarray
@@ -495,9 +548,10 @@ def effective_rows(line: MeasurementLine, c, *, n_angles=1201, max_angle=math.ra
     u = line.direction
     v = math.cos(line.theta) * np.asarray(a.axis) - math.sin(line.theta) * np.asarray(a.normal)
     dirs = np.cos(psi)[:, None] * u[None, :] + np.sin(psi)[:, None] * v[None, :]        # (P, 3)
-    out = np.empty((line.n_gates, a.n_elements, 3))
+    out = np.empty((line.n_gates, line.n_rx, 3))
     cen = np.empty((line.n_gates, 3))
     el = a.positions
+    own = len(line.rx_subarrays) == 1           # the transmitting elements receive: share their geometry
     for g, rng_ in enumerate(line.ranges):
         pts = line.origin[None, :] + rng_ * dirs                                          # (P, 3)
         d_el = el[None, :, :] - pts[:, None, :]                                           # (P, E, 3)
@@ -511,9 +565,16 @@ def effective_rows(line: MeasurementLine, c, *, n_angles=1201, max_angle=math.ra
         cmat = amp[:, :, None] * amp[:, None, :] * np.cos(2 * np.pi * f0 * dt) * np.exp(-dt**2 / (4 * sig_t**2))
         w_tx = cmat.sum(axis=(1, 2))                                                      # (P,)
         dir_tx = np.einsum("pab,pbk->pk", cmat, u_el[:, tx, :])                          # (P, 3): sum C u_e'
-        rx_w = (D / (r_el if spreading else 1.0)) ** 2                                    # (P, I)
+        if own:
+            D_rx, r_rx, u_rx = D, r_el, u_el
+        else:                                   # every receiver with its own sub-array's directivity
+            d_rx = line.rx_positions[None, :, :] - pts[:, None, :]                        # (P, I, 3)
+            r_rx = np.linalg.norm(d_rx, axis=-1)                                          # (P, I)
+            u_rx = d_rx / r_rx[..., None]
+            D_rx = line.receive_directivity(pts, c).T                                     # (P, I)
+        rx_w = (D_rx / (r_rx if spreading else 1.0)) ** 2                                 # (P, I)
         num = (np.einsum("pi,pk->ik", rx_w, dir_tx)
-               + np.einsum("pi,p,pik->ik", rx_w, w_tx, u_el))                           # (I, 3)
+               + np.einsum("pi,p,pik->ik", rx_w, w_tx, u_rx))                           # (I, 3)
         den = np.einsum("pi,p->i", rx_w, w_tx)
         out[g] = (f0 / c) * num / den[:, None]
         wp = rx_w.sum(axis=1) * w_tx
@@ -637,8 +698,8 @@ def process_line(rf, line: MeasurementLine, *, prf=None, c, fs, t0=0.0, pulse_ti
     LineResult
     """
     x = finite_array("rf", rf)
-    if x.ndim != 3 or x.shape[1] != line.array.n_elements:
-        raise ShapeError(f"rf must have shape (n_pulses, {line.array.n_elements}, n_samples), got {x.shape}")
+    if x.ndim != 3 or x.shape[1] != line.n_rx:
+        raise ShapeError(f"rf must have shape (n_pulses, {line.n_rx}, n_samples), got {x.shape}")
     n_p = x.shape[0]
     c = positive("c", c, "m/s")
     f0 = float(line.array.f0)
@@ -956,7 +1017,7 @@ class LineProcessor:
                 raise ParameterError(f"geometry = {geometry!r}; choose 'volume' or 'point'")
         elif isinstance(rows, tuple):
             rows, centroids = rows
-        G, I = line.n_gates, line.array.n_elements
+        G, I = line.n_gates, line.n_rx
         r = finite_array("rows", rows, dtype=np.float64)
         try:
             r = np.broadcast_to(r, (G, I, 3))
@@ -983,7 +1044,7 @@ class LineProcessor:
             gates are not read).
         """
         line = self.line
-        G, I, M = line.n_gates, line.array.n_elements, self._n_sub
+        G, I, M = line.n_gates, line.n_rx, self._n_sub
         shape = (self.n_pulses, I, self.n_samples)
         x = np.asarray(rf)
         if x.shape != shape:

@@ -49,7 +49,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .._validate import finite_array, in_range, points, positive
-from ..array import LinearArray
+from ..array import LinearArray, receive_subarrays
 from ..errors import GeometryError, ParameterError, ShapeError
 from .forward import signal_level, transmit
 
@@ -291,13 +291,13 @@ class Ensemble(NamedTuple):
 def ensemble(array, field: FlowField, *, n_pulses, c, fs, n_samples, region, density=None,
              n_particles=None, prf=None, stagger=None, t0=0.0, theta=0.0, transmit_element=None,
              focus_range=None, apodization=None, snr_db=None, noise_only=False, spreading=False, substeps=2, rng=None,
-             max_particles=200_000) -> Ensemble:
+             max_particles=200_000, receivers=None) -> Ensemble:
     """Simulate an RF pulse ensemble of tracer particles moving with ``field``.
 
     Parameters
     ----------
     array : LinearArray
-        The (sub-)array: it transmits and all its elements receive.
+        The transmitting (sub-)array; by default all its elements receive.
     field : FlowField
         Velocity field (m/s) in the sensor frame.
     n_pulses : int
@@ -336,13 +336,33 @@ def ensemble(array, field: FlowField, *, n_pulses, c, fs, n_samples, region, den
         RK4 sub-steps per inter-pulse interval.
     rng : numpy.random.Generator or int, optional
         Seeding and noise.
+    receivers : LinearArray or DualPlaneArray, optional
+        What receives (default ``array``). A :class:`~ultrasound.array.DualPlaneArray`
+        having ``array`` as a sub-array receives on all its elements, upper then lower
+        (the acquisition device's channel order), each with its own sub-array's
+        directivity; the other sub-array stays silent on transmit. As
+        :class:`ultrasound.uvp.MeasurementLine` ``receivers``; anything else raises
+        :class:`~ultrasound.errors.ParameterError`.
 
     Returns
     -------
     Ensemble
+        ``rf`` is ``(n_pulses, n_rx, n_samples)``; ``delays`` and ``apodization`` are the
+        transmit law of ``array`` (its ``n_el`` elements).
+
+    Examples
+    --------
+    >>> from ultrasound.array import load_probe
+    >>> sensor = load_probe("rhinous-dual-4mhz")
+    >>> ens = ensemble(sensor.upper, Uniform([0.05, 0.0, 0.02]), n_pulses=4, prf=2e3, c=1480.0, fs=16e6,
+    ...                n_samples=1500, region=([0.04, -0.01, 0.0075], [0.06, 0.01, 0.0095]), density=2e7,
+    ...                rng=1, receivers=sensor)
+    >>> ens.rf.shape, ens.delays.shape
+    ((4, 14, 1500), (7,))
     """
     if not isinstance(array, LinearArray):
         raise GeometryError(f"array must be a LinearArray (one sub-array), got {type(array).__name__}")
+    subs, offset = receive_subarrays(array, receivers)
     if not isinstance(field, FlowField):
         raise ParameterError(f"field must be a FlowField (Uniform, SolidBodyRotation, ...), got {type(field).__name__}")
     gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
@@ -406,8 +426,16 @@ def ensemble(array, field: FlowField, *, n_pulses, c, fs, n_samples, region, den
         delays = np.zeros(array.n_elements)
         apod = np.zeros(array.n_elements)
         apod[e] = 1.0
-    rf = transmit(array, delays, pos, amps, c=c, fs=fs, n_samples=n_samples, t0=t0, apodization=apod,
-                  spreading=spreading)
+    if len(subs) == 1:
+        rf = transmit(array, delays, pos, amps, c=c, fs=fs, n_samples=n_samples, t0=t0, apodization=apod,
+                      spreading=spreading)
+    else:                                       # the other sub-array is silent, every element receives
+        n_rx = sum(s.n_elements for s in subs)
+        tch = slice(offset, offset + array.n_elements)
+        d_all, a_all = np.zeros(n_rx), np.zeros(n_rx)
+        d_all[tch], a_all[tch] = delays, apod
+        rf = transmit(receivers, d_all, pos, amps, c=c, fs=fs, n_samples=n_samples, t0=t0, apodization=a_all,
+                      spreading=spreading)
     sigma = 0.0
     if snr_db is not None or noise_only:
         level = signal_level(rf)
