@@ -213,17 +213,6 @@ class MeasurementLine:
         """Number of receive channels (the transmitting array's elements, or all the receivers')."""
         return int(self.rx_positions.shape[0])
 
-    def receive_directivity(self, points, c) -> np.ndarray:
-        """Amplitude directivity of each receiving element toward ``points``, (n_rx, ...).
-
-        Each element uses its own sub-array's normal, axis and element width
-        (:meth:`ultrasound.array.LinearArray.directivity`); ``c`` in m/s.
-        """
-        subs = self.rx_subarrays
-        if len(subs) == 1:
-            return subs[0].directivity(points, c)
-        return np.concatenate([s.directivity(points, c) for s in subs], axis=0)
-
     @property
     def ranges(self) -> np.ndarray:
         """Gate-centre ranges along the line, m, (n_gates,)."""
@@ -526,7 +515,13 @@ def effective_rows(line: MeasurementLine, c, *, n_angles=1201, max_angle=math.ra
     beam). With ``line.receivers`` a :class:`~ultrasound.array.DualPlaneArray`, the
     other sub-array's elements look at that plane from outside it: their ``u_i`` has a
     component across the plane (what makes the fit 3-D) and their ``D_i`` is their own
-    sub-array's directivity (its normal, axis and element width).
+    sub-array's directivity (its normal, axis and element width). Their gate is not the
+    circle of the gate range: for receiver ``r_i`` (17 mm from the transmitting array
+    on the seed sensor) the shell is the curve of equal transmit range plus receive path,
+    ``rho + |o + rho d(psi) - r_i| = R + |g - r_i|``, sampled at the same angles. (The
+    circle, kept for the transmitting array's own elements, misplaces it: measured on
+    the seed sensor, the upper receivers' Doppler sensitivity to the velocity across a
+    lower-array transmit came out 13 % low.)
 
     Returns
     -------
@@ -551,9 +546,15 @@ def effective_rows(line: MeasurementLine, c, *, n_angles=1201, max_angle=math.ra
     out = np.empty((line.n_gates, line.n_rx, 3))
     cen = np.empty((line.n_gates, 3))
     el = a.positions
-    own = len(line.rx_subarrays) == 1           # the transmitting elements receive: share their geometry
-    for g, rng_ in enumerate(line.ranges):
-        pts = line.origin[None, :] + rng_ * dirs                                          # (P, 3)
+    tch = line.transmit_channels
+    # the other sub-array's elements (bistatic, out of the transmitting plane): channel, sub-array, element
+    cross, off = [], 0
+    for sub in line.rx_subarrays:
+        if off != int(tch[0]):
+            cross.extend((off + k, sub, k) for k in range(sub.n_elements))
+        off += sub.n_elements
+
+    def tx_terms(pts):
         d_el = el[None, :, :] - pts[:, None, :]                                           # (P, E, 3)
         r_el = np.linalg.norm(d_el, axis=-1)                                              # (P, E)
         u_el = d_el / r_el[..., None]
@@ -565,20 +566,46 @@ def effective_rows(line: MeasurementLine, c, *, n_angles=1201, max_angle=math.ra
         cmat = amp[:, :, None] * amp[:, None, :] * np.cos(2 * np.pi * f0 * dt) * np.exp(-dt**2 / (4 * sig_t**2))
         w_tx = cmat.sum(axis=(1, 2))                                                      # (P,)
         dir_tx = np.einsum("pab,pbk->pk", cmat, u_el[:, tx, :])                          # (P, 3): sum C u_e'
-        if own:
-            D_rx, r_rx, u_rx = D, r_el, u_el
-        else:                                   # every receiver with its own sub-array's directivity
-            d_rx = line.rx_positions[None, :, :] - pts[:, None, :]                        # (P, I, 3)
-            r_rx = np.linalg.norm(d_rx, axis=-1)                                          # (P, I)
-            u_rx = d_rx / r_rx[..., None]
-            D_rx = line.receive_directivity(pts, c).T                                     # (P, I)
-        rx_w = (D_rx / (r_rx if spreading else 1.0)) ** 2                                 # (P, I)
+        return D, r_el, u_el, w_tx, dir_tx
+
+    for g, rng_ in enumerate(line.ranges):
+        pts = line.origin[None, :] + rng_ * dirs                                          # (P, 3)
+        D, r_el, u_el, w_tx, dir_tx = tx_terms(pts)
+        rx_w = (D / (r_el if spreading else 1.0)) ** 2                                    # (P, I)
         num = (np.einsum("pi,pk->ik", rx_w, dir_tx)
-               + np.einsum("pi,p,pik->ik", rx_w, w_tx, u_rx))                           # (I, 3)
+               + np.einsum("pi,p,pik->ik", rx_w, w_tx, u_el))                           # (I, 3)
         den = np.einsum("pi,p->i", rx_w, w_tx)
-        out[g] = (f0 / c) * num / den[:, None]
         wp = rx_w.sum(axis=1) * w_tx
-        cen[g] = (wp @ pts) / wp.sum()
+        if not cross:
+            out[g] = (f0 / c) * num / den[:, None]
+            cen[g] = (wp @ pts) / wp.sum()
+            continue
+        out[g, tch] = (f0 / c) * num / den[:, None]
+        c_num, c_den = wp @ pts, wp.sum()
+        gate = line.positions[g]
+        for ch, sub, k in cross:
+            # this receiver's shell: transmit range + path to the element = that of the gate centre,
+            # rho + |o + rho d - r| = L, i.e. rho = (L**2 - |b|**2) / (2 (L + d.b)), b = o - r
+            r_i = line.rx_positions[ch]
+            b = line.origin - r_i
+            L = rng_ + float(np.linalg.norm(gate - r_i))
+            rho = (L * L - float(b @ b)) / (2.0 * (L + dirs @ b))                          # (P,)
+            if np.all(np.abs(rho - rng_) <= 1e-12 * rng_):
+                # b normal to the transmitting plane (a receiver straight across from the transmit
+                # origin, e.g. the lower elements for an upper-array line): the shell is the circle
+                p_i, w_i, dir_i = pts, w_tx, dir_tx
+            else:
+                p_i = line.origin[None, :] + rho[:, None] * dirs                           # (P, 3)
+                _, _, _, w_i, dir_i = tx_terms(p_i)
+            d_i = r_i[None, :] - p_i
+            r_ri = np.linalg.norm(d_i, axis=-1)
+            u_i = d_i / r_ri[:, None]
+            D_i = sub.directivity(p_i, c)[k]                                              # own normal, axis, width
+            w_r = (D_i / (r_ri if spreading else 1.0)) ** 2                               # (P,)
+            out[g, ch] = (f0 / c) * (w_r @ dir_i + (w_r * w_i) @ u_i) / float(w_r @ w_i)
+            c_num = c_num + (w_r * w_i) @ p_i
+            c_den = c_den + float(w_r @ w_i)
+        cen[g] = c_num / c_den
     return (out, cen) if return_centroids else out
 
 
