@@ -327,17 +327,19 @@ def receive_subarrays(array: LinearArray, receivers=None) -> tuple[tuple, int]:
         raise ParameterError(f"receivers must be None, a LinearArray or a DualPlaneArray, "
                              f"got {type(receivers).__name__}")
     subs = (receivers.upper, receivers.lower)
+    if array is subs[0] or (array is not subs[1] and _same_array(array, subs[0])):
+        offset = 0
+    elif array is subs[1] or _same_array(array, subs[1]):
+        offset = subs[0].n_elements
+    else:
+        raise ParameterError(f"the transmitting array {array!r} is not a sub-array of receivers {receivers!r} "
+                             f"(upper or lower); transmit on one of its sub-arrays")
     for sub in subs:
         if float(sub.f0) != float(array.f0) or float(sub.bandwidth) != float(array.bandwidth):
             raise ParameterError(f"receiving sub-array {sub.name!r} has f0 = {sub.f0:g} Hz, bandwidth "
                                  f"{sub.bandwidth:g}; it must equal the transmitting array's f0 = "
                                  f"{array.f0:g} Hz, bandwidth {array.bandwidth:g}")
-    if array is subs[0] or (array is not subs[1] and _same_array(array, subs[0])):
-        return subs, 0
-    if array is subs[1] or _same_array(array, subs[1]):
-        return subs, subs[0].n_elements
-    raise ParameterError(f"the transmitting array {array!r} is not a sub-array of receivers {receivers!r} "
-                         f"(upper or lower); transmit on one of its sub-arrays")
+    return subs, offset
 
 
 # -- probe files ---------------------------------------------------------------------
