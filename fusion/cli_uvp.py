@@ -19,6 +19,8 @@ Scenarios: ``uniform`` and ``rotation`` use the seed sensor's upper sub-array
 (``rhinous-dual-4mhz``) with a sweep of steered lines; ``pipe`` (Poiseuille, 60 deg Doppler
 angle) and ``sink`` (wall outlet, Q = 14 L/min, 50-150 mm from it) use a narrow-beam
 single-element UVP transducer (5 mm, 4 MHz), since their truth varies across the beam.
+``--receive both`` (uniform, rotation) receives each upper-array line on all 14 elements of the
+sensor: 3-D vectors, still flagged with the seed probe (docs/uvp.md).
 """
 
 from __future__ import annotations
@@ -35,13 +37,21 @@ from ultrasound.simulate import PoiseuillePipe, SolidBodyRotation, Uniform, Wall
 from ultrasound.uvp import MeasurementLine, flow_map, nyquist_velocity
 
 SCENARIOS = ("uniform", "rotation", "pipe", "sink")
+RECEIVE = ("own", "both")
 C, FS = 1480.0, 16e6
 
 
-def _scenario(name: str, n_pulses: int | None):
+def _scenario(name: str, n_pulses: int | None, receive: str = "own"):
     """Probe, field, lines, acquisition and processing settings of a named scenario."""
+    if receive not in RECEIVE:
+        raise ParameterError(f"--receive {receive!r}; choose one of {', '.join(RECEIVE)}")
+    if receive == "both" and name not in ("uniform", "rotation"):
+        raise ParameterError(f"--receive both needs the dual-plane sensor: scenarios uniform or rotation, "
+                             f"not {name!r} (a single-element transducer)")
     if name in ("uniform", "rotation"):
-        arr = load_probe("rhinous-dual-4mhz").upper
+        sensor = load_probe("rhinous-dual-4mhz")
+        arr = sensor.upper
+        rx = sensor if receive == "both" else None
         z = arr.origin[2]
         prf = 2e3
         vny = nyquist_velocity(prf, arr.f0, C)
@@ -49,11 +59,11 @@ def _scenario(name: str, n_pulses: int | None):
             field = Uniform(0.6 * vny * np.array([math.cos(0.5), math.sin(0.5), 0.0]))
         else:
             field = SolidBodyRotation(0.5 * vny / 0.03, center=(0.05, 0.03, z))
-        lines = [MeasurementLine(arr, theta=t, first_gate=0.035, gate_spacing=3e-3, gate_length=3e-3, n_gates=11)
-                 for t in np.deg2rad([-10.0, -5.0, 0.0, 5.0, 10.0])]
+        lines = [MeasurementLine(arr, theta=t, first_gate=0.035, gate_spacing=3e-3, gate_length=3e-3, n_gates=11,
+                                 receivers=rx) for t in np.deg2rad([-10.0, -5.0, 0.0, 5.0, 10.0])]
         region = ([0.015, -0.045, z - 0.0015], [0.085, 0.045, z + 0.0015])
         return dict(array=arr, field=field, lines=lines, prf=prf, n_pulses=n_pulses or 128, n_samples=1600,
-                    region=region, density=2e8, process=dict())
+                    region=region, density=2e8, process=dict(), receivers=rx)
     arr = LinearArray(1, 1e-3, 4e6, element_width=5e-3, name="uvp-5mm")
     if name == "pipe":
         alpha = math.radians(60.0)
@@ -75,14 +85,20 @@ def _scenario(name: str, n_pulses: int | None):
     raise ParameterError(f"--simulate {name!r}; choose one of {', '.join(SCENARIOS)}")
 
 
-def run_simulation(name: str, *, snr_db: float = 20.0, seed: int = 0, n_pulses: int | None = None):
-    """Simulate and process one scenario; returns ``(flow_map, truth, meta)``."""
-    sc = _scenario(name, n_pulses)
+def run_simulation(name: str, *, snr_db: float = 20.0, seed: int = 0, n_pulses: int | None = None,
+                   receive: str = "own"):
+    """Simulate and process one scenario; returns ``(flow_map, truth, meta)``.
+
+    ``receive="both"`` (uniform, rotation): the upper sub-array transmits and all 14 elements of
+    the sensor receive, so the vector fit is 3-D (:class:`ultrasound.uvp.MeasurementLine`
+    ``receivers``).
+    """
+    sc = _scenario(name, n_pulses, receive)
     rfs = []
     for i, line in enumerate(sc["lines"]):
         ens = ensemble(sc["array"], sc["field"], n_pulses=sc["n_pulses"], prf=sc["prf"], c=C, fs=FS,
                        n_samples=sc["n_samples"], region=sc["region"], density=sc["density"], theta=line.theta,
-                       snr_db=snr_db, rng=seed + i)
+                       snr_db=snr_db, rng=seed + i, receivers=sc.get("receivers"))
         rfs.append(ens.rf)
     fm = flow_map(rfs, sc["lines"], prf=sc["prf"], c=C, fs=FS, **sc["process"])
     v_true = sc["field"](fm.centroids)              # the field where each gate's volume is
@@ -91,6 +107,7 @@ def run_simulation(name: str, *, snr_db: float = 20.0, seed: int = 0, n_pulses: 
     meta = {"scenario": name, "probe": sc["array"].name, "n_elements": sc["array"].n_elements,
             "f0_hz": float(sc["array"].f0), "prf_hz": sc["prf"], "fs_hz": FS, "c_m_s": C,
             "n_pulses": sc["n_pulses"], "snr_db": snr_db, "seed": seed, "n_lines": len(sc["lines"]),
+            "receive": receive, "n_rx": sc["lines"][0].n_rx,
             "nyquist_velocity_m_s": nyquist_velocity(sc["prf"], sc["array"].f0, C)}
     return fm, truth, meta
 
@@ -211,8 +228,8 @@ def summary(fm, truth, meta) -> dict:
         cosang = np.sum(vm * vt, axis=1) / (np.linalg.norm(vm, axis=1) * mag_t)
         out["vector_direction_error_deg_rms"] = float(np.degrees(np.sqrt(np.mean(np.arccos(np.clip(cosang, -1, 1)) ** 2))))
     else:
-        out["vector_note"] = ("no gate has a usable vector fit (one receive channel, or a single-plane fit with "
-                              "condition > 100): the lateral component is not reported as measured; see "
+        out["vector_note"] = ("no gate has a usable vector fit (one receive channel, or a conditioning figure "
+                              "> 100 in every gate): the lateral component is not reported as measured; see "
                               "principal_* for the component that is")
     out["median_condition"] = float(np.median(fm.condition[np.isfinite(fm.condition)])) if np.isfinite(fm.condition).any() else None
     return out
@@ -286,7 +303,8 @@ def _run(args) -> int:
         path = Path(args.recording)
         fm, truth, meta = process_recording(path / "run.h5" if path.is_dir() else path, stream=args.stream)
     else:
-        fm, truth, meta = run_simulation(args.simulate, snr_db=args.snr, seed=args.seed, n_pulses=args.pulses)
+        fm, truth, meta = run_simulation(args.simulate, snr_db=args.snr, seed=args.seed, n_pulses=args.pulses,
+                                         receive=args.receive)
     summ = summary(fm, truth, meta)
     write_hdf5(out / "flow_map.h5", fm, truth, meta)
     quiver_png(out / "flow_map.png", fm, truth, meta)
@@ -315,4 +333,7 @@ def register(subparsers) -> None:
     p.add_argument("--snr", type=float, default=20.0, help="SNR in dB (default 20)")
     p.add_argument("--seed", type=int, default=0, help="random seed")
     p.add_argument("--pulses", type=int, default=None, help="ensemble length (default per scenario)")
+    p.add_argument("--receive", choices=RECEIVE, default="own",
+                   help="with --simulate uniform|rotation: receive on the transmitting sub-array (own, 2-D vectors) "
+                        "or on both sub-arrays (both, 3-D vectors)")
     p.set_defaults(func=_run)

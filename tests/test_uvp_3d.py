@@ -224,3 +224,21 @@ def test_backends_agree_on_14_channels():
     numpy_proc = LineProcessor(line, prf=PRF, c=C, fs=FS, n_samples=2100, n_pulses=32, clutter_order=2, rows=rows,
                                backend="numpy")
     assert np.allclose(numpy_proc(ens.rf).velocity, ref.velocity, atol=1e-12)
+
+
+def test_cli_simulated_uniform_received_on_both_subarrays(tmp_path):
+    import json
+
+    import h5py
+
+    from fusion.cli import main
+
+    out = tmp_path / "both"
+    assert main(["uvp", "--simulate", "uniform", "--receive", "both", "--pulses", "16", "--out", str(out)]) == 0
+    summ = json.loads((out / "summary.json").read_text())
+    assert summ["receive"] == "both" and summ["n_rx"] == 14 and summ["n_valid"] == summ["n_gates"] == 55
+    assert summ["fraction_flagged"] == 1.0 and summ["median_condition"] > 300      # the seed probe, as pinned above
+    assert summ["principal_rms_error_rel"] < 0.03
+    with h5py.File(out / "flow_map.h5") as f:
+        assert f["covariance"].shape == (55, 3, 3) and np.all(f["covariance"][:, 2, 2] > 0)   # z is claimed
+    assert main(["uvp", "--simulate", "sink", "--receive", "both", "--out", str(tmp_path / "sink")]) == 1
