@@ -151,8 +151,8 @@ def test_2d_fit_of_the_same_data_cannot_see_the_out_of_plane_component(dense_3d)
 
 def test_seed_probe_with_both_subarrays_is_flagged_not_silently_wrong():
     """The seed sensor, upper sub-array transmitting, 14 channels, gates 30-44 mm: the lower elements add
-    z (measured within 2 % on average, std 2.7 mm/s), but y stays the seed's lost lateral component, so the
-    conditioning figure is 430-650 (460-655 plane wave, 430-610 focused; one plane: 315-475) and every gate
+    z (gate mean within 1 %, std 2.7 mm/s), but y stays the seed's lost lateral component, so the
+    conditioning figure is 430-900 (462-900 plane wave, 432-767 focused; one plane: 315-648) and every gate
     is flagged. The point-gate rows look well conditioned (17-21) and give y = 0 and z 14 % low."""
     box = ([0.022, -0.03, ZU - 0.0015], [0.054, 0.03, ZU + 0.0015])
     for focus in (None, 0.037):
