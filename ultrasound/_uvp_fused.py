@@ -223,7 +223,24 @@ def line(rf, bounds, k_lo, k_hi, k0, m_n, step, l_n, ri, rv, ii, iv, qt, lag, ph
     for i in range(k_lo.shape[0]):
         for b in range(n_bl):
             k_max = max(k_max, k_hi[i, b] - k_lo[i, b])
+    i_n = rf.shape[1]
+    g_n = r0.shape[0]
+    b_max = 0
+    for b in range(n_bl):
+        b_max = max(b_max, bounds[b + 1] - bounds[b])
+    r0f = r0.reshape(g_n * i_n)                      # flat (gate, receiver) views for the channel pass
+    rkf = rk.reshape(g_n * i_n)
+    r10f = r10.reshape(g_n * i_n)
+    rkmf = rkm.reshape((g_n * i_n, m_n))
+    r0mf = r0m.reshape((g_n * i_n, m_n))
+    fdf = fd.reshape(g_n * i_n)
+    varf = var_fd.reshape(g_n * i_n)
+    rhof = rho.reshape(g_n * i_n)
+    fmf = f_mean.reshape(g_n * i_n)
+    okf = ch_valid.reshape(g_n * i_n)
     for b in nb.prange(n_bl):
+        sp_a = np.empty(b_max * i_n)
+        sp_w = np.empty(b_max * i_n)
         xb = np.empty(step * k_max + l_n, dtype=np.float32)
         yr = np.empty((n_p, k_max), dtype=np.float32)
         yi = np.empty((n_p, k_max), dtype=np.float32)
@@ -231,12 +248,17 @@ def line(rf, bounds, k_lo, k_hi, k0, m_n, step, l_n, ri, rv, ii, iv, qt, lag, ph
         ci = np.empty((qt.shape[0], k_max), dtype=np.float32)
         acc = np.empty((5, k_max), dtype=np.float32)
         ws = np.empty((8, 3, 3))
+        nw, ng, vec, sub, inv, t_, em = ws[0], ws[1], ws[3], ws[4], ws[5], ws[6], ws[7]
+        rhs, lam, seen = ws[2, 0], ws[2, 1], ws[2, 2]
         block(b, rf, bounds, k_lo, k_hi, k0, m_n, step, l_n, ri, rv, ii, iv, qt, lag, ph_r, ph_i,
               r0, rk, r10, rkm, r0m, xb, yr, yi, cr, ci, acc)
+        j0 = bounds[b] * i_n
+        j1 = bounds[b + 1] * i_n
+        channel_estimates(j0, j1, r0f, rkf, r10f, rkmf, r0mf, prf, lag, f0, loupas, m_eff, n_pairs, min_coh,
+                          fdf, varf, rhof, fmf, okf, sp_a, sp_w)
         for g in range(bounds[b], bounds[b + 1]):
-            gate_estimate(g, r0, rk, r10, rkm, r0m, rows, lam_all, vec_all, u, prf, lag, f0, loupas, m_eff, n_pairs, min_coh,
-                          max_cond, fd, var_fd, rho, f_mean, ch_valid, vel, cov, cond, flagged, valid, axial,
-                          axial_std, pdir, princ, princ_std, ws)
+            gate_fit(g, fd, var_fd, ch_valid, rows, lam_all, vec_all, u, max_cond, vel, cov, cond, flagged, valid,
+                     axial, axial_std, pdir, princ, princ_std, nw, ng, rhs, lam, seen, vec, sub, inv, t_, em)
 
 
 # Cephes atan rational approximation (relative error ~1e-16 on [0, 0.66] after reduction)
@@ -246,30 +268,29 @@ _AQ = (2.485846490142306297962e1, 1.650270098316988542046e2, 4.32881060491290266
        4.853903996359136964868e2, 1.945506571482613964425e2)
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, fastmath=False, inline="always")
 def atan2(y, x):
-    """``math.atan2`` to rounding (tested), inlined: a third of the libm call's time here."""
+    """``math.atan2`` to rounding (tested, every quadrant, signed zeros, inf and NaN), branch-free.
+
+    Selects instead of branches, so that a loop over channels calling it vectorises."""
     ax = abs(x)
     ay = abs(y)
-    if not (ax < math.inf and ay < math.inf) or (ax == 0.0 and ay == 0.0):
-        return math.atan2(y, x)                          # inf, NaN, (0, 0): libm's conventions
-    swap = ay > ax
-    t = ax / ay if swap else ay / ax
-    base = 0.0
-    extra = 0.0
-    if t > 0.66:                                         # atan t = pi/4 + atan((t - 1) / (t + 1))
-        base = math.pi / 4.0
-        extra = 0.5 * 6.123233995736765886130e-17
-        t = (t - 1.0) / (t + 1.0)
-    z = t * t
+    mx = max(ax, ay)
+    mn = min(ax, ay)
+    t = mn / mx if mx > 0.0 else 0.0
+    t = 1.0 if ax == ay and mx > 0.0 else t               # also inf / inf
+    big = t > 0.66                                       # atan t = pi/4 + atan((t - 1) / (t + 1))
+    t2 = (t - 1.0) / (t + 1.0) if big else t
+    base = math.pi / 4.0 if big else 0.0
+    extra = 0.5 * 6.123233995736765886130e-17 if big else 0.0
+    z = t2 * t2
     p = (((_AP[0] * z + _AP[1]) * z + _AP[2]) * z + _AP[3]) * z + _AP[4]
     q = ((((z + _AQ[0]) * z + _AQ[1]) * z + _AQ[2]) * z + _AQ[3]) * z + _AQ[4]
-    a = base + (t * (z * p / q) + t + extra)
-    if swap:
-        a = math.pi / 2.0 - a
-    if x < 0:
-        a = math.pi - a
-    return math.copysign(a, y)
+    a = base + (t2 * (z * p / q) + t2 + extra)
+    a = math.pi / 2.0 - a if ay > ax else a
+    a = math.pi - a if math.copysign(1.0, x) < 0.0 else a
+    a = math.copysign(a, y)
+    return a if (x == x and y == y) else x + y
 
 
 @nb.njit(cache=True, fastmath=False)
@@ -324,100 +345,110 @@ def eig3(a, lam, vec, m):
 
 
 @nb.njit(cache=True, fastmath=False)
-def gate_estimate(g, r0, rk, r10, rkm, r0m, rows, lam_all, vec_all, u, prf, lag, f0, loupas, m_eff, n_pairs,
-                  min_coh, max_cond,
-                  fd, var_fd, rho, f_mean, ch_valid, vel, cov, cond, flagged, valid, axial, axial_std, pdir,
-                  princ, princ_std, ws):
-    # gate g: Kasai/Loupas per channel, variances, validity, WLS vector, covariance, conditioning;
-    # ws (8, 3, 3) float64 scratch (no allocation per gate)
-    i_n = r0.shape[1]
-    m_n = rkm.shape[2]
+def channel_estimates(j0, j1, r0, rk, r10, rkm, r0m, prf, lag, f0, loupas, m_eff, n_pairs, min_coh,
+                      fd, var_fd, rho, f_mean, ch_valid, acc, wsum):
+    # channels j0..j1-1 of the flattened (gate, receiver) arrays: Kasai/Loupas frequency, variance, coherence,
+    # validity (the arithmetic of process_line). One store target per loop, branch-free bodies: every loop
+    # vectorises. acc, wsum (>= j1 - j0,) float64 scratch
+    m_n = rkm.shape[1]
     kf = prf / (2.0 * math.pi * lag)
     pi2_3 = math.pi * math.pi / 3.0
-    nw = ws[0]
-    ng = ws[1]
-    rhs = ws[2, 0]
+    n_j = j1 - j0
+    for j in range(n_j):
+        acc[j] = 0.0
+        wsum[j] = 0.0
+    for m in range(m_n):                             # speckle: the sub-sample lag phases about the gate's
+        for j in range(n_j):
+            zz = rkm[j0 + j, m] * rk[j0 + j].conjugate()
+            dv = atan2(zz.imag, zz.real)
+            acc[j] += r0m[j0 + j, m] * dv * dv
+        for j in range(n_j):
+            wsum[j] += r0m[j0 + j, m]
+    if loupas:
+        for j in range(j0, j1):
+            z1 = r10[j]
+            fm = f0 + f0 * atan2(z1.imag, z1.real) / (2.0 * math.pi)
+            f_mean[j] = fm if fm > 0 else f0
+        for j in range(j0, j1):
+            z = rk[j]
+            fd[j] = kf * atan2(z.imag, z.real) * f0 / f_mean[j]
+    else:
+        for j in range(j0, j1):
+            f_mean[j] = f0
+        for j in range(j0, j1):
+            z = rk[j]
+            fd[j] = kf * atan2(z.imag, z.real)
+    for j in range(j0, j1):
+        z = rk[j]
+        p0 = r0[j]
+        mag = math.sqrt(z.real * z.real + z.imag * z.imag)
+        rho[j] = min(max(mag / p0, 0.0), 1.0) if p0 > 0 else 0.0
+    for j in range(j0, j1):
+        rc = min(max(rho[j], 1e-3), 1.0 - 1e-9)
+        v1 = min((1.0 - rc * rc) / (2.0 * rc * rc * max(n_pairs, 1.0)), pi2_3)
+        v2 = min(acc[j - j0] / max(wsum[j - j0], 1e-300) / max(m_eff, 1.0), pi2_3)
+        var = max(v1, v2) * kf * kf
+        if loupas:
+            var = var * ((f0 / f_mean[j]) * (f0 / f_mean[j]))
+        var_fd[j] = var
+    for j in range(j0, j1):
+        ch_valid[j] = (rho[j] >= min_coh) and (r0[j] > 0)
+
+
+@nb.njit(cache=True, fastmath=False)
+def gate_fit(g, fd, var_fd, ch_valid, rows, lam_all, vec_all, u, max_cond, vel, cov, cond, flagged, valid, axial,
+             axial_std, pdir, princ, princ_std, nw, ng, rhs, lam, seen, vec, sub, inv, t_, em):
+    # gate g: WLS vector over the valid channels, covariance, conditioning (the arithmetic of
+    # ultrasound.vector.solve); nw ... em: (3, 3) / (3,) float64 scratch, views made once per block
+    # (a view per gate costs a reference count each)
+    i_n = fd.shape[1]
     nw[:, :] = 0.0
     ng[:, :] = 0.0
     rhs[:] = 0.0
     n_use = 0
     for i in range(i_n):
-        z = rk[g, i]
-        phi = atan2(z.imag, z.real)
-        f = kf * phi
-        fm = f0
-        if loupas:
-            z1 = r10[g, i]
-            fm = f0 + f0 * atan2(z1.imag, z1.real) / (2.0 * math.pi)
-            if not fm > 0:
-                fm = f0
-            f = f * f0 / fm
-        p0 = r0[g, i]
-        mag = math.sqrt(z.real * z.real + z.imag * z.imag)
-        rh = 0.0
-        if p0 > 0:
-            rh = min(max(mag / p0, 0.0), 1.0)
-        rc = min(max(rh, 1e-3), 1.0 - 1e-9)
-        v1 = min((1.0 - rc * rc) / (2.0 * rc * rc * max(n_pairs, 1.0)), pi2_3)
-        wsum = 0.0
-        acc = 0.0
-        for m in range(m_n):
-            zz = rkm[g, i, m] * z.conjugate()
-            dv = atan2(zz.imag, zz.real)
-            acc += r0m[g, i, m] * dv * dv
-            wsum += r0m[g, i, m]
-        v2 = min(acc / max(wsum, 1e-300) / max(m_eff, 1.0), pi2_3)
-        var = max(v1, v2) * kf * kf
-        if loupas:
-            var = var * (f0 / fm) ** 2
-        fd[g, i] = f
-        var_fd[g, i] = var
-        rho[g, i] = rh
-        f_mean[g, i] = fm
-        ok = (rh >= min_coh) and (p0 > 0)
-        ch_valid[g, i] = ok
-        if ok:
+        if ch_valid[g, i]:
             n_use += 1
-            w = 1.0 / var
+            w = 1.0 / var_fd[g, i]
+            f = fd[g, i]
             for k in range(3):
                 ak = rows[g, i, k]
                 rhs[k] += w * ak * f
                 for l_ in range(3):
                     nw[k, l_] += w * ak * rows[g, i, l_]
                     ng[k, l_] += ak * rows[g, i, l_]
-    lam = ws[2, 1]
-    vec = ws[3]
     if n_use == i_n:                                 # every channel valid: the line's geometry, solved once
         for k in range(3):
             lam[k] = lam_all[g, k]
             for l_ in range(3):
                 vec[k, l_] = vec_all[g, k, l_]
     else:
-        eig3(ng, lam, vec, ws[4])
+        eig3(ng, lam, vec, em)
     lmax = lam[2]
     n_dims = 0
-    seen = ws[2, 2]                                  # 1.0: an observed direction
     for k in range(3):
         seen[k] = 1.0 if (lmax > 0 and lam[k] > 1e-9 * lmax) else 0.0
         if seen[k] > 0:
             n_dims += 1
-    # project nw on the observed eigenvectors, unit block elsewhere, invert (3 x 3)
-    sub = ws[5]
-    sub[:, :] = 0.0
+    # project nw on the observed eigenvectors (V^T nw V as two 3 x 3 products), unit block elsewhere, invert
+    for k in range(3):
+        for b_ in range(3):
+            s = 0.0
+            for l_ in range(3):
+                s += nw[k, l_] * vec[l_, b_]
+            t_[k, b_] = s
     for a_ in range(3):
         for b_ in range(3):
             if seen[a_] > 0 and seen[b_] > 0:
                 s = 0.0
                 for k in range(3):
-                    for l_ in range(3):
-                        s += vec[k, a_] * nw[k, l_] * vec[l_, b_]
+                    s += vec[k, a_] * t_[k, b_]
                 sub[a_, b_] = s
-            elif a_ == b_:
-                sub[a_, b_] = 1.0
+            else:
+                sub[a_, b_] = 1.0 if a_ == b_ else 0.0
     det = (sub[0, 0] * (sub[1, 1] * sub[2, 2] - sub[1, 2] * sub[2, 1])
            - sub[0, 1] * (sub[1, 0] * sub[2, 2] - sub[1, 2] * sub[2, 0])
            + sub[0, 2] * (sub[1, 0] * sub[2, 1] - sub[1, 1] * sub[2, 0]))
-    inv = ws[6]
     inv[0, 0] = (sub[1, 1] * sub[2, 2] - sub[1, 2] * sub[2, 1]) / det
     inv[0, 1] = (sub[0, 2] * sub[2, 1] - sub[0, 1] * sub[2, 2]) / det
     inv[0, 2] = (sub[0, 1] * sub[1, 2] - sub[0, 2] * sub[1, 1]) / det
@@ -427,15 +458,19 @@ def gate_estimate(g, r0, rk, r10, rkm, r0m, rows, lam_all, vec_all, u, prf, lag,
     inv[2, 0] = (sub[1, 0] * sub[2, 1] - sub[1, 1] * sub[2, 0]) / det
     inv[2, 1] = (sub[0, 1] * sub[2, 0] - sub[0, 0] * sub[2, 1]) / det
     inv[2, 2] = (sub[0, 0] * sub[1, 1] - sub[0, 1] * sub[1, 0]) / det
+    for a_ in range(3):                              # cov = V inv V^T over the observed directions
+        for l_ in range(3):
+            s = 0.0
+            if seen[l_] > 0:
+                for k in range(3):
+                    if seen[k] > 0:
+                        s += vec[a_, k] * inv[k, l_]
+            t_[a_, l_] = s
     for a_ in range(3):
         for b_ in range(3):
             s = 0.0
-            for k in range(3):
-                if seen[k] == 0:
-                    continue
-                for l_ in range(3):
-                    if seen[l_] > 0:
-                        s += vec[a_, k] * inv[k, l_] * vec[b_, l_]
+            for l_ in range(3):
+                s += t_[a_, l_] * vec[b_, l_]
             cov[g, a_, b_] = s
     for a_ in range(3):
         s = 0.0
