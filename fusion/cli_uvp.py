@@ -113,12 +113,14 @@ def run_simulation(name: str, *, snr_db: float = 20.0, seed: int = 0, n_pulses: 
 
 
 def process_recording(path, *, stream: str = "rf", gate_length: float = 1.5e-3, min_pulses: int = 16,
-                      cutoff=None) -> tuple:
+                      cutoff=None, receive: str = "own") -> tuple:
     """Flow map of a recording made by ``rhinous acquire`` (the simulated or a real array device).
 
     Each shot of the device's transmit sequence fires every ``n_shots``-th pulse, so the records of
     one shot form that line's ensemble (PRF = device PRF / n_shots); the firing sub-array's seven
-    channels are processed with :func:`ultrasound.uvp.flow_map`. Gates of ``gate_length`` m tile the
+    channels (``receive="own"``, 2-D vectors in its plane) or all 14 channels of the sensor
+    (``receive="both"``: :class:`ultrasound.uvp.MeasurementLine` ``receivers``, 3-D vectors) are
+    processed with :func:`ultrasound.uvp.flow_map`. Gates of ``gate_length`` m tile the
     recorded range, minus half the aperture and a pulse length at each end. Shots firing both
     sub-arrays at once are skipped (no single-plane line model) and listed in ``meta["skipped"]``.
 
@@ -129,6 +131,8 @@ def process_recording(path, *, stream: str = "rf", gate_length: float = 1.5e-3, 
 
     from ultrasound.array import DualPlaneArray
 
+    if receive not in RECEIVE:
+        raise ParameterError(f"receive = {receive!r}; choose one of {', '.join(RECEIVE)}")
     run = open_run(path)
     if stream not in run.streams:
         raise ParameterError(f"{path}: no stream {stream!r}; the recording holds {', '.join(run.streams) or 'none'}")
@@ -164,7 +168,10 @@ def process_recording(path, *, stream: str = "rf", gate_length: float = 1.5e-3, 
             skipped.append({"shot": k, "reason": "pulse intervals are not uniform (gap or stagger)"})
             continue
         arr = probe.subarray(sub)
-        ch = slice(0, 7) if sub == "upper" else slice(probe.upper.n_elements, probe.n_channels)
+        if receive == "both":
+            ch = slice(0, probe.n_channels)
+        else:
+            ch = slice(0, 7) if sub == "upper" else slice(probe.upper.n_elements, probe.n_channels)
         rf = data[idx][:, ch, :].astype(np.float64) * scale[idx, None, None]
         r_lo = c * t0 / 2 + arr.aperture / 2 + 4 * c / arr.f0
         r_hi = c * (t0 + data.shape[-1] / fs) / 2 - arr.aperture / 2 - 4 * c / arr.f0
@@ -174,7 +181,8 @@ def process_recording(path, *, stream: str = "rf", gate_length: float = 1.5e-3, 
             continue
         lines.append(MeasurementLine(arr, theta=float(shot.get("theta", 0.0)),
                                      focus_range=shot.get("focus_range"), first_gate=r_lo + gate_length / 2,
-                                     gate_spacing=gate_length, gate_length=gate_length, n_gates=n_gates))
+                                     gate_spacing=gate_length, gate_length=gate_length, n_gates=n_gates,
+                                     receivers=probe if receive == "both" else None))
         ens.append(rf)
         prfs.append(1.0 / float(np.median(dt)))
     if not lines:
@@ -190,6 +198,7 @@ def process_recording(path, *, stream: str = "rf", gate_length: float = 1.5e-3, 
     meta = {"scenario": f"recording {Path(path).name}", "stream": stream, "probe": probe.name,
             "f0_hz": float(probe.upper.f0), "prf_hz": prfs[0], "fs_hz": fs, "c_m_s": c,
             "n_pulses": int(min(e.shape[0] for e in ens)), "n_lines": len(lines),
+            "receive": receive, "n_rx": lines[0].n_rx,
             "nyquist_velocity_m_s": nyquist_velocity(prfs[0], probe.upper.f0, c),
             "skipped": json.dumps(skipped)}
     return fm, truth, meta
@@ -301,7 +310,8 @@ def _run(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     if args.recording:
         path = Path(args.recording)
-        fm, truth, meta = process_recording(path / "run.h5" if path.is_dir() else path, stream=args.stream)
+        fm, truth, meta = process_recording(path / "run.h5" if path.is_dir() else path, stream=args.stream,
+                                            receive=args.receive)
     else:
         fm, truth, meta = run_simulation(args.simulate, snr_db=args.snr, seed=args.seed, n_pulses=args.pulses,
                                          receive=args.receive)
@@ -334,6 +344,6 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0, help="random seed")
     p.add_argument("--pulses", type=int, default=None, help="ensemble length (default per scenario)")
     p.add_argument("--receive", choices=RECEIVE, default="own",
-                   help="with --simulate uniform|rotation: receive on the transmitting sub-array (own, 2-D vectors) "
-                        "or on both sub-arrays (both, 3-D vectors)")
+                   help="a RECORDING or --simulate uniform|rotation: receive on the transmitting sub-array (own, "
+                        "2-D vectors) or on both sub-arrays (both, 3-D vectors)")
     p.set_defaults(func=_run)

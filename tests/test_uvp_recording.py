@@ -67,3 +67,26 @@ def test_recording_errors_are_clear(recording, tmp_path):
     with pytest.raises(ParameterError, match="min_pulses"):
         process_recording(recording / "run.h5", min_pulses=100)
     assert main(["uvp", "--out", str(tmp_path)]) == 1
+
+
+def test_recording_received_on_both_subarrays(recording, tmp_path):
+    """--receive both: the upper-array shot's echoes on all 14 recorded channels, a 3-D fit per gate. With
+    the seed probe the along-beam component stays as accurate as with 7 channels, the gates are flagged
+    (ill-conditioned lateral components, never silently dropped), and the across-plane component z is
+    now measured instead of fixed at 0."""
+    fm7, truth, _ = process_recording(recording / "run.h5")
+    fm14, truth14, meta = process_recording(recording / "run.h5", receive="both")
+    assert meta["n_rx"] == 14 and meta["receive"] == "both"
+    ok = fm14.valid
+    assert ok.mean() >= 0.8
+    err = np.sqrt(np.mean((fm14.axial[ok] - truth14["axial"][ok]) ** 2))
+    assert err < 0.05 * 0.03
+    assert np.all(fm7.covariance[:, 2, 2] == 0.0)                    # one plane: z is not observed
+    assert np.all(fm14.covariance[ok, 2, 2] > 0.0)                   # both planes: it is, with its variance
+    assert np.all(fm14.flagged[ok])                                  # seed probe: conditioning > 100
+    out = tmp_path / "uvp14"
+    assert main(["uvp", str(recording), "--receive", "both", "--out", str(out)]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["n_rx"] == 14 and s["receive"] == "both"
+    with pytest.raises(ParameterError, match="receive"):
+        process_recording(recording / "run.h5", receive="all")

@@ -1,34 +1,36 @@
 """Fused numba kernel of the real-time UVP chain (:class:`ultrasound.uvp.LineProcessor`).
 
-One parallel call, :func:`line`, compiled once (``cache=True``), one task per block of
-gates (all receivers and pulses of those gates, so every thread runs one block start to
-finish and the chain has a single parallel region):
+One parallel call, :func:`line`, compiled once (``cache=True``), one task per block of up
+to 64 gates (all receivers and pulses of those gates, so every thread runs one block start
+to finish and the chain has a single parallel region):
 
-1. Demodulation, per (receiver, pulse) over only the RF samples the block's windows of
-   that receiver cover, read straight from the acquisition dtype (int16 or float32). The
-   mixer and the two-period Hann window are one complex table
-   ``W[s] = w[s] exp(-2j pi f0 s / fs)``: the sub-sample whose window starts at sample
-   ``a`` is ``exp(-2j pi f0 (t0 + a / fs)) sum_s W[s] x[a + s]``, the same sum as
-   :func:`ultrasound.uvp.gate_iq`. The leading phase factor is constant along slow time,
-   so it cancels in R(0) and R(lag); only its ratio between neighbouring sub-samples
-   enters the fast-time R(1, 0) of the Loupas estimator, and is applied there, once per
-   sub-sample. What is left is a contiguous FIR with fixed taps (vectorises), evaluated
-   over the covered samples, and the sub-samples picked from it. Taps of ``W`` that are
-   zero to rounding are dropped: for ``fs = 4 f0`` (the shipped 4 MHz probe at 16 MHz) the
-   real part has 4 taps and the imaginary part 4, an unrolled stencil, 8 multiply-adds per
-   sample instead of 2 (mixing) + 16.
-2. Regression wall filter (orthonormal basis ``Q``): the projections ``Q^T y`` are
-   accumulated as each pulse's sub-samples are picked, the filtered rows then formed in
-   one pass that also accumulates R(0), R(lag) and the fast-time R(1, 0), every loop
-   along the block's sub-samples (contiguous, vectorises; the block stays in cache).
-3. Per gate of the block: Kasai/Loupas frequencies, the variance of each channel,
-   validity, and the weighted least-squares vector with covariance, conditioning and
+1. Demodulation on a sub-sample grid. Every IQ window starts on an RF sample ``step * k``
+   (``step = round(fs / f0)``, the carrier period; :func:`ultrasound.uvp._gate_starts`), so
+   the gates of one receiver share one grid of windows and each grid point is demodulated
+   once: per (receiver, pulse) the block's RF samples are read once from the acquisition
+   dtype (int16 or float32), then one FIR with the complex table
+   ``W[s] = w[s] exp(-2j pi f0 s / fs)`` (two-period Hann window times the carrier) is
+   evaluated at stride ``step``. The carrier phase of each window's start,
+   ``exp(-2j pi f0 (t0 + step k / fs))``, is constant along slow time, so it cancels in R(0)
+   and R(lag); between grid neighbours it is the constant ``exp(-2j pi f0 step / fs)``
+   (1 for ``fs = 4 f0``), applied once to the fast-time R(1, 0) of the Loupas estimator.
+   Taps of ``W`` that are zero to rounding are dropped: for ``fs = 4 f0`` (the shipped
+   4 MHz probe at 16 MHz) 4 real and 4 imaginary taps, an unrolled stencil.
+2. Regression wall filter (orthonormal basis ``Q``): the projections ``Q^T y`` four pulses
+   per pass, the filtered rows in one pass per pulse, then R(0), R(lag) and R(1, 0) per
+   grid point (four pulses per pass), each gate summing its ``n_sub`` grid points.
+3. Per block, the channel pass (:func:`channel_estimates`: Kasai/Loupas frequencies, the
+   variance of each channel, coherence, validity) over the block's (gate, receiver) pairs,
+   one store per loop with a branch-free :func:`atan2`, so that it vectorises; then per gate
+   (:func:`gate_fit`) the weighted least-squares vector with covariance, conditioning and
    principal direction: the arithmetic of :func:`ultrasound.uvp.process_line` and
-   :func:`ultrasound.vector.solve`, with a 3 x 3 Jacobi eigen-solver in place of
-   ``numpy.linalg.eigh``.
+   :func:`ultrasound.vector.solve`, with the eigen-decomposition of the all-valid geometry
+   computed once per line and a 3 x 3 Jacobi solver for gates with invalid channels.
 
-Floating-point flags allow contraction and reassociation but not "no NaN / no inf", so a
-non-finite sample still reaches R(0), where :class:`~ultrasound.uvp.LineProcessor` finds it.
+Floating-point flags of the demodulation and correlation loops allow contraction and
+reassociation but not "no NaN / no inf", so a non-finite sample still reaches R(0), where
+:class:`~ultrasound.uvp.LineProcessor` finds it. The estimator runs without fast-math, so
+it equals the numpy chain to rounding.
 """
 
 from __future__ import annotations

@@ -6,9 +6,11 @@ both sub-arrays, which makes the vector fit 3-D)::
 
     RF (n_pulses, n_rx, n_samples)
       -> gated quadrature demodulation: for gate g and receiver i, ``n_sub`` IQ samples
-         one carrier period apart, each the RF mixed with exp(-2j pi f0 t) and summed
-         with a two-period Hann window (it nulls the 2 f0 image), centred on the two-way
-         time of the gate for that receiver (transmit path + gate -> element i)
+         ``round(fs / f0)`` RF samples (one carrier period) apart, each the RF mixed with
+         exp(-2j pi f0 t) and summed with a two-period Hann window (it nulls the 2 f0
+         image), centred within half a period on the two-way time of the gate for that
+         receiver (transmit path + gate -> element i); the windows start on the grid
+         ``round(fs / f0) * k``, which all gates share
       -> slow-time wall filter (regression or IIR, cut-off in Hz)
       -> Kasai / Loupas / staggered-PRT / extended autocorrelation per (gate, receiver),
          R averaged over the gate's sub-samples
@@ -330,6 +332,9 @@ def check_configuration(line: MeasurementLine, *, prf, c, fs, n_samples, n_pulse
 def _gate_starts(line, *, c, fs, t0, n_sub):
     """First RF sample index of each sub-window, (n_gates, n_rx, n_sub), and the window length.
 
+    Windows start on the grid ``step * k`` (``step = round(fs / f0)``, k integer), the
+    gate's ``n_sub`` consecutive grid points centred on its two-way time.
+
     Each IQ sub-sample is a Hann-weighted sum over two carrier periods: the window's
     zeros at 2 f0 +- f0/2 keep the image of the mixing out (a one-period boxcar leaks it
     at -15 dB for a 60 % band pulse, which biases slow velocities low by several %).
@@ -461,9 +466,11 @@ def gate_iq(rf, line: MeasurementLine, *, c, fs, t0=0.0, margin=0, backend="numb
     Returns
     -------
     iq : (n_gates, n_rx, n_sub + 2 margin, n_pulses) complex64
-        Sub-samples spaced one carrier period ``1 / f0``, each ``sum w rf exp(-2j pi f0 t)``
-        over two periods (``L = 2 round(fs / f0)`` samples) with a Hann window ``w`` scaled
-        so that ``|iq|`` is the echo envelope.
+        Sub-samples spaced ``round(fs / f0)`` RF samples (one carrier period ``1 / f0``
+        when ``fs / f0`` is an integer), each ``sum w rf exp(-2j pi f0 t)`` over two periods
+        (``L = 2 round(fs / f0)`` samples) with a Hann window ``w`` scaled so that ``|iq|`` is
+        the echo envelope. Windows start on RF samples ``round(fs / f0) * k``: the gate's
+        sub-samples are the grid points centred on its two-way time (within half a period).
     fs_sub : float
         Sub-sample rate (Hz), ``fs / (fs / f0) = f0``.
     """
