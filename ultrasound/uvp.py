@@ -50,7 +50,7 @@ from .vector import design_matrix, solve, unit_vectors
 
 __all__ = ["nyquist_velocity", "max_depth", "max_prf", "depth_velocity_product", "pulse_length",
            "MeasurementLine", "check_configuration", "gate_iq", "LineResult", "process_line",
-           "FlowMap", "flow_map", "effective_rows", "LineProcessor"]
+           "FlowMap", "flow_map", "effective_rows", "LineProcessor", "calibrated_covariance"]
 
 
 def nyquist_velocity(prf, f0, c) -> float:
@@ -680,10 +680,72 @@ def _estimate_var(rho, n_pairs, prf, lag):
     return var_phi * (prf / (2.0 * math.pi * lag)) ** 2
 
 
+def calibrated_covariance(velocity, covariance, valid, rows, var, channel_valid, split=None, *, half=2):
+    """Recalibrate the stated covariances of one line's vectors (the numpy reference of the fused kernel).
+
+    See :mod:`ultrasound._covariance`: per gate, the covariance of the fits of the two halves
+    of its sub-samples (``split``) and the second differences of neighbouring gates' vectors,
+    each pooled over ``+-half`` gates relative to the stated covariance.
+
+    Parameters
+    ----------
+    velocity : (G, 3) array_like
+        Fitted velocities, m/s.
+    covariance : (G, 3, 3) array_like
+        Their stated covariances ``(A^T W A)^+``, (m/s)**2.
+    valid : (G,) bool array_like
+        Gates with a vector; the others keep their covariance.
+    rows : (G, I, 3) array_like
+        Doppler sensitivities of the fit, Hz per (m/s).
+    var : (G, I) array_like
+        Channel variances the fit weighted with, Hz**2.
+    channel_valid : (G, I) bool array_like
+        Channels the fit used.
+    split : tuple, optional
+        ``(rkm (G, I, M), rk (G, I), f_mean (G, I) Hz, kf = PRF / (2 pi lag) Hz/rad, f0 Hz, loupas)``
+        for the split-gate estimate; without it only neighbouring gates are used.
+    half : int
+        Pooling half-width, gates.
+
+    Returns
+    -------
+    (G, 3, 3) ndarray
+        Calibrated covariances, (m/s)**2.
+    """
+    from . import _covariance as _cv
+    vel = np.ascontiguousarray(velocity, dtype=np.float64)
+    cov = np.ascontiguousarray(covariance, dtype=np.float64)
+    G = vel.shape[0]
+    if vel.shape != (G, 3) or cov.shape != (G, 3, 3):
+        raise ShapeError(f"velocity (G, 3) and covariance (G, 3, 3) expected, got {vel.shape} and {cov.shape}")
+    usable = np.ascontiguousarray(np.broadcast_to(np.asarray(valid, dtype=bool), (G,)))
+    if isinstance(half, bool) or int(half) != half or int(half) < 0:
+        raise ParameterError(f"half = {half!r} must be an integer >= 0 (gates)")
+    sp = np.zeros((G, 3, 3))
+    have = np.zeros(G, dtype=np.bool_)
+    if split is not None:
+        rkm, rk, f_mean, kf, f0, loupas = split
+        rkm = np.ascontiguousarray(rkm, dtype=np.complex128)
+        rk = np.ascontiguousarray(rk, dtype=np.complex128)
+        fm = np.ascontiguousarray(np.broadcast_to(f_mean, rk.shape), dtype=np.float64)
+        rw = np.ascontiguousarray(np.broadcast_to(rows, rk.shape + (3,)), dtype=np.float64)
+        vr = np.ascontiguousarray(np.broadcast_to(var, rk.shape), dtype=np.float64)
+        cv = np.ascontiguousarray(np.broadcast_to(channel_valid, rk.shape), dtype=np.bool_)
+        if rkm.ndim != 3 or rkm.shape[:2] != (G, rk.shape[1]) or rk.shape[0] != G:
+            raise ShapeError(f"rkm (G, I, M) and rk (G, I) expected for G = {G}, got {rkm.shape} and {rk.shape}")
+        for g in range(G):
+            if usable[g]:
+                have[g] = _cv.split_gate_covariance(rkm[g], rk[g], fm[g], vr[g], cv[g], rw[g], cov[g], float(kf),
+                                                    float(f0), bool(loupas), sp[g])
+    out = np.empty_like(cov)
+    _cv.calibrate_line(vel, cov, sp, have, usable, int(half), out, *_cv.line_work(G))
+    return out
+
+
 def process_line(rf, line: MeasurementLine, *, prf=None, c, fs, t0=0.0, pulse_times=None,
                  clutter="regression", cutoff=None, clutter_order=None, estimator="loupas", lag=1,
                  dealias=None, max_fold=2, min_coherence=0.5, max_condition=100.0, backend="numba",
-                 geometry="volume", rows=None, check=True) -> LineResult:
+                 geometry="volume", rows=None, covariance="calibrated", check=True) -> LineResult:
     """Run the UVP chain on one RF ensemble of a measurement line.
 
     Parameters
@@ -721,6 +783,14 @@ def process_line(rf, line: MeasurementLine, *, prf=None, c, fs, t0=0.0, pulse_ti
     rows : (n_gates, n_rx, 3) array_like or (rows, centroids), optional
         Precomputed sensitivities (e.g. ``effective_rows(line, c, return_centroids=True)``
         reused over ensembles).
+    covariance : {"calibrated", "model"}
+        ``"model"``: the weighted least-squares ``(A^T W A)^+`` with independent channel errors
+        of the stated variances (2-3 x optimistic in std on simulated speckle, docs/uvp.md).
+        ``"calibrated"`` (default): that covariance recalibrated per gate against the scatter
+        of the fits of the two halves of each gate and of the second differences of the
+        vectors of neighbouring gates, pooled over +-2 gates
+        (:mod:`ultrasound._covariance`); ``axial_std`` and ``principal_std`` follow it. The
+        velocities are the same either way.
     check : bool
         Run :func:`check_configuration` first.
 
@@ -740,6 +810,8 @@ def process_line(rf, line: MeasurementLine, *, prf=None, c, fs, t0=0.0, pulse_ti
         raise ParameterError(f"estimator = {estimator!r}; choose 'kasai' or 'loupas'")
     if dealias not in (None, "staggered", "eam"):
         raise ParameterError(f"dealias = {dealias!r}; choose None, 'staggered' or 'eam'")
+    if covariance not in ("calibrated", "model"):
+        raise ParameterError(f"covariance = {covariance!r}; choose 'calibrated' or 'model'")
     times = None
     if dealias == "staggered":
         if pulse_times is None:
@@ -818,6 +890,7 @@ def process_line(rf, line: MeasurementLine, *, prf=None, c, fs, t0=0.0, pulse_ti
         if estimator == "loupas":
             var_fd = var_fd * (f0 / f_mean) ** 2
     elif dealias == "staggered":
+        rkm = None
         est = _doppler.staggered_autocorrelation(core, t1=t1, t2=t2, f0=f0, c=c, axis=-1, average=-2)
         fd = -2.0 * f0 * est.velocity / c
         r0 = est.power
@@ -826,6 +899,7 @@ def process_line(rf, line: MeasurementLine, *, prf=None, c, fs, t0=0.0, pulse_ti
         rho = _doppler.coherence(r0, ra)
         var_fd = _estimate_var(rho, i_a.size * M / 2.0, 1.0 / t1, 1)
     else:  # eam
+        rkm = None
         est = _doppler.extended_autocorrelation(iq, prf=prf_eff, f0=f0, c=c, fs=f0, lag=k, max_fold=max_fold,
                                                 axis=-1, fast_axis=-2, margin=margin)
         fd = -2.0 * f0 * est.velocity / c
@@ -849,16 +923,20 @@ def process_line(rf, line: MeasurementLine, *, prf=None, c, fs, t0=0.0, pulse_ti
     fit = solve(fd, var_fd, rows, max_condition=max_condition, valid=ch_valid)
     u = line.direction
     axial = fit.velocity @ u
-    axial_std = np.sqrt(np.maximum(np.einsum("i,gij,j->g", u, fit.covariance, u), 0.0))
     valid = ch_valid.sum(axis=1) >= min(2, I)
     rows_b = np.broadcast_to(np.asarray(rows, dtype=np.float64), (G, I, 3))
+    cov = fit.covariance
+    if covariance == "calibrated":
+        split = None if rkm is None else (rkm, rk, f_mean, prf_eff / (2.0 * math.pi * k), f0, estimator == "loupas")
+        cov = calibrated_covariance(fit.velocity, cov, valid, rows_b, var_fd, ch_valid, split)
+    axial_std = np.sqrt(np.maximum(np.einsum("i,gij,j->g", u, cov, u), 0.0))
     ng = np.einsum("gi,gik,gil->gkl", ch_valid.astype(np.float64), rows_b, rows_b)
     _, evec = np.linalg.eigh(ng)
     pdir = evec[..., :, -1]
     pdir = pdir * np.where(pdir @ u < 0, -1.0, 1.0)[:, None]
     princ = np.einsum("gk,gk->g", fit.velocity, pdir)
-    princ_std = np.sqrt(np.maximum(np.einsum("gi,gij,gj->g", pdir, fit.covariance, pdir), 0.0))
-    return LineResult(line.positions, fd, var_fd, r0, rho, ch_valid, fit.velocity, fit.covariance,
+    princ_std = np.sqrt(np.maximum(np.einsum("gi,gij,gj->g", pdir, cov, pdir), 0.0))
+    return LineResult(line.positions, fd, var_fd, r0, rho, ch_valid, fit.velocity, cov,
                       fit.condition, fit.flagged, valid, axial, axial_std, u, f_mean, pdir, princ, princ_std,
                       np.asarray(centroids, dtype=np.float64))
 
