@@ -115,7 +115,7 @@ def dense_3d():
 def test_3d_uniform_flow_with_a_dense_dual_plane_probe(dense_3d):
     """Met with both sub-arrays receiving: measured magnitude 2.0 %, direction 1.8 deg RMS (seed 1; seeds 2
     and 3: 1.3 % / 2.1 deg and 2.5 % / 2.9 deg), conditioning 18-28, the out-of-plane z component within
-    6 % at every gate (std 0.7 mm/s of 43 mm/s)."""
+    6 % at every gate (calibrated std 1.4-3.5 mm/s of 43 mm/s; the model covariance said 0.7)."""
     line3, _, ens = dense_3d
     assert np.all(np.degrees(angle_spread(line3.e_rx())) >= 10.0)         # where the issue's bound applies
     res = process_line(ens.rf, line3, prf=PRF, c=C, fs=FS)
@@ -127,7 +127,7 @@ def test_3d_uniform_flow_with_a_dense_dual_plane_probe(dense_3d):
     assert np.all(np.abs(res.velocity[:, 2] / V3[2] - 1) <= 0.08)          # all three components
     assert np.all(np.abs(res.velocity[:, 0] / V3[0] - 1) <= 0.02)
     assert np.sqrt(np.mean((res.velocity[:, 1] / V3[1] - 1) ** 2)) <= 0.10
-    assert np.all(np.sqrt(res.covariance[:, 2, 2]) < 0.05 * V3[2])
+    assert np.all(np.sqrt(res.covariance[:, 2, 2]) < 0.1 * V3[2])
 
 
 def test_2d_fit_of_the_same_data_cannot_see_the_out_of_plane_component(dense_3d):
@@ -151,7 +151,7 @@ def test_2d_fit_of_the_same_data_cannot_see_the_out_of_plane_component(dense_3d)
 
 def test_seed_probe_with_both_subarrays_is_flagged_not_silently_wrong():
     """The seed sensor, upper sub-array transmitting, 14 channels, gates 30-44 mm: the lower elements add
-    z (gate mean within 1 %, std 2.7 mm/s), but y stays the seed's lost lateral component, so the
+    z (gate mean within 1 %, calibrated std 4-8 mm/s), but y stays the seed's lost lateral component, so the
     conditioning figure is 430-900 (462-900 plane wave, 432-767 focused; one plane: 315-648) and every gate
     is flagged. The point-gate rows look well conditioned (17-21) and give y = 0 and z 14 % low."""
     box = ([0.022, -0.03, ZU - 0.0015], [0.054, 0.03, ZU + 0.0015])
@@ -166,7 +166,7 @@ def test_seed_probe_with_both_subarrays_is_flagged_not_silently_wrong():
         assert np.all(res.condition > one.condition)                    # the 3-D fit is no better conditioned
         sd = np.sqrt(np.diagonal(res.covariance, axis1=1, axis2=2))
         assert np.all(sd[:, 1] > 20 * sd[:, 2])                          # what is lost is y, not z
-        assert abs(np.mean(res.velocity[:, 2]) / V3[2] - 1) <= 0.05 and np.all(sd[:, 2] < 0.1 * V3[2])
+        assert abs(np.mean(res.velocity[:, 2]) / V3[2] - 1) <= 0.05 and np.all(sd[:, 2] < 0.25 * V3[2])
         assert np.sqrt(np.mean((res.principal / (res.principal_direction @ V3) - 1) ** 2)) <= 0.02
         pt = process_line(ens.rf, line, prf=PRF, c=C, fs=FS, geometry="point")
         assert not pt.flagged.any()                                      # well conditioned on paper ...
@@ -179,8 +179,9 @@ def test_seed_probe_lower_transmit_upper_receivers_is_conditioned_but_loose():
     (their y spread is not collapsed by the volume, which spreads along z) and 17 mm off its origin along
     z (a bistatic lever on the lower array's lateral z), so the seed gets a 3-D fit with conditioning
     22-32 at 35-55 mm, not flagged. Measured (2 seeds, plane and focused): x within 1 %, gate means of
-    y 17.1-19.6 and z 25.6-28.3 mm/s (truth 20, 30), per-gate errors 1.5-3 x the stated std: the
-    volume model is approximate for this wide shell (docs/uvp.md)."""
+    y 17.1-19.6 and z 25.6-28.3 mm/s (truth 20, 30), per-gate errors 1.5-3 x the model std (A^T W A)^+:
+    the volume model is approximate for this wide shell (docs/uvp.md). The calibrated covariance covers
+    it (z RMS error 0.74 x its median calibrated std for this seed, 1.5 x the model's)."""
     v = np.array([0.05, 0.02, 0.03])
     z = SEED.lower.origin[2]
     line = seed_line(tx=SEED.lower, first_gate=0.035, n_gates=11, receivers=SEED)
@@ -193,7 +194,11 @@ def test_seed_probe_lower_transmit_upper_receivers_is_conditioned_but_loose():
     mean = res.velocity.mean(axis=0)
     assert abs(mean[1] / v[1] - 1) <= 0.2 and abs(mean[2] / v[2] - 1) <= 0.15
     sd = np.sqrt(np.diagonal(res.covariance, axis1=1, axis2=2))
-    assert np.sqrt(np.mean((res.velocity - v) ** 2, axis=0))[2] > np.median(sd[:, 2])   # looser than claimed
+    model = process_line(ens.rf, line, prf=PRF, c=C, fs=FS, covariance="model")
+    sd_model = np.sqrt(np.diagonal(model.covariance, axis1=1, axis2=2))
+    z_rms = np.sqrt(np.mean((res.velocity - v) ** 2, axis=0))[2]
+    assert z_rms > 1.2 * np.median(sd_model[:, 2])                    # looser than the model claims ...
+    assert z_rms < 1.5 * np.median(sd[:, 2])                          # ... within what the calibration says
 
 
 def test_backends_agree_on_14_channels():

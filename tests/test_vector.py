@@ -138,15 +138,19 @@ def vector_errors(fit_v, true_v):
     return float(np.sqrt(np.mean(mag**2))), float(np.sqrt(np.mean(ang**2)))
 
 
-def dense_run(array, field, n_pulses, seed, apodization=None):
-    """6 gates of 3 mm at 29-44 mm, transmit focused at 37 mm, every element receiving its own gate."""
+def dense_run(array, field, n_pulses, seed, apodization=None, model=False):
+    """6 gates of 3 mm at 29-44 mm, transmit focused at 37 mm, every element receiving its own gate.
+    With ``model``, also the same ensemble processed with ``covariance="model"``."""
     line = MeasurementLine(array, first_gate=0.029, gate_spacing=3e-3, gate_length=3e-3, n_gates=6,
                            focus_range=0.037, apodization=apodization)
     box = ([0.021, -0.03, ZU - 0.0015], [0.055, 0.03, ZU + 0.0015])
     ens = ensemble(array, field, n_pulses=n_pulses, prf=PRF, c=C, fs=FS, n_samples=1250, region=box, density=2e8,
                    rng=seed, snr_db=20, focus_range=0.037, apodization=apodization)
-    res = process_line(ens.rf, line, prf=PRF, c=C, fs=FS, rows=effective_rows(line, C, return_centroids=True))
+    rows = effective_rows(line, C, return_centroids=True)
+    res = process_line(ens.rf, line, prf=PRF, c=C, fs=FS, rows=rows)
     assert np.all(np.degrees(angle_spread(line.e_rx())) >= 10.0)   # where the issue's bound applies
+    if model:
+        return line, res, process_line(ens.rf, line, prf=PRF, c=C, fs=FS, rows=rows, covariance="model")
     return line, res
 
 
@@ -213,13 +217,17 @@ def test_vector_limit_of_a_short_untapered_pulse_in_rotation_is_pinned():
     """The same dense probe with the short pulse (60 % bandwidth) and no taper fails in the rotation: the
     aperture's edge waves put each receiver's volume elsewhere, so the along-beam shear dV_x/dy = -omega
     leaks into the across-array slope (a pure shear with no lateral flow reads 10-70 mm/s lateral).
-    Measured: direction 19 deg RMS at 64 pulses (15 deg at 128), far outside the stated covariance;
-    the along-beam component stays within 2 %."""
+    Measured: direction 19 deg RMS at 64 pulses (15 deg at 128), far outside the model covariance
+    (A^T W A)^+; the along-beam component stays within 2 %. The leak varies from gate to gate, so the
+    calibrated covariance (docs/uvp.md, covariance calibration) sees much of it in the neighbouring-gate
+    scatter: measured lateral error 1.9 x its calibrated std (12 x the model std's)."""
     field = rotation()
-    line, res = dense_run(DENSE, field, 64, 3)
+    line, res, res_model = dense_run(DENSE, field, 64, 3, model=True)
     truth = field(res.positions)
     assert np.sqrt(np.mean((res.axial / (truth @ line.direction) - 1) ** 2)) <= 0.02
     mag, ang = vector_errors(res.velocity, truth)
     assert 10.0 <= ang <= 30.0 and mag <= 0.12
-    lat_err = np.abs(res.velocity[:, 1] - truth[:, 1])
-    assert np.sqrt(np.mean(lat_err**2)) > 5 * np.sqrt(np.mean(res.covariance[:, 1, 1]))
+    assert np.array_equal(res.velocity, res_model.velocity)          # only the covariance differs
+    lat_rms = np.sqrt(np.mean((res.velocity[:, 1] - truth[:, 1]) ** 2))
+    assert lat_rms > 5 * np.sqrt(np.mean(res_model.covariance[:, 1, 1]))
+    assert lat_rms < 3 * np.sqrt(np.mean(res.covariance[:, 1, 1]))
