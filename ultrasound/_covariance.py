@@ -43,7 +43,8 @@ import math
 import numba as nb
 import numpy as np
 
-__all__ = ["split_gate_covariance", "calibrate_line", "line_work", "line_stds", "eig_sym3"]
+__all__ = ["split_gate_covariance", "calibrate_line", "calibrate_prepare", "calibrate_finish", "line_work",
+           "line_stds", "eig_sym3"]
 
 
 @nb.njit(cache=True)
@@ -98,7 +99,7 @@ def eig_sym3(a, lam, vec, m):
                     vec[k, j + 1] = t
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def _psd_roots(a, root, inv_root, lam, vec, m):
     """``root = a^1/2`` and ``inv_root = (a^+)^1/2`` of a symmetric PSD 3 x 3 (eigenvalues below
     1e-9 of the largest count as zero: the directions the fit does not see)."""
@@ -126,7 +127,9 @@ def split_gate_covariance(rkm, rk, f_mean, var, valid, rows, cov, kf, f0, loupas
         Lag-``k`` correlation of each receiver's sub-samples (as ``process_line`` and the fused
         kernel accumulate it; any common scale).
     rk : (I,) complex
-        The gate's lag-``k`` correlation (the mean of ``rkm`` over sub-samples, any common scale).
+        The gate's lag-``k`` correlation (the mean of ``rkm`` over sub-samples). Not needed by the
+        arithmetic (the half-gate phase difference ``arg(z_A conj(z_B))`` is relative already);
+        kept in the signature so that callers pass the gate's full correlation set.
     f_mean : (I,) float
         Mean RF frequency of the echoes, Hz (Loupas; ignored unless ``loupas``).
     var : (I,) float
@@ -167,10 +170,8 @@ def split_gate_covariance(rkm, rk, f_mean, var, valid, rows, cov, kf, f0, loupas
             za += rkm[i, m]
         for m in range(h, m_n):
             zb += rkm[i, m]
-        zc = rk[i].conjugate()
-        pa = za * zc
-        pb = zb * zc
-        dphi = math.atan2(pa.imag, pa.real) - math.atan2(pb.imag, pb.real)   # both relative to the gate
+        p = za * zb.conjugate()
+        dphi = math.atan2(p.imag, p.real)                                   # phase of half A - half B
         s = kf
         if loupas:
             fm = f_mean[i]
@@ -207,7 +208,7 @@ def line_work(n_gates):
             np.empty(g, dtype=np.bool_), np.empty((8, 3, 3)))
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def _whiten(w, a, out):
     # out = w a w^T (w symmetric)
     for r in range(3):
@@ -217,6 +218,92 @@ def _whiten(w, a, out):
                 for l_ in range(3):
                     s += w[r, k] * a[k, l_] * w[c, l_]
             out[r, c] = s
+
+
+@nb.njit(cache=True, inline="always")
+def calibrate_prepare(g, vel, cov, split, have_split, usable, root, inv_root, k_split, k_diff, have_diff, ws):
+    """First pass of :func:`calibrate_line` for gate ``g`` (independent between gates: may run in
+    parallel, one ``ws`` (8, 3, 3) per thread): the roots of ``cov[g]``, the whitened split estimate
+    ``k_split[g]`` and the whitened outer product of the second difference centred on ``g``."""
+    g_n = vel.shape[0]
+    lam = ws[0, 0]
+    vec = ws[1]
+    m = ws[2]
+    sd = ws[3]
+    wd = ws[4]
+    dummy = ws[5]
+    _psd_roots(cov[g], root[g], inv_root[g], lam, vec, m)
+    if usable[g] and have_split[g]:
+        _whiten(inv_root[g], split[g], k_split[g])
+    have_diff[g] = False
+    if 0 < g < g_n - 1 and usable[g - 1] and usable[g] and usable[g + 1]:
+        for r in range(3):
+            for c in range(3):
+                sd[r, c] = cov[g - 1, r, c] + 4.0 * cov[g, r, c] + cov[g + 1, r, c]
+        _psd_roots(sd, dummy, wd, lam, vec, m)
+        for r in range(3):
+            s = 0.0
+            for c in range(3):
+                s += wd[r, c] * (vel[g - 1, c] - 2.0 * vel[g, c] + vel[g + 1, c])
+            lam[r] = s
+        for r in range(3):
+            for c in range(3):
+                k_diff[g, r, c] = lam[r] * lam[c]
+        have_diff[g] = True
+
+
+@nb.njit(cache=True, inline="always")
+def calibrate_finish(g, cov, have_split, usable, half, out, root, k_split, k_diff, have_diff, ws):
+    """Second pass of :func:`calibrate_line` for gate ``g`` (after :func:`calibrate_prepare` of every
+    gate; independent between gates): pool over ``g - half .. g + half`` and write ``out[g]``."""
+    g_n = cov.shape[0]
+    if not usable[g]:
+        out[g] = cov[g]
+        return
+    lam = ws[0, 0]
+    vec = ws[1]
+    m = ws[2]
+    sd = ws[3]
+    kb = ws[6]
+    kd = ws[7]
+    nb_ = 0
+    nd_ = 0
+    for r in range(3):
+        for c in range(3):
+            kb[r, c] = 0.0
+            kd[r, c] = 0.0
+    for j in range(max(0, g - half), min(g_n, g + half + 1)):
+        if usable[j] and have_split[j]:
+            nb_ += 1
+            for r in range(3):
+                for c in range(3):
+                    kb[r, c] += k_split[j, r, c]
+        if have_diff[j]:
+            nd_ += 1
+            for r in range(3):
+                for c in range(3):
+                    kd[r, c] += k_diff[j, r, c]
+    if nb_ == 0 and nd_ == 0:
+        out[g] = cov[g]
+        return
+    for r in range(3):
+        for c in range(3):
+            kb[r, c] = kb[r, c] / nb_ if nb_ > 0 else 0.0
+            kd[r, c] = kd[r, c] / nd_ if nd_ > 0 else 0.0
+    if nd_ > 0:
+        # K = K_split + pos(K_diff - K_split): covers both
+        for r in range(3):
+            for c in range(3):
+                m[r, c] = kd[r, c] - kb[r, c]
+        eig_sym3(m, lam, vec, sd)
+        for r in range(3):
+            for c in range(3):
+                s = 0.0
+                for k in range(3):
+                    if lam[k] > 0:
+                        s += vec[r, k] * lam[k] * vec[c, k]
+                kb[r, c] += s
+    _whiten(root[g], kb, out[g])
 
 
 @nb.njit(cache=True)
@@ -245,78 +332,14 @@ def calibrate_line(vel, cov, split, have_split, usable, half, out, root, inv_roo
     Notes
     -----
     Where a gate's window has neither a split estimate nor a second difference, ``out = cov``.
+    The two loops are :func:`calibrate_prepare` and :func:`calibrate_finish` over the gates; a
+    parallel caller may run each loop in ``prange`` with one ``ws`` per thread.
     """
     g_n = vel.shape[0]
-    lam = ws[0, 0]
-    vec = ws[1]
-    m = ws[2]
-    sd = ws[3]
-    wd = ws[4]
-    dummy = ws[5]
-    kb = ws[6]
-    kd = ws[7]
     for g in range(g_n):
-        _psd_roots(cov[g], root[g], inv_root[g], lam, vec, m)
-        if usable[g] and have_split[g]:
-            _whiten(inv_root[g], split[g], k_split[g])
-        # second difference centred on g, whitened by its stated covariance
-        have_diff[g] = False
-        if 0 < g < g_n - 1 and usable[g - 1] and usable[g] and usable[g + 1]:
-            for r in range(3):
-                for c in range(3):
-                    sd[r, c] = cov[g - 1, r, c] + 4.0 * cov[g, r, c] + cov[g + 1, r, c]
-            _psd_roots(sd, dummy, wd, lam, vec, m)
-            for r in range(3):
-                s = 0.0
-                for c in range(3):
-                    s += wd[r, c] * (vel[g - 1, c] - 2.0 * vel[g, c] + vel[g + 1, c])
-                lam[r] = s
-            for r in range(3):
-                for c in range(3):
-                    k_diff[g, r, c] = lam[r] * lam[c]
-            have_diff[g] = True
+        calibrate_prepare(g, vel, cov, split, have_split, usable, root, inv_root, k_split, k_diff, have_diff, ws)
     for g in range(g_n):
-        if not usable[g]:
-            out[g] = cov[g]
-            continue
-        nb_ = 0
-        nd_ = 0
-        for r in range(3):
-            for c in range(3):
-                kb[r, c] = 0.0
-                kd[r, c] = 0.0
-        for j in range(max(0, g - half), min(g_n, g + half + 1)):
-            if usable[j] and have_split[j]:
-                nb_ += 1
-                for r in range(3):
-                    for c in range(3):
-                        kb[r, c] += k_split[j, r, c]
-            if have_diff[j]:
-                nd_ += 1
-                for r in range(3):
-                    for c in range(3):
-                        kd[r, c] += k_diff[j, r, c]
-        if nb_ == 0 and nd_ == 0:
-            out[g] = cov[g]
-            continue
-        for r in range(3):
-            for c in range(3):
-                kb[r, c] = kb[r, c] / nb_ if nb_ > 0 else 0.0
-                kd[r, c] = kd[r, c] / nd_ if nd_ > 0 else 0.0
-        if nd_ > 0:
-            # K = K_split + pos(K_diff - K_split): covers both
-            for r in range(3):
-                for c in range(3):
-                    m[r, c] = kd[r, c] - kb[r, c]
-            eig_sym3(m, lam, vec, sd)
-            for r in range(3):
-                for c in range(3):
-                    s = 0.0
-                    for k in range(3):
-                        if lam[k] > 0:
-                            s += vec[r, k] * lam[k] * vec[c, k]
-                    kb[r, c] += s
-        _whiten(root[g], kb, out[g])
+        calibrate_finish(g, cov, have_split, usable, half, out, root, k_split, k_diff, have_diff, ws)
 
 
 @nb.njit(cache=True)
