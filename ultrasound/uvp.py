@@ -13,7 +13,9 @@ both sub-arrays, which makes the vector fit 3-D)::
       -> Kasai / Loupas / staggered-PRT / extended autocorrelation per (gate, receiver),
          R averaged over the gate's sub-samples
       -> validity (coherence |R(k)| / R(0) >= min_coherence) per channel
-      -> weighted least-squares vector per gate (:func:`ultrasound.vector.reconstruct`)
+      -> weighted least-squares vector per gate (:func:`ultrasound.vector.reconstruct`), its
+         covariance recalibrated against the scatter of half-gate fits and of neighbouring
+         gates (:func:`calibrated_covariance`, :mod:`ultrasound._covariance`)
 
 Velocities: sensor frame, m/s; ``axial`` is the along-beam component, positive away
 from the probe.
