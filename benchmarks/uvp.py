@@ -2,7 +2,10 @@
 
 Chain per ensemble: gated quadrature demodulation of the RF, regression wall filter
 (order 2), Loupas 2D autocorrelation, validity and the weighted least-squares vector fit
-with covariance. Three implementations, timed in the same run on the same data:
+with covariance, recalibrated per gate (``covariance="calibrated"``, the default; also
+timed with ``"model"``, the uncalibrated ``(A^T W A)^+``). Input: echoes of tracer
+particles in a uniform flow simulated at SNR 20 dB and quantised to int16, so every gate is
+valid and fitted. Three implementations, timed in the same run on the same data:
 
 * ``fused``: :class:`ultrasound.uvp.LineProcessor` (numba), set up once per line, called
   on int16 RF as the acquisition device delivers it (and on float32), on all numba
@@ -80,6 +83,8 @@ def main(argv=None):
     fused = LineProcessor(line, n_samples=n_samples, n_pulses=N_PULSES, rows=rows, **kw)
     t_setup = time.perf_counter() - t
     ref = LineProcessor(line, n_samples=n_samples, n_pulses=N_PULSES, rows=rows, backend="numpy", **kw)
+    model = LineProcessor(line, n_samples=n_samples, n_pulses=N_PULSES, rows=rows, covariance="model", **kw)
+    model(rf16)
     a, b = fused(rf16), ref(rf16)                                   # JIT warm-up / cache load + agreement
     fused(rf32)
     process_line(rf32, line, backend="numba", rows=rows, **kw)
@@ -92,6 +97,7 @@ def main(argv=None):
     realtime = N_PULSES / PRF
     best_f16, med_f16 = timed(lambda: fused(rf16), args.repeat)
     best_f32, med_f32 = timed(lambda: fused(rf32), args.repeat)
+    best_m16, med_m16 = timed(lambda: model(rf16), args.repeat)
     n_threads = numba.get_num_threads()
     numba.set_num_threads(1)
     best_f1, med_f1 = timed(lambda: fused(rf16), args.repeat)
@@ -108,6 +114,8 @@ def main(argv=None):
         "rf_samples_per_pulse": n_samples, "rf_samples_read_per_pulse": hi - lo, "real_time_s": realtime,
         "fused_int16_best_s": best_f16, "fused_int16_median_s": med_f16,
         "fused_float32_best_s": best_f32, "fused_float32_median_s": med_f32,
+        "fused_int16_model_covariance_best_s": best_m16, "fused_int16_model_covariance_median_s": med_m16,
+        "real_time_factor_fused_int16_model_covariance": realtime / med_m16,
         "fused_int16_1thread_best_s": best_f1, "fused_int16_1thread_median_s": med_f1,
         "process_line_numba_best_s": best_pl, "process_line_numba_median_s": med_pl,
         "numpy_best_s": best_np, "numpy_median_s": med_np,
@@ -131,6 +139,8 @@ def main(argv=None):
     print(f"  fused int16   : {med_f16 * 1e3:8.3f} ms  -> {realtime / med_f16:7.1f} x real time "
           f"(best {realtime / best_f16:.1f} x; {n_threads} numba threads, {numba.threading_layer()})")
     print(f"  fused float32 : {med_f32 * 1e3:8.3f} ms  -> {realtime / med_f32:7.1f} x real time")
+    print(f"  fused int16, covariance='model' (no calibration): {med_m16 * 1e3:8.3f} ms  -> "
+          f"{realtime / med_m16:7.1f} x real time (best {realtime / best_m16:.1f} x)")
     print(f"  fused int16, 1 thread: {med_f1 * 1e3:8.3f} ms  -> {realtime / med_f1:7.1f} x real time "
           f"(best {realtime / best_f1:.1f} x)")
     print(f"  process_line  : {med_pl * 1e3:8.3f} ms  -> {realtime / med_pl:7.1f} x real time (numba)")

@@ -43,8 +43,8 @@ import math
 import numba as nb
 import numpy as np
 
-__all__ = ["split_gate_covariance", "calibrate_line", "calibrate_prepare", "calibrate_finish", "line_work",
-           "line_stds", "eig_sym3"]
+__all__ = ["split_gate_covariance", "calibrate_line", "calibrate_prepare", "prepare_gate", "prepare_difference",
+           "calibrate_finish", "line_work", "line_stds", "eig_sym3"]
 
 
 @nb.njit(cache=True)
@@ -105,16 +105,24 @@ def _psd_roots(a, root, inv_root, lam, vec, m):
     1e-9 of the largest count as zero: the directions the fit does not see)."""
     eig_sym3(a, lam, vec, m)
     lmax = max(lam[2], 0.0)
+    s0 = s1 = s2 = 0.0                                   # sqrt of the seen eigenvalues, 0 elsewhere
+    i0 = i1 = i2 = 0.0
+    if lmax > 0 and lam[0] > 1e-9 * lmax:
+        s0 = math.sqrt(lam[0])
+        i0 = 1.0 / s0
+    if lmax > 0 and lam[1] > 1e-9 * lmax:
+        s1 = math.sqrt(lam[1])
+        i1 = 1.0 / s1
+    if lmax > 0 and lam[2] > 1e-9 * lmax:
+        s2 = math.sqrt(lam[2])
+        i2 = 1.0 / s2
     for r in range(3):
         for c in range(3):
-            s = 0.0
-            si = 0.0
-            for k in range(3):
-                if lmax > 0 and lam[k] > 1e-9 * lmax:
-                    s += vec[r, k] * math.sqrt(lam[k]) * vec[c, k]
-                    si += vec[r, k] * vec[c, k] / math.sqrt(lam[k])
-            root[r, c] = s
-            inv_root[r, c] = si
+            p0 = vec[r, 0] * vec[c, 0]
+            p1 = vec[r, 1] * vec[c, 1]
+            p2 = vec[r, 2] * vec[c, 2]
+            root[r, c] = p0 * s0 + p1 * s1 + p2 * s2
+            inv_root[r, c] = p0 * i0 + p1 * i1 + p2 * i2
 
 
 @nb.njit(cache=True)
@@ -210,21 +218,36 @@ def line_work(n_gates):
 
 @nb.njit(cache=True, inline="always")
 def _whiten(w, a, out):
-    # out = w a w^T (w symmetric)
+    # out = w a w^T (w symmetric), as two 3 x 3 products (54 multiply-adds, not 729)
+    t00 = a[0, 0] * w[0, 0] + a[0, 1] * w[0, 1] + a[0, 2] * w[0, 2]          # t = a w^T
+    t01 = a[0, 0] * w[1, 0] + a[0, 1] * w[1, 1] + a[0, 2] * w[1, 2]
+    t02 = a[0, 0] * w[2, 0] + a[0, 1] * w[2, 1] + a[0, 2] * w[2, 2]
+    t10 = a[1, 0] * w[0, 0] + a[1, 1] * w[0, 1] + a[1, 2] * w[0, 2]
+    t11 = a[1, 0] * w[1, 0] + a[1, 1] * w[1, 1] + a[1, 2] * w[1, 2]
+    t12 = a[1, 0] * w[2, 0] + a[1, 1] * w[2, 1] + a[1, 2] * w[2, 2]
+    t20 = a[2, 0] * w[0, 0] + a[2, 1] * w[0, 1] + a[2, 2] * w[0, 2]
+    t21 = a[2, 0] * w[1, 0] + a[2, 1] * w[1, 1] + a[2, 2] * w[1, 2]
+    t22 = a[2, 0] * w[2, 0] + a[2, 1] * w[2, 1] + a[2, 2] * w[2, 2]
     for r in range(3):
-        for c in range(3):
-            s = 0.0
-            for k in range(3):
-                for l_ in range(3):
-                    s += w[r, k] * a[k, l_] * w[c, l_]
-            out[r, c] = s
+        out[r, 0] = w[r, 0] * t00 + w[r, 1] * t10 + w[r, 2] * t20
+        out[r, 1] = w[r, 0] * t01 + w[r, 1] * t11 + w[r, 2] * t21
+        out[r, 2] = w[r, 0] * t02 + w[r, 1] * t12 + w[r, 2] * t22
 
 
 @nb.njit(cache=True, inline="always")
-def calibrate_prepare(g, vel, cov, split, have_split, usable, root, inv_root, k_split, k_diff, have_diff, ws):
-    """First pass of :func:`calibrate_line` for gate ``g`` (independent between gates: may run in
-    parallel, one ``ws`` (8, 3, 3) per thread): the roots of ``cov[g]``, the whitened split estimate
-    ``k_split[g]`` and the whitened outer product of the second difference centred on ``g``."""
+def prepare_gate(g, cov, split, have_split, usable, root, inv_root, k_split, ws):
+    """The part of :func:`calibrate_prepare` that needs gate ``g`` only: the roots of ``cov[g]`` and
+    the whitened split estimate ``k_split[g]``."""
+    _psd_roots(cov[g], root[g], inv_root[g], ws[0, 0], ws[1], ws[2])
+    if usable[g] and have_split[g]:
+        _whiten(inv_root[g], split[g], k_split[g])
+
+
+@nb.njit(cache=True, inline="always")
+def prepare_difference(g, vel, cov, usable, k_diff, have_diff, ws, d_off=0):
+    """The part of :func:`calibrate_prepare` that needs the neighbours: the whitened outer product of
+    the second difference centred on gate ``g``, into ``k_diff[g - d_off]``, ``have_diff[g - d_off]``
+    (``d_off``: a caller's local buffer starting at gate ``d_off``)."""
     g_n = vel.shape[0]
     lam = ws[0, 0]
     vec = ws[1]
@@ -232,10 +255,8 @@ def calibrate_prepare(g, vel, cov, split, have_split, usable, root, inv_root, k_
     sd = ws[3]
     wd = ws[4]
     dummy = ws[5]
-    _psd_roots(cov[g], root[g], inv_root[g], lam, vec, m)
-    if usable[g] and have_split[g]:
-        _whiten(inv_root[g], split[g], k_split[g])
-    have_diff[g] = False
+    j = g - d_off
+    have_diff[j] = False
     if 0 < g < g_n - 1 and usable[g - 1] and usable[g] and usable[g + 1]:
         for r in range(3):
             for c in range(3):
@@ -248,14 +269,25 @@ def calibrate_prepare(g, vel, cov, split, have_split, usable, root, inv_root, k_
             lam[r] = s
         for r in range(3):
             for c in range(3):
-                k_diff[g, r, c] = lam[r] * lam[c]
-        have_diff[g] = True
+                k_diff[j, r, c] = lam[r] * lam[c]
+        have_diff[j] = True
 
 
 @nb.njit(cache=True, inline="always")
-def calibrate_finish(g, cov, have_split, usable, half, out, root, k_split, k_diff, have_diff, ws):
+def calibrate_prepare(g, vel, cov, split, have_split, usable, root, inv_root, k_split, k_diff, have_diff, ws):
+    """First pass of :func:`calibrate_line` for gate ``g`` (independent between gates: may run in
+    parallel, one ``ws`` (8, 3, 3) per thread): the roots of ``cov[g]``, the whitened split estimate
+    ``k_split[g]`` and the whitened outer product of the second difference centred on ``g``
+    (:func:`prepare_gate`, then :func:`prepare_difference`)."""
+    prepare_gate(g, cov, split, have_split, usable, root, inv_root, k_split, ws)
+    prepare_difference(g, vel, cov, usable, k_diff, have_diff, ws)
+
+
+@nb.njit(cache=True, inline="always")
+def calibrate_finish(g, cov, have_split, usable, half, out, root, k_split, k_diff, have_diff, ws, d_off=0):
     """Second pass of :func:`calibrate_line` for gate ``g`` (after :func:`calibrate_prepare` of every
-    gate; independent between gates): pool over ``g - half .. g + half`` and write ``out[g]``."""
+    gate; independent between gates): pool over ``g - half .. g + half`` and write ``out[g]``.
+    ``k_diff``, ``have_diff`` are indexed ``gate - d_off`` (a caller's local buffer)."""
     g_n = cov.shape[0]
     if not usable[g]:
         out[g] = cov[g]
@@ -278,11 +310,11 @@ def calibrate_finish(g, cov, have_split, usable, half, out, root, k_split, k_dif
             for r in range(3):
                 for c in range(3):
                     kb[r, c] += k_split[j, r, c]
-        if have_diff[j]:
+        if have_diff[j - d_off]:
             nd_ += 1
             for r in range(3):
                 for c in range(3):
-                    kd[r, c] += k_diff[j, r, c]
+                    kd[r, c] += k_diff[j - d_off, r, c]
     if nb_ == 0 and nd_ == 0:
         out[g] = cov[g]
         return

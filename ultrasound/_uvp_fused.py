@@ -40,6 +40,8 @@ import math
 import numba as nb
 import numpy as np
 
+from ._covariance import calibrate_finish, prepare_difference, prepare_gate, split_gate_covariance
+
 _FM = {"contract", "reassoc", "nsz", "arcp", "afn"}
 
 
@@ -213,12 +215,16 @@ def block(b, rf, bounds, k_lo, k_hi, k0, m_n, step, l_n, ri, rv, ii, iv, qt, lag
 
 @nb.njit(parallel=True, cache=True, fastmath=_FM)
 def line(rf, bounds, k_lo, k_hi, k0, m_n, step, l_n, ri, rv, ii, iv, qt, lag, ph_r, ph_i, r0, rk, r10, rkm, r0m,
-         rows, lam_all, vec_all, u, prf, f0, loupas, m_eff, n_pairs, min_coh, max_cond, fd, var_fd, rho, f_mean, ch_valid, vel, cov,
-         cond, flagged, valid, axial, axial_std, pdir, princ, princ_std):
+         rows, lam_all, vec_all, u, prf, f0, loupas, m_eff, n_pairs, min_coh, max_cond, fd, var_fd, rho, f_mean,
+         ch_valid, vel, cov, cond, flagged, valid, axial, axial_std, pdir, princ, princ_std,
+         calib, half, split, have_split, root, inv_root, k_split, cov_cal):
     # rf (N, I, S) int16/float32; bounds (B + 1,) gate blocks; k_lo, k_hi (I, B) the grid points block b's
     # gates of receiver i use (window k starts at RF sample step * k, l_n samples long); k0 (I, G) the first
     # grid point of each gate; ri, rv / ii, iv (taps, offsets and float32 values) of Re W / Im W; qt (P, N)
-    # float32 orthonormal wall-filter basis (P may be 0); ph_r + 1j ph_i = exp(-2j pi f0 step / fs)
+    # float32 orthonormal wall-filter basis (P may be 0); ph_r + 1j ph_i = exp(-2j pi f0 step / fs).
+    # calib: recalibrate the covariances into cov_cal (ultrasound._covariance: the split-gate estimate per
+    # gate in the first parallel pass, the line passes in two more), axial_std / princ_std following them;
+    # split ... have_diff its work arrays
     n_bl = bounds.shape[0] - 1
     n_p = rf.shape[0]
     k_max = 0
@@ -258,9 +264,37 @@ def line(rf, bounds, k_lo, k_hi, k0, m_n, step, l_n, ri, rv, ii, iv, qt, lag, ph
         j1 = bounds[b + 1] * i_n
         channel_estimates(j0, j1, r0f, rkf, r10f, rkmf, r0mf, prf, lag, f0, loupas, m_eff, n_pairs, min_coh,
                           fdf, varf, rhof, fmf, okf, sp_a, sp_w)
+        kf = prf / (2.0 * math.pi * lag)
         for g in range(bounds[b], bounds[b + 1]):
             gate_fit(g, fd, var_fd, ch_valid, rows, lam_all, vec_all, u, max_cond, vel, cov, cond, flagged, valid,
                      axial, axial_std, pdir, princ, princ_std, nw, ng, rhs, lam, seen, vec, sub, inv, t_, em)
+            have_split[g] = False
+            if calib:
+                if valid[g]:
+                    have_split[g] = split_gate_covariance(rkm[g], rk[g], f_mean[g], var_fd[g], ch_valid[g],
+                                                          rows[g], cov[g], kf, f0, loupas, split[g])
+                prepare_gate(g, cov, split, have_split, valid, root, inv_root, k_split, ws)
+    if calib:                                        # the neighbours' part, then pool: one more parallel pass
+        for b in nb.prange(n_bl):
+            ws = np.empty((8, 3, 3))
+            g0 = bounds[b]
+            g1 = bounds[b + 1]
+            lo = max(0, g0 - half)                       # second differences this block's pools need (local)
+            hi = min(g_n, g1 + half)
+            kd = np.empty((hi - lo, 3, 3))
+            hd = np.empty(hi - lo, dtype=np.bool_)
+            for g in range(lo, hi):
+                prepare_difference(g, vel, cov, valid, kd, hd, ws, lo)
+            for g in range(g0, g1):
+                calibrate_finish(g, cov, have_split, valid, half, cov_cal, root, k_split, kd, hd, ws, lo)
+                va = 0.0
+                vp = 0.0
+                for a_ in range(3):
+                    for b_ in range(3):
+                        va += u[a_] * cov_cal[g, a_, b_] * u[b_]
+                        vp += pdir[g, a_] * cov_cal[g, a_, b_] * pdir[g, b_]
+                axial_std[g] = math.sqrt(max(va, 0.0))
+                princ_std[g] = math.sqrt(max(vp, 0.0))
 
 
 # Cephes atan rational approximation (relative error ~1e-16 on [0, 0.66] after reduction)

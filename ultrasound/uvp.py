@@ -1024,8 +1024,10 @@ class LineProcessor:
         Regression wall-filter cut-off (Hz); or ``clutter_order`` (default 0: mean removal).
     clutter : {"regression", "none"}
     estimator : {"loupas", "kasai"}
-    lag, min_coherence, max_condition, geometry, rows
-        As in :func:`process_line`.
+    lag, min_coherence, max_condition, geometry, rows, covariance
+        As in :func:`process_line` (``covariance="calibrated"``, the default, recalibrates
+        each gate's covariance against the scatter of its half-gate fits and of its
+        neighbours, :mod:`ultrasound._covariance`; ``"model"`` reports ``(A^T W A)^+``).
     backend : {"numba", "numpy"}
 
     Examples
@@ -1043,9 +1045,12 @@ class LineProcessor:
 
     def __init__(self, line: MeasurementLine, *, prf, c, fs, n_samples, n_pulses, t0=0.0, cutoff=None,
                  clutter="regression", clutter_order=None, estimator="loupas", lag=1, min_coherence=0.5,
-                 max_condition=100.0, geometry="volume", rows=None, backend="numba"):
+                 max_condition=100.0, geometry="volume", rows=None, covariance="calibrated", backend="numba"):
         if not isinstance(line, MeasurementLine):
             raise ParameterError(f"line must be a MeasurementLine, got {type(line).__name__}")
+        if covariance not in ("calibrated", "model"):
+            raise ParameterError(f"covariance = {covariance!r}; choose 'calibrated' or 'model'")
+        self.covariance = covariance
         if clutter not in ("regression", "none"):
             raise ParameterError(f"clutter = {clutter!r}; LineProcessor runs 'regression' or 'none' "
                                  f"(use process_line for 'iir')")
@@ -1089,7 +1094,7 @@ class LineProcessor:
         self._kw = dict(prf=self.prf, c=self.c, fs=self.fs, t0=self.t0, cutoff=cutoff, clutter=clutter,
                         clutter_order=self.clutter_order if clutter == "regression" else None,
                         estimator=estimator, lag=self.lag, min_coherence=self.min_coherence,
-                        max_condition=self.max_condition)
+                        max_condition=self.max_condition, covariance=covariance)
         n_sub = _n_sub(line, f0, self.c)
         start, length = _gate_starts(line, c=self.c, fs=self.fs, t0=self.t0, n_sub=n_sub)
         if start.min() < 0 or start.max() + length > self.n_samples:
@@ -1180,10 +1185,15 @@ class LineProcessor:
         if not x.flags.c_contiguous:
             x = np.ascontiguousarray(x)
         r0 = np.empty((G, I))
-        if self._scratch is None:                  # correlations, not returned: kept between calls
+        if self._scratch is None:                  # correlations and calibration work, not returned: kept
+            from ._covariance import line_work
+            root, inv_root, k_split = line_work(G)[:3]
             self._scratch = (np.empty((G, I), dtype=np.complex128), np.empty((G, I), dtype=np.complex128),
-                             np.empty((G, I, M), dtype=np.complex128), np.empty((G, I, M)))
-        rk, r10, rkm, r0m = self._scratch
+                             np.empty((G, I, M), dtype=np.complex128), np.empty((G, I, M)),
+                             np.empty((G, 3, 3)), np.empty(G, dtype=np.bool_), root, inv_root, k_split)
+        rk, r10, rkm, r0m = self._scratch[:4]
+        calib = self.covariance == "calibrated"
+        cov_cal = np.empty((G, 3, 3)) if calib else np.empty((1, 3, 3))
         fd = np.empty((G, I))
         var_fd = np.empty((G, I))
         rho = np.empty((G, I))
@@ -1206,7 +1216,10 @@ class LineProcessor:
             self._qt, self.lag, self._ph[0], self._ph[1], r0, rk, r10, rkm, r0m, self._rows, self._eig[0],
             self._eig[1], u, self.prf, self.f0,
             self.estimator == "loupas", self._m_eff, self._n_pairs, self.min_coherence, self.max_condition, fd,
-            var_fd, rho, f_mean, ch_valid, vel, cov, cond, flagged, valid, axial, axial_std, pdir, princ, princ_std)
+            var_fd, rho, f_mean, ch_valid, vel, cov, cond, flagged, valid, axial, axial_std, pdir, princ, princ_std,
+            calib, 2, *self._scratch[4:], cov_cal)
+        if calib:
+            cov = cov_cal
         if not np.isfinite(r0).all():
             g, i = np.argwhere(~np.isfinite(r0))[0]
             raise DataError(f"rf holds NaN or inf inside gate {g} of receiver {i} (samples "
