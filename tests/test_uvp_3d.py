@@ -15,6 +15,7 @@ from ultrasound.array import DualPlaneArray, LinearArray, load_probe, receive_su
 from ultrasound.simulate import Uniform, ensemble
 from ultrasound.uvp import LineProcessor, MeasurementLine, effective_rows, gate_iq, nyquist_velocity, process_line
 from ultrasound.vector import angle_spread
+from test_vector import vector_errors  # noqa: E402  (tests/ is on sys.path under pytest: one definition)
 
 C, FS, PRF = 1480.0, 16e6, 2e3
 SEED = load_probe("rhinous-dual-4mhz")
@@ -32,11 +33,6 @@ DENSE_DUAL = DualPlaneArray(LinearArray(**_DENSE_KW, origin=SEED.upper.origin, a
 HANN32 = tuple(np.hanning(34)[1:-1])
 
 
-def vector_errors(fit_v, true_v):
-    mag = np.linalg.norm(fit_v, axis=-1) / np.linalg.norm(true_v, axis=-1) - 1.0
-    cosang = np.sum(fit_v * true_v, -1) / np.linalg.norm(fit_v, axis=-1) / np.linalg.norm(true_v, axis=-1)
-    ang = np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
-    return float(np.sqrt(np.mean(mag**2))), float(np.sqrt(np.mean(ang**2)))
 
 
 def seed_line(tx=None, **kw):

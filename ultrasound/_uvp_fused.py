@@ -25,7 +25,8 @@ to finish and the chain has a single parallel region):
    (:func:`gate_fit`) the weighted least-squares vector with covariance, conditioning and
    principal direction: the arithmetic of :func:`ultrasound.uvp.process_line` and
    :func:`ultrasound.vector.solve`, with the eigen-decomposition of the all-valid geometry
-   computed once per line and a 3 x 3 Jacobi solver for gates with invalid channels.
+   computed once per line and the 3 x 3 Jacobi solver of :mod:`ultrasound._covariance` for gates
+   with invalid channels.
 
 Floating-point flags of the demodulation and correlation loops allow contraction and
 reassociation but not "no NaN / no inf", so a non-finite sample still reaches R(0), where
@@ -40,7 +41,7 @@ import math
 import numba as nb
 import numpy as np
 
-from ._covariance import calibrate_finish, prepare_difference, prepare_gate, split_gate_covariance
+from ._covariance import calibrate_finish, eig_sym3, prepare_difference, prepare_gate, split_gate_covariance
 
 _FM = {"contract", "reassoc", "nsz", "arcp", "afn"}
 
@@ -330,57 +331,6 @@ def atan2(y, x):
 
 
 @nb.njit(cache=True, fastmath=False)
-def eig3(a, lam, vec, m):
-    # cyclic Jacobi on a symmetric 3 x 3; lam ascending, vec columns; m (3, 3) scratch
-    m[:, :] = a
-    for r in range(3):
-        for c in range(3):
-            vec[r, c] = 1.0 if r == c else 0.0
-    scale = abs(m[0, 0]) + abs(m[1, 1]) + abs(m[2, 2]) + 1e-300
-    for _ in range(50):
-        off = abs(m[0, 1]) + abs(m[0, 2]) + abs(m[1, 2])
-        if off <= 1e-17 * scale:
-            break
-        for pq in range(3):
-            p = 0 if pq < 2 else 1
-            qq = 1 if pq == 0 else 2
-            apq = m[p, qq]
-            if apq == 0.0:
-                continue
-            th = (m[qq, qq] - m[p, p]) / (2.0 * apq)
-            t = (1.0 if th >= 0 else -1.0) / (abs(th) + math.sqrt(th * th + 1.0))
-            cs = 1.0 / math.sqrt(t * t + 1.0)
-            sn = t * cs
-            for k in range(3):                       # m <- m J
-                mkp = m[k, p]
-                mkq = m[k, qq]
-                m[k, p] = cs * mkp - sn * mkq
-                m[k, qq] = sn * mkp + cs * mkq
-            for k in range(3):                       # m <- J^T m
-                mpk = m[p, k]
-                mqk = m[qq, k]
-                m[p, k] = cs * mpk - sn * mqk
-                m[qq, k] = sn * mpk + cs * mqk
-            for k in range(3):
-                vkp = vec[k, p]
-                vkq = vec[k, qq]
-                vec[k, p] = cs * vkp - sn * vkq
-                vec[k, qq] = sn * vkp + cs * vkq
-    for k in range(3):
-        lam[k] = m[k, k]
-    for a_ in range(3):                              # sort ascending (3 elements)
-        for b_ in range(2 - a_):
-            if lam[b_] > lam[b_ + 1]:
-                t = lam[b_]
-                lam[b_] = lam[b_ + 1]
-                lam[b_ + 1] = t
-                for k in range(3):
-                    t = vec[k, b_]
-                    vec[k, b_] = vec[k, b_ + 1]
-                    vec[k, b_ + 1] = t
-
-
-@nb.njit(cache=True, fastmath=False)
 def channel_estimates(j0, j1, r0, rk, r10, rkm, r0m, prf, lag, f0, loupas, m_eff, n_pairs, min_coh,
                       fd, var_fd, rho, f_mean, ch_valid, acc, wsum):
     # channels j0..j1-1 of the flattened (gate, receiver) arrays: Kasai/Loupas frequency, variance, coherence,
@@ -459,7 +409,7 @@ def gate_fit(g, fd, var_fd, ch_valid, rows, lam_all, vec_all, u, max_cond, vel, 
             for l_ in range(3):
                 vec[k, l_] = vec_all[g, k, l_]
     else:
-        eig3(ng, lam, vec, em)
+        eig_sym3(ng, lam, vec, em)
     lmax = lam[2]
     n_dims = 0
     for k in range(3):
