@@ -44,7 +44,7 @@ import numba as nb
 import numpy as np
 
 __all__ = ["split_gate_covariance", "calibrate_line", "calibrate_prepare", "prepare_gate", "prepare_difference",
-           "calibrate_finish", "line_work", "line_stds", "eig_sym3"]
+           "calibrate_finish", "line_work", "gate_stds", "line_stds", "eig_sym3"]
 
 
 @nb.njit(cache=True)
@@ -374,15 +374,21 @@ def calibrate_line(vel, cov, split, have_split, usable, half, out, root, inv_roo
         calibrate_finish(g, cov, have_split, usable, half, out, root, k_split, k_diff, have_diff, ws)
 
 
+@nb.njit(cache=True, inline="always")
+def gate_stds(g, cov, u, pdir, axial_std, principal_std):
+    """``axial_std[g] = sqrt(u^T cov_g u)`` and ``principal_std[g] = sqrt(p_g^T cov_g p_g)`` (m/s)."""
+    va = 0.0
+    vp = 0.0
+    for a in range(3):
+        for b in range(3):
+            va += u[a] * cov[g, a, b] * u[b]
+            vp += pdir[g, a] * cov[g, a, b] * pdir[g, b]
+    axial_std[g] = math.sqrt(max(va, 0.0))
+    principal_std[g] = math.sqrt(max(vp, 0.0))
+
+
 @nb.njit(cache=True)
 def line_stds(cov, u, pdir, axial_std, principal_std):
-    """``axial_std[g] = sqrt(u^T cov_g u)`` and ``principal_std[g] = sqrt(p_g^T cov_g p_g)`` (m/s)."""
+    """:func:`gate_stds` of every gate."""
     for g in range(cov.shape[0]):
-        va = 0.0
-        vp = 0.0
-        for a in range(3):
-            for b in range(3):
-                va += u[a] * cov[g, a, b] * u[b]
-                vp += pdir[g, a] * cov[g, a, b] * pdir[g, b]
-        axial_std[g] = math.sqrt(max(va, 0.0))
-        principal_std[g] = math.sqrt(max(vp, 0.0))
+        gate_stds(g, cov, u, pdir, axial_std, principal_std)

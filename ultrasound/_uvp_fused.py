@@ -41,7 +41,8 @@ import math
 import numba as nb
 import numpy as np
 
-from ._covariance import calibrate_finish, eig_sym3, prepare_difference, prepare_gate, split_gate_covariance
+from ._covariance import (calibrate_finish, eig_sym3, gate_stds, prepare_difference, prepare_gate,
+                          split_gate_covariance)
 
 _FM = {"contract", "reassoc", "nsz", "arcp", "afn"}
 
@@ -288,14 +289,7 @@ def line(rf, bounds, k_lo, k_hi, k0, m_n, step, l_n, ri, rv, ii, iv, qt, lag, ph
                 prepare_difference(g, vel, cov, valid, kd, hd, ws, lo)
             for g in range(g0, g1):
                 calibrate_finish(g, cov, have_split, valid, half, cov_cal, root, k_split, kd, hd, ws, lo)
-                va = 0.0
-                vp = 0.0
-                for a_ in range(3):
-                    for b_ in range(3):
-                        va += u[a_] * cov_cal[g, a_, b_] * u[b_]
-                        vp += pdir[g, a_] * cov_cal[g, a_, b_] * pdir[g, b_]
-                axial_std[g] = math.sqrt(max(va, 0.0))
-                princ_std[g] = math.sqrt(max(vp, 0.0))
+                gate_stds(g, cov_cal, u, pdir, axial_std, princ_std)
 
 
 # Cephes atan rational approximation (relative error ~1e-16 on [0, 0.66] after reduction)
