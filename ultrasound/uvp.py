@@ -1105,7 +1105,7 @@ class LineProcessor:
         self._start = st
         self._length = length
         G_, I_, M_ = start.shape
-        step = int(round(self.fs / f0))                   # every window starts on the grid step * k
+        step = length // 2                                # _gate_starts' grid: windows start at step * k
         self._step = step
         # demodulation table W[s] = w[s] exp(-2j pi f0 s / fs) (see ultrasound._uvp_fused); taps zero to
         # rounding (half of them for fs = 4 f0) are dropped
