@@ -26,7 +26,7 @@ covariance is ``Sigma^1/2 K Sigma^1/2`` with ``K = K_split + pos(K_diff - K_spli
 smallest correction that covers both (``pos`` keeps the positive eigenvalues): each is a
 lower bound under its own assumption. The point estimate is not changed.
 
-Everything here is ``numba.njit(cache=True)`` on scalars and small arrays, with no
+Everything here is compiled with ``njit(cache=True)`` on scalars and small arrays, with no
 ``numpy.linalg`` (a 3 x 3 Jacobi eigen-solver instead), so the fused real-time kernel
 (:mod:`ultrasound._uvp_fused`) can call the same functions as the numpy reference chain
 (:func:`ultrasound.uvp.process_line`):
@@ -43,11 +43,13 @@ import math
 import numba as nb
 import numpy as np
 
+from ._jit import njit
+
 __all__ = ["split_gate_covariance", "calibrate_line", "calibrate_prepare", "prepare_gate", "prepare_difference",
            "calibrate_finish", "line_work", "gate_stds", "line_stds", "eig_sym3"]
 
 
-@nb.njit(cache=True)
+@njit(cache=True)
 def eig_sym3(a, lam, vec, m):
     """Eigen-decomposition of a symmetric 3 x 3 ``a`` (cyclic Jacobi): ``lam`` (3,) ascending,
     ``vec`` (3, 3) eigenvectors as columns; ``m`` (3, 3) scratch. ``a`` is not modified."""
@@ -99,7 +101,7 @@ def eig_sym3(a, lam, vec, m):
                     vec[k, j + 1] = t
 
 
-@nb.njit(cache=True, inline="always")
+@njit(cache=True, inline="always")
 def _psd_roots(a, root, inv_root, lam, vec, m):
     """``root = a^1/2`` and ``inv_root = (a^+)^1/2`` of a symmetric PSD 3 x 3 (eigenvalues below
     1e-9 of the largest count as zero: the directions the fit does not see)."""
@@ -125,7 +127,7 @@ def _psd_roots(a, root, inv_root, lam, vec, m):
             inv_root[r, c] = p0 * i0 + p1 * i1 + p2 * i2
 
 
-@nb.njit(cache=True)
+@njit(cache=True)
 def split_gate_covariance(rkm, rk, f_mean, var, valid, rows, cov, kf, f0, loupas, out):
     """Covariance of one gate's vector from the fits of the two halves of its sub-samples.
 
@@ -216,7 +218,7 @@ def line_work(n_gates):
             np.empty(g, dtype=np.bool_), np.empty((8, 3, 3)))
 
 
-@nb.njit(cache=True, inline="always")
+@njit(cache=True, inline="always")
 def _whiten(w, a, out):
     # out = w a w^T (w symmetric), as two 3 x 3 products (54 multiply-adds, not 729)
     t00 = a[0, 0] * w[0, 0] + a[0, 1] * w[0, 1] + a[0, 2] * w[0, 2]          # t = a w^T
@@ -234,7 +236,7 @@ def _whiten(w, a, out):
         out[r, 2] = w[r, 0] * t02 + w[r, 1] * t12 + w[r, 2] * t22
 
 
-@nb.njit(cache=True, inline="always")
+@njit(cache=True, inline="always")
 def prepare_gate(g, cov, split, have_split, usable, root, inv_root, k_split, ws):
     """The part of :func:`calibrate_prepare` that needs gate ``g`` only: the roots of ``cov[g]`` and
     the whitened split estimate ``k_split[g]``."""
@@ -243,7 +245,7 @@ def prepare_gate(g, cov, split, have_split, usable, root, inv_root, k_split, ws)
         _whiten(inv_root[g], split[g], k_split[g])
 
 
-@nb.njit(cache=True, inline="always")
+@njit(cache=True, inline="always")
 def prepare_difference(g, vel, cov, usable, k_diff, have_diff, ws, d_off=0):
     """The part of :func:`calibrate_prepare` that needs the neighbours: the whitened outer product of
     the second difference centred on gate ``g``, into ``k_diff[g - d_off]``, ``have_diff[g - d_off]``
@@ -273,7 +275,7 @@ def prepare_difference(g, vel, cov, usable, k_diff, have_diff, ws, d_off=0):
         have_diff[j] = True
 
 
-@nb.njit(cache=True, inline="always")
+@njit(cache=True, inline="always")
 def calibrate_prepare(g, vel, cov, split, have_split, usable, root, inv_root, k_split, k_diff, have_diff, ws):
     """First pass of :func:`calibrate_line` for gate ``g`` (independent between gates: may run in
     parallel, one ``ws`` (8, 3, 3) per thread): the roots of ``cov[g]``, the whitened split estimate
@@ -283,7 +285,7 @@ def calibrate_prepare(g, vel, cov, split, have_split, usable, root, inv_root, k_
     prepare_difference(g, vel, cov, usable, k_diff, have_diff, ws)
 
 
-@nb.njit(cache=True, inline="always")
+@njit(cache=True, inline="always")
 def calibrate_finish(g, cov, have_split, usable, half, out, root, k_split, k_diff, have_diff, ws, d_off=0):
     """Second pass of :func:`calibrate_line` for gate ``g`` (after :func:`calibrate_prepare` of every
     gate; independent between gates): pool over ``g - half .. g + half`` and write ``out[g]``.
@@ -338,7 +340,7 @@ def calibrate_finish(g, cov, have_split, usable, half, out, root, k_split, k_dif
     _whiten(root[g], kb, out[g])
 
 
-@nb.njit(cache=True)
+@njit(cache=True)
 def calibrate_line(vel, cov, split, have_split, usable, half, out, root, inv_root, k_split, k_diff, have_diff, ws):
     """Recalibrate the covariances of one line's gates (see the module docstring).
 
@@ -374,7 +376,7 @@ def calibrate_line(vel, cov, split, have_split, usable, half, out, root, inv_roo
         calibrate_finish(g, cov, have_split, usable, half, out, root, k_split, k_diff, have_diff, ws)
 
 
-@nb.njit(cache=True, inline="always")
+@njit(cache=True, inline="always")
 def gate_stds(g, cov, u, pdir, axial_std, principal_std):
     """``axial_std[g] = sqrt(u^T cov_g u)`` and ``principal_std[g] = sqrt(p_g^T cov_g p_g)`` (m/s)."""
     va = 0.0
@@ -387,7 +389,7 @@ def gate_stds(g, cov, u, pdir, axial_std, principal_std):
     principal_std[g] = math.sqrt(max(vp, 0.0))
 
 
-@nb.njit(cache=True)
+@njit(cache=True)
 def line_stds(cov, u, pdir, axial_std, principal_std):
     """:func:`gate_stds` of every gate."""
     for g in range(cov.shape[0]):

@@ -43,11 +43,12 @@ import numpy as np
 
 from ._covariance import (calibrate_finish, eig_sym3, gate_stds, prepare_difference, prepare_gate,
                           split_gate_covariance)
+from ._jit import njit
 
 _FM = {"contract", "reassoc", "nsz", "arcp", "afn"}
 
 
-@nb.njit(cache=True, fastmath=_FM)
+@njit(cache=True, fastmath=_FM)
 def _grid44(xb, k_n, rv, iv, yr, yi, n):
     # step 4 (fs = 4 f0): Re W on samples 0, 2, 4, 6 and Im W on 1, 3, 5, 7 of each window, unrolled
     v0, v1, v2, v3 = rv[0], rv[1], rv[2], rv[3]
@@ -58,7 +59,7 @@ def _grid44(xb, k_n, rv, iv, yr, yi, n):
         yi[n, k] = u0 * xb[b + 1] + u1 * xb[b + 3] + u2 * xb[b + 5] + u3 * xb[b + 7]
 
 
-@nb.njit(cache=True, fastmath=_FM)
+@njit(cache=True, fastmath=_FM)
 def _grid(xb, k_n, step, ri, rv, ii, iv, yr, yi, n):
     # any step and taps: window k starts at sample step * k of xb
     for k in range(k_n):
@@ -73,7 +74,7 @@ def _grid(xb, k_n, step, ri, rv, ii, iv, yr, yi, n):
         yi[n, k] = si
 
 
-@nb.njit(cache=True, fastmath=_FM)
+@njit(cache=True, fastmath=_FM)
 def _project(qt, p, y, k_n, c):
     # c[p, :k_n] = sum_n qt[p, n] y[n, :k_n], four pulses per pass (a quarter of the accumulator traffic)
     n_p = y.shape[0]
@@ -90,7 +91,7 @@ def _project(qt, p, y, k_n, c):
             c[p, k] += q0 * y[n, k]
 
 
-@nb.njit(cache=True, fastmath=_FM)
+@njit(cache=True, fastmath=_FM)
 def _subtract(qt, n, c, k_n, y):
     # y[n, :k_n] -= sum_p qt[p, n] c[p, :k_n], one pass for up to three basis vectors
     p_n = qt.shape[0]
@@ -108,7 +109,7 @@ def _subtract(qt, n, c, k_n, y):
             p += 1
 
 
-@nb.njit(cache=True, fastmath=_FM)
+@njit(cache=True, fastmath=_FM)
 def _correlate(yr, yi, k_n, lag, acc):
     # per grid point k < k_n, over the pulses: acc[0] = sum |y|^2, acc[1] + 1j acc[2] = sum conj(y_{n-lag}) y_n,
     # acc[3] + 1j acc[4] = sum conj(y_k) y_{k+1} (fast time); four pulses per pass
@@ -161,7 +162,7 @@ def _correlate(yr, yi, k_n, lag, acc):
             acc[2, k] += yr[n, k] * yi[m, k] - yi[n, k] * yr[m, k]
 
 
-@nb.njit(cache=True, fastmath=_FM)
+@njit(cache=True, fastmath=_FM)
 def block(b, rf, bounds, k_lo, k_hi, k0, m_n, step, l_n, ri, rv, ii, iv, qt, lag, ph_r, ph_i,
           r0, rk, r10, rkm, r0m, xb, yr, yi, cr, ci, acc):
     # gates bounds[b]..bounds[b+1]-1, every receiver: demodulate the block's grid points, wall-filter,
@@ -215,7 +216,7 @@ def block(b, rf, bounds, k_lo, k_hi, k0, m_n, step, l_n, ri, rv, ii, iv, qt, lag
             r10[g, i] = complex(ph_r * s10r - ph_i * s10i, ph_r * s10i + ph_i * s10r) / (max(m_n - 1, 1) * n_p)
 
 
-@nb.njit(parallel=True, cache=True, fastmath=_FM)
+@njit(parallel=True, cache=True, fastmath=_FM)
 def line(rf, bounds, k_lo, k_hi, k0, m_n, step, l_n, ri, rv, ii, iv, qt, lag, ph_r, ph_i, r0, rk, r10, rkm, r0m,
          rows, lam_all, vec_all, u, prf, f0, loupas, m_eff, n_pairs, min_coh, max_cond, fd, var_fd, rho, f_mean,
          ch_valid, vel, cov, cond, flagged, valid, axial, axial_std, pdir, princ, princ_std,
@@ -299,7 +300,7 @@ _AQ = (2.485846490142306297962e1, 1.650270098316988542046e2, 4.32881060491290266
        4.853903996359136964868e2, 1.945506571482613964425e2)
 
 
-@nb.njit(cache=True, fastmath=False, inline="always")
+@njit(cache=True, fastmath=False, inline="always")
 def atan2(y, x):
     """``math.atan2`` to rounding (tested, every quadrant, signed zeros, inf and NaN), branch-free.
 
@@ -324,7 +325,7 @@ def atan2(y, x):
     return a if (x == x and y == y) else x + y
 
 
-@nb.njit(cache=True, fastmath=False)
+@njit(cache=True, fastmath=False)
 def channel_estimates(j0, j1, r0, rk, r10, rkm, r0m, prf, lag, f0, loupas, m_eff, n_pairs, min_coh,
                       fd, var_fd, rho, f_mean, ch_valid, acc, wsum):
     # channels j0..j1-1 of the flattened (gate, receiver) arrays: Kasai/Loupas frequency, variance, coherence,
@@ -375,7 +376,7 @@ def channel_estimates(j0, j1, r0, rk, r10, rkm, r0m, prf, lag, f0, loupas, m_eff
         ch_valid[j] = (rho[j] >= min_coh) and (r0[j] > 0)
 
 
-@nb.njit(cache=True, fastmath=False)
+@njit(cache=True, fastmath=False)
 def gate_fit(g, fd, var_fd, ch_valid, rows, lam_all, vec_all, u, max_cond, vel, cov, cond, flagged, valid, axial,
              axial_std, pdir, princ, princ_std, nw, ng, rhs, lam, seen, vec, sub, inv, t_, em):
     # gate g: WLS vector over the valid channels, covariance, conditioning (the arithmetic of

@@ -386,8 +386,9 @@ def _numba_kernels():
         import numba as nb
     except ImportError as exc:  # pragma: no cover - numba is a dependency
         raise BackendError(f"backend 'numba' needs numba: {exc}") from None
+    from ._jit import njit
 
-    @nb.njit(parallel=True, cache=True, fastmath=True)
+    @njit(parallel=True, cache=True, fastmath=True)
     def gate_iq_k(rf, start, length, cos_t, sin_t, win, out):
         # one task per RF row (pulse, receiver): the row stays in L1 while all its gates are
         # summed, and the results go out contiguously as (receiver, pulse, gate, sub-sample)
@@ -407,7 +408,7 @@ def _numba_kernels():
                         im += x * sin_t[s0 + s]
                     out[i, n, g, m] = complex(re, im)
 
-    @nb.njit(parallel=True, cache=True, fastmath=True)
+    @njit(parallel=True, cache=True, fastmath=True)
     def regress_corr_k(iq, q, lag, r0, rk, r10, rkm, r0m):
         # iq: (G, I, M, N) complex64; q: (N, P) orthonormal basis (P may be 0)
         g_n, i_n, m_n, n_p = iq.shape

@@ -24,7 +24,9 @@ import types
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit, prange
+from numba import prange
+
+from .._jit import njit
 
 from ._job import Job
 
