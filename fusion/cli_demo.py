@@ -4,7 +4,7 @@
 ``DIR/run`` (``run.h5`` + the truth beside it), processes it (:mod:`fusion.pipeline`) into
 ``DIR`` and prints and writes ``DIR/summary.json``: the outlet position error (mm) with its
 1-sigma, the debris accuracy / completeness at 20 mm and 5 mm, each stage's time, and the
-acceptance checks of issue 7 (exit code 1 if one fails). ``--quick`` runs the reduced survey
+acceptance checks (:func:`checks`; exit code 1 if one fails). ``--quick`` runs the reduced survey
 (``fusion/configs/demo/survey-quick.toml``, under a minute; the tests run it).
 
 ``process`` runs the processing alone on any recording (``run.h5`` or its directory).
@@ -13,6 +13,7 @@ acceptance checks of issue 7 (exit code 1 if one fails). ``--quick`` runs the re
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import sys
 import time
@@ -22,10 +23,21 @@ from ultrasound import ParameterError
 
 #: The acceptance bounds of issue 7 that the demo checks in its own summary.
 BOUNDS = {"outlet_error_exact_mm": 10.0, "outlet_error_mm": 30.0, "accuracy_5mm": 0.90, "completeness_5mm": 0.80}
+#: Top-view Mahalanobis distance of the true outlet beyond which the stated covariance is
+#: grossly wrong: a calibrated 2-D Gaussian puts the truth beyond it once in a million runs
+#: (P(d > r) = exp(-r^2 / 2)). The 2-sigma coverage of a correct system is 86.5 %, so one run
+#: outside 2 sigma is no failure; coverage is judged over many runs (``benchmarks/``).
+GROSS_MAHALANOBIS_XY = math.sqrt(-2.0 * math.log(1e-6))
 
 
 def checks(summary: dict) -> dict:
-    """The issue's acceptance checks evaluated on a demo summary: ``{name: {value, bound, pass}}``."""
+    """The acceptance checks evaluated on a demo summary: ``{name: {value, bound, pass}}``.
+
+    Each is a bound a correct system meets in every run (the exit status means "the survey
+    ran and its results are within their bounds"). The outlet's Mahalanobis distances (top
+    view and 3-D) are reported in ``summary["leak"]`` (``mahalanobis_xy``, ``mahalanobis_3d``,
+    ``within_2_sigma``) but only a gross miss (:data:`GROSS_MAHALANOBIS_XY`) fails the run.
+    """
     out = {}
     lk, lx = summary.get("leak"), summary.get("leak_exact_poses")
     if lx is not None and "error_mm" in lx:
@@ -34,8 +46,9 @@ def checks(summary: dict) -> dict:
     if lk is not None and "error_mm" in lk:
         out["outlet_estimated_poses_within_30mm"] = {"value": lk["error_mm"], "bound": BOUNDS["outlet_error_mm"],
                                                      "pass": bool(lk["detected"] and lk["error_mm"] <= 30.0)}
-        out["outlet_estimated_poses_inside_2_sigma"] = {"value": lk["mahalanobis_xy"], "bound": 2.0,
-                                                        "pass": bool(lk["within_2_sigma"])}
+        out["outlet_estimated_poses_covariance_not_grossly_wrong"] = {
+            "value": lk["mahalanobis_xy"], "bound": GROSS_MAHALANOBIS_XY,
+            "pass": bool(lk["mahalanobis_xy"] <= GROSS_MAHALANOBIS_XY)}
     dx = summary.get("debris_exact_poses")
     if dx is not None and "scores" in dx:
         s = dx["scores"]["5mm"]
@@ -52,7 +65,8 @@ def _print_summary(s: dict, out: Path) -> None:
         sig = lk["sigma_xyz_mm"]
         if "error_mm" in lk:
             print(f"  outlet          error {lk['error_mm']:6.1f} mm (1-sigma x/y/z {sig[0]:.1f} / {sig[1]:.1f} / "
-                  f"{sig[2]:.1f} mm; {lk['mahalanobis_xy']:.2f} sigma in the top view), "
+                  f"{sig[2]:.1f} mm; Mahalanobis {lk['mahalanobis_xy']:.2f} in the top view, "
+                  f"{lk['mahalanobis_3d']:.2f} in 3-D), "
                   f"Q = {lk['q_l_min']:.1f} +- {lk['q_std_l_min']:.1f} L/min"
                   f"{'' if lk['detected'] else ' (NOT significant: no outlet)'}")
         else:

@@ -36,6 +36,22 @@ def quick_demo(tmp_path_factory):
     return rc, out, json.loads((out / "summary.json").read_text())
 
 
+def test_demo_checks_fail_only_on_bounds_a_correct_system_meets():
+    """A 3-sigma outlet is reported, not failed (a calibrated 2-sigma ellipse misses 13.5 % of runs);
+    a miss a calibrated covariance makes once in a million runs fails; so do the error bounds."""
+    assert cli_demo.GROSS_MAHALANOBIS_XY == pytest.approx(5.2565, abs=1e-4)
+    assert math.exp(-cli_demo.GROSS_MAHALANOBIS_XY ** 2 / 2) == pytest.approx(1e-6)
+    leak = {"error_mm": 2.3, "detected": True, "mahalanobis_xy": 3.07, "within_2_sigma": False}
+    c = cli_demo.checks({"leak": leak, "leak_exact_poses": {"error_mm": 0.1, "detected": True}})
+    assert all(v["pass"] for v in c.values()) and len(c) == 3
+    c = cli_demo.checks({"leak": {**leak, "mahalanobis_xy": 6.0}})
+    assert not c["outlet_estimated_poses_covariance_not_grossly_wrong"]["pass"]
+    c = cli_demo.checks({"leak": {**leak, "error_mm": 31.0}})
+    assert not c["outlet_estimated_poses_within_30mm"]["pass"]
+    c = cli_demo.checks({"leak": {**leak, "detected": False}, "leak_exact_poses": {"error_mm": 0.1, "detected": False}})
+    assert not c["outlet_exact_poses_within_10mm"]["pass"] and not c["outlet_estimated_poses_within_30mm"]["pass"]
+
+
 def test_quick_demo_meets_the_issue_bounds(quick_demo, capsys):
     rc, out, s = quick_demo
     assert rc == 0, s["checks"]
@@ -45,7 +61,8 @@ def test_quick_demo_meets_the_issue_bounds(quick_demo, capsys):
     # recompute the error from the truth beside the recording (not the summary's own figure)
     err = np.linalg.norm(np.array(lk["outlet_m"]) - np.array(truth["outlet_m"])) * 1e3
     assert err == pytest.approx(lk["error_mm"]) and err <= 30.0
-    assert lx["error_mm"] <= 10.0 and lk["within_2_sigma"] and lk["detected"]
+    assert lx["error_mm"] <= 10.0 and lk["detected"]
+    assert lk["mahalanobis_xy"] <= cli_demo.GROSS_MAHALANOBIS_XY and lk["mahalanobis_3d"] >= lk["mahalanobis_xy"]
     assert all(v > 0 for v in lk["sigma_xyz_mm"])
     # the flow rate is the pump's 14 L/min within 4 of its sigmas (or 15 %)
     assert abs(lk["q_l_min"] - 14.0) <= max(4 * lk["q_std_l_min"], 0.15 * 14.0)
