@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import signal
-import sys
 import threading
 import time
 from pathlib import Path
@@ -14,21 +13,16 @@ import numpy as np
 from ultrasound.errors import ParameterError
 
 from .policy import ReconnectPolicy, pump
+from .progress import QUIET_HELP, Progress
 from .recorder import DEFAULT_FSYNC_EVERY, DEFAULT_FSYNC_INTERVAL, Recorder, recover
 from .runfile import RUN_FILE_NAME, open_run
 
 
-def _progress(out, state, force=False):
-    now = time.monotonic()
-    if not force and now - state["last"] < 0.5:
-        return
-    dt = max(now - state["t0"], 1e-9)
-    st = state["rec"].stats()
-    parts = [f"{n} {s['records']} rec ({s['records'] / dt:.1f}/s, {s['bytes'] / dt / 1e6:.2f} MB/s, "
-             f"durable #{s['durable_seq']})" for n, s in st.items()]
-    out.write("\r" + "  ".join(parts) + f"  {dt:.1f} s ")
-    out.flush()
-    state["last"] = now
+def _rates(state) -> str:
+    """Per-stream rate, throughput and durable sequence number since the start (the bar's note)."""
+    dt = max(time.monotonic() - state["t0"], 1e-9)
+    return "  ".join(f"{n} {s['records'] / dt:.1f}/s {s['bytes'] / dt / 1e6:.2f} MB/s durable #{s['durable_seq']}"
+                     for n, s in state["rec"].stats().items())
 
 
 def _acquire(args) -> int:
@@ -56,26 +50,28 @@ def _acquire(args) -> int:
             rec.add_stream("winch", dtype=d["dtype"], shape=d["shape"], units=d["units"],
                            description=d["description"], attrs=d["attrs"])
         state = {"t0": time.monotonic(), "last": 0.0, "rec": rec, "enc_next": 0.0}
-        out = sys.stderr
-
-        def on_record(r):
-            if enc is not None:
-                while state["enc_next"] <= r.t_device:
-                    e = enc.read()
-                    rec.record("winch", e.payload, t_device=e.t_device, t_host_ns=e.t_host_ns)
-                    state["enc_next"] = (enc._k) / enc.rate
-            if not args.quiet:
-                _progress(out, state)
+        progress = Progress(quiet=args.quiet)
 
         def open_device():
             dev.arm()
             return _NoClose(dev)
 
-        stats = pump(open_device, rec, "rf", n_records=args.records, duration=args.duration,
-                     policy=ReconnectPolicy("error"), stop=stop, on_record=on_record)
-        if not args.quiet:
-            _progress(out, state, force=True)
-            out.write("\n")
+        name = f"acquire into {args.out}" + ("" if args.records is not None else f" for {args.duration:g} s")
+        with progress.stage(name, total=args.records, unit="pulse") as bar:
+            def on_record(r):
+                if enc is not None:
+                    while state["enc_next"] <= r.t_device:
+                        e = enc.read()
+                        rec.record("winch", e.payload, t_device=e.t_device, t_host_ns=e.t_host_ns)
+                        state["enc_next"] = (enc._k) / enc.rate
+                bar.update()
+                now = time.monotonic()
+                if progress.bars and now - state["last"] >= 0.5:
+                    bar.note(_rates(state))
+                    state["last"] = now
+
+            stats = pump(open_device, rec, "rf", n_records=args.records, duration=args.duration,
+                         policy=ReconnectPolicy("error"), stop=stop, on_record=on_record)
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -186,7 +182,7 @@ def register(subparsers) -> None:
                    help=f"fsync after this many records (default {DEFAULT_FSYNC_EVERY})")
     p.add_argument("--fsync-interval", type=float, default=DEFAULT_FSYNC_INTERVAL,
                    help=f"... or after this many seconds (default {DEFAULT_FSYNC_INTERVAL})")
-    p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.add_argument("--quiet", action="store_true", help=QUIET_HELP)
     p.set_defaults(func=_acquire)
 
     p = subparsers.add_parser("inspect", help="streams, counts, rates and gaps of a run file")
