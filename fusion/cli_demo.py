@@ -19,6 +19,7 @@ import sys
 import time
 from pathlib import Path
 
+from acquisition.progress import QUIET_HELP, Progress, as_progress
 from ultrasound import ParameterError
 
 #: The acceptance bounds of issue 7 that the demo checks in its own summary.
@@ -90,8 +91,12 @@ def _print_summary(s: dict, out: Path) -> None:
     print(f"  wrote {out / 'summary.json'} and the products in {out}")
 
 
-def run_demo(out, *, quick: bool = False, backend: str = "numba", progress=print) -> dict:
-    """Simulate the survey into ``out/run``, process it into ``out``; returns the summary."""
+def run_demo(out, *, quick: bool = False, backend: str = "numba", progress=None) -> dict:
+    """Simulate the survey into ``out/run``, process it into ``out``; returns the summary.
+
+    ``progress``: an :class:`acquisition.progress.Progress` (bars on a terminal, else one line
+    per stage), a ``callback(message)`` for the lines, or None (silent).
+    """
     from .pipeline import process_run
     from .survey import load_survey, run_survey
 
@@ -101,15 +106,17 @@ def run_demo(out, *, quick: bool = False, backend: str = "numba", progress=print
     if run_dir.exists():
         shutil.rmtree(run_dir)           # the demo owns DIR/run: a fresh recording each time
     cfg = load_survey("survey-quick" if quick else "survey")
+    prog = as_progress(progress)
+    progress = prog.log
     t_all = time.perf_counter()
     progress(f"[survey] {cfg.name}: {len(cfg.stations)} stations, recording into {run_dir}")
     t0 = time.perf_counter()
-    sv = run_survey(cfg, run_dir, progress=lambda m: progress("  " + m))
+    sv = run_survey(cfg, run_dir, progress=prog)
     t_survey = time.perf_counter() - t0
     progress(f"[survey] {sv.records} records ({sv.n_uvp} UVP ensembles, {sv.n_fmc} full-matrix captures) "
              f"in {t_survey:.1f} s")
     progress("[process] " + str(sv.run_file))
-    summ = process_run(sv.run_file, out, backend=backend, progress=lambda m: progress("  " + m))
+    summ = process_run(sv.run_file, out, backend=backend, progress=prog)
     summary = {"demo": cfg.name, "quick": bool(quick), "survey_config": cfg.source, "run": str(sv.run_file),
                **summ}
     summary["times_s"] = {"survey": t_survey, **{f"survey_{k}": v for k, v in sv.times.items()},
@@ -123,7 +130,7 @@ def run_demo(out, *, quick: bool = False, backend: str = "numba", progress=print
 def _demo(args) -> int:
     print(f"rhinous demo{' --quick' if args.quick else ''}: simulated tank survey -> recording -> "
           "UVP + TFM -> leak and debris maps")
-    s = run_demo(Path(args.out), quick=args.quick, backend=args.backend)
+    s = run_demo(Path(args.out), quick=args.quick, backend=args.backend, progress=Progress(quiet=args.quiet))
     _print_summary(s, Path(args.out))
     if not s["all_checks_pass"]:
         failed = [k for k, c in s["checks"].items() if not c["pass"]]
@@ -140,7 +147,7 @@ def _process(args) -> int:
     out = Path(args.out)
     print(f"rhinous process: {run}")
     s = process_run(run, out, frames=args.frames or DEFAULT_FRAMES, backend=args.backend,
-                    progress=lambda m: print("  " + m))
+                    progress=Progress(quiet=args.quiet))
     (out / "summary.json").write_text(json.dumps(s, indent=2) + "\n")
     _print_summary(s, out)
     return 0
@@ -152,10 +159,12 @@ def register(subparsers) -> None:
     d.add_argument("--quick", action="store_true", help="the reduced survey (under a minute)")
     d.add_argument("--out", default="demo-output", help="output folder (default demo-output)")
     d.add_argument("--backend", default="numba", choices=("numpy", "numba"), help="compute back end")
+    d.add_argument("--quiet", action="store_true", help=QUIET_HELP)
     d.set_defaults(func=_demo)
     p = subparsers.add_parser("process", help="process a recording (run.h5): leak and debris maps, summary")
     p.add_argument("run", help="run.h5 or its run directory")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--frames", default=None, help="frame-chain TOML (default: the demo rig's)")
     p.add_argument("--backend", default="numba", choices=("numpy", "numba"), help="compute back end")
+    p.add_argument("--quiet", action="store_true", help=QUIET_HELP)
     p.set_defaults(func=_process)

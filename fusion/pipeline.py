@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from acquisition.progress import as_progress
 from ultrasound.errors import DataError, ParameterError
 
 __all__ = ["Recording", "StreamData", "read_recording", "Alignment", "align", "sensor_poses",
@@ -312,8 +313,11 @@ def _probe(rec: Recording, sd: StreamData):
     return load_probe(sd.attrs.get("probe", "rhinous-dual-4mhz"))
 
 
-def process_uvp(rec: Recording, al: Alignment, *, backend: str = "numba") -> list:
+def process_uvp(rec: Recording, al: Alignment, *, backend: str = "numba", progress=None) -> list:
     """Run the UVP chain on every ensemble of ``uvp_rf``.
+
+    ``progress`` (:class:`acquisition.progress.Progress`, a ``callback(message)`` or None)
+    counts the ensembles.
 
     Returns a list of dicts: ``acq`` (index), ``t_ns`` (host time of the ensemble's middle pulse,
     from the pulser clock), ``line`` (:class:`ultrasound.uvp.MeasurementLine`), ``result``
@@ -328,7 +332,8 @@ def process_uvp(rec: Recording, al: Alignment, *, backend: str = "numba") -> lis
     fs, prf, c = sd.attrs["fs_hz"], sd.attrs["prf_hz"], sd.attrs["c_m_s"]
     t0 = sd.attrs.get("t0_s", 0.0)
     out = []
-    for acq, idx in sorted(_groups(sd).items()):
+    groups = sorted(_groups(sd).items())
+    for acq, idx in as_progress(progress).iter(groups, "UVP ensembles", unit="ensemble"):
         meta = [sd.metadata[i] for i in idx]
         m0 = meta[0]
         n_exp = int(m0.get("n_pulses", len(idx)))
@@ -355,12 +360,13 @@ def process_uvp(rec: Recording, al: Alignment, *, backend: str = "numba") -> lis
 
 
 def process_fmc(rec: Recording, al: Alignment, *, backend: str = "numba", lateral_step=None,
-                depth_step=None, half_width=None) -> list:
+                depth_step=None, half_width=None, progress=None) -> list:
     """TFM (envelope, coherence-weighted) of every full-matrix capture of ``fmc``.
 
     The image spans ``half_width`` m either side of the sub-array centre (default the stream's
     ``image_half_width_m``, else 12 mm: about the 17.5 mm aperture, beyond which the sparse
     7-element array's side and grating lobes of a bright echo dominate) and the recorded ranges.
+    ``progress`` (as :func:`process_uvp`) counts the captures.
 
     Returns a list of dicts: ``acq``, ``t_ns``, ``subarray``, ``image`` (n_depth, n_lateral),
     ``grid`` (n_depth, n_lateral, 3) sensor-frame pixel positions, m.
@@ -374,7 +380,7 @@ def process_fmc(rec: Recording, al: Alignment, *, backend: str = "numba", latera
     fs, c, t0 = sd.attrs["fs_hz"], sd.attrs["c_m_s"], sd.attrs.get("t0_s", 0.0)
     n = sd.view.data.shape[-1]
     out = []
-    for i, m in enumerate(sd.metadata):
+    for i, m in as_progress(progress).iter(list(enumerate(sd.metadata)), "TFM images", unit="capture"):
         sub = probe.subarray(m["subarray"])
         lam = sub.wavelength(c)
         r_lo = max(0.005, c * t0 / 2 + 2e-3)
@@ -403,7 +409,7 @@ def _place(chain, items, poses):
     return placed, refused
 
 
-def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.01):
+def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.01, progress=None):
     """World-frame components of every placed UVP line, the outlet fit and the gridded field.
 
     Parameters
@@ -417,6 +423,8 @@ def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.
         Which measured component goes into the fit (the sparse seed probe determines the
         principal one; see ``docs/uvp.md``).
     model : {"wall", "point"}
+    progress : acquisition.progress.Progress or callable, optional
+        Counts the lines placed in the world frame, then says the fit.
 
     Returns
     -------
@@ -431,7 +439,8 @@ def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.
         raise DataError("no UVP acquisition could be placed in the world: "
                         + "; ".join(f"{r['acq']}: {r['reason']}" for r in refused[:3]))
     datas, no_flow = [], []
-    for it, ps in placed:
+    prog = as_progress(progress)
+    for it, ps in prog.iter(placed, "leak map: lines to the world frame", unit="line"):
         res = it["result"]
         origin, R = chain.sensor_pose(ps["pose"], ps["depth"], ps["angle"])
         _, cov = chain.to_world_cov(res.centroids, ps["pose"], ps["depth"], ps["angle"], pose_cov=ps["pose_cov"],
@@ -444,6 +453,7 @@ def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.
         # placed, but no gate saw a flow (all channels incoherent): there is no outlet to find
         return {"data": None, "fit": None, "grid": None, "refused": refused, "no_flow": no_flow}
     data = concat(datas)
+    prog.log(f"leak map: outlet fit to {len(datas)} lines")
     fit = fit_sink(data, model=model, level=level)
     grid = grid_flow(data, 0.02, top_view=True)
     return {"data": data, "fit": fit, "grid": grid, "refused": refused, "no_flow": no_flow}
@@ -458,12 +468,13 @@ LEVEL_FRACTION = 0.3
 
 
 def debris_products(fmc, poses, chain, *, truth=None, c=None, views_truth=None, spacing=1e-3,
-                    level_fraction=LEVEL_FRACTION):
+                    level_fraction=LEVEL_FRACTION, progress=None):
     """Compound every placed TFM image into the world voxel grid; surface; scores against a truth.
 
     ``truth`` is ``(points, normals)`` of the truth surface and ``views_truth`` the
     :class:`fusion.debris.View` of each image at its true pose (completeness is computed against
-    the part they insonify); both optional.
+    the part they insonify); both optional. ``progress`` (as :func:`leak_map`) counts the images
+    placed, then says the compounding.
     """
     from .debris import debris_map, image_weight
 
@@ -472,7 +483,8 @@ def debris_products(fmc, poses, chain, *, truth=None, c=None, views_truth=None, 
         raise DataError("no TFM image could be placed in the world: "
                         + "; ".join(f"{r['acq']}: {r['reason']}" for r in refused[:3]))
     imgs, pix, w = [], [], []
-    for it, ps in placed:
+    prog = as_progress(progress)
+    for it, ps in prog.iter(placed, "debris map: images to the world frame", unit="image"):
         g = it["grid"]
         centre = g[g.shape[0] // 2, g.shape[1] // 2]
         _, cov = chain.to_world_cov(centre, ps["pose"], ps["depth"], ps["angle"], pose_cov=ps["pose_cov"],
@@ -484,6 +496,7 @@ def debris_products(fmc, poses, chain, *, truth=None, c=None, views_truth=None, 
     if views_truth is not None:
         placed_acq = {it["acq"] for it, _ in placed}
         views = [v for a, v in views_truth if a in placed_acq]
+    prog.log(f"debris map: compounding {len(imgs)} images, surface, scores")
     m = debris_map(imgs, pix, w, spacing=spacing, truth=truth, views=views, c=c, level_fraction=level_fraction)
     return {"map": m, "refused": refused, "n_images": len(imgs)}
 
@@ -546,7 +559,9 @@ def process_run(run, out, *, frames=DEFAULT_FRAMES, backend: str = "numba", prog
     frames : str
         Frame-chain TOML (:func:`fusion.frames.load_frame_chain`).
     backend : {"numba", "numpy"}
-    progress : callable, optional
+    progress : acquisition.progress.Progress or callable, optional
+        A bar per stage on a terminal, else one line per stage (:mod:`acquisition.progress`);
+        a ``callback(message)`` gets the lines; None: silent.
     exact_poses : bool
         With a truth, also map the same sensor-frame results with the exact poses.
 
@@ -557,7 +572,8 @@ def process_run(run, out, *, frames=DEFAULT_FRAMES, backend: str = "numba", prog
     """
     from .frames import load_frame_chain
 
-    say = progress or (lambda m: None)
+    prog = as_progress(progress)
+    say = prog.log
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     times = {}
@@ -578,13 +594,11 @@ def process_run(run, out, *, frames=DEFAULT_FRAMES, backend: str = "numba", prog
                                                            "jitter_s": al.clock.residual_std},
             "vo_latency_s": None if al.vo_latency is None else al.vo_latency.lag,
             "drum_roller_disagreement": al.drum_disagreement}
-        say("UVP: flow estimation per ensemble")
         t0 = time.perf_counter()
-        uvp = process_uvp(rec, al, backend=backend)
+        uvp = process_uvp(rec, al, backend=backend, progress=prog)
         times["uvp"] = time.perf_counter() - t0
-        say("TFM: imaging per full-matrix capture")
         t0 = time.perf_counter()
-        fmc = process_fmc(rec, al, backend=backend)
+        fmc = process_fmc(rec, al, backend=backend, progress=prog)
         times["tfm"] = time.perf_counter() - t0
     finally:
         rec.close()
@@ -601,9 +615,8 @@ def process_run(run, out, *, frames=DEFAULT_FRAMES, backend: str = "numba", prog
         tmp_h5.unlink()
     truth_outlet = None if truth is None else truth["outlet"]
     if uvp:
-        say(f"leak map: {len(uvp)} UVP lines in the world frame, outlet fit")
         t0 = time.perf_counter()
-        lk = leak_map(uvp, uvp_poses, chain)
+        lk = leak_map(uvp, uvp_poses, chain, progress=prog)
         times["leak_fit"] = time.perf_counter() - t0
         refused += lk["refused"]
         n_lines = len(uvp) - len(lk["refused"])
@@ -615,6 +628,7 @@ def process_run(run, out, *, frames=DEFAULT_FRAMES, backend: str = "numba", prog
             summary["leak"]["lines"] = n_lines
             summary["leak"]["lines_without_flow"] = len(lk["no_flow"])
             if truth is not None and exact_poses:
+                say("leak map with the exact poses (truth)")
                 ex = leak_map(uvp, _true_poses(truth, uvp), chain)
                 if ex["fit"] is not None:
                     summary["leak_exact_poses"] = _fit_summary(ex["fit"], truth_outlet)
@@ -622,18 +636,19 @@ def process_run(run, out, *, frames=DEFAULT_FRAMES, backend: str = "numba", prog
             _write_leak(out, tmp_h5, lk, truth_outlet)
             times["leak_products"] = time.perf_counter() - t0
     if fmc:
-        say(f"debris map: compounding {len(fmc)} TFM images")
         t0 = time.perf_counter()
         tr = views = None
         if truth is not None:
             tr, views = _debris_truth(truth, fmc, chain, al)
-        db = debris_products(fmc, fmc_poses, chain, truth=tr, c=c, views_truth=views)
+        db = debris_products(fmc, fmc_poses, chain, truth=tr, c=c, views_truth=views, progress=prog)
         times["debris"] = time.perf_counter() - t0
         summary["debris"] = _debris_summary(db)
         refused += db["refused"]
         if truth is not None and exact_poses:
+            say("debris map with the exact poses (truth)")
             dx = debris_products(fmc, _true_poses(truth, fmc), chain, truth=tr, c=c, views_truth=views)
             summary["debris_exact_poses"] = _debris_summary(dx)
+        say(f"writing the debris products into {out}")
         t0 = time.perf_counter()
         from .debris import write_products
         tank = None

@@ -386,6 +386,7 @@ def _vo_track(t, truth, err, rng):
 class _Survey:
     def __init__(self, cfg: SurveyConfig, run_dir: Path, progress):
         from acquisition import Recorder, SimulatedArrayDevice
+        from acquisition.progress import as_progress
         from robots.base import load_base_config
         from robots.clock import SimClock
         from robots.sim import BaseSim, WinchSim
@@ -393,7 +394,8 @@ class _Survey:
         from ultrasound.array import load_probe
 
         self.cfg = cfg
-        self.progress = progress
+        self.progress = as_progress(progress)
+        self.bar = None               # the survey stage while it runs: one count per acquisition
         self.rng = np.random.default_rng(cfg.seed)
         self.probe = load_probe(cfg.acquisition["probe"])
         self.c = cfg.c
@@ -554,6 +556,7 @@ class _Survey:
                               "theta": theta, "t_start": t_start, "base": base.tolist(), "cable": cable,
                               "yaw": yaw, "n_gates": n_gates})
             self.n_uvp += 1
+            self.bar.update()
             self.clock.sleep(a["n_pulses"] / a["prf"])
 
     def acquire_fmc(self, station_index, sub_name, mesh):
@@ -591,6 +594,7 @@ class _Survey:
         self.acqs.append({"kind": "fmc", "acq": acq, "station": station_index, "subarray": sub_name,
                           "t_start": t_start, "base": base.tolist(), "cable": cable, "yaw": yaw})
         self.n_fmc += 1
+        self.bar.update()
         self.clock.sleep(7.0 / self.cfg.acquisition["prf"])
 
     def _check_clipped(self, r):
@@ -598,13 +602,12 @@ class _Survey:
         if r.metadata["clipped"]:
             self.clipped_records += 1
             if self.clipped_records == 1:
-                self.progress(f"  warning: {r.stream} record {r.seq} has {r.metadata['clipped']} samples at full "
+                self.progress.warn(f"warning: {r.stream} record {r.seq} has {r.metadata['clipped']} samples at full "
                               f"scale (gain {r.metadata['gain_db']:g} dB); lower [acquisition] "
                               f"{'gain_db' if r.stream == 'uvp_rf' else 'fmc_gain_db'}")
 
     # -- the survey
     def run(self):
-        from robots.winch import lower_through_lattice
         cfg = self.cfg
         t0 = time.perf_counter()
         self.base_sim.base.enable()
@@ -612,11 +615,23 @@ class _Survey:
         self.winch_sim.rotation.enable()
         self.clock.sleep(0.5)
         mesh = debris_mesh(cfg) if any(s.fmc for s in cfg.stations) else None
+        n_acq = sum(len(s.depths) * len(s.yaws) * ((len(cfg.acquisition["thetas"]) if s.flow else 0) + len(s.fmc))
+                    for s in cfg.stations)
+        with self.progress.stage(f"survey of {len(cfg.stations)} stations", total=n_acq, unit="acquisition") as bar:
+            self.bar = bar
+            self._stations(mesh)
+        self.clock.sleep(0.5)
+        self.t_sim["robots"] += time.perf_counter() - t0
+        self.write_pose_streams()
+
+    def _stations(self, mesh):
+        """Drive, lower and acquire at every station (the body of :meth:`run`)."""
+        from robots.winch import lower_through_lattice
+        cfg = self.cfg
         for k, st in enumerate(cfg.stations):
             x_base = st.exit[0] - cfg.exit_offset[0]
-            self.progress(f"station {k + 1}/{len(cfg.stations)}: drive to x = {x_base:.3f} m, lower through "
-                          f"the lattice, {len(st.depths)} depth(s) x {len(st.yaws)} yaw(s)"
-                          f"{', UVP' if st.flow else ''}{', FMC ' + '+'.join(st.fmc) if st.fmc else ''}")
+            self.bar.note(f"station {k + 1}/{len(cfg.stations)} at x = {x_base:.3f} m: {len(st.depths)} depth(s) x "
+                          f"{len(st.yaws)} yaw(s){', UVP' if st.flow else ''}{', FMC ' + '+'.join(st.fmc) if st.fmc else ''}")
             self.drive_to(x_base)
             w, rot = self.winch_sim.winch, self.winch_sim.rotation
             # a station sits at a lattice opening's centre (offset 0): align, then lower
@@ -637,9 +652,6 @@ class _Survey:
             from robots.winch import plan_yaw
             rot.rotate_to(plan_yaw(rot.angle(), (0.0, 0.0), self.lattice))
             w.lower_to(0.0)
-        self.clock.sleep(0.5)
-        self.t_sim["robots"] += time.perf_counter() - t0
-        self.write_pose_streams()
 
     def write_pose_streams(self):
         from acquisition import Record
@@ -671,8 +683,10 @@ def run_survey(cfg, run_dir, *, progress=None) -> SurveyResult:
         A loaded survey or a name / path for :func:`load_survey`.
     run_dir : path
         New run directory (it must not hold a journal yet).
-    progress : callable, optional
-        ``progress(message)`` for each station.
+    progress : acquisition.progress.Progress or callable, optional
+        One stage counting the acquisitions (UVP lines and captures; the current station is
+        the bar's note), and the receiver-saturation warning. A ``progress(message)`` callable
+        gets the lines; None: silent (the warning still goes to stderr).
 
     Returns
     -------
