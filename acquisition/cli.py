@@ -56,7 +56,7 @@ def _acquire(args) -> int:
             dev.arm()
             return _NoClose(dev)
 
-        name = f"acquire into {args.out}" + ("" if args.records is not None else f" for {args.duration:g} s")
+        name = "acquire" + ("" if args.records is not None else f" for {args.duration:g} s")
         with progress.stage(name, total=args.records, unit="pulse") as bar:
             def on_record(r):
                 if enc is not None:

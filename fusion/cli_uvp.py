@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from acquisition.progress import QUIET_HELP, Progress, as_progress
 from ultrasound import ParameterError
 from ultrasound.array import LinearArray, load_probe
 from ultrasound.simulate import PoiseuillePipe, SolidBodyRotation, Uniform, WallSink, ensemble
@@ -86,20 +87,23 @@ def _scenario(name: str, n_pulses: int | None, receive: str = "own"):
 
 
 def run_simulation(name: str, *, snr_db: float = 20.0, seed: int = 0, n_pulses: int | None = None,
-                   receive: str = "own"):
+                   receive: str = "own", progress=None):
     """Simulate and process one scenario; returns ``(flow_map, truth, meta)``.
 
     ``receive="both"`` (uniform, rotation): the upper sub-array transmits and all 14 elements of
     the sensor receive, so the vector fit is 3-D (:class:`ultrasound.uvp.MeasurementLine`
-    ``receivers``).
+    ``receivers``). ``progress`` (:class:`acquisition.progress.Progress`, a
+    ``callback(message)`` or None) counts the simulated lines.
     """
     sc = _scenario(name, n_pulses, receive)
+    prog = as_progress(progress)
     rfs = []
-    for i, line in enumerate(sc["lines"]):
+    for i, line in prog.iter(list(enumerate(sc["lines"])), f"simulate {name}: ensembles", unit="line"):
         ens = ensemble(sc["array"], sc["field"], n_pulses=sc["n_pulses"], prf=sc["prf"], c=C, fs=FS,
                        n_samples=sc["n_samples"], region=sc["region"], density=sc["density"], theta=line.theta,
                        snr_db=snr_db, rng=seed + i, receivers=sc.get("receivers"))
         rfs.append(ens.rf)
+    prog.log(f"UVP flow map of {len(rfs)} lines")
     fm = flow_map(rfs, sc["lines"], prf=sc["prf"], c=C, fs=FS, **sc["process"])
     v_true = sc["field"](fm.centroids)              # the field where each gate's volume is
     truth = {"velocity": v_true, "principal": np.einsum("gk,gk->g", v_true, fm.principal_direction),
@@ -113,7 +117,7 @@ def run_simulation(name: str, *, snr_db: float = 20.0, seed: int = 0, n_pulses: 
 
 
 def process_recording(path, *, stream: str = "rf", gate_length: float = 1.5e-3, min_pulses: int = 16,
-                      cutoff=None, receive: str = "own") -> tuple:
+                      cutoff=None, receive: str = "own", progress=None) -> tuple:
     """Flow map of a recording made by ``rhinous acquire`` (the simulated or a real array device).
 
     Each shot of the device's transmit sequence fires every ``n_shots``-th pulse, so the records of
@@ -123,6 +127,7 @@ def process_recording(path, *, stream: str = "rf", gate_length: float = 1.5e-3, 
     processed with :func:`ultrasound.uvp.flow_map`. Gates of ``gate_length`` m tile the
     recorded range, minus half the aperture and a pulse length at each end. Shots firing both
     sub-arrays at once are skipped (no single-plane line model) and listed in ``meta["skipped"]``.
+    ``progress`` (as :func:`run_simulation`) counts the shots.
 
     Returns ``(flow_map, truth, meta)``; ``truth`` holds NaN unless the recording's scene states a
     uniform particle velocity, which then is the truth at every gate.
@@ -154,7 +159,8 @@ def process_recording(path, *, stream: str = "rf", gate_length: float = 1.5e-3, 
     shot_of = np.array([m.get("shot_index", 0) for m in meta_rows])
     scale = np.array([m.get("scale", 1.0) for m in meta_rows], dtype=np.float64)
     ens, lines, prfs, skipped = [], [], [], []
-    for k, shot in enumerate(shots):
+    prog = as_progress(progress)
+    for k, shot in prog.iter(list(enumerate(shots)), f"{Path(path).name}: shots", unit="shot"):
         idx = np.flatnonzero(shot_of == k)
         sub = shot.get("subarray", "upper")
         if sub == "both":
@@ -189,6 +195,7 @@ def process_recording(path, *, stream: str = "rf", gate_length: float = 1.5e-3, 
         raise ParameterError(f"{path}: no shot gives a usable ensemble: {skipped}")
     if np.ptp(prfs) > 1e-6 * max(prfs):
         raise ParameterError(f"{path}: the shots' ensembles have different PRFs {prfs}; process them separately")
+    prog.log(f"UVP flow map of {len(lines)} lines")
     fm = flow_map(ens, lines, prf=prfs[0], c=c, fs=fs, t0=t0, cutoff=cutoff)
     v = (attrs.get("scene", {}).get("particles") or {}).get("velocity")
     v_true = (np.broadcast_to(np.asarray(v, dtype=np.float64), fm.positions.shape) if v is not None
@@ -308,13 +315,14 @@ def _run(args) -> int:
                              "uniform|rotation|pipe|sink, not both")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    progress = Progress(quiet=args.quiet)
     if args.recording:
         path = Path(args.recording)
         fm, truth, meta = process_recording(path / "run.h5" if path.is_dir() else path, stream=args.stream,
-                                            receive=args.receive)
+                                            receive=args.receive, progress=progress)
     else:
         fm, truth, meta = run_simulation(args.simulate, snr_db=args.snr, seed=args.seed, n_pulses=args.pulses,
-                                         receive=args.receive)
+                                         receive=args.receive, progress=progress)
     summ = summary(fm, truth, meta)
     write_hdf5(out / "flow_map.h5", fm, truth, meta)
     quiver_png(out / "flow_map.png", fm, truth, meta)
@@ -346,4 +354,5 @@ def register(subparsers) -> None:
     p.add_argument("--receive", choices=RECEIVE, default="own",
                    help="a RECORDING or --simulate uniform|rotation: receive on the transmitting sub-array (own, "
                         "2-D vectors) or on both sub-arrays (both, 3-D vectors)")
+    p.add_argument("--quiet", action="store_true", help=QUIET_HELP)
     p.set_defaults(func=_run)
