@@ -24,11 +24,13 @@ from pathlib import Path
 
 import numpy as np
 
+from acquisition.progress import QUIET_HELP, Progress
 
-def _best(fn, repeat):
+
+def _best(fn, repeat, progress, name):
     ts = []
     out = None
-    for _ in range(repeat):
+    for _ in progress.iter(range(repeat), name, unit="repeat"):
         t0 = time.perf_counter()
         out = fn()
         ts.append(time.perf_counter() - t0)
@@ -40,6 +42,7 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="the reduced survey instead of the full one")
     ap.add_argument("--repeat", type=int, default=5, help="repeats of the compounding timing")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "demo.json"))
+    ap.add_argument("--quiet", action="store_true", help=QUIET_HELP)
     args = ap.parse_args()
 
     from fusion.cli_demo import run_demo
@@ -47,10 +50,11 @@ def main() -> int:
     from fusion.frames import load_frame_chain
     from fusion.pipeline import DEFAULT_FRAMES, align, process_fmc, read_recording, sensor_poses
 
+    prog = Progress(quiet=args.quiet)
     load0 = os.getloadavg()
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        s = run_demo(Path(tmp) / "demo", quick=args.quick, progress=lambda m: None)
+        s = run_demo(Path(tmp) / "demo", quick=args.quick, progress=prog)
         wall = time.perf_counter() - t0
         # the same TFM images and world pixel positions the demo compounded
         chain = load_frame_chain(DEFAULT_FRAMES)
@@ -65,8 +69,10 @@ def main() -> int:
                 pix.append(chain.to_world(it["grid"], ps["pose"], ps["depth"], ps["angle"]))
         grid = VoxelGrid.around(np.concatenate([p.reshape(-1, 3) for p in pix]), 1e-3, margin=2e-3)
         compound(imgs[:1], pix[:1], grid=grid, backend="numba")          # JIT warm-up
-        t_nb, t_nb_med, vol = _best(lambda: compound(imgs, pix, grid=grid, backend="numba"), args.repeat)
-        t_np, t_np_med, vol_np = _best(lambda: compound(imgs, pix, grid=grid, backend="numpy"), args.repeat)
+        t_nb, t_nb_med, vol = _best(lambda: compound(imgs, pix, grid=grid, backend="numba"), args.repeat, prog,
+                                    "compounding, numba")
+        t_np, t_np_med, vol_np = _best(lambda: compound(imgs, pix, grid=grid, backend="numpy"), args.repeat, prog,
+                                       "compounding, numpy")
     n_pix = int(sum(im.size for im in imgs))
     known = int(vol.known.sum())
     res = {

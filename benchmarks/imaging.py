@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from acquisition.progress import QUIET_HELP, Progress
 from ultrasound.array import LinearArray, load_probe
 from ultrasound.imaging import BACKENDS, tfm
 from ultrasound.simulate import full_matrix
@@ -63,7 +64,7 @@ def _time(fn) -> float:
     return time.perf_counter() - t
 
 
-def bench(name: str, backends, rounds: int, budget_s: float) -> dict:
+def bench(name: str, backends, rounds: int, budget_s: float, progress: Progress | None = None) -> dict:
     arr, data, grid = workload(name)
     n_pix = grid.shape[0] * grid.shape[1]
     pairs = n_pix * arr.n_elements ** 2
@@ -78,7 +79,7 @@ def bench(name: str, backends, rounds: int, budget_s: float) -> dict:
     for b in backends:  # a second timed call gives a better repeat estimate than the JIT call
         reps[b] = max(1, min(200, int(budget_s / rounds / max(_time(calls[b]), 1e-4) / len(backends))))
     times = {b: [] for b in backends}
-    for _ in range(rounds):
+    for _ in (progress or Progress(quiet=True)).iter(range(rounds), f"workload {name}: rounds", unit="round"):
         for b in backends:
             times[b].extend(_time(calls[b]) for _ in range(reps[b]))
     ref = images.get("numpy")
@@ -108,6 +109,7 @@ def main(argv=None) -> int:
     ap.add_argument("--budget-s", type=float, default=20.0, help="approximate timed seconds per workload")
     ap.add_argument("--workloads", nargs="+", default=["A", "B"], choices=["A", "B"])
     ap.add_argument("--backends", nargs="+", default=list(BACKENDS), choices=list(BACKENDS))
+    ap.add_argument("--quiet", action="store_true", help=QUIET_HELP)
     args = ap.parse_args(argv)
     if "numpy" not in args.backends:
         args.backends = ["numpy"] + args.backends
@@ -120,7 +122,8 @@ def main(argv=None) -> int:
             "opencl_device": device_name() if "opencl" in args.backends else None,
             "loadavg_start": os.getloadavg()}
     print(json.dumps(meta))
-    results = {"meta": meta, "workloads": [bench(w, args.backends, args.rounds, args.budget_s)
+    results = {"meta": meta, "workloads": [bench(w, args.backends, args.rounds, args.budget_s,
+                                                 Progress(quiet=args.quiet))
                                            for w in args.workloads]}
     meta["loadavg_end"] = os.getloadavg()
     print(f"load average at start {meta['loadavg_start'][0]:.2f}, at end {meta['loadavg_end'][0]:.2f} "

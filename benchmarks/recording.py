@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from acquisition import DEFAULT_FSYNC_EVERY, DEFAULT_FSYNC_INTERVAL, Recorder, open_run
+from acquisition.progress import QUIET_HELP, Progress
 from acquisition.runfile import write_run
 
 REQUIRED_MB_S = 14 * 2000 * 2 * 1000 / 1e6      # 56 MB/s
@@ -33,6 +34,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--records", type=int, default=10000)
     ap.add_argument("--dir", type=Path, default=None, help="where to write the run (default: a temp dir)")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--quiet", action="store_true", help=QUIET_HELP)
     args = ap.parse_args(argv)
 
     rng = np.random.default_rng(0)
@@ -48,11 +50,15 @@ def main(argv=None) -> dict:
     try:
         rec = Recorder(run, on_durable=on_durable)
         rec.add_stream("rf", dtype="i2", shape=(14, 2000), units="counts")
-        t0 = time.perf_counter()
-        for i in range(args.records):
-            append_t[i] = time.perf_counter()
-            rec.record("rf", payloads[i % 64], t_device=i * 1e-3, metadata={"shot_index": i % 2})
-        t_appended = time.perf_counter()
+        with Progress(quiet=args.quiet).stage("append", total=args.records, unit="record") as bar:
+            t0 = time.perf_counter()
+            for i in range(args.records):
+                append_t[i] = time.perf_counter()
+                rec.record("rf", payloads[i % 64], t_device=i * 1e-3, metadata={"shot_index": i % 2})
+                if i % 256 == 255:               # a count per 256 records: no measurable share of the rate
+                    bar.update(256)
+            t_appended = time.perf_counter()
+            bar.update(args.records - bar.n)
         rec.wait_durable("rf", args.records - 1, timeout=600)
         t_durable = time.perf_counter()
         stats = rec.stats()["rf"]

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from acquisition.progress import QUIET_HELP, Progress
 from ultrasound.array import load_probe
 from ultrasound.medium import Medium
 from ultrasound.simulate import full_matrix, pulse_sigma_f, transmit
@@ -64,9 +65,9 @@ def numpy_fmc(array, pos, *, n_samples, tx_delays=None, n_sigma=4.0):
     return out if tx_delays is None else out.sum(axis=0)
 
 
-def _median_time(fn, repeats):
+def _median_time(fn, repeats, progress, name):
     ts = []
-    for _ in range(repeats):
+    for _ in progress.iter(range(repeats), name, unit="repeat"):
         t = time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t)
@@ -77,7 +78,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="benchmarks/results/simulate.json")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--quiet", action="store_true", help=QUIET_HELP)
     args = ap.parse_args(argv)
+    prog = Progress(quiet=args.quiet)
     rng = np.random.default_rng(0)
     sub = load_probe("rhinous-dual-4mhz").upper
     a64 = load_probe("linear-64-5mhz")
@@ -102,7 +105,7 @@ def main(argv=None) -> int:
     results = {}
     for name, (fast, ref, echoes, ref_fraction) in cases.items():
         y = fast()                                   # JIT warm-up outside the timing
-        t_fast = _median_time(fast, args.repeats)
+        t_fast = _median_time(fast, args.repeats, prog, f"{name} numba")
         t0 = time.perf_counter()
         y_ref = ref()                                # numpy: one run (one shot for "uvp")
         t_ref = (time.perf_counter() - t0) * ref_fraction

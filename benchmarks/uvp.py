@@ -38,6 +38,7 @@ from pathlib import Path
 import numba
 import numpy as np
 
+from acquisition.progress import QUIET_HELP, Progress
 from ultrasound.array import load_probe
 from ultrasound.simulate import ensemble
 from ultrasound.simulate.flow import Uniform
@@ -46,9 +47,9 @@ from ultrasound.uvp import LineProcessor, MeasurementLine, effective_rows, max_d
 C, FS, PRF, N_PULSES, N_GATES = 1480.0, 16e6, 4e3, 64, 256
 
 
-def timed(fn, repeat):
+def timed(fn, repeat, progress=None, name="repeats"):
     times = []
-    for _ in range(repeat):
+    for _ in (progress or Progress(quiet=True)).iter(range(repeat), name, unit="call"):
         t = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t)
@@ -58,6 +59,7 @@ def timed(fn, repeat):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=200)
+    ap.add_argument("--quiet", action="store_true", help=QUIET_HELP)
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "uvp.json"))
     args = ap.parse_args(argv)
 
@@ -95,16 +97,17 @@ def main(argv=None):
         "gates_valid_fraction": float(np.mean(a.valid)),
     }
     realtime = N_PULSES / PRF
-    best_f16, med_f16 = timed(lambda: fused(rf16), args.repeat)
-    best_f32, med_f32 = timed(lambda: fused(rf32), args.repeat)
-    best_m16, med_m16 = timed(lambda: model(rf16), args.repeat)
+    prog = Progress(quiet=args.quiet)
+    best_f16, med_f16 = timed(lambda: fused(rf16), args.repeat, prog, "fused int16")
+    best_f32, med_f32 = timed(lambda: fused(rf32), args.repeat, prog, "fused float32")
+    best_m16, med_m16 = timed(lambda: model(rf16), args.repeat, prog, "fused int16, model covariance")
     n_threads = numba.get_num_threads()
     numba.set_num_threads(1)
-    best_f1, med_f1 = timed(lambda: fused(rf16), args.repeat)
+    best_f1, med_f1 = timed(lambda: fused(rf16), args.repeat, prog, "fused int16, 1 thread")
     numba.set_num_threads(n_threads)
     best_pl, med_pl = timed(lambda: process_line(rf32, line, backend="numba", rows=rows, **kw),
-                            max(5, args.repeat // 20))
-    best_np, med_np = timed(lambda: ref(rf16), max(3, args.repeat // 40))
+                            max(5, args.repeat // 20), prog, "process_line numba")
+    best_np, med_np = timed(lambda: ref(rf16), max(3, args.repeat // 40), prog, "numpy reference")
     load1 = os.getloadavg()
     rf_rate = arr.n_elements * n_samples * PRF
     lo, hi = fused.samples_used

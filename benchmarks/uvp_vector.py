@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from acquisition.progress import QUIET_HELP, Progress
 from ultrasound.array import LinearArray, load_probe
 from ultrasound.simulate import SolidBodyRotation, Uniform, ensemble
 from ultrasound.simulate.flow import FlowField
@@ -43,8 +44,8 @@ class Shear(FlowField):
         return out
 
 
-def case(name, array, field, n_pulses, seeds, *, focus=0.037, apod=None, geometry="volume", first=0.029,
-         n_gates=6, spacing=3e-3, length=3e-3):
+def case(progress, name, array, field, n_pulses, seeds, *, focus=0.037, apod=None, geometry="volume",
+         first=0.029, n_gates=6, spacing=3e-3, length=3e-3):
     line = MeasurementLine(array, first_gate=first, gate_spacing=spacing, gate_length=length, n_gates=n_gates,
                            focus_range=focus, apodization=None if apod is None else tuple(apod))
     box = ([first - 0.008, -0.03, Z - 0.0015], [first + n_gates * spacing + 0.008, 0.03, Z + 0.0015])
@@ -53,7 +54,7 @@ def case(name, array, field, n_pulses, seeds, *, focus=0.037, apod=None, geometr
     n_s = int(2 * (first + n_gates * spacing + 0.01) / C * FS)
     mag, ang, cond, lat_std, lat_err = [], [], [], [], []
     t = time.perf_counter()
-    for s in seeds:
+    for s in progress.iter(list(seeds), f"{name}, N={n_pulses}", unit="seed"):
         ens = ensemble(array, field, n_pulses=n_pulses, prf=PRF, c=C, fs=FS, n_samples=n_s, region=box,
                        density=2e8, rng=s, snr_db=20, focus_range=focus, apodization=apod)
         res = process_line(ens.rf, line, prf=PRF, c=C, fs=FS, rows=rows)
@@ -87,8 +88,10 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="one seed per case")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "uvp_vector.json"))
+    ap.add_argument("--quiet", action="store_true", help=QUIET_HELP)
     args = ap.parse_args(argv)
     s1, s3 = ((1,), (3,)) if args.quick else ((1, 2), (3, 4))
+    prog = Progress(quiet=args.quiet)
     vny = nyquist_velocity(PRF, 4e6, C)
     uni = Uniform(0.6 * vny * np.array([math.cos(0.5), math.sin(0.5), 0.0]))
     rot = SolidBodyRotation(0.5 * vny / 0.03, center=(0.038, 0.03, Z))
@@ -100,18 +103,18 @@ def main(argv=None):
     hann32, hann7 = np.hanning(34)[1:-1], np.hanning(9)[1:-1]
     seed_kw = dict(first=0.03, n_gates=8, spacing=2e-3, length=1.5e-3)
     rows = [
-        case("seed, plane wave, volume rows", SEED, uni, 64, s1, focus=None, **seed_kw),
-        case("seed, plane wave, point rows (Eq. A.2)", SEED, uni, 64, s1, focus=None, geometry="point", **seed_kw),
-        case("seed, focused, volume rows", SEED, uni, 64, s1, **seed_kw),
-        case("seed, focused burst + Hann", seed_burst, uni, 64, s1, apod=hann7),
-        case("dense, plane wave, uniform", dense, uni, 64, s1, focus=None),
-        case("dense, focused short pulse, uniform", dense, uni, 64, s1),
-        case("dense, focused short pulse, uniform", dense, uni, 128, s1),
-        case("dense, focused short pulse, rotation", dense, rot, 64, s3),
-        case("dense, focused short pulse, shear +omega", dense, Shear(0.5 * vny, 3.08), 64, s3[:1]),
-        case("dense, focused short pulse, shear -omega", dense, Shear(0.5 * vny, -3.08), 64, s3[:1]),
-        case("dense, focused burst + Hann, uniform", burst, uni, 64, s1, apod=hann32),
-        case("dense, focused burst + Hann, rotation", burst, rot, 64, s3, apod=hann32),
+        case(prog, "seed, plane wave, volume rows", SEED, uni, 64, s1, focus=None, **seed_kw),
+        case(prog, "seed, plane wave, point rows (Eq. A.2)", SEED, uni, 64, s1, focus=None, geometry="point", **seed_kw),
+        case(prog, "seed, focused, volume rows", SEED, uni, 64, s1, **seed_kw),
+        case(prog, "seed, focused burst + Hann", seed_burst, uni, 64, s1, apod=hann7),
+        case(prog, "dense, plane wave, uniform", dense, uni, 64, s1, focus=None),
+        case(prog, "dense, focused short pulse, uniform", dense, uni, 64, s1),
+        case(prog, "dense, focused short pulse, uniform", dense, uni, 128, s1),
+        case(prog, "dense, focused short pulse, rotation", dense, rot, 64, s3),
+        case(prog, "dense, focused short pulse, shear +omega", dense, Shear(0.5 * vny, 3.08), 64, s3[:1]),
+        case(prog, "dense, focused short pulse, shear -omega", dense, Shear(0.5 * vny, -3.08), 64, s3[:1]),
+        case(prog, "dense, focused burst + Hann, uniform", burst, uni, 64, s1, apod=hann32),
+        case(prog, "dense, focused burst + Hann, rotation", burst, rot, 64, s3, apod=hann32),
     ]
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -27,6 +27,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from acquisition.progress import QUIET_HELP, Progress
 from robots.vision.blur import blur_degree
 from robots.vision.render import CameraRig
 from robots.vision.simulate import calibrate_rig, demo_scenario
@@ -39,6 +40,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--blur-frames", type=int, default=10)
     ap.add_argument("--out", default="benchmarks/results/vo.json")
+    ap.add_argument("--quiet", action="store_true", help=QUIET_HELP)
     args = ap.parse_args()
 
     rig = CameraRig()
@@ -51,7 +53,7 @@ def main() -> None:
     blur_degree(frames[0])
 
     rates = {"warp": [], "vo": [], "blur_1280x720": [], "blur_640x360": []}
-    for _ in range(args.rounds):
+    for _ in Progress(quiet=args.quiet).iter(range(args.rounds), "interleaved rounds", unit="round"):
         t = time.perf_counter()
         for f in frames:
             tv.warp(f)
