@@ -98,7 +98,7 @@ def run_simulation(name: str, *, snr_db: float = 20.0, seed: int = 0, n_pulses: 
     sc = _scenario(name, n_pulses, receive)
     prog = as_progress(progress)
     rfs = []
-    for i, line in prog.iter(list(enumerate(sc["lines"])), f"simulate {name}: ensembles", unit="line"):
+    for i, line in prog.iter(list(enumerate(sc["lines"])), f"simulate {name}", unit="line"):
         ens = ensemble(sc["array"], sc["field"], n_pulses=sc["n_pulses"], prf=sc["prf"], c=C, fs=FS,
                        n_samples=sc["n_samples"], region=sc["region"], density=sc["density"], theta=line.theta,
                        snr_db=snr_db, rng=seed + i, receivers=sc.get("receivers"))
