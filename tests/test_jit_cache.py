@@ -7,6 +7,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+import pytest
+
 from ultrasound import _jit
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -100,3 +103,62 @@ def test_clear_cache(tmp_path, monkeypatch):
     _run(COMPILE, {"RHINOUS_CACHE_DIR": str(tmp_path)}, tmp_path)
     d, n = _jit.clear_cache()
     assert d == tmp_path / "numba" and n >= 2 and not d.exists()
+
+
+KERNELS_RUN = '''
+import sys
+import numpy as np
+from ultrasound.array import load_probe
+from ultrasound.imaging import tfm
+from ultrasound.simulate import Uniform, ensemble, full_matrix
+from ultrasound.uvp import LineProcessor, MeasurementLine, effective_rows
+C, FS = 1480.0, 16e6
+upper = load_probe("rhinous-dual-4mhz").upper
+z = upper.origin[2]
+line = MeasurementLine(upper, first_gate=0.035, gate_spacing=2e-3, gate_length=1.5e-3, n_gates=16)
+ens = ensemble(upper, Uniform((0.05, 0.02, 0.0)), n_pulses=32, prf=2e3, c=C, fs=FS, n_samples=1600,
+               region=([0.015, -0.045, z - 0.0015], [0.085, 0.045, z + 0.0015]), density=1e8, rng=10, snr_db=20)
+rf16 = np.round(ens.rf * (8000.0 / np.abs(ens.rf).max())).astype(np.int16)
+proc = LineProcessor(line, prf=2e3, c=C, fs=FS, n_samples=1600, n_pulses=32,
+                     rows=effective_rows(line, C, return_centroids=True))
+res = proc(rf16)
+array = load_probe("linear-64-5mhz")
+fmc = full_matrix(array, [[0.020, 0.0, 0.0]], c=1480.0, fs=40e6, n_samples=1400)
+grid = array.plane_grid(np.linspace(-3e-3, 3e-3, 61), np.linspace(17e-3, 23e-3, 61))
+img = tfm(fmc, array, grid, c=1480.0, fs=40e6)
+np.savez(sys.argv[1], velocity=res.velocity, covariance=res.covariance, f_doppler=res.f_doppler,
+         axial=res.axial, principal=res.principal, fmc=fmc, image=img)
+'''
+
+
+@pytest.mark.slow
+def test_results_do_not_depend_on_cache_state_or_threads(tmp_path):
+    """Compiled in this process, loaded from the cache, one thread: the same results within the
+    documented tolerance (docs/install.md): well-conditioned outputs to float32 rounding (1e-6
+    relative), the seed probe's ill-conditioned lateral velocity within 1e-3 of its stated std."""
+    script = tmp_path / "kernels.py"
+    script.write_text(KERNELS_RUN)
+    env = {k: v for k, v in os.environ.items() if k not in ("NUMBA_CACHE_DIR", "NUMBA_NUM_THREADS")}
+    env["RHINOUS_CACHE_DIR"] = str(tmp_path / "cache")
+    runs = {}
+    for name, extra in (("compiled", {}), ("cached", {}), ("one_thread", {"NUMBA_NUM_THREADS": "1"})):
+        out = tmp_path / f"{name}.npz"
+        r = subprocess.run([sys.executable, str(script), str(out)], env={**env, **extra}, cwd=tmp_path,
+                           capture_output=True, text=True, timeout=900)
+        assert r.returncode == 0, r.stderr
+        runs[name] = dict(np.load(out))
+    assert any((tmp_path / "cache" / "numba").rglob("*.nbc"))
+    ref = runs["compiled"]
+    for name in ("cached", "one_thread"):
+        got = runs[name]
+        assert np.array_equal(got["fmc"], ref["fmc"]) or np.allclose(got["fmc"], ref["fmc"], rtol=1e-6,
+                                                                      atol=1e-6 * np.abs(ref["fmc"]).max())
+        assert np.allclose(got["image"], ref["image"], rtol=1e-5, atol=1e-5 * np.abs(ref["image"]).max()), name
+        assert np.allclose(got["f_doppler"], ref["f_doppler"], rtol=1e-6, atol=1e-6 * np.abs(ref["f_doppler"]).max())
+        for key in ("axial", "principal"):
+            assert np.allclose(got[key], ref[key], rtol=1e-5, atol=1e-5 * np.abs(ref[key]).max()), (name, key)
+        std = np.sqrt(np.maximum(np.einsum("gii->gi", ref["covariance"]), 0.0))
+        d = np.abs(got["velocity"] - ref["velocity"])
+        assert np.all(d[std > 0] <= 1e-3 * std[std > 0]) and np.all(d[std == 0] == 0.0), name
+        assert np.allclose(got["covariance"], ref["covariance"], rtol=1e-4,
+                           atol=1e-4 * np.abs(ref["covariance"]).max()), name

@@ -26,6 +26,19 @@ UVP1 = LinearArray(1, 1e-3, 4e6, element_width=5e-3, name="uvp-5mm")
 BOX = ([0.015, -0.045, ZU - 0.0015], [0.085, 0.045, ZU + 0.0015])
 
 
+def assert_within_std(v, ref, cov, k):
+    """``v`` equals ``ref`` within ``k`` stated standard deviations per solved component (the
+    diagonal of ``cov``); components the fit did not solve (zero variance) must agree exactly."""
+    v, ref = np.asarray(v), np.asarray(ref)
+    assert np.array_equal(np.isnan(v), np.isnan(ref))
+    keep = ~np.isnan(ref)
+    std = np.sqrt(np.maximum(np.einsum("...ii->...i", cov), 0.0))[keep]
+    d = np.abs(v - ref)[keep]
+    solved = std > 0
+    assert np.all(d[solved] <= k * std[solved]), (d[solved] / std[solved]).max()
+    assert np.all(d[~solved] == 0.0)
+
+
 def rms_rel(meas, true):
     return float(np.sqrt(np.mean((np.asarray(meas) - true) ** 2)) / np.sqrt(np.mean(np.asarray(true) ** 2)))
 
@@ -223,7 +236,9 @@ def test_fused_line_processor_equals_the_numpy_chain(warm):
             assert np.allclose(res.var_doppler, ref.var_doppler, rtol=1e-3)
             assert np.allclose(res.f_mean, ref.f_mean, rtol=1e-6)
             assert np.allclose(res.axial, ref.axial, atol=1e-6)
-            assert np.allclose(res.velocity, ref.velocity, atol=1e-5)
+            # the lateral components of the seed probe are ill-conditioned (condition ~1500): compare
+            # them relative to their stated std (ultrasound.uvp.LineProcessor documents 1e-3 std)
+            assert_within_std(res.velocity, ref.velocity, ref.covariance, 1e-3)
             assert np.allclose(res.covariance, ref.covariance, rtol=1e-3, atol=1e-3 * np.abs(ref.covariance).max())
             assert np.allclose(res.condition, ref.condition, rtol=1e-6)
             assert np.allclose(res.principal_direction, ref.principal_direction, atol=1e-6)
@@ -270,7 +285,7 @@ def test_fused_line_processor_other_sampling_lag_and_filter_order(warm):
     assert np.allclose(res.f_mean, ref.f_mean, rtol=1e-6)
     assert np.allclose(res.power, ref.power, rtol=1e-4)
     assert np.allclose(res.var_doppler, ref.var_doppler, rtol=1e-3)
-    assert np.allclose(res.velocity, ref.velocity, atol=1e-5)
+    assert_within_std(res.velocity, ref.velocity, ref.covariance, 1e-3)
 
 
 def test_fused_atan2_equals_libm():
