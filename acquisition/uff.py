@@ -30,7 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import AcquisitionError, FormatError
+from ultrasound.errors import MissingExtraError
+
+from .errors import FormatError
 from .runfile import RUN_FILE_NAME, open_run
 
 __all__ = ["export_uff"]
@@ -40,8 +42,7 @@ def _pyuff():
     try:
         import pyuff_ustb
     except ImportError:
-        raise AcquisitionError("UFF export needs the optional package pyuff-ustb "
-                               "(pip install pyuff-ustb)") from None
+        raise MissingExtraError("UFF export needs pyuff-ustb: pip install 'rhinous[uff]'") from None
     return pyuff_ustb
 
 

@@ -14,8 +14,8 @@ Nothing here imports from acquisition, robots or fusion.
 """
 
 from ._version import __version__
-from .errors import (BackendError, ConfigError, DataError, GeometryError, GratingLobeError,
+from .errors import (BackendError, ConfigError, DataError, GeometryError, GratingLobeError, MissingExtraError,
                      ParameterError, RhinousError, ShapeError)
 
 __all__ = ["__version__", "RhinousError", "ParameterError", "ShapeError", "DataError",
-           "GeometryError", "GratingLobeError", "ConfigError", "BackendError"]
+           "GeometryError", "GratingLobeError", "ConfigError", "BackendError", "MissingExtraError"]

@@ -21,6 +21,7 @@ __all__ = [
     "GratingLobeError",
     "ConfigError",
     "BackendError",
+    "MissingExtraError",
 ]
 
 
@@ -54,3 +55,8 @@ class ConfigError(RhinousError, ValueError):
 
 class BackendError(RhinousError, RuntimeError):
     """A compute back end is unknown or cannot run on this machine."""
+
+
+class MissingExtraError(RhinousError, ImportError):
+    """An optional dependency is not installed; the message names the extra that brings it,
+    e.g. ``pip install 'rhinous[vision]'`` for OpenCV."""

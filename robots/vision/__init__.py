@@ -10,16 +10,56 @@ Modules: :mod:`~robots.vision.calibration` (intrinsics, floor homography, top vi
 :mod:`~robots.vision.simulate` (the demo run).
 """
 
-from .blur import blur_degree, blur_map, motion_blur, singular_value_share
-from .calibration import (TopView, calibrate_intrinsics, fit_homography, ground_homography_from_checkerboard,
-                          load_calibration, save_calibration)
-from .dataset import Decision, MotionLabel, create_dataset, labels_from_trajectory, load_labels, select_images
-from .geometry import camera_to_robot_motion, fit_rigid_2d, integrate_increments
-from .grating import Cell, Mosaic, build_mosaic, cells_traversed, detect_cells, grating_rate
-from .metrics import ReconstructionScore, accuracy_completeness, error_rate_per_1500, read_ply, write_ply
-from .render import CameraRig, GratingFloor, SyntheticSequence, Trajectory, render_sequence
-from .vo import (FailureSpan, PoseRecord, PoseStream, VOConfig, VOResult, VisualOdometry, cluster_motion,
-                 compensate, motion_flag, recognize_failures, run_vo)
+#: Where each public name lives; the submodule is imported on first use (PEP 562), so
+#: ``import robots.vision`` and the OpenCV-free modules (metrics, geometry) need no OpenCV.
+_WHERE = {
+    "blur_degree": "blur",
+    "blur_map": "blur",
+    "motion_blur": "blur",
+    "singular_value_share": "blur",
+    "TopView": "calibration",
+    "calibrate_intrinsics": "calibration",
+    "fit_homography": "calibration",
+    "ground_homography_from_checkerboard": "calibration",
+    "load_calibration": "calibration",
+    "save_calibration": "calibration",
+    "Decision": "dataset",
+    "MotionLabel": "dataset",
+    "create_dataset": "dataset",
+    "labels_from_trajectory": "dataset",
+    "load_labels": "dataset",
+    "select_images": "dataset",
+    "camera_to_robot_motion": "geometry",
+    "fit_rigid_2d": "geometry",
+    "integrate_increments": "geometry",
+    "Cell": "grating",
+    "Mosaic": "grating",
+    "build_mosaic": "grating",
+    "cells_traversed": "grating",
+    "detect_cells": "grating",
+    "grating_rate": "grating",
+    "ReconstructionScore": "metrics",
+    "accuracy_completeness": "metrics",
+    "error_rate_per_1500": "metrics",
+    "read_ply": "metrics",
+    "write_ply": "metrics",
+    "CameraRig": "render",
+    "GratingFloor": "render",
+    "SyntheticSequence": "render",
+    "Trajectory": "render",
+    "render_sequence": "render",
+    "FailureSpan": "vo",
+    "PoseRecord": "vo",
+    "PoseStream": "vo",
+    "VOConfig": "vo",
+    "VOResult": "vo",
+    "VisualOdometry": "vo",
+    "cluster_motion": "vo",
+    "compensate": "vo",
+    "motion_flag": "vo",
+    "recognize_failures": "vo",
+    "run_vo": "vo",
+}
 
 __all__ = [
     "blur_degree", "blur_map", "motion_blur", "singular_value_share",
@@ -33,3 +73,16 @@ __all__ = [
     "FailureSpan", "PoseRecord", "PoseStream", "VOConfig", "VOResult", "VisualOdometry", "cluster_motion",
     "compensate", "motion_flag", "recognize_failures", "run_vo",
 ]
+
+
+def __getattr__(name):
+    if name in _WHERE:
+        import importlib
+        value = getattr(importlib.import_module(f".{_WHERE[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_WHERE))

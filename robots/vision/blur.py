@@ -13,7 +13,7 @@ weight k, here ``weight`` so that it is not confused with the top-k count).
 
 from __future__ import annotations
 
-import cv2
+from ._cv import cv2
 import numpy as np
 
 from ultrasound.errors import ParameterError, ShapeError

@@ -19,7 +19,7 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
+from ._cv import cv2
 import numpy as np
 from scipy.optimize import least_squares
 

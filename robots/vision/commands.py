@@ -10,7 +10,7 @@ import json
 import sys
 from pathlib import Path
 
-import cv2
+from ._cv import cv2
 import numpy as np
 
 from ultrasound.errors import ConfigError, DataError

@@ -18,7 +18,7 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
+from ._cv import cv2
 import numpy as np
 
 from ultrasound.errors import ConfigError, DataError, ParameterError, ShapeError

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import cv2
+from ._cv import cv2
 import numpy as np
 
 from ultrasound.errors import DataError, ParameterError, ShapeError
