@@ -1,9 +1,17 @@
-"""``rhinous info``: versions of the compute stack, OpenCL platforms and numba threads."""
+"""``rhinous info``: versions of the compute stack, OpenCL platforms, numba threads and the
+folder of compiled-kernel caches; ``rhinous info --clear-cache`` empties that folder."""
 
 from __future__ import annotations
 
 import json
 import platform
+
+
+def _cache_folder() -> str:
+    import os
+
+    from ultrasound._jit import cache_dir
+    return os.environ.get("NUMBA_CACHE_DIR") or str(cache_dir())
 
 
 def gather() -> dict:
@@ -21,6 +29,7 @@ def gather() -> dict:
         "numba": numba.__version__,
         "numba_threads": numba.config.NUMBA_NUM_THREADS,
         "numba_threading_layer": numba.config.THREADING_LAYER,
+        "kernel_cache": _cache_folder(),
     }
     try:
         import pyopencl as cl
@@ -41,6 +50,11 @@ def gather() -> dict:
 
 
 def _run(args) -> int:
+    if args.clear_cache:
+        from ultrasound._jit import clear_cache
+        folder, n = clear_cache()
+        print(f"removed {n} compiled-kernel cache file(s) from {folder} (the next run compiles again)")
+        return 0
     info = gather()
     if args.json:
         print(json.dumps(info, indent=2))
@@ -60,6 +74,8 @@ def _run(args) -> int:
 
 def register(subparsers) -> None:
     """Add ``rhinous info`` to the command line."""
-    p = subparsers.add_parser("info", help="versions, OpenCL platforms and devices, numba threads")
+    p = subparsers.add_parser("info", help="versions, OpenCL platforms and devices, numba threads, kernel cache")
     p.add_argument("--json", action="store_true", help="print machine-readable JSON")
+    p.add_argument("--clear-cache", action="store_true",
+                   help="delete the compiled numba kernels of rhinous (see docs/install.md)")
     p.set_defaults(func=_run)

@@ -22,6 +22,18 @@ def test_info_json_lists_versions_and_opencl(capsys):
     assert info["numba_threads"] >= 1
 
 
+def test_info_names_the_kernel_cache_and_clears_it(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("RHINOUS_CACHE_DIR", str(tmp_path))
+    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    assert main(["info", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["kernel_cache"] == str(tmp_path / "numba")
+    (tmp_path / "numba" / "ultrasound_x").mkdir(parents=True)
+    for name in ("a.nbi", "a.nbc"):
+        (tmp_path / "numba" / "ultrasound_x" / name).write_bytes(b"x")
+    assert main(["info", "--clear-cache"]) == 0
+    assert "removed 2 " in capsys.readouterr().out and not (tmp_path / "numba").exists()
+
+
 def test_help_lists_commands():
     text = build_parser().format_help()
     for cmd in ("info", "image", "demo"):
