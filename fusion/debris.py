@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -1243,6 +1244,9 @@ def render_png(path, surface, *, tank_bounds=None, truth=None, sensors=None, tit
     path = Path(path)
     if surface.n_points == 0:
         raise DataError("the surface is empty: nothing to render")
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        # headless: VTK's default X window fails with a warning per render; EGL renders off screen
+        os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
     try:
         import pyvista as pv
 

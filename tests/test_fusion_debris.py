@@ -438,3 +438,21 @@ def test_simulate_view_with_nothing_in_view_gives_noise_only(slug_survey):
     ref = max(float(e.max()) for e in slug_survey["imgs"])
     assert env.max() < 1e-3 * ref
     assert D.first_echo_points(env, px, threshold_db=-40.0, reference=ref)[0].shape == (0, 3)
+
+
+def test_headless_render_prints_no_vtk_display_warning(tmp_path):
+    """Without a display the PNG is rendered off screen (EGL where VTK finds it, else the
+    matplotlib fallback) and VTK's 'bad X server connection' warning never reaches the user."""
+    import os
+    import subprocess
+    import sys
+    code = ("import numpy as np\nfrom fusion import debris as D\n"
+            "g = D.VoxelGrid((0.0, 0.0, 0.0), 1e-3, (9, 9, 9))\nc = g.centers().reshape(-1, 3)\n"
+            "v = D.compound([np.linalg.norm(c - 4e-3, axis=1) < 3e-3], [c], grid=g, backend='numpy')\n"
+            "print(D.render_png('x.png', D.isosurface(v, 0.5)))\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "VTK_DEFAULT_OPENGL_WINDOW")}
+    r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() in ("pyvista", "matplotlib") and (tmp_path / "x.png").stat().st_size > 1000
+    assert "X server" not in r.stderr and "DISPLAY" not in r.stderr, r.stderr
