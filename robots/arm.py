@@ -24,9 +24,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ultrasound._validate import positive
+from ultrasound.config import TomlChecker
 from ultrasound.errors import ConfigError, GeometryError, ParameterError
 
-from .config import integer, load_config, number
+from .config import load_config
 from .errors import LimitError
 
 __all__ = ["SimpleTransmission", "BwdTransmission", "ArmConfig", "load_arm_config", "BwdArm",
@@ -125,14 +126,15 @@ def load_arm_config(name_or_path="bwd-arm") -> ArmConfig:
         raise ConfigError(f"{where}: joint_limits = {lim!r} must be 3 pairs [lo, hi] in deg") from None
     if len(lim_t) != 3 or not all(-360.0 <= lo < hi <= 360.0 for lo, hi in lim_t):
         raise ConfigError(f"{where}: joint_limits = {lim!r} must be 3 pairs with -360 <= lo < hi <= 360 deg")
-    slack = number(a, "slack_tolerance", where, 1e-6, 10.0, 0.01, "rad")
+    ck = TomlChecker(where)
+    slack = ck.number(a, "arm", "slack_tolerance", float, 1e-6, 10.0, 0.01, "rad")
     trans = []
     for j in (1, 2, 3):
         t = doc.get(f"joint{j}")
         w = f"{where} [joint{j}]"
         if not isinstance(t, dict):
             raise ConfigError(f"{where}: missing the [joint{j}] table")
-        r = number(t, "reduction", w, -1e5, 1e5, None)
+        r = ck.number(t, f"joint{j}", "reduction", float, -1e5, 1e5)
         if abs(r) < 1e-6:
             raise ConfigError(f"{w}: reduction = {r} must not be 0")
         kind = t.get("kind")
@@ -143,7 +145,7 @@ def load_arm_config(name_or_path="bwd-arm") -> ArmConfig:
         else:
             raise ConfigError(f"{w}: kind = {kind!r} must be 'simple' or 'bwd'")
     return ArmConfig(tuple(float(v) for v in links), lim_t, tuple(trans),
-                     integer(a, "motor_counts_per_rev", where, 1, 1 << 24, 2048))
+                     ck.number(a, "arm", "motor_counts_per_rev", int, 1, 1 << 24, 2048))
 
 
 def _rot90(x, y):

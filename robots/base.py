@@ -16,10 +16,11 @@ import numpy as np
 
 from acquisition.records import Record
 from ultrasound._validate import in_range, positive
+from ultrasound.config import TomlChecker, setting
 from ultrasound.errors import ConfigError
 
 from .clock import WallClock
-from .config import integer, load_config, number
+from .config import load_config
 from .epos2.objects import Mode
 from .errors import LimitError
 
@@ -44,17 +45,17 @@ def motor_rpm(surface_speed: float, diameter: float, gear_ratio: float) -> float
 class BaseConfig:
     """Geometry, drive train and limits of the base (SI units)."""
 
-    wheel_diameter: float = 0.300
-    track_width: float = 0.600
-    gear_ratio: float = 100.0
-    counts_per_rev: int = 4096
+    wheel_diameter: float = setting(0.300, lo=0.01, hi=2.0, unit="m", required=True)
+    track_width: float = setting(0.600, lo=0.05, hi=5.0, unit="m", required=True)
+    gear_ratio: float = setting(100.0, lo=0.01, hi=10000.0, required=True)
+    counts_per_rev: int = setting(4096, lo=1, hi=1 << 24, required=True)
     right_motor_sign: int = -1
-    max_speed: float = 0.30
-    max_yaw_rate: float = 1.0
-    max_acceleration: float = 0.5
-    max_yaw_acceleration: float = 2.0
-    watchdog_timeout: float = 0.200
-    deadzone: float = 0.05
+    max_speed: float = setting(0.30, lo=1e-3, hi=5.0, unit="m/s")
+    max_yaw_rate: float = setting(1.0, lo=1e-3, hi=20.0, unit="rad/s")
+    max_acceleration: float = setting(0.5, lo=1e-3, hi=20.0, unit="m/s^2")
+    max_yaw_acceleration: float = setting(2.0, lo=1e-3, hi=100.0, unit="rad/s^2")
+    watchdog_timeout: float = setting(0.200, lo=0.005, hi=10.0, unit="s")
+    deadzone: float = setting(0.05, lo=0.0, hi=0.5)
     nodes: tuple = (1, 2, 3, 4)
     k_left: float = 1e-4
     k_right: float = 1e-4
@@ -84,29 +85,18 @@ def load_base_config(name_or_path="rhinous2-base") -> BaseConfig:
     nodes = b.get("nodes", {})
     if not isinstance(nodes, dict):
         raise ConfigError(f"{where}: [base.nodes] must be a table")
-    ids = tuple(integer(nodes, k, f"{where} [base.nodes]", 1, 127, d) for k, d in zip(_WHEELS, (1, 2, 3, 4)))
+    ck = TomlChecker(where)
+    defaults = BaseConfig()
+    ids = tuple(ck.number(nodes, "base.nodes", k, int, 1, 127, d) for k, d in zip(_WHEELS, defaults.nodes))
     if len(set(ids)) != 4:
         raise ConfigError(f"{where}: [base.nodes] IDs {ids} must be four different CAN node IDs")
-    sign = integer(b, "right_motor_sign", where, -1, 1, -1)
+    sign = ck.number(b, "base", "right_motor_sign", int, -1, 1, defaults.right_motor_sign)
     if sign == 0:
-        raise ConfigError(f"{where}: right_motor_sign must be -1 or 1, got 0")
+        raise ConfigError(f"{where}: [base] right_motor_sign must be -1 or 1, got 0")
     o = doc.get("odometry", {})
-    return BaseConfig(
-        wheel_diameter=number(b, "wheel_diameter", where, 0.01, 2.0, None, "m"),
-        track_width=number(b, "track_width", where, 0.05, 5.0, None, "m"),
-        gear_ratio=number(b, "gear_ratio", where, 0.01, 10000.0, None),
-        counts_per_rev=integer(b, "counts_per_rev", where, 1, 1 << 24, None),
-        right_motor_sign=sign,
-        max_speed=number(b, "max_speed", where, 1e-3, 5.0, 0.3, "m/s"),
-        max_yaw_rate=number(b, "max_yaw_rate", where, 1e-3, 20.0, 1.0, "rad/s"),
-        max_acceleration=number(b, "max_acceleration", where, 1e-3, 20.0, 0.5, "m/s^2"),
-        max_yaw_acceleration=number(b, "max_yaw_acceleration", where, 1e-3, 100.0, 2.0, "rad/s^2"),
-        watchdog_timeout=number(b, "watchdog_timeout", where, 0.005, 10.0, 0.2, "s"),
-        deadzone=number(b, "deadzone", where, 0.0, 0.5, 0.05),
-        nodes=ids,
-        k_left=number(o, "k_left", f"{where} [odometry]", 0.0, 1.0, 1e-4, "m^2/m"),
-        k_right=number(o, "k_right", f"{where} [odometry]", 0.0, 1.0, 1e-4, "m^2/m"),
-    )
+    k = {key: ck.number(o, "odometry", key, float, 0.0, 1.0, getattr(defaults, key), "m^2/m")
+         for key in ("k_left", "k_right")}
+    return BaseConfig(**ck.fields(b, "base", BaseConfig), right_motor_sign=sign, nodes=ids, **k)
 
 
 def wheel_speeds(v: float, omega: float, track_width: float) -> tuple[float, float]:

@@ -1,7 +1,9 @@
 """Robot configuration files (TOML): shipped under ``robots/configs/`` or given by path.
 
-Values are checked on load; a :class:`~ultrasound.errors.ConfigError` names the file,
-the key and the allowed range.
+Values are checked on load with :class:`ultrasound.config.TomlChecker` (settings declared
+with :func:`ultrasound.config.setting` on the config dataclasses carry their default, range
+and unit in one place); a :class:`~ultrasound.errors.ConfigError` names the file, the table
+and key, and the allowed range.
 """
 
 from __future__ import annotations
@@ -10,7 +12,7 @@ from pathlib import Path
 
 from ultrasound.config import TomlChecker, read_toml, shipped_names
 
-__all__ = ["config_dir", "available_configs", "load_config", "number", "integer"]
+__all__ = ["config_dir", "available_configs", "load_config"]
 
 
 def config_dir() -> Path:
@@ -34,13 +36,3 @@ def load_config(name_or_path) -> tuple[dict, str]:
     """
     s = str(name_or_path)
     return read_toml(s, config_dir(), what="robot configuration", label=f"robots/configs/{s}.toml")
-
-
-def number(table: dict, key: str, where: str, lo: float, hi: float, default=None, unit: str = "") -> float:
-    """``table[key]`` as a float inside ``[lo, hi]``, else :class:`ConfigError`."""
-    return TomlChecker(where).number(table, "", key, float, lo, hi, default, unit)
-
-
-def integer(table: dict, key: str, where: str, lo: int, hi: int, default=None) -> int:
-    """``table[key]`` as an int inside ``[lo, hi]``, else :class:`ConfigError`."""
-    return TomlChecker(where).number(table, "", key, int, lo, hi, default)

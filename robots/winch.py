@@ -25,11 +25,12 @@ import numpy as np
 
 from acquisition.records import Record
 from ultrasound._validate import positive
+from ultrasound.config import TomlChecker, setting
 from ultrasound.errors import ConfigError, ParameterError
 
 from .clock import WallClock
 from .base import counts_per_metre, motor_rpm
-from .config import integer, load_config, number
+from .config import load_config
 from .epos2.objects import Mode
 from .errors import LimitError, NoSafePassError, RobotError, SlipError
 
@@ -44,19 +45,21 @@ _MAX_DRUM_FACTOR = 2.0
 
 @dataclass(frozen=True)
 class WinchConfig:
-    drum_node: int = 5
-    roller_node: int = 6
-    drum_diameter: float = 0.060
-    drum_gear_ratio: float = 50.0
-    drum_counts_per_rev: int = 2048
-    roller_diameter: float = 0.040
-    roller_counts_per_rev: int = 4096
-    max_depth: float = 3.8
-    speed: float = 0.05
-    acceleration: float = 0.10
-    tolerance: float = 0.001
-    max_iterations: int = 10
-    slip_threshold: float = 0.010
+    """Winch drum, passive roller and depth-control settings (SI units); ``[winch]`` in a file."""
+
+    drum_node: int = setting(5, lo=1, hi=127, required=True)
+    roller_node: int = setting(6, lo=1, hi=127, required=True)
+    drum_diameter: float = setting(0.060, lo=1e-3, hi=1.0, unit="m", required=True)
+    drum_gear_ratio: float = setting(50.0, lo=0.01, hi=10000.0, required=True)
+    drum_counts_per_rev: int = setting(2048, lo=1, hi=1 << 24, required=True)
+    roller_diameter: float = setting(0.040, lo=1e-3, hi=1.0, unit="m", required=True)
+    roller_counts_per_rev: int = setting(4096, lo=1, hi=1 << 24, required=True)
+    max_depth: float = setting(3.8, lo=0.01, hi=100.0, unit="m")
+    speed: float = setting(0.05, lo=1e-4, hi=2.0, unit="m/s")
+    acceleration: float = setting(0.10, lo=1e-4, hi=20.0, unit="m/s^2")
+    tolerance: float = setting(0.001, lo=1e-5, hi=0.1, unit="m")
+    max_iterations: int = setting(10, lo=1, hi=100)
+    slip_threshold: float = setting(0.010, lo=1e-4, hi=1.0, unit="m")
 
     @property
     def drum_counts_per_metre(self) -> float:
@@ -72,11 +75,13 @@ class WinchConfig:
 
 @dataclass(frozen=True)
 class RotationConfig:
-    node: int = 7
-    gear_ratio: float = 50.0
-    counts_per_rev: int = 2048
-    speed: float = 1.0
-    acceleration: float = 4.0
+    """Rotation unit (slip ring) axis settings; ``[rotation]`` in a file."""
+
+    node: int = setting(7, lo=1, hi=127, required=True)
+    gear_ratio: float = setting(50.0, lo=0.01, hi=10000.0, required=True)
+    counts_per_rev: int = setting(2048, lo=1, hi=1 << 24, required=True)
+    speed: float = setting(1.0, lo=1e-3, hi=50.0, unit="rad/s")
+    acceleration: float = setting(4.0, lo=1e-3, hi=500.0, unit="rad/s^2")
 
     @property
     def counts_per_rad(self) -> float:
@@ -85,11 +90,13 @@ class RotationConfig:
 
 @dataclass(frozen=True)
 class LatticeConfig:
-    opening_x: float = 0.100
-    opening_y: float = 0.030
-    sensor_length: float = 0.034
-    sensor_width: float = 0.022
-    clearance: float = 0.002
+    """Grating opening and sensor footprint; ``[lattice]`` in a file."""
+
+    opening_x: float = setting(0.100, lo=1e-3, hi=10.0, unit="m", required=True)
+    opening_y: float = setting(0.030, lo=1e-3, hi=10.0, unit="m", required=True)
+    sensor_length: float = setting(0.034, lo=1e-3, hi=10.0, unit="m", required=True)
+    sensor_width: float = setting(0.022, lo=1e-3, hi=10.0, unit="m", required=True)
+    clearance: float = setting(0.002, lo=0.0, hi=1.0, unit="m")
 
 
 def load_winch_config(name_or_path="rhinous2-winch") -> tuple[WinchConfig, RotationConfig, LatticeConfig]:
@@ -102,37 +109,13 @@ def load_winch_config(name_or_path="rhinous2-winch") -> tuple[WinchConfig, Rotat
     (3.8, 0.1)
     """
     doc, where = load_config(name_or_path)
-    for t in ("winch", "rotation", "lattice"):
-        if not isinstance(doc.get(t), dict):
-            raise ConfigError(f"{where}: missing the [{t}] table")
-    w, r, g = doc["winch"], doc["rotation"], doc["lattice"]
-    wc = WinchConfig(
-        drum_node=integer(w, "drum_node", where, 1, 127), roller_node=integer(w, "roller_node", where, 1, 127),
-        drum_diameter=number(w, "drum_diameter", where, 1e-3, 1.0, None, "m"),
-        drum_gear_ratio=number(w, "drum_gear_ratio", where, 0.01, 10000.0),
-        drum_counts_per_rev=integer(w, "drum_counts_per_rev", where, 1, 1 << 24),
-        roller_diameter=number(w, "roller_diameter", where, 1e-3, 1.0, None, "m"),
-        roller_counts_per_rev=integer(w, "roller_counts_per_rev", where, 1, 1 << 24),
-        max_depth=number(w, "max_depth", where, 0.01, 100.0, 3.8, "m"),
-        speed=number(w, "speed", where, 1e-4, 2.0, 0.05, "m/s"),
-        acceleration=number(w, "acceleration", where, 1e-4, 20.0, 0.1, "m/s^2"),
-        tolerance=number(w, "tolerance", where, 1e-5, 0.1, 0.001, "m"),
-        max_iterations=integer(w, "max_iterations", where, 1, 100, 10),
-        slip_threshold=number(w, "slip_threshold", where, 1e-4, 1.0, 0.01, "m"))
+    ck = TomlChecker(where)
+    w, r, g = (ck.table(doc, t) for t in ("winch", "rotation", "lattice"))
+    wc = WinchConfig(**ck.fields(w, "winch", WinchConfig))
     if wc.drum_node == wc.roller_node:
         raise ConfigError(f"{where}: drum_node and roller_node must differ, both are {wc.drum_node}")
-    rc = RotationConfig(
-        node=integer(r, "node", f"{where} [rotation]", 1, 127),
-        gear_ratio=number(r, "gear_ratio", f"{where} [rotation]", 0.01, 10000.0),
-        counts_per_rev=integer(r, "counts_per_rev", f"{where} [rotation]", 1, 1 << 24),
-        speed=number(r, "speed", f"{where} [rotation]", 1e-3, 50.0, 1.0, "rad/s"),
-        acceleration=number(r, "acceleration", f"{where} [rotation]", 1e-3, 500.0, 4.0, "rad/s^2"))
-    gc = LatticeConfig(
-        opening_x=number(g, "opening_x", f"{where} [lattice]", 1e-3, 10.0, None, "m"),
-        opening_y=number(g, "opening_y", f"{where} [lattice]", 1e-3, 10.0, None, "m"),
-        sensor_length=number(g, "sensor_length", f"{where} [lattice]", 1e-3, 10.0, None, "m"),
-        sensor_width=number(g, "sensor_width", f"{where} [lattice]", 1e-3, 10.0, None, "m"),
-        clearance=number(g, "clearance", f"{where} [lattice]", 0.0, 1.0, 0.002, "m"))
+    rc = RotationConfig(**ck.fields(r, "rotation", RotationConfig))
+    gc = LatticeConfig(**ck.fields(g, "lattice", LatticeConfig))
     return wc, rc, gc
 
 

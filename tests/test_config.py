@@ -46,3 +46,24 @@ def test_probe_typo_is_caught(tmp_path):
     p.write_text('[probe]\nkind = "linear"\n[array]\nn_elements = 8\npitch = 1e-3\nf0 = 5e6\nbandwdth = 0.5\n')
     with pytest.raises(ConfigError, match=r"typo.toml: \[array\] has unknown key\(s\) \['bandwdth'\]"):
         load_probe(p)
+
+
+def test_settings_default_and_range_live_on_the_dataclass(tmp_path):
+    """A config file that gives only the required keys gets the dataclass defaults (one source),
+    and an out-of-range or wrongly typed value is refused with its range."""
+    import dataclasses
+
+    from robots.winch import LatticeConfig, RotationConfig, WinchConfig, load_winch_config
+
+    req = {cls: {f.name: f.default for f in dataclasses.fields(cls) if f.metadata.get("required")}
+           for cls in (WinchConfig, RotationConfig, LatticeConfig)}
+    text = "".join(f"[{t}]\n" + "".join(f"{k} = {v!r}\n" for k, v in req[c].items())
+                   for t, c in (("winch", WinchConfig), ("rotation", RotationConfig), ("lattice", LatticeConfig)))
+    p = tmp_path / "w.toml"
+    p.write_text(text)
+    assert load_winch_config(p) == (WinchConfig(), RotationConfig(), LatticeConfig())
+    ck = TomlChecker("w.toml")
+    with pytest.raises(ConfigError, match=r"w.toml: \[winch\] max_depth = 200.0 m is outside the allowed range"):
+        ck.fields({**req[WinchConfig], "max_depth": 200.0}, "winch", WinchConfig)
+    with pytest.raises(ConfigError, match=r"\[winch\] max_iterations = 2.5 must be an integer"):
+        ck.fields({**req[WinchConfig], "max_iterations": 2.5}, "winch", WinchConfig)

@@ -23,7 +23,7 @@ def test_shipped_config():
 def test_config_errors_name_file_key_and_range(tmp_path):
     p = tmp_path / "bad.toml"
     p.write_text("[base]\nwheel_diameter = -0.3\ntrack_width = 0.6\ngear_ratio = 10.0\ncounts_per_rev = 4096\n")
-    with pytest.raises(ConfigError, match=r"bad.toml: wheel_diameter = -0.3 m is outside the allowed range \[0.01, 2\] m"):
+    with pytest.raises(ConfigError, match=r"bad.toml: \[base\] wheel_diameter = -0.3 m is outside the allowed range \[0.01, 2\] m"):
         load_base_config(p)
     p.write_text("[base]\nwheel_diameter = 0.3\n")
     with pytest.raises(ConfigError, match="track_width is missing"):

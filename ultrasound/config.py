@@ -18,13 +18,40 @@ ultrasound.errors.ConfigError: my-probe.toml: [array] n_elements = 7 is outside 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tomllib
+import typing
 from pathlib import Path
 
 from .errors import ConfigError
 
-__all__ = ["read_toml", "shipped_names", "TomlChecker"]
+__all__ = ["read_toml", "shipped_names", "TomlChecker", "setting"]
+
+
+def setting(default, *, lo=-math.inf, hi=math.inf, unit: str = "", required: bool = False):
+    """A dataclass field that a configuration file sets: its default, allowed range and unit.
+
+    The one place a setting's default and range are written: the dataclass uses the default
+    when built in code, :meth:`TomlChecker.fields` uses default, range and unit when reading a
+    file. ``required=True``: a file must give the value (a physical dimension of the rig, say),
+    although code may rely on the default.
+
+    Examples
+    --------
+    >>> from dataclasses import dataclass
+    >>> @dataclass(frozen=True)
+    ... class Drum:
+    ...     diameter: float = setting(0.06, lo=1e-3, hi=1.0, unit="m", required=True)
+    ...     turns: int = setting(10, lo=1, hi=100)
+    >>> Drum(**TomlChecker("winch.toml").fields({"diameter": 0.05}, "drum", Drum))
+    Drum(diameter=0.05, turns=10)
+    >>> TomlChecker("winch.toml").fields({"diameter": 5.0}, "drum", Drum)
+    Traceback (most recent call last):
+    ...
+    ultrasound.errors.ConfigError: winch.toml: [drum] diameter = 5.0 m is outside the allowed range [0.001, 1] m
+    """
+    return dataclasses.field(default=default, metadata={"lo": lo, "hi": hi, "unit": unit, "required": required})
 
 
 def shipped_names(folder) -> list[str]:
@@ -115,6 +142,24 @@ class TomlChecker:
         if not (math.isfinite(v) and lo <= v <= hi):
             raise self.err(full, f"= {v!r}{u} is outside the allowed range [{lo:g}, {hi:g}]{u}")
         return typ(v)
+
+    def fields(self, table: dict, section: str, cls) -> dict:
+        """Keyword arguments for the dataclass ``cls`` from ``table``: each field declared with
+        :func:`setting`, as its annotated type (``int`` or ``float``), checked against its range;
+        an absent key takes the field's default unless the setting is ``required``. Fields
+        without a :func:`setting` are left to the caller."""
+        hints = typing.get_type_hints(cls)
+        out = {}
+        for f in dataclasses.fields(cls):
+            m = f.metadata
+            if "lo" not in m:
+                continue
+            typ = hints[f.name]
+            if typ not in (int, float):
+                raise TypeError(f"setting {cls.__name__}.{f.name} must be int or float, not {typ!r}")
+            out[f.name] = self.number(table, section, f.name, typ, m["lo"], m["hi"],
+                                      None if m["required"] else f.default, m["unit"])
+        return out
 
     def vec3(self, table: dict, section: str, key: str, lim: float = 10.0, default=None) -> list[float]:
         """``table[key]`` as 3 finite floats with ``|value| <= lim``."""
