@@ -40,3 +40,4 @@ def test_the_scan_sees_imports(tmp_path):
     f = tmp_path / "m.py"
     f.write_text("import numpy\nfrom fusion.leak import x\n\ndef g():\n    import robots.base\n")
     assert [t for _, t in _imports(f)] == ["numpy", "fusion", "robots"]
+
