@@ -57,8 +57,8 @@ from scipy import optimize, stats
 from ultrasound._validate import finite_array, in_range, points, positive
 from ultrasound.errors import DataError, GeometryError, ParameterError, ShapeError
 
-__all__ = ["LeakData", "leak_data", "from_line_result", "concat", "sink_velocity", "flow_line_intersection",
-           "SinkFit", "fit_sink", "FlowGrid", "grid_flow", "ellipse_2d",
+__all__ = ["LeakData", "SharedErrors", "shared_errors", "leak_data", "from_line_result", "concat", "sink_velocity",
+           "flow_line_intersection", "SinkFit", "fit_sink", "FlowGrid", "grid_flow", "ellipse_2d",
            "save_leak_png", "write_gates_vtp", "write_grid_vtp", "write_leak_hdf5"]
 
 MODELS = {"point": 1.0 / (4.0 * math.pi), "wall": 1.0 / (2.0 * math.pi)}
@@ -86,6 +86,64 @@ class LeakData(NamedTuple):
     def n(self) -> int:
         """Number of component rows."""
         return int(self.values.shape[0])
+
+
+class SharedErrors(NamedTuple):
+    """Position errors that several rows share, to first order (see :func:`shared_errors`).
+
+    columns (n, k) int: the ``k`` sources each row depends on (indices into ``n_sources``);
+    loadings (n, 3, k) m: row ``i`` is displaced by ``loadings[i] @ z[columns[i]]`` where the
+    sources ``z`` are independent standard normal; n_sources: their number.
+    """
+
+    columns: np.ndarray
+    loadings: np.ndarray
+    n_sources: int
+
+
+def shared_errors(columns, loadings, n_sources=None) -> SharedErrors:
+    """Validate shared position-error loadings for :func:`fit_sink`.
+
+    Parameters
+    ----------
+    columns : (n, k) int array_like
+        For each component row the indices of the ``k`` error sources it depends on
+        (distinct within a row).
+    loadings : (n, 3, k) array_like
+        Displacement of the row's position per unit of each source, m: the row sits at
+        ``p_i + loadings[i] @ z[columns[i]]`` with ``z ~ N(0, I)``. The shared part of the
+        row's position covariance is ``loadings[i] @ loadings[i].T``.
+    n_sources : int, optional
+        Number of sources (default ``columns.max() + 1``).
+
+    Returns
+    -------
+    SharedErrors
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> se = shared_errors([[0], [0]], np.full((2, 3, 1), 1e-3))   # two rows, one 1 mm shift
+    >>> se.n_sources, se.loadings.shape
+    (1, (2, 3, 1))
+    """
+    c = np.asarray(columns)
+    if c.ndim != 2 or c.dtype.kind not in "iu":
+        raise ShapeError(f"columns must be (n, k) integers (source indices), got {c.shape} {c.dtype}")
+    n, k = c.shape
+    L = finite_array("loadings", loadings, dtype=np.float64)
+    if L.shape != (n, 3, k):
+        raise ShapeError(f"loadings must have shape ({n}, 3, {k}) (m per unit source), got {L.shape}")
+    m = int(c.max()) + 1 if c.size else 0
+    if n_sources is not None:
+        if int(n_sources) < m:
+            raise ParameterError(f"n_sources = {n_sources} but columns refer to source {m - 1}")
+        m = int(n_sources)
+    if c.size and c.min() < 0:
+        raise ParameterError("columns must be >= 0 (source indices)")
+    if k > 1 and np.any(np.diff(np.sort(c, axis=1), axis=1) == 0):
+        raise ParameterError("a row lists the same source twice in columns")
+    return SharedErrors(c.astype(np.int64), L, m)
 
 
 def _cov_stack(name, c, n):
@@ -436,15 +494,16 @@ class SinkFit(NamedTuple):
 class _Problem:
     """Model, Jacobian and whitening of the sink fit for fixed data.
 
-    Parameters: outlet (3, or 2 in-wall coordinates), q, background (3 or none), then
-    3 standardised offsets ``z_g`` per pose group: the group's gates are displaced by
-    ``A_g z_g`` with ``A_g A_g^T`` the group's mean position covariance, and each ``z_g``
-    has a unit Gaussian prior (3 extra residual rows). What a gate's covariance holds
-    beyond its group's shared part (and all of an independent gate's) enters its
-    variance through the model gradient (effective variance).
+    Parameters: outlet (3, or 2 in-wall coordinates), q, background (3 or none), then the
+    ``m`` standardised sources ``z`` of the shared position errors, each with a unit
+    Gaussian prior (``m`` extra residual rows): row ``i`` is displaced by
+    ``sum_c L_ic z_{col_ic}``. Without ``shared`` these are 3 per pose group: the group's gates
+    are displaced by ``A_g z_g`` with ``A_g A_g^T`` the group's mean position covariance.
+    What a gate's covariance holds beyond its shared part (and all of an independent gate's)
+    enters its variance through the model gradient (effective variance).
     """
 
-    def __init__(self, data, k, wall, background, r_core, background_sigma=None):
+    def __init__(self, data, k, wall, background, r_core, background_sigma=None, shared=None):
         self.d = data
         self.k = k
         self.bg = background
@@ -458,19 +517,27 @@ class _Problem:
             self.o, self.nrm, self.T = np.zeros(3), None, np.eye(3)
         self.n_pos = self.T.shape[1]
         self.n_main = self.n_pos + 1 + (3 if background else 0)
-        labels = np.unique(data.group[data.group >= 0])
-        self.row_group = np.full(data.n, -1, dtype=np.int64)
-        shared = []
-        excess = data.position_cov.copy()
-        for j, g in enumerate(labels):
-            i = np.flatnonzero(data.group == g)
-            self.row_group[i] = j
-            sg = data.position_cov[i].mean(axis=0)
-            shared.append(self._sqrt_cov(sg))
-            excess[i] = data.position_cov[i] - sg
-        self.shared = np.asarray(shared).reshape(-1, 3, 3)
-        self.n_groups = len(labels)
-        self.n_par = self.n_main + 3 * self.n_groups
+        n = data.n
+        if shared is None:
+            labels = np.unique(data.group[data.group >= 0])
+            excess = data.position_cov.copy()
+            kk = 3 if labels.size else 0
+            cols = np.tile(np.arange(kk), (n, 1))
+            load = np.zeros((n, 3, kk))
+            for j, g in enumerate(labels):
+                i = np.flatnonzero(data.group == g)
+                sg = data.position_cov[i].mean(axis=0)
+                cols[i] = 3 * j + np.arange(3)
+                load[i] = self._sqrt_cov(sg)
+                excess[i] = data.position_cov[i] - sg
+            self.n_lat = 3 * labels.size
+        else:
+            cols, load, self.n_lat = shared.columns, shared.loadings, int(shared.n_sources)
+            excess = data.position_cov - np.einsum("nik,njk->nij", load, load)
+            lam, u = np.linalg.eigh(0.5 * (excess + np.swapaxes(excess, 1, 2)))
+            excess = np.einsum("nij,nj,nkj->nik", u, np.maximum(lam, 0.0), u)   # rounding: PSD
+        self.cols, self.load = cols, load
+        self.n_par = self.n_main + self.n_lat
         self.excess_sqrt = self._sqrt_cov(0.5 * (excess + np.swapaxes(excess, 1, 2)))
         self.excess_r = np.sqrt(np.maximum(np.trace(excess, axis1=1, axis2=2), 0.0))
         self.w = 1.0 / np.sqrt(data.variances)
@@ -484,14 +551,13 @@ class _Problem:
         x0 = self.o + self.T @ th[: self.n_pos]
         q = th[self.n_pos]
         u = th[self.n_pos + 1: self.n_main] if self.bg else np.zeros(3)
-        z = th[self.n_main:].reshape(-1, 3)
+        z = th[self.n_main:]
         return x0, q, u, z
 
     def offsets(self, z):
-        if not self.n_groups:
+        if not self.n_lat:
             return np.zeros((self.d.n, 3))
-        dg = np.einsum("gij,gj->gi", self.shared, z)
-        return np.where(self.row_group[:, None] >= 0, dg[np.maximum(self.row_group, 0)], 0.0)
+        return np.einsum("nik,nk->ni", self.load, np.asarray(z).reshape(-1)[self.cols])
 
     def parts(self, th, r_floor=None):
         """Model values (n,), d m / d x0 (n, 3), d m / d q (n,)."""
@@ -523,19 +589,19 @@ class _Problem:
     def jac(self, th):
         _, g_x0, h = self.parts(th)
         n = self.d.n
-        J = np.zeros((n + 3 * self.n_groups + self.n_prior, self.n_par))
+        J = np.zeros((n + self.n_lat + self.n_prior, self.n_par))
         J[:n, : self.n_pos] = g_x0 @ self.T
         J[:n, self.n_pos] = h
         if self.bg:
             J[:n, self.n_pos + 1: self.n_main] = self.d.directions
-        if self.n_groups:
-            gz = np.einsum("ij,ijk->ik", g_x0, self.shared[np.maximum(self.row_group, 0)])
-            for j in range(self.n_groups):
-                i = self.row_group == j
-                J[:n][i, self.n_main + 3 * j: self.n_main + 3 * j + 3] = gz[i]
-            J[n: n + 3 * self.n_groups, self.n_main:] = np.eye(3 * self.n_groups)
+        if self.n_lat:
+            gz = np.einsum("ij,ijk->ik", g_x0, self.load)
+            blk = np.zeros((n, self.n_lat))
+            np.add.at(blk, (np.arange(n)[:, None], self.cols), gz)
+            J[:n, self.n_main:] = blk
+            J[n: n + self.n_lat, self.n_main:] = np.eye(self.n_lat)
         if self.n_prior:
-            J[n + 3 * self.n_groups:, self.n_pos + 1: self.n_main] = self.u_prior * np.eye(3)
+            J[n + self.n_lat:, self.n_pos + 1: self.n_main] = self.u_prior * np.eye(3)
         J[:n] *= self.w[:, None]
         return J
 
@@ -644,7 +710,7 @@ def _lm(fun, jac, x, lb, ub, loss, f_scale, max_iter=200):
 
 def fit_sink(data: LeakData, *, model="point", wall=None, background=True, background_sigma=0.1,
              loss="soft_l1", f_scale=2.0, level=0.01, r_core=2e-3, init=None, n_grid=7, search=None,
-             max_passes=4, solver="lm") -> SinkFit:
+             max_passes=4, solver="lm", shared=None) -> SinkFit:
     """Locate an outlet by robust nonlinear least squares of a sink model.
 
     Parameters
@@ -684,6 +750,13 @@ def fit_sink(data: LeakData, *, model="point", wall=None, background=True, backg
         ``scipy.optimize.least_squares`` (trf) on the same residuals, loss and bounds;
         they reach the same minimum, "lm" is 10-100x faster on a loaded machine (scipy's
         trust region takes an SVD of the tall Jacobian every step).
+    shared : SharedErrors, optional
+        The rows' shared position errors as loadings on independent standard-normal sources
+        (:func:`shared_errors`), fitted as nuisance parameters with unit priors; what
+        ``data.position_cov`` holds beyond ``L L^T`` enters each row's variance through the
+        model gradient. Replaces the pose groups' shared translation (``data.group`` is then
+        only a label). Use it when the errors are not one translation per group: a heading
+        error's lever arm, or one pose error shared by (or correlated between) several groups.
 
     Returns
     -------
@@ -706,7 +779,12 @@ def fit_sink(data: LeakData, *, model="point", wall=None, background=True, backg
     _solve = _lm if solver == "lm" else _scipy
     if background_sigma is not None:
         background_sigma = positive("background_sigma", background_sigma, "m/s")
-    prob = _Problem(data, k, wall, bool(background), r_core, background_sigma)
+    if shared is not None:
+        if not isinstance(shared, SharedErrors):
+            raise ParameterError(f"shared must be a SharedErrors (see shared_errors), got {type(shared).__name__}")
+        if shared.columns.shape[0] != data.n:
+            raise ShapeError(f"shared has {shared.columns.shape[0]} rows, data has {data.n}")
+    prob = _Problem(data, k, wall, bool(background), r_core, background_sigma, shared)
     n, npar = data.n, prob.n_par
     if n <= prob.n_main:
         raise ShapeError(f"{n} components cannot determine {prob.n_main} parameters; need more than {prob.n_main}")
@@ -765,7 +843,7 @@ def fit_sink(data: LeakData, *, model="point", wall=None, background=True, backg
     sol = np.linalg.lstsq(np.concatenate([A * sw[:, None], prob.prior_rows(A.shape[1])]),
                           np.concatenate([data.values * sw, np.zeros(prob.n_prior)]), rcond=None)[0]
     th = np.concatenate([to_local(x_init) if wall is not None else x_init, [max(sol[0], 0.0)], sol[1:],
-                         np.zeros(3 * prob.n_groups)])
+                         np.zeros(prob.n_lat)])
     q_scale = max(abs(th[prob.n_pos]), 1e-6)
     th[prob.n_pos] = max(th[prob.n_pos], 1e-3 * q_scale)
 
@@ -777,7 +855,7 @@ def fit_sink(data: LeakData, *, model="point", wall=None, background=True, backg
     th[: prob.n_pos] = np.clip(th[: prob.n_pos], lb_pos + pad, ub_pos - pad)
     ok, msg = False, "not run"
     nm = prob.n_main
-    if prob.n_groups:                  # first without the pose offsets: a fast, well-conditioned start
+    if prob.n_lat:                     # first without the pose offsets: a fast, well-conditioned start
         prob.set_whitening(th)
         z0 = th[nm:]
         th[:nm], _, _ = _solve(lambda t: prob.resid(np.concatenate([t, z0])),

@@ -409,7 +409,68 @@ def _place(chain, items, poses):
     return placed, refused
 
 
-def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.01, progress=None):
+def _shared_pose_errors(chain, lines, *, rank_tol=1e-8):
+    """First-order loadings (:class:`fusion.leak.SharedErrors`) of the rig's errors on the rows.
+
+    ``lines``: ``(LeakData, pose dict, t_ns)`` per placed line, in the row order of their
+    concatenation. The base pose comes from increments only (VO and wheel odometry, no
+    absolute fix), so its error is a random walk along the drive: between consecutive
+    acquisitions ``e_b = F e_a + w`` with ``F`` the SE(2) transport of a pose error from
+    pose ``a`` to pose ``b`` and ``Cov w = S_b - F Cov(e_a) F^T`` (clipped at 0): acquisitions
+    made while the robot stands still share one base error, and those of nearby stations are
+    strongly correlated. The joint covariance of the base errors of all acquisitions is
+    factored (eigen-directions above ``rank_tol`` of the largest) into shared sources; each
+    row's loading is its base-pose Jacobian (:meth:`fusion.frames.FrameChain.jacobian`) times
+    that factor. The depth error is shared by consecutive acquisitions at the same depth
+    (the cable stood still; within 3 sigma), the rotation-unit angle error is per
+    acquisition.
+    """
+    from .leak import shared_errors
+
+    order = sorted(range(len(lines)), key=lambda i: lines[i][2])
+    n_a = len(lines)
+    # joint covariance of the base errors (x, y, theta) at the acquisitions, in time order
+    S = [np.asarray(lines[i][1]["pose_cov"], dtype=np.float64) for i in order]
+    P = [np.asarray(lines[i][1]["pose"], dtype=np.float64) for i in order]
+    big = np.zeros((3 * n_a, 3 * n_a))
+    big[:3, :3] = S[0]
+    for k in range(1, n_a):
+        F = np.array([[1.0, 0.0, -(P[k][1] - P[k - 1][1])], [0.0, 1.0, P[k][0] - P[k - 1][0]], [0.0, 0.0, 1.0]])
+        prev = big[:3 * k, 3 * (k - 1):3 * k]                 # Cov(e_j, e_{k-1}), j < k
+        carried = F @ prev[3 * (k - 1):] @ F.T
+        lam, u = np.linalg.eigh(0.5 * (S[k] + S[k].T) - carried)
+        big[:3 * k, 3 * k:3 * k + 3] = prev @ F.T
+        big[3 * k:3 * k + 3, :3 * k] = (prev @ F.T).T
+        big[3 * k:3 * k + 3, 3 * k:3 * k + 3] = carried + (u * np.maximum(lam, 0.0)) @ u.T
+    lam, u = np.linalg.eigh(0.5 * (big + big.T))
+    keep = lam > rank_tol * max(float(lam[-1]), 1e-300)
+    B = u[:, keep] * np.sqrt(lam[keep])                      # big ~ B B^T
+    r = B.shape[1]
+    # depth sources: runs of consecutive acquisitions at one depth
+    dep_src = np.zeros(n_a, dtype=np.int64)
+    d_first, cur = None, -1
+    for k, i in enumerate(order):
+        d, sd = float(lines[i][1]["depth"]), math.sqrt(float(lines[i][1]["depth_var"]))
+        if d_first is None or abs(d - d_first) > max(3.0 * sd, 1e-6):
+            cur += 1
+            d_first = d
+        dep_src[k] = cur
+    n_dep = cur + 1
+    cols, loads = [None] * n_a, [None] * n_a
+    for k, i in enumerate(order):
+        data, ps = lines[i][0], lines[i][1]
+        pose, depth, angle = ps["pose"], ps["depth"], ps["angle"]
+        J = chain.jacobian(chain.to_sensor(data.positions, pose, depth, angle), pose, depth, angle)
+        loads[i] = np.concatenate([J[:, :, :3] @ B[3 * k:3 * k + 3],
+                                   J[:, :, 3:4] * math.sqrt(float(ps["depth_var"])),
+                                   J[:, :, 4:5] * math.sqrt(float(ps["angle_var"]))], axis=2)
+        c = np.concatenate([np.arange(r), [r + dep_src[k], r + n_dep + k]])
+        cols[i] = np.broadcast_to(c, (data.n, c.size))
+    return shared_errors(np.concatenate(cols), np.concatenate(loads), r + n_dep + n_a)
+
+
+def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.01, progress=None,
+             pose_errors="shared"):
     """World-frame components of every placed UVP line, the outlet fit and the gridded field.
 
     Parameters
@@ -425,6 +486,14 @@ def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.
     model : {"wall", "point"}
     progress : acquisition.progress.Progress or callable, optional
         Counts the lines placed in the world frame, then says the fit.
+    pose_errors : {"shared", "per_acquisition"}
+        How the rig's position errors enter the fit. ``"shared"``: as the errors of the base
+        pose, depth and rotation angle they are, with each gate's first-order lever arm; one
+        base error for the acquisitions of a stop, correlated along the drive
+        (:func:`_shared_pose_errors`). ``"per_acquisition"``: one independent translation per
+        acquisition (its gates' mean position covariance) plus per-gate effective variance;
+        it understates the outlet covariance when many acquisitions share one stop (the full
+        demo: 16 per station; see ``docs/leak_map.md``).
 
     Returns
     -------
@@ -434,11 +503,13 @@ def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.
     """
     from .leak import concat, fit_sink, from_line_result, grid_flow
 
+    if pose_errors not in ("shared", "per_acquisition"):
+        raise ParameterError(f"pose_errors = {pose_errors!r}; choose 'shared' or 'per_acquisition'")
     placed, refused = _place(chain, uvp, poses)
     if not placed:
         raise DataError("no UVP acquisition could be placed in the world: "
                         + "; ".join(f"{r['acq']}: {r['reason']}" for r in refused[:3]))
-    datas, no_flow = [], []
+    datas, lines, no_flow = [], [], []
     prog = as_progress(progress)
     for it, ps in prog.iter(placed, "leak map: lines to the world frame", unit="line"):
         res = it["result"]
@@ -447,14 +518,16 @@ def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.
                                     depth_var=ps["depth_var"], angle_var=ps["angle_var"])
         try:
             datas.append(from_line_result(res, R, origin, position_cov=cov, group=it["acq"], component=component))
+            lines.append((datas[-1], ps, it.get("t_ns", len(lines))))
         except DataError:
             no_flow.append(it["acq"])            # every gate invalid: noise, no measurable flow
     if not datas:
         # placed, but no gate saw a flow (all channels incoherent): there is no outlet to find
         return {"data": None, "fit": None, "grid": None, "refused": refused, "no_flow": no_flow}
     data = concat(datas)
+    shared = _shared_pose_errors(chain, lines) if pose_errors == "shared" else None
     prog.log(f"leak map: outlet fit to {len(datas)} lines")
-    fit = fit_sink(data, model=model, level=level)
+    fit = fit_sink(data, model=model, level=level, shared=shared)
     grid = grid_flow(data, 0.02, top_view=True)
     return {"data": data, "fit": fit, "grid": grid, "refused": refused, "no_flow": no_flow}
 

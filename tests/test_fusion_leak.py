@@ -394,3 +394,113 @@ def test_unseen_background_component_stays_at_zero_with_its_prior_uncertainty():
     assert np.linalg.norm(fit.outlet - OUTLET) < 0.01
     with pytest.raises(ParameterError, match="background_sigma"):
         fit_sink(flat, model="wall", wall=FLOOR, background_sigma=-1.0)
+
+
+# ------------------------------------------------------------------- errors shared by several poses
+def station_survey(seed, *, n_stations=2, pose_sigma=4e-3, yaw_sigma=math.radians(0.5), noise=0.3e-3):
+    """The ring survey of :func:`survey` (8 poses), its poses at ``n_stations`` stops of a robot:
+    every pose of a stop shares the stop's base error, a horizontal shift (``pose_sigma``
+    per axis) and a heading error (``yaw_sigma``) about the stop's centre, as the full demo's
+    16 acquisitions per station share one VO / odometry pose. Returns the LeakData (group =
+    pose, position_cov = the base error's), the rows' stop and their loadings on the stop's
+    three standard-normal error sources (x, y, heading)."""
+    data, p = survey(seed=seed, n_poses=8, pose_sigma=1e-9, sigma=noise)
+    rng = np.random.default_rng(10_000 + seed)
+    stop = data.group * n_stations // 8
+    load = np.zeros((data.n, 3, 3))
+    for s in range(n_stations):
+        i = stop == s
+        arm = p[i] - p[i].mean(axis=0)                     # lever arm of the heading error
+        load[i, 0, 0] = load[i, 1, 1] = pose_sigma
+        load[i, :, 2] = yaw_sigma * np.cross(UP, arm)
+    cols = (3 * stop[:, None] + np.arange(3)).astype(np.int64)
+    z = rng.standard_normal(3 * n_stations)
+    shift = np.einsum("nik,nk->ni", load, z[cols])
+    cov = np.einsum("nik,njk->nij", load, load)
+    return data._replace(positions=p + shift, position_cov=cov), cols, load
+
+
+def test_shared_loadings_reproduce_the_pose_groups():
+    # the groups' shared translation written as loadings gives the same fit (same parameters, same numbers)
+    from fusion.leak import shared_errors
+    data, _ = survey(seed=13, pose_sigma=5e-3, yaw_sigma=math.radians(1.0), n_poses=3)
+    groups = np.unique(data.group)
+    cols = np.zeros((data.n, 3), np.int64)
+    load = np.zeros((data.n, 3, 3))
+    for j, g in enumerate(groups):
+        i = data.group == g
+        lam, u = np.linalg.eigh(data.position_cov[i].mean(axis=0))
+        cols[i] = 3 * j + np.arange(3)
+        load[i] = u * np.sqrt(np.maximum(lam, 0.0))
+    a = fit_sink(data, model="wall", wall=FLOOR, n_grid=0)
+    b = fit_sink(data, model="wall", wall=FLOOR, n_grid=0, shared=shared_errors(cols, load))
+    assert b.outlet == pytest.approx(a.outlet, abs=1e-9)
+    assert b.chi2 == pytest.approx(a.chi2, rel=1e-9)
+    assert b.outlet_cov == pytest.approx(a.outlet_cov, rel=1e-6)
+    with pytest.raises(ShapeError, match="loadings"):
+        shared_errors(cols, load[:, :, :2])
+    with pytest.raises(ParameterError, match="twice"):
+        shared_errors(np.zeros((data.n, 2), np.int64), np.zeros((data.n, 3, 2)))
+    with pytest.raises(ShapeError, match="rows"):
+        fit_sink(data, model="wall", shared=shared_errors(cols[:-1], load[:-1]))
+
+
+def test_errors_shared_by_the_poses_of_a_stop_keep_the_ellipse_calibrated():
+    """One base error per stop of the robot, shared by its 4 poses: modelled as one
+    independent translation per pose (the leak map's pose groups) the ellipse is
+    overconfident; as loadings on the stop's sources (fit_sink(shared=...)) it is calibrated."""
+    from fusion.leak import shared_errors
+    d2_pose, d2_stop = [], []
+    for s in range(16):
+        data, cols, load = station_survey(300 + s)
+        fit = fit_sink(data, model="wall", wall=FLOOR, n_grid=0, shared=shared_errors(cols, load))
+        d2_stop.append(fit.mahalanobis(OUTLET) ** 2)
+        if s < 8:                       # the per-pose fit is the slow one (effective variance, 8 groups)
+            d2_pose.append(fit_sink(data, model="wall", wall=FLOOR, n_grid=0).mahalanobis(OUTLET) ** 2)
+    d2_pose, d2_stop = np.asarray(d2_pose), np.asarray(d2_stop)
+    assert np.mean(d2_stop <= stats.chi2.ppf(0.95, 2)) >= 0.8           # nominal 95 %; measured 100 %
+    assert 0.8 < np.mean(d2_stop) < 3.5                                 # nominal 2; measured 1.53
+    # per-pose groups: overconfident (measured mean d^2 5.7 over 16 seeds, 56 % inside 95 %)
+    assert np.mean(d2_pose) > 2.0 * np.mean(d2_stop[:8])
+
+
+def test_pipeline_shares_the_base_error_of_a_stop_and_correlates_stops_along_the_drive():
+    """fusion.pipeline._shared_pose_errors: the loadings reproduce each gate's frame-chain
+    covariance; acquisitions at one stop share one base error (their gates' cross-covariance
+    is the full J S J^T), and two stops are correlated as a random walk: Cov(e_a, e_b) = S_a F^T."""
+    from fusion.frames import load_frame_chain
+    from fusion.pipeline import DEFAULT_FRAMES, _shared_pose_errors
+    chain = load_frame_chain(DEFAULT_FRAMES)
+    s1 = np.diag([2.3e-3, 0.3e-3, 2.0e-3]) ** 2
+    s2 = np.diag([2.9e-3, 0.5e-3, 2.3e-3]) ** 2
+    stops = [((0.25, 0.0, 0.01), s1), ((0.34, 0.002, 0.012), s2)]
+    sens = np.array([[0.04, 0.0, 0.0], [0.08, 0.01, 0.0], [0.12, -0.01, 0.002]])    # sensor-frame gates
+    lines, jac = [], []
+    for k, (angle, depth) in enumerate([(0.0, 0.50), (1.6, 0.50), (0.0, 0.46), (3.1, 0.46)] * 2):
+        pose, cov = stops[k // 4]
+        ps = {"pose": np.array(pose), "pose_cov": cov, "depth": depth, "depth_var": 0.25e-6, "angle": angle,
+              "angle_var": 1e-6}
+        w, wc = chain.to_world_cov(sens, pose, depth, angle, pose_cov=cov, depth_var=0.25e-6, angle_var=1e-6)
+        lines.append((leak_data(w, np.tile(UP, (3, 1)), np.zeros(3), 1e-8, position_cov=wc), ps, 1000 * k))
+        jac.append(chain.jacobian(sens, pose, depth, angle))
+    se = _shared_pose_errors(chain, lines)
+    n = se.columns.shape[0]
+    assert n == 24
+    Lf = np.zeros((n, 3, se.n_sources))                     # dense loadings
+    for i in range(n):
+        Lf[i][:, se.columns[i]] = se.loadings[i]
+    full = np.einsum("aik,bjk->aibj", Lf, Lf)               # cross-covariance of all gate positions
+    cov_rows = np.concatenate([d.position_cov for d, _, _ in lines])
+    assert np.einsum("aiaj->aij", full) == pytest.approx(cov_rows, abs=1e-12)
+    J = np.concatenate(jac)[:, :, :3]                       # d world / d base pose per gate
+    dz = np.diag([0.0, 0.0, 0.25e-6])                      # the depth error (shared at one depth of a stop)
+    # gate 0 of acquisition 0 and gate 2 of acquisition 1: same stop and depth, other yaw -> the
+    # whole base term and the depth term
+    assert full[0, :, 5, :] == pytest.approx(J[0] @ s1 @ J[5].T + dz, abs=1e-12)
+    # acquisition 2 (same stop, the other depth): the base term only
+    assert full[0, :, 7, :] == pytest.approx(J[0] @ s1 @ J[7].T, abs=1e-12)
+    # across the stops: Cov(e_1, e_2) = S_1 F^T with F the transport over the drive
+    dx, dy = 0.34 - 0.25, 0.002
+    F = np.array([[1.0, 0.0, -dy], [0.0, 1.0, dx], [0.0, 0.0, 1.0]])
+    assert full[1, :, 13, :] == pytest.approx(J[1] @ s1 @ F.T @ J[13].T, abs=1e-12)
+    # a per-acquisition grouping would make all of these 0: the fit would average 8 independent errors
