@@ -617,6 +617,19 @@ def _fit_summary(fit, truth_outlet):
     return s
 
 
+def _product_path(path, out) -> str:
+    """How a product names a file: a shipped config by its package-relative name
+    (``fusion/configs/demo/frames.toml``), a file inside ``out`` relative to ``out``, anything
+    else as given. Products hold no machine paths of the install."""
+    p, pkg = Path(path).resolve(), Path(__file__).resolve().parent
+    for base, prefix in ((pkg, pkg.name + "/"), (Path(out).resolve(), "")):
+        try:
+            return prefix + p.relative_to(base).as_posix()
+        except ValueError:
+            pass
+    return str(path)
+
+
 def process_run(run, out, *, frames=DEFAULT_FRAMES, backend: str = "numba", progress=None,
                 exact_poses: bool = True) -> dict:
     """Process a recording end to end and write the products into ``out``.
@@ -654,7 +667,7 @@ def process_run(run, out, *, frames=DEFAULT_FRAMES, backend: str = "numba", prog
     t0 = time.perf_counter()
     rec = read_recording(run)
     times["read"] = time.perf_counter() - t0
-    summary = {"run": str(rec.path), "frames": str(frames)}
+    summary = {"run": _product_path(rec.path, out), "frames": _product_path(frames, out)}
     c = next((float(rec[n].attrs["c_m_s"]) for n in ("fmc", "uvp_rf") if n in rec), None)
     truth = _truth(rec.path.parent)
     try:

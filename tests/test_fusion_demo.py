@@ -75,6 +75,9 @@ def test_quick_demo_meets_the_issue_bounds(quick_demo, capsys):
     for stage in ("survey", "align", "uvp", "tfm", "leak_fit", "debris", "total"):
         assert s["times_s"][stage] >= 0.0
     assert s["refused"] == []
+    # no machine paths: the shipped frame chain by its package-relative name, the run relative to DIR
+    assert s["frames"] == "fusion/configs/demo/frames.toml" and s["run"] == "run/run.h5"
+    assert str(out) not in json.dumps(s) and "site-packages" not in json.dumps(s)
 
 
 def test_quick_demo_writes_its_products(quick_demo):
