@@ -14,32 +14,44 @@ Transports (``acquisition.transport``)
 SerialTransport (pyserial: ports, ``loop://``, pty slaves), FdTransport, pty_pair,
 virtual_pair (in-memory, with ``unplug()``), all with ``read(n, timeout)`` / ``write`` / ``close``.
 
-Devices, each with an emulator speaking the real wire protocol
---------------------------------------------------------------
+Devices (``acquisition.device.Device``: ``stream``, ``describe()``, ``read(timeout)``, ``close()``)
+---------------------------------------------------------------------------------------------------
+Drivers and their emulators follow one rule (``acquisition.devices``): the host side (codec +
+driver) in ``devices/<name>.py``, the device side (an emulator speaking the same wire
+protocol) beside it in ``devices/<name>_emulator.py``.
+
 SimulatedArrayDevice  the embedded 14-channel phased-array pulser-receiver (RF from ultrasound.simulate)
-UTM30LX, ScipEmulator Hokuyo UTM-30LX over SCIP 2.0 (``acquisition.scip``)
-Un0rick, Un0rickEmulator  un0rick pulser-receiver over FTDI SPI (``acquisition.un0rick``)
-CompactPulser, CompactPulserEmulator  Ultratek CompactPulser ASCII commands (``acquisition.ultratek``)
+SimulatedEncoder      a simulated winch encoder counter (both in ``acquisition.simdevice``)
+UTM30LX, ScipEmulator Hokuyo UTM-30LX over SCIP 2.0 (``acquisition.devices.scip`` / ``scip_emulator``)
+Un0rick, Un0rickEmulator  un0rick pulser-receiver over FTDI SPI (``acquisition.devices.un0rick`` / ``un0rick_emulator``)
+CompactPulser, CompactPulserEmulator  Ultratek CompactPulser ASCII commands (``acquisition.devices.ultratek`` /
+                      ``ultratek_emulator``); a pulser only, so not a ``Device``
 load_scene            scene TOML files (``acquisition/scenes``) for the simulated device
+
+RF streams
+----------
+RFStreamInfo          the one RF stream schema (fs, t0, PRF, c, f0, channels, probe, ...): written by every
+                      RF device and the survey, read by every RF reader (``acquisition.rfstream``)
 
 File formats are documented in ``docs/format.md``, devices in ``docs/acquisition.md``.
 This package may import ``ultrasound``; never ``robots`` or ``fusion``.
 """
 
+from .device import Device
+from .devices import (CompactPulser, CompactPulserEmulator, ScipEmulator, UTM30LX, Un0rick,
+                      Un0rickEmulator)
 from .errors import (AcquisitionError, DeviceUnplugged, FormatError, ProtocolError, RecordingError,
                      TransportError, TransportTimeout)
 from .policy import PumpStats, ReconnectPolicy, pump
 from .recorder import (DEFAULT_FSYNC_EVERY, DEFAULT_FSYNC_INTERVAL, DEFAULT_SEGMENT_BYTES, Recorder,
                        recover)
 from .records import Record
+from .rfstream import RF_SCHEMA_VERSION, RFStreamInfo
 from .runfile import SCHEMA, SCHEMA_VERSION, RunFile, open_run, write_run
 from .scene import Scene, available_scenes, load_scene
-from .scip import ScipEmulator, UTM30LX
 from .simdevice import SimulatedArrayDevice, SimulatedEncoder
 from .transport import (FdTransport, SerialTransport, Transport, VirtualTransport, open_transport,
                         pty_pair, virtual_pair)
-from .ultratek import CompactPulser, CompactPulserEmulator
-from .un0rick import Un0rick, Un0rickEmulator
 
 __all__ = ["AcquisitionError", "DeviceUnplugged", "FormatError", "ProtocolError", "RecordingError",
            "TransportError", "TransportTimeout", "PumpStats", "ReconnectPolicy", "pump",
@@ -48,4 +60,4 @@ __all__ = ["AcquisitionError", "DeviceUnplugged", "FormatError", "ProtocolError"
            "available_scenes", "load_scene", "ScipEmulator", "UTM30LX", "SimulatedArrayDevice",
            "SimulatedEncoder", "FdTransport", "SerialTransport", "Transport", "VirtualTransport",
            "open_transport", "pty_pair", "virtual_pair", "CompactPulser", "CompactPulserEmulator",
-           "Un0rick", "Un0rickEmulator"]
+           "Un0rick", "Un0rickEmulator", "Device", "RFStreamInfo", "RF_SCHEMA_VERSION"]

@@ -41,14 +41,11 @@ def _acquire(args) -> int:
     stop = threading.Event()
     old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        rec.add_stream("rf", dtype=desc["dtype"], shape=desc["shape"], units=desc["units"],
-                       description=desc["description"], attrs=desc["attrs"])
+        rec.add_stream("rf", **desc)
         enc = None
         if scene.winch is not None:
             enc = SimulatedEncoder(**scene.winch)
-            d = enc.describe()
-            rec.add_stream("winch", dtype=d["dtype"], shape=d["shape"], units=d["units"],
-                           description=d["description"], attrs=d["attrs"])
+            rec.add_stream("winch", **enc.describe())
         state = {"t0": time.monotonic(), "last": 0.0, "rec": rec, "enc_next": 0.0}
         progress = Progress(quiet=args.quiet)
 

@@ -67,8 +67,8 @@ def pump(open_device, recorder, stream: str, *, n_records: int | None = None,
     Parameters
     ----------
     open_device : callable
-        ``open_device() -> device`` with ``read(timeout) -> Record`` and ``close()``;
-        called again for each reconnect.
+        ``open_device() -> device``, an :class:`acquisition.device.Device` (``pump`` uses its
+        ``read(timeout)`` and ``close()``); called again for each reconnect.
     recorder : Recorder
         Where records and gaps go; ``stream`` must be declared.
     n_records, duration : optional
@@ -97,7 +97,7 @@ def pump(open_device, recorder, stream: str, *, n_records: int | None = None,
                 r = dev.read(read_timeout)
             except TransportError as exc:
                 t_fail = now_ns()
-                seq_before = recorder._get(stream).next_seq - 1
+                seq_before = recorder.last_seq(stream)
                 try:
                     dev.close()
                 except Exception:       # the device is already gone; nothing to release

@@ -229,6 +229,12 @@ class Recorder:
             self._kick = True
             self._cond.notify()
 
+    def last_seq(self, stream: str) -> int:
+        """Highest sequence number journalled on ``stream`` (durable or not yet); -1 if none."""
+        st = self._get(stream)
+        with st.lock:
+            return st.next_seq - 1
+
     # -------------------------------------------------------------------- durability
     def durable_seq(self, stream: str) -> int:
         """Highest durable (fsynced) sequence number of ``stream``; -1 if none yet."""

@@ -10,7 +10,9 @@ amplified by ``gain_db`` and quantised to int16 counts with ``full_scale`` simul
 units at 0 dB mapping to 32767.
 
 A device is configured (scene, overrides), armed, and read; :meth:`read` returns one
-:class:`~acquisition.records.Record` per pulse with the device time ``pulse / prf``.
+:class:`~acquisition.records.Record` per pulse with the device time ``pulse / prf``. Both
+devices here implement :class:`acquisition.device.Device`; the RF stream attributes of
+:meth:`SimulatedArrayDevice.describe` follow :class:`acquisition.rfstream.RFStreamInfo`.
 
 Besides the scene's cycled shots, an armed device fires on demand, with the same gain,
 full scale, int16 quantisation, noise setting, clocks and record metadata:
@@ -182,12 +184,24 @@ class SimulatedArrayDevice:
         return delays, apod
 
     def describe(self) -> dict:
-        """Stream description: dtype, shape, units and the device configuration."""
-        return {"dtype": "int16", "shape": (self.n_channels, self.settings["n_samples"]), "units": "counts",
+        """Stream description (``Recorder.add_stream`` keywords): dtype, shape, units and attrs.
+
+        ``attrs`` holds the RF stream schema (:class:`acquisition.rfstream.RFStreamInfo`) and
+        the device configuration: ``settings`` (every device setting), ``scene``, the delay
+        laws and apodizations of the cycled shots.
+        """
+        from .rfstream import RFStreamInfo
+        s = self.settings
+        up, lo = self.probe.upper, self.probe.lower
+        info = RFStreamInfo(fs_hz=s["fs"], n_channels=self.n_channels, n_samples=s["n_samples"], dtype="int16",
+                            t0_s=s["t0"], prf_hz=s["prf"], c_m_s=self.c, f0_hz=up.f0 if up.f0 == lo.f0 else None,
+                            channel_order="upper sub-array elements 0-6, lower sub-array elements 0-6 as "
+                                          "channels 7-13", probe=self.scene.probe, stream=self.stream,
+                            gain_db=s["gain_db"], counts_full_scale=32767, device="sim")
+        return {"dtype": "int16", "shape": (self.n_channels, s["n_samples"]), "units": "counts",
                 "description": "14-channel RF (upper sub-array channels 0-6, lower 7-13), simulated",
-                "attrs": {"device": "sim", "settings": self.settings, "c_m_s": self.c,
-                          "volts_per_count": None, "counts_full_scale": 32767,
-                          "probe": self.scene.probe, "scene": self.scene.to_dict(),
+                "attrs": {**info.to_attrs(), "settings": s, "volts_per_count": None,
+                          "scene": self.scene.to_dict(),
                           "delay_laws_s": [d.tolist() for d, _ in self._laws],
                           "apodization": [a.tolist() for _, a in self._laws]}}
 
@@ -480,7 +494,11 @@ class SimulatedEncoder:
                 "attrs": {"metres_per_count": self.mpc, "rate_hz": self.rate, "speed_m_s": self.speed}}
 
     def read(self, timeout: float = 1.0) -> Record:
+        """The next count (never waits: the counter is simulated)."""
         t = self._k / self.rate
         rec = Record(self.stream, self._k, now_ns(), t, np.int64(round(self.speed * t / self.mpc)))
         self._k += 1
         return rec
+
+    def close(self) -> None:
+        """Nothing to release (the Device contract's close)."""

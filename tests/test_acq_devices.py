@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from acquisition import scip, ultratek, un0rick
+from acquisition.devices import scip, scip_emulator, ultratek, ultratek_emulator, un0rick, un0rick_emulator
 from acquisition.errors import DeviceUnplugged, ProtocolError, TransportTimeout
 from acquisition.transport import SerialTransport, pty_pair, virtual_pair
 from ultrasound.errors import ParameterError, ShapeError
@@ -28,7 +28,7 @@ def wait_for(cond, timeout=20.0):
 def lidar():
     """A UTM-30LX emulator served on a pty master; the driver opens the slave with pyserial."""
     master, path = pty_pair("utm30lx")
-    emu = scip.ScipEmulator(start_ms=1000)
+    emu = scip_emulator.ScipEmulator(start_ms=1000)
     stop = threading.Event()
     th = threading.Thread(target=emu.serve, args=(master, stop), daemon=True)
     th.start()
@@ -97,7 +97,7 @@ def test_lidar_unplug_is_a_clear_error():
 
 @pytest.fixture(scope="module")
 def simulated_un0rick():
-    emu = un0rick.Un0rickEmulator()
+    emu = un0rick_emulator.Un0rickEmulator()
     drv = un0rick.Un0rick(emu, emu.gpio)
     return emu, drv
 
@@ -125,7 +125,7 @@ def test_un0rick_returns_the_simulated_ascan_bit_exactly(simulated_un0rick):
     env = np.abs(un0rick.codes_to_volts(lines[0]))
     k = np.argmax(env[: int(0.08 * 2 / 1480 * 64e6)])
     assert k / 64e6 == pytest.approx(2 * 0.05 / 1480, abs=1e-6)
-    rec = drv.read_record(1)
+    rec = drv.read(n_lines=1)
     assert rec.payload.shape == (1, 16384) and rec.metadata["registers"]["PONW"] == [16]
     assert rec.metadata["registers"]["DACGAIN"] == gains.tolist() and rec.metadata["author"] == emu.AUTHOR
 
@@ -133,22 +133,22 @@ def test_un0rick_returns_the_simulated_ascan_bit_exactly(simulated_un0rick):
 def test_un0rick_driver_checks(simulated_un0rick):
     emu, drv = simulated_un0rick
     with pytest.raises(ParameterError, match="DACGAIN = 1024"):
-        drv.write("DACGAIN", 1024)
+        drv.write_register("DACGAIN", 1024)
     with pytest.raises(ParameterError, match="not writable"):
-        drv.write("ACQDONE", 1)
+        drv.write_register("ACQDONE", 1)
     with pytest.raises(ShapeError):
         drv.set_tgc(np.zeros(31))
     with pytest.raises(ParameterError, match="n_lines"):
         drv.acquire(33)
     with pytest.raises(ProtocolError, match="read-only"):
         emu.exchange(un0rick.encode_control(True, False, 1, 0xF0) + b"\x00\x01")
-    drv.write("LED1", 1)
+    drv.write_register("LED1", 1)
     drv.reset()
     assert emu.regs[0x63] == 0                  # the FPGA reset cleared the registers
-    slow = un0rick.Un0rickEmulator(lambda i: np.zeros(16384), busy_polls=10**9)
+    slow = un0rick_emulator.Un0rickEmulator(lambda i: np.zeros(16384), busy_polls=10**9)
     with pytest.raises(TransportTimeout, match="not done"):
         un0rick.Un0rick(slow).acquire(1, timeout=0.05)
-    lying = un0rick.Un0rickEmulator(lambda i: np.zeros(16384))
+    lying = un0rick_emulator.Un0rickEmulator(lambda i: np.zeros(16384))
     orig = lying.exchange
     lying.exchange = lambda out, readlen=0: (bytes(b | 0x80 if i % 2 == 0 else b for i, b in
                                                    enumerate(orig(out, readlen))) if readlen > 64 else orig(out, readlen))
@@ -158,7 +158,7 @@ def test_un0rick_driver_checks(simulated_un0rick):
 
 def test_ultratek_round_trip_over_virtual_link():
     host, dev = virtual_pair("compactpulser")
-    emu = ultratek.CompactPulserEmulator()
+    emu = ultratek_emulator.CompactPulserEmulator()
     stop = threading.Event()
     th = threading.Thread(target=emu.serve, args=(dev, stop), daemon=True)
     th.start()
@@ -182,3 +182,78 @@ def test_virtual_unplug():
         host.write(b"V1\r")
     with pytest.raises(DeviceUnplugged):
         host.read(1, 0.1)
+
+
+# ------------------------------------------------------------------ the device contract
+def _device_cases():
+    """(name, open_device, cleanup) for every device class: real drivers over their emulators,
+    the simulated array device and the simulated encoder."""
+    from acquisition import SimulatedArrayDevice, SimulatedEncoder
+
+    def un0rick_dev():
+        emu = un0rick_emulator.Un0rickEmulator(lambda i: np.sin(np.arange(16384) * 0.3 + i))
+        return un0rick.Un0rick(emu, emu.gpio, n_lines=2), lambda: None
+
+    def lidar_dev():
+        host, dev = virtual_pair("contract-utm30lx")
+        emu = scip_emulator.ScipEmulator()
+        stop = threading.Event()
+        th = threading.Thread(target=emu.serve, args=(dev, stop), daemon=True)
+        th.start()
+
+        def cleanup():
+            stop.set()
+            th.join(5)
+            dev.close()
+        return scip.UTM30LX(host, timeout=10.0), cleanup
+
+    def sim_dev():
+        d = SimulatedArrayDevice("demo-tank", n_samples=400)
+        d.arm()
+        return d, lambda: None
+
+    def encoder_dev():
+        return SimulatedEncoder(speed=0.01, metres_per_count=1e-4, rate=100.0), lambda: None
+
+    return {"un0rick": un0rick_dev, "utm30lx": lidar_dev, "simulated-array": sim_dev, "encoder": encoder_dev}
+
+
+@pytest.mark.parametrize("name", list(_device_cases()))
+def test_every_device_implements_the_device_contract(tmp_path, name):
+    """Each device is a Device, its records match what describe() declares, and pump records them."""
+    import inspect
+
+    from acquisition import Device, Recorder, RFStreamInfo, open_run, pump
+
+    dev, cleanup = _device_cases()[name]()
+    try:
+        assert isinstance(dev, Device)
+        assert list(inspect.signature(dev.read).parameters)[0] == "timeout"
+        desc = dev.describe()
+        assert set(desc) == {"dtype", "shape", "units", "description", "attrs"}
+        r = dev.read(timeout=5.0)
+        assert r.stream == dev.stream
+        assert r.payload.dtype == np.dtype(desc["dtype"]) and r.payload.shape == tuple(desc["shape"])
+        if "rf_schema" in desc["attrs"]:        # RF devices state the RF stream schema
+            info = RFStreamInfo.from_attrs(desc["attrs"])
+            assert (info.n_channels, info.n_samples, info.dtype) == (*r.payload.shape[-2:], r.payload.dtype.name)
+            assert info.stream == dev.stream
+        rec = Recorder(tmp_path / "run")
+        rec.add_stream(dev.stream, **desc)
+        stats = pump(lambda: dev, rec, dev.stream, n_records=3, read_timeout=5.0)
+        assert stats.records == 3 and rec.last_seq(dev.stream) == 2
+        rec.close()
+    finally:
+        cleanup()
+    with open_run(tmp_path / "run" / "run.h5") as run:
+        assert len(run[dev.stream]) == 3
+
+
+def test_the_pulser_only_device_is_not_a_record_device():
+    """The CompactPulser sends nothing back, so it is not a Device (nothing to pump)."""
+    from acquisition import Device
+    host, dev = virtual_pair()
+    p = ultratek.CompactPulser(host)
+    assert not isinstance(p, Device)
+    p.close()
+    dev.close()

@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from acquisition import scip, ultratek, un0rick
+from acquisition.devices import scip, scip_emulator, ultratek, ultratek_emulator, un0rick, un0rick_emulator
 from acquisition.errors import ProtocolError
 
 N_PER_PARSER = 100_000
@@ -50,7 +50,7 @@ KINDS = ("flip", "subst", "trunc", "insert", "delete", "random")
 
 
 def scip_cases():
-    emu = scip.ScipEmulator(start_ms=123456)
+    emu = scip_emulator.ScipEmulator(start_ms=123456)
     emu.laser = True
     cases = []
     for first, last, cl in ((0, 20, 1), (100, 160, 1), (500, 580, 2), (0, 1080, 1)):
@@ -102,7 +102,7 @@ def test_scip_parser_fuzz():
 
 def test_scip_multi_error_in_one_line_is_the_known_limit():
     """Two compensating errors in one data line pass the 6-bit sum (documented limit)."""
-    emu = scip.ScipEmulator()
+    emu = scip_emulator.ScipEmulator()
     emu.laser = True
     frame = bytearray(emu.feed(b"GD0000002001\n"))
     line_start = frame.index(b"\n", frame.index(b"\n", frame.index(b"\n") + 1) + 1) + 1  # after timestamp
@@ -143,7 +143,7 @@ def spi_rules_hold(tr: un0rick.Transaction) -> bool:
 def test_un0rick_spi_parser_fuzz():
     rng = np.random.default_rng(64)
     cases = spi_cases()
-    emu = un0rick.Un0rickEmulator(lambda i: np.zeros(un0rick.RAM_WORDS_PER_LINE))
+    emu = un0rick_emulator.Un0rickEmulator(lambda i: np.zeros(un0rick.RAM_WORDS_PER_LINE))
     accepted = rejected = 0
     for j in range(N_PER_PARSER):
         out, readlen = cases[int(rng.integers(len(cases)))]
@@ -169,7 +169,7 @@ def test_ultratek_parser_fuzz():
     rng = np.random.default_rng(9600)
     cases = [ultratek.encode_command(k, v) for k, v in
              (("V", 300), ("V", 50), ("W", 125), ("P", 500), ("P", 0), ("D", 3), ("M", 1), ("T", 0), ("L", 9))]
-    emu = ultratek.CompactPulserEmulator()
+    emu = ultratek_emulator.CompactPulserEmulator()
     accepted = 0
     for _ in range(N_PER_PARSER):
         frame = cases[int(rng.integers(len(cases)))]

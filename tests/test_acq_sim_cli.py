@@ -8,7 +8,7 @@ import threading
 import numpy as np
 import pytest
 
-from acquisition import scip
+from acquisition.devices import scip, scip_emulator
 from acquisition.errors import DeviceUnplugged
 from acquisition.policy import ReconnectPolicy, pump
 from acquisition.recorder import Recorder
@@ -261,7 +261,7 @@ def _lidar_factory(links):
     """Open a fresh emulator + driver on a new virtual link (a re-plugged sensor)."""
     def open_device():
         host, dev = virtual_pair("utm30lx")
-        emu = scip.ScipEmulator()
+        emu = scip_emulator.ScipEmulator()
         stop = threading.Event()
         th = threading.Thread(target=emu.serve, args=(dev, stop), daemon=True)
         th.start()

@@ -1,4 +1,4 @@
-"""Hokuyo UTM-30LX laser range finder: SCIP 2.0 codec, parser, emulator and driver.
+"""Hokuyo UTM-30LX laser range finder: SCIP 2.0 codec, parser and driver (host side).
 
 Protocol facts (``/work/shared/reference/acquisition-anchors.md`` section 3; SCIP 2.0
 specification C-42-03320B):
@@ -19,12 +19,14 @@ The parser is strict (every sum, the 64-character line layout, the expected echo
 the expected value count); with the 6-bit sum and the 0x30..0x6F alphabet this rejects
 every single-byte error, insertion or deletion in a scan reply. Two errors in one line
 that cancel in the sum cannot be detected by this protocol.
+
+The device side is :class:`acquisition.devices.scip_emulator.ScipEmulator`;
+:class:`UTM30LX` is an :class:`acquisition.device.Device`.
 """
 
 from __future__ import annotations
 
 import math
-import threading
 import time
 from dataclasses import dataclass
 
@@ -32,12 +34,12 @@ import numpy as np
 
 from ultrasound.errors import ParameterError
 
-from .errors import ProtocolError, TransportTimeout
-from .transport import Transport
+from ..errors import ProtocolError
+from ..transport import Transport
 
 __all__ = ["encode", "decode", "encode_values", "decode_values", "checksum", "format_reply",
            "parse_reply", "ScipReply", "parse_scan", "TimestampUnwrapper", "UTM30LX_PARAMS",
-           "STATUS_MEANING", "ScipEmulator", "UTM30LX", "LidarScan", "step_angles"]
+           "STATUS_MEANING", "TIMESTAMP_WRAP_MS", "UTM30LX", "LidarScan", "step_angles"]
 
 LF = b"\n"
 #: ``PP`` reply of a UTM-30LX (values from the anchors' table).
@@ -240,168 +242,6 @@ def step_angles(first: int, last: int, cluster: int = 1, params: dict = UTM30LX_
     return 2 * math.pi * (centres - params["AFRT"]) / params["ARES"]
 
 
-# --------------------------------------------------------------------------- emulator
-class ScipEmulator:
-    """A UTM-30LX speaking SCIP 2.0; bytes in through :meth:`feed`, replies out.
-
-    The scene is a circular tank wall (``tank_radius`` m) seen from ``position``
-    (x, y in m, heading 0 along +x); ranges are the exact ray-circle distances in mm.
-    Continuous scans (MD/MS) are produced by :meth:`tick` every 25 ms x (interval + 1).
-
-    Example
-    -------
-    >>> emu = ScipEmulator()
-    >>> emu.feed(b"QT\\n")
-    b'QT\\n00P\\n\\n'
-    """
-
-    def __init__(self, *, tank_radius: float = 1.5, position=(0.3, -0.2), start_ms: int = 0,
-                 clock=time.monotonic):
-        self.params = dict(UTM30LX_PARAMS)
-        self.tank_radius = float(tank_radius)
-        self.position = (float(position[0]), float(position[1]))
-        self.laser = False
-        self.clock = clock
-        self._t0 = clock() - start_ms / 1000.0
-        self._buf = bytearray()
-        self._stream = None          # (cmd, start, end, cluster, interval, remaining, tag, n_chars, next_t)
-        self.time_adjust = False
-
-    def now_ms(self) -> int:
-        return int((self.clock() - self._t0) * 1000) % TIMESTAMP_WRAP_MS
-
-    def ranges_mm(self, first: int, last: int, cluster: int = 1) -> np.ndarray:
-        """Exact ranges (mm, clipped to DMIN..DMAX) of the steps of a request."""
-        ang = step_angles(first, last, cluster, self.params)
-        px, py = self.position
-        dx, dy = np.cos(ang), np.sin(ang)
-        b = px * dx + py * dy
-        c = px * px + py * py - self.tank_radius ** 2
-        t = -b + np.sqrt(b * b - c)          # inside the circle: one positive root
-        return np.clip(np.rint(t * 1000), self.params["DMIN"], self.params["DMAX"]).astype(np.int64)
-
-    def _scan_block(self, echo: bytes, status: bytes, first, last, cluster, n_chars,
-                    t_ms: int | None = None) -> bytes:
-        r = self.ranges_mm(first, last, cluster)
-        if n_chars == 2:
-            r = np.minimum(r, 4095)
-        ts = self.now_ms() if t_ms is None else t_ms % TIMESTAMP_WRAP_MS
-        return format_reply(echo, status, encode_values(r, n_chars), timestamp=ts)
-
-    def set_clock_ms(self, ms: int) -> None:
-        """Set the device clock (ms since power-on) to ``ms`` now (e.g. just before a wrap)."""
-        self._t0 = self.clock() - ms / 1000.0
-
-    def feed(self, data: bytes) -> bytes:
-        """Consume request bytes; return the reply bytes they produce."""
-        self._buf += data
-        out = []
-        while True:
-            k = min((i for i in (self._buf.find(b"\n"), self._buf.find(b"\r")) if i >= 0), default=-1)
-            if k < 0:
-                if len(self._buf) > 256:
-                    self._buf.clear()
-                break
-            line = bytes(self._buf[:k])
-            del self._buf[:k + 1]
-            if line:
-                out.append(self._handle(line))
-        return b"".join(out)
-
-    def _handle(self, line: bytes) -> bytes:
-        cmd, _, tag = line.partition(b";")
-        if len(tag) > 16:
-            return format_reply(line, b"0L")
-        name, args = cmd[:2], cmd[2:]
-        if name in (b"QT",):
-            self._stream = None
-            self.laser = False
-            return format_reply(line, b"00")
-        if name == b"RS":
-            self._stream = None
-            self.laser = False
-            self.time_adjust = False
-            return format_reply(line, b"00")
-        if name == b"BM":
-            self.laser = True
-            return format_reply(line, b"00")
-        if name == b"PP":
-            return format_reply(line, b"00", text_lines=[f"{k}:{v}".encode() for k, v in self.params.items()])
-        if name == b"TM":
-            if args == b"0":
-                self.time_adjust = True
-                return format_reply(line, b"00")
-            if args == b"1" and self.time_adjust:
-                return format_reply(line, b"00", timestamp=self.now_ms())
-            if args == b"2":
-                self.time_adjust = False
-                return format_reply(line, b"00")
-            return format_reply(line, b"01")
-        if name in (b"GD", b"GS", b"MD", b"MS"):
-            cont = name in (b"MD", b"MS")
-            n_chars = 3 if name in (b"GD", b"MD") else 2
-            need = 13 if cont else 10
-            if len(args) != need or not args.isdigit():
-                return format_reply(line, b"01")
-            first, last, cluster = int(args[0:4]), int(args[4:8]), int(args[8:10])
-            if first > self.params["AMAX"]:
-                return format_reply(line, b"01")
-            if last > self.params["AMAX"]:
-                return format_reply(line, b"02")
-            if last < first:
-                return format_reply(line, b"04")
-            cluster = max(cluster, 1)
-            if not cont:
-                if not self.laser:
-                    return format_reply(line, b"10")
-                return self._scan_block(line, b"00", first, last, cluster, n_chars)
-            interval, scans = int(args[10:11]), int(args[11:13])
-            self.laser = True
-            self._stream = [name, args[:11], first, last, cluster, interval, scans, tag, n_chars,
-                            self.clock()]
-            return format_reply(line, b"00")
-        return format_reply(line, b"0L")
-
-    def tick(self) -> bytes:
-        """Continuous-scan output due now (empty if none)."""
-        s = self._stream
-        if s is None:
-            return b""
-        name, fixed, first, last, cluster, interval, scans, tag, n_chars, next_t = s
-        if self.clock() < next_t:
-            return b""
-        out = []
-        period = 0.025 * (interval + 1)
-        while self.clock() >= s[9] and self._stream is not None:
-            remaining = max(s[6] - 1, 0) if s[6] else 0
-            echo = name + fixed + b"%02d" % remaining + ((b";" + tag) if tag else b"")
-            # stamped with the scan's scheduled time, so a backlog keeps its 25 ms spacing
-            out.append(self._scan_block(echo, b"99", first, last, cluster, n_chars,
-                                        int(round((s[9] - self._t0) * 1000))))
-            s[9] += period
-            if s[6]:
-                s[6] -= 1
-                if s[6] == 0:
-                    self._stream = None
-        return b"".join(out)
-
-    def serve(self, transport: Transport, stop: threading.Event, poll: float = 0.005) -> None:
-        """Serve requests on ``transport`` until ``stop`` is set or the link goes away."""
-        from .errors import TransportError
-        while not stop.is_set():
-            try:
-                try:
-                    data = transport.read(4096, poll)
-                except TransportTimeout:
-                    data = b""
-                reply = self.feed(data) if data else b""
-                reply += self.tick()
-                if reply:
-                    transport.write(reply)
-            except TransportError:
-                return
-
-
 # --------------------------------------------------------------------------- driver
 @dataclass(frozen=True)
 class LidarScan:
@@ -422,6 +262,8 @@ class UTM30LX:
         e.g. ``SerialTransport("/dev/ttyACM0")`` (USB CDC) or a pseudo-terminal slave.
     timeout : float
         Timeout of every request in s.
+    stream : str
+        Stream name of the records :meth:`read` returns (default ``"lidar"``).
 
     Example
     -------
@@ -429,8 +271,9 @@ class UTM30LX:
     >>> lidar.laser_on(); scan = lidar.scan()              # doctest: +SKIP
     """
 
-    def __init__(self, transport: Transport, *, timeout: float = 1.0):
+    def __init__(self, transport: Transport, *, timeout: float = 1.0, stream: str = "lidar"):
         self.t = transport
+        self.stream = stream
         self.timeout = float(timeout)
         self.unwrap = TimestampUnwrapper()
         self.params = dict(UTM30LX_PARAMS)
@@ -550,19 +393,29 @@ class UTM30LX:
                 self._cont = None
         return self._make_scan(reply, first, last, cluster, 3)
 
+    def describe(self) -> dict:
+        """Stream description (``Recorder.add_stream`` keywords) of the records :meth:`read` returns."""
+        first, last, cluster = (0, 1080, 1) if self._cont is None else self._cont[2:5]
+        n = len(step_angles(first, last, cluster, self.params))
+        return {"dtype": "uint32", "shape": (n,), "units": "mm",
+                "description": f"{self.params.get('MODL', 'UTM-30LX')} ranges (values below DMIN are "
+                               "error codes)",
+                "attrs": {"device": "UTM-30LX", "first_step": first, "last_step": last, "cluster": cluster,
+                          "params": dict(self.params)}}
+
     def read(self, timeout: float | None = None):
-        """Next streamed scan as a Record (stream ``"lidar"``, uint32 mm, device time in s).
+        """Next streamed scan as a Record (stream ``self.stream``, uint32 mm, device time in s).
 
         Starts continuous scanning on first use; ``timeout`` overrides the request timeout.
         """
-        from .records import Record, now_ns
+        from ..records import Record, now_ns
         if self._cont is None:
             self.start_continuous()
         if timeout is not None:
             self.timeout = float(timeout)
         scan = self.read_scan()
         self._rseq = getattr(self, "_rseq", -1) + 1
-        return Record("lidar", self._rseq, now_ns(), scan.timestamp_ms / 1000.0, scan.raw,
+        return Record(self.stream, self._rseq, now_ns(), scan.timestamp_ms / 1000.0, scan.raw,
                       {"first_step": 0, "last_step": 1080})
 
     def close(self) -> None:

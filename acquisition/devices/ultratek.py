@@ -1,4 +1,4 @@
-"""Ultratek CompactPulser (pulser only): ASCII command codec, emulator and driver.
+"""Ultratek CompactPulser (pulser only): ASCII command codec and driver (host side).
 
 Protocol (``acquisition-anchors.md`` section 1.2, [secondary]: from the open
 changbatterygroup/ultrasonicTesting code): 9600 baud 8N1, no flow control; a command
@@ -7,19 +7,22 @@ is one letter and a decimal number ended by CR: ``V`` voltage (V), ``W`` pulse w
 ``T`` trigger source (``T0`` internal), ``L`` low-pass filter index. The device sends
 no acknowledgement, so the driver cannot confirm a setting; the emulator records what
 it received. The allowed ranges below are conservative assumptions, not from a manual.
+
+The device side is :class:`acquisition.devices.ultratek_emulator.CompactPulserEmulator`.
+:class:`CompactPulser` sets a pulser and yields no records, so it is not an
+:class:`acquisition.device.Device` (nothing to :func:`~acquisition.pump`).
 """
 
 from __future__ import annotations
 
 import re
-import threading
 
 from ultrasound.errors import ParameterError
 
-from .errors import ProtocolError, TransportError, TransportTimeout
-from .transport import Transport
+from ..errors import ProtocolError, TransportError
+from ..transport import Transport
 
-__all__ = ["COMMANDS", "encode_command", "parse_command", "CompactPulserEmulator", "CompactPulser",
+__all__ = ["COMMANDS", "encode_command", "parse_command", "CompactPulser",
            "SERIAL_SETTINGS"]
 
 #: letter: (meaning, unit, min, max)  -- ranges are assumptions (see module notes)
@@ -62,55 +65,6 @@ def parse_command(frame: bytes) -> tuple[str, int]:
     if not lo <= value <= hi:
         raise ProtocolError(f"{meaning} {letter}{value} is outside [{lo}, {hi}]")
     return letter, value
-
-
-class CompactPulserEmulator:
-    """Receives command bytes, applies valid frames to its state, counts bad ones.
-
-    Example
-    -------
-    >>> emu = CompactPulserEmulator()
-    >>> emu.feed(b"V300\\rP500\\rX1\\r"); emu.state["V"], emu.pulsing, emu.rejected
-    (300, True, 1)
-    """
-
-    def __init__(self):
-        self.state = {k: 0 for k in COMMANDS}
-        self.rejected = 0
-        self.accepted = 0
-        self._buf = bytearray()
-
-    @property
-    def pulsing(self) -> bool:
-        return self.state["P"] != 0
-
-    def feed(self, data: bytes) -> None:
-        self._buf += data
-        while True:
-            k = self._buf.find(b"\r")
-            if k < 0:
-                if len(self._buf) > 64:      # garbage without CR: drop it
-                    self._buf.clear()
-                    self.rejected += 1
-                return
-            frame = bytes(self._buf[:k + 1])
-            del self._buf[:k + 1]
-            try:
-                letter, value = parse_command(frame)
-            except ProtocolError:
-                self.rejected += 1
-                continue
-            self.state[letter] = value
-            self.accepted += 1
-
-    def serve(self, transport: Transport, stop: threading.Event, poll: float = 0.005) -> None:
-        while not stop.is_set():
-            try:
-                self.feed(transport.read(256, poll))
-            except TransportTimeout:
-                continue
-            except TransportError:
-                return
 
 
 class CompactPulser:

@@ -1,4 +1,4 @@
-"""un0rick open-hardware pulser-receiver: SPI register protocol, emulator and driver.
+"""un0rick open-hardware pulser-receiver: SPI register protocol and driver (host side).
 
 Protocol (``acquisition-anchors.md`` section 1.1, from kelu124/python-usb-un0rick
 [verified]): an FTDI FT2232H, SPI master on channel B (mode 0, MSB first, SCK <= 8 MHz),
@@ -14,8 +14,9 @@ of 16384 RAMDATA words; a sample is the low 10 bits, offset binary (512 = 0 V), 
 
 The driver talks to any object with pyftdi's ``SpiPort.exchange(out, readlen)``
 signature (so ``pyftdi.spi.SpiController().get_port(cs=0, freq=8e6, mode=0)`` works as
-is); :class:`Un0rickEmulator` is such an object. Register widths not given in the
-sources (PONW, POFFW, INTERW, NBLINES above 5 bits) are marked below as assumptions.
+is); :class:`acquisition.devices.un0rick_emulator.Un0rickEmulator` is such an object.
+Register widths not given in the sources (PONW, POFFW, INTERW, NBLINES above 5 bits) are
+marked below as assumptions. :class:`Un0rick` is an :class:`acquisition.device.Device`.
 """
 
 from __future__ import annotations
@@ -27,12 +28,12 @@ import numpy as np
 
 from ultrasound.errors import ParameterError, ShapeError
 
-from .errors import ProtocolError, TransportTimeout
-from .records import Record, now_ns
+from ..errors import ProtocolError, TransportTimeout
+from ..records import Record, now_ns
 
-__all__ = ["REGISTERS", "RAM_WORDS_PER_LINE", "MAX_LINES", "FS", "TGC_STEP_S", "encode_control",
-           "encode_transaction", "decode_transaction", "Transaction", "Un0rickEmulator", "Un0rick",
-           "tgc_gain_db", "adc_codes", "codes_to_volts"]
+__all__ = ["REGISTERS", "BY_ADDRESS", "ADDR", "RAM_WORDS_PER_LINE", "MAX_LINES", "FS", "TGC_STEP_S",
+           "N_TGC", "TIMING_CLOCK_HZ", "encode_control", "encode_transaction", "decode_transaction",
+           "Transaction", "Un0rick", "codes_to_volts"]
 
 FS = 64e6                    #: sampling rate, Hz
 RAM_WORDS_PER_LINE = 16384   #: samples per line (256 us at 64 Msps)
@@ -61,10 +62,11 @@ REGISTERS = {
     "AUTHOR": (0xF0, 1, 16, "r"),
     "VERSION": (0xF1, 1, 16, "r"),
 }
-_BY_ADDR = {}
+#: address -> (register name, bits, access), one entry per register word
+BY_ADDRESS = {}
 for _name, (_a, _n, _bits, _acc) in REGISTERS.items():
     for _k in range(_n):
-        _BY_ADDR[_a + _k] = (_name, _bits, _acc)
+        BY_ADDRESS[_a + _k] = (_name, _bits, _acc)
 ADDR = {name: spec[0] for name, spec in REGISTERS.items()}
 
 
@@ -130,11 +132,11 @@ def decode_transaction(out: bytes, readlen: int = 0) -> Transaction:
         raise ProtocolError(f"burst of {n} words from 0x{addr:02x} runs past address 0xff")
     kinds = set()
     for a in addrs:
-        spec = _BY_ADDR.get(a)
+        spec = BY_ADDRESS.get(a)
         if spec is None:
             raise ProtocolError(f"register 0x{a:02x} does not exist")
         kinds.add(spec[2])
-    spec = _BY_ADDR[addr]
+    spec = BY_ADDRESS[addr]
     if spec[2] == "fifo":
         if write or burst:
             raise ProtocolError(f"{spec[0]} is a fixed-address read-only FIFO")
@@ -144,7 +146,7 @@ def decode_transaction(out: bytes, readlen: int = 0) -> Transaction:
         raise ProtocolError(f"burst from 0x{addr:02x} mixes register kinds {sorted(kinds)}")
     if write:
         for a, w in zip(addrs if burst else [addr] * n, words):
-            name, bits, acc = _BY_ADDR[a]
+            name, bits, acc = BY_ADDRESS[a]
             if acc == "r":
                 raise ProtocolError(f"register {name} (0x{a:02x}) is read-only")
             if w >> bits:
@@ -154,147 +156,9 @@ def decode_transaction(out: bytes, readlen: int = 0) -> Transaction:
     return Transaction(write, burst, addr, n, words)
 
 
-def tgc_gain_db(dac_values) -> np.ndarray:
-    """Emulator's TGC model: gain in dB of DAC codes 0..1023, linear from -4.5 to +43.5 dB.
-
-    An assumption for the emulator (an AD8331-like linear-in-dB amplifier), not a
-    calibration of the real board.
-    """
-    return -4.5 + 48.0 * np.asarray(dac_values, dtype=np.float64) / 1023.0
-
-
-def adc_codes(rf, dac_gains, *, volts_per_unit: float = 1.0, fs: float = FS) -> np.ndarray:
-    """Quantise RF (arbitrary units, last axis time) to 10-bit offset-binary ADC codes.
-
-    Each sample is multiplied by ``volts_per_unit`` and by the TGC gain of its 8 us
-    segment (:func:`tgc_gain_db` of ``dac_gains``), then mapped to
-    ``clip(round(512 + 511 v), 0, 1023)`` for a +-1 V input range.
-    """
-    rf = np.asarray(rf, dtype=np.float64)
-    g = np.asarray(dac_gains)
-    if g.shape != (N_TGC,):
-        raise ShapeError(f"dac_gains must have shape ({N_TGC},), got {g.shape}")
-    seg = np.minimum((np.arange(rf.shape[-1]) / fs / TGC_STEP_S).astype(np.int64), N_TGC - 1)
-    lin = 10.0 ** (tgc_gain_db(g)[seg] / 20.0)
-    v = rf * volts_per_unit * lin
-    return np.clip(np.rint(512.0 + 511.0 * v), 0, 1023).astype(np.uint16)
-
-
 def codes_to_volts(codes) -> np.ndarray:
     """ADC codes (low 10 bits, offset binary) to volts (+-1 V full scale)."""
     return (np.asarray(codes, dtype=np.float64) - 512.0) / 511.0
-
-
-class _Gpio:
-    """The emulated channel-A/B GPIO: writing bit 7 low then high reloads the FPGA."""
-
-    def __init__(self, emu):
-        self.emu = emu
-        self.value = 0x80
-
-    def write(self, value: int) -> None:
-        if self.value & 0x80 and not value & 0x80:
-            self.emu.reset()
-        self.value = value & 0xFF
-
-
-class Un0rickEmulator:
-    """An un0rick behind a fake SPI port: a register file plus a RAM of A-scans.
-
-    On ACQSTART the RAM is filled with ``NBLINES + 1`` lines of ``ascan_source(line)``
-    (RF in arbitrary units, 16384 samples at 64 Msps) quantised by :func:`adc_codes`
-    with the DACGAIN values in force. The default source simulates a single-element
-    3.5 MHz transducer in water facing point reflectors at 5 and 10 cm with
-    ``ultrasound.simulate.transmit``.
-
-    Parameters
-    ----------
-    ascan_source : callable, optional
-        ``f(line_index) -> (16384,) float array``.
-    volts_per_unit : float
-        Scale from simulator units to volts at the ADC before the TGC.
-    busy_polls : int
-        ACQDONE reads that return 0 before the acquisition completes.
-    """
-
-    AUTHOR = 0x0C0D
-    VERSION = 0x0003
-
-    def __init__(self, ascan_source=None, *, volts_per_unit: float = None, busy_polls: int = 2):
-        self.ascan_source = ascan_source or self._simulated_ascan
-        self._vpu = volts_per_unit
-        self.busy_polls = int(busy_polls)
-        self.gpio = _Gpio(self)
-        self.transactions = 0
-        self.reset()
-
-    # -- default A-scan: the project's simulator
-    def _simulated_ascan(self, line: int) -> np.ndarray:
-        from ultrasound.array import LinearArray
-        from ultrasound.simulate import transmit
-
-        if not hasattr(self, "_probe"):
-            self._probe = LinearArray(1, 6e-3, 3.5e6, element_width=6e-3, name="un0rick-emulated")
-        scat = [[0.05, 0.0, 0.0], [0.10, 0.0, 0.0]]
-        rf = transmit(self._probe, np.zeros(1), scat, [1.0, 0.5], c=1480.0, fs=FS,
-                      n_samples=RAM_WORDS_PER_LINE)
-        return rf[0]
-
-    def reset(self) -> None:
-        """Power-on register state."""
-        self.regs = {a: 0 for a in _BY_ADDR}
-        self.regs[ADDR["AUTHOR"]] = self.AUTHOR
-        self.regs[ADDR["VERSION"]] = self.VERSION
-        self.ram = np.zeros(0, np.uint16)
-        self.rf_lines = None
-        self.ptr = 0
-        self._polls_left = 0
-
-    def _acquire(self) -> None:
-        n_lines = self.regs[ADDR["NBLINES"]] + 1
-        gains = np.array([self.regs[ADDR["DACGAIN"] + k] for k in range(N_TGC)])
-        rf = np.stack([np.asarray(self.ascan_source(i), dtype=np.float64) for i in range(n_lines)])
-        if rf.shape != (n_lines, RAM_WORDS_PER_LINE):
-            raise ShapeError(f"ascan_source must return ({RAM_WORDS_PER_LINE},) per line, got {rf.shape[1:]}")
-        if self._vpu is None:             # strongest echo at 0.05 V before the TGC
-            peak = float(np.max(np.abs(rf))) or 1.0
-            self._vpu = 0.05 / peak
-        self.rf_lines = rf
-        self.ram = adc_codes(rf, gains, volts_per_unit=self._vpu).ravel()
-        self.ptr = 0
-        self._polls_left = self.busy_polls
-        self.regs[ADDR["ACQBUSY"]] = 1
-        self.regs[ADDR["ACQDONE"]] = 0
-
-    def exchange(self, out: bytes = b"", readlen: int = 0, **_ignored) -> bytes:
-        """pyftdi ``SpiPort.exchange`` signature: send ``out``, return ``readlen`` bytes."""
-        tr = decode_transaction(out, readlen)
-        self.transactions += 1
-        if tr.write:
-            addrs = [tr.address + i for i in range(tr.n_words)] if tr.burst else [tr.address] * tr.n_words
-            for a, w in zip(addrs, tr.words):
-                self.regs[a] = w
-                if a == ADDR["ACQSTART"] and w:
-                    self._acquire()
-                if a == ADDR["RAMRADDRRST"] and w:
-                    self.ptr = 0
-            return b""
-        if tr.address == ADDR["RAMDATA"]:
-            words = self.ram[self.ptr:self.ptr + tr.n_words]
-            words = np.concatenate([words, np.zeros(tr.n_words - len(words), np.uint16)])
-            self.ptr += tr.n_words
-            return words.astype(">u2").tobytes()
-        vals = []
-        for i in range(tr.n_words):
-            a = tr.address + i if tr.burst else tr.address
-            if a == ADDR["ACQDONE"] and self.regs[ADDR["ACQBUSY"]]:
-                if self._polls_left > 0:
-                    self._polls_left -= 1
-                else:
-                    self.regs[ADDR["ACQBUSY"]] = 0
-                    self.regs[ADDR["ACQDONE"]] = 1
-            vals.append(self.regs[a])
-        return b"".join(int(v).to_bytes(2, "big") for v in vals)
 
 
 class Un0rick:
@@ -303,31 +167,52 @@ class Un0rick:
     Parameters
     ----------
     spi : object
-        Has ``exchange(out, readlen) -> bytes`` (pyftdi SpiPort, or :class:`Un0rickEmulator`).
+        Has ``exchange(out, readlen) -> bytes`` (pyftdi SpiPort, or
+        :class:`~acquisition.devices.un0rick_emulator.Un0rickEmulator`).
     gpio : object, optional
         Has ``write(value)`` for the reset line (pyftdi GpioAsyncController on channel A).
     strict : bool
         Reject RAM words with any of the upper 6 bits set (the emulator never sets
         them; whether the real FPGA does is unverified).
+    stream : str
+        Stream name of the records :meth:`read` returns.
+    n_lines : int
+        Lines per record of :meth:`read` (1..32).
+    probe, c, f0 : optional
+        The transducer (probe name or path), the speed of sound (m/s) and the transmit
+        centre frequency (Hz), stated in :meth:`describe`'s RF stream attributes; the
+        board itself knows none of them (None: not stated).
 
     Example
     -------
+    >>> from acquisition.devices.un0rick_emulator import Un0rickEmulator
     >>> emu = Un0rickEmulator(lambda i: np.zeros(RAM_WORDS_PER_LINE))
     >>> dev = Un0rick(emu)
     >>> dev.set_tgc(np.full(32, 512)); lines = dev.acquire(2)
     >>> lines.shape, int(lines[0, 0])
     ((2, 16384), 512)
+    >>> r = dev.read(); r.stream, r.payload.shape == dev.describe()["shape"]
+    ('un0rick', True)
     """
 
-    def __init__(self, spi, gpio=None, *, strict: bool = True, stream: str = "un0rick"):
+    def __init__(self, spi, gpio=None, *, strict: bool = True, stream: str = "un0rick", n_lines: int = 1,
+                 probe: str | None = None, c: float | None = None, f0: float | None = None):
         self.spi = spi
         self.gpio = gpio
         self.strict = strict
         self.stream = stream
+        self.n_lines = self._check_lines(n_lines)
+        self.probe, self.c, self.f0 = probe, c, f0
         self._seq = 0
 
+    @staticmethod
+    def _check_lines(n_lines) -> int:
+        if isinstance(n_lines, bool) or int(n_lines) != n_lines or not 1 <= int(n_lines) <= MAX_LINES:
+            raise ParameterError(f"n_lines = {n_lines} is outside [1, {MAX_LINES}]")
+        return int(n_lines)
+
     # -- registers
-    def read(self, name_or_addr, n: int = 1) -> list[int]:
+    def read_register(self, name_or_addr, n: int = 1) -> list[int]:
         """Read ``n`` consecutive registers."""
         addr = ADDR[name_or_addr] if isinstance(name_or_addr, str) else int(name_or_addr)
         ctrl = encode_control(False, n > 1, n, addr)
@@ -336,12 +221,12 @@ class Un0rick:
             raise ProtocolError(f"read of {n} words at 0x{addr:02x} returned {len(raw)} bytes")
         return [int.from_bytes(raw[2 * i:2 * i + 2], "big") for i in range(n)]
 
-    def write(self, name_or_addr, values) -> None:
+    def write_register(self, name_or_addr, values) -> None:
         """Write one value or an incrementing burst of values."""
         addr = ADDR[name_or_addr] if isinstance(name_or_addr, str) else int(name_or_addr)
         vals = [int(v) for v in np.atleast_1d(values)]
         for i, v in enumerate(vals):
-            spec = _BY_ADDR.get(addr + i)
+            spec = BY_ADDRESS.get(addr + i)
             if spec is None or spec[2] in ("r", "fifo"):
                 raise ParameterError(f"register 0x{addr + i:02x} is not writable")
             if not 0 <= v < 1 << spec[1]:
@@ -351,24 +236,24 @@ class Un0rick:
 
     # -- settings
     def identity(self) -> dict:
-        return {"author": self.read("AUTHOR")[0], "version": self.read("VERSION")[0]}
+        return {"author": self.read_register("AUTHOR")[0], "version": self.read_register("VERSION")[0]}
 
     def set_timings(self, *, initdel: int = 0, ponw: int = 16, interw: int = 0, poffw: int = 100) -> None:
         """Pulse timings in timing-clock periods (see ``TIMING_CLOCK_HZ``); PONW ~16 suits 4 MHz."""
-        self.write("INITDEL", initdel)
-        self.write("PONW", ponw)
-        self.write("INTERW", interw)
-        self.write("POFFW", poffw)
+        self.write_register("INITDEL", initdel)
+        self.write_register("PONW", ponw)
+        self.write_register("INTERW", interw)
+        self.write_register("POFFW", poffw)
 
     def set_tgc(self, gains) -> None:
         """32 DACGAIN values (0..1023), one per 8 us segment."""
         g = np.asarray(gains)
         if g.shape != (N_TGC,):
             raise ShapeError(f"gains must have shape ({N_TGC},), got {g.shape}")
-        self.write("DACGAIN", g)
+        self.write_register("DACGAIN", g)
 
     def set_double_rate(self, on: bool) -> None:
-        self.write("DRMODE", int(bool(on)))
+        self.write_register("DRMODE", int(bool(on)))
 
     def reset(self) -> None:
         """Pulse the FPGA reset line low then high (needs ``gpio``)."""
@@ -382,14 +267,14 @@ class Un0rick:
         """Acquire ``n_lines`` lines; returns raw 10-bit codes, shape (n_lines, 16384) uint16."""
         if not 1 <= int(n_lines) <= MAX_LINES:
             raise ParameterError(f"n_lines = {n_lines} is outside [1, {MAX_LINES}]")
-        self.write("NBLINES", int(n_lines) - 1)
-        self.write("ACQSTART", 1)
+        self.write_register("NBLINES", int(n_lines) - 1)
+        self.write_register("ACQSTART", 1)
         deadline = time.monotonic() + timeout
-        while not self.read("ACQDONE")[0]:
+        while not self.read_register("ACQDONE")[0]:
             if time.monotonic() > deadline:
                 raise TransportTimeout(f"un0rick acquisition not done after {timeout} s")
             time.sleep(0.0005)
-        self.write("RAMRADDRRST", 1)
+        self.write_register("RAMRADDRRST", 1)
         out = np.empty((n_lines, RAM_WORDS_PER_LINE), np.uint16)
         for k in range(n_lines):
             raw = self.spi.exchange(encode_control(False, False, RAM_WORDS_PER_LINE, ADDR["RAMDATA"]),
@@ -404,13 +289,42 @@ class Un0rick:
             out[k] = words & 0x3FF
         return out
 
-    def read_record(self, n_lines: int = 1, *, timeout: float = 1.0) -> Record:
-        """Acquire and wrap the lines in a Record (stream ``self.stream``, metadata: settings)."""
+    # -- the Device contract (acquisition.device.Device)
+    def describe(self) -> dict:
+        """Stream description (``Recorder.add_stream`` keywords) with the RF stream attributes.
+
+        The lines of one record are successive acquisitions on the board's one channel:
+        ``n_channels`` of the RF schema counts them (payload ``(n_lines, 16384)``).
+        """
+        from ..rfstream import RFStreamInfo
+        info = RFStreamInfo(fs_hz=FS, n_channels=self.n_lines, n_samples=RAM_WORDS_PER_LINE, dtype="uint16",
+                            t0_s=0.0, c_m_s=self.c, f0_hz=self.f0, probe=self.probe, stream=self.stream,
+                            channel_order="successive acquisitions (lines) of the single channel",
+                            counts_full_scale=1023, device="un0rick")
+        return {"dtype": "uint16", "shape": (self.n_lines, RAM_WORDS_PER_LINE),
+                "units": "counts (10-bit offset binary, 512 = 0 V)",
+                "description": "un0rick A-scan lines, raw ADC codes",
+                "attrs": {**info.to_attrs(), "timing_clock_hz": TIMING_CLOCK_HZ}}
+
+    def read(self, timeout: float = 1.0, *, n_lines: int | None = None) -> Record:
+        """Acquire and wrap the lines in a Record (stream ``self.stream``, metadata: settings).
+
+        ``n_lines`` overrides the constructor's lines per record for this read.
+        """
+        n = self.n_lines if n_lines is None else self._check_lines(n_lines)
         t = now_ns()
-        lines = self.acquire(n_lines, timeout=timeout)
-        regs = {n: self.read(n, REGISTERS[n][1]) for n in ("INITDEL", "PONW", "POFFW", "INTERW",
-                                                           "DRMODE", "DACOUT", "DACGAIN")}
+        lines = self.acquire(n, timeout=timeout)
+        regs = {name: self.read_register(name, REGISTERS[name][1])
+                for name in ("INITDEL", "PONW", "POFFW", "INTERW", "DRMODE", "DACOUT", "DACGAIN")}
         meta = {"fs_hz": FS, "timing_clock_hz": TIMING_CLOCK_HZ, "registers": regs, **self.identity()}
         rec = Record(self.stream, self._seq, t, None, lines, meta)
         self._seq += 1
         return rec
+
+    def close(self) -> None:
+        """Release the SPI and GPIO ports where they can be closed (pyftdi ports are closed by
+        their controller, so nothing is done for them)."""
+        for port in (self.spi, self.gpio):
+            close = getattr(port, "close", None)
+            if callable(close):
+                close()
