@@ -18,8 +18,10 @@ from acquisition.transport import virtual_pair
 from .arm import BwdArm, Trajectory
 from .base import BaseConfig, RhinoBase, _WHEELS
 from .clock import SimClock
-from .epos2.driver import Epos2, SerialV2Link
-from .epos2.emulator import Epos2Emulator, MotorModel, SerialGateway
+from .epos2.driver import Epos2
+from .epos2.driver_emulator import Epos2Emulator, MotorModel
+from .epos2.serial_v2 import SerialV2Link
+from .epos2.serial_v2_emulator import SerialGateway
 from .winch import RotationConfig, RotationUnit, Winch, WinchConfig
 
 __all__ = ["SerialRig", "BaseSim", "WinchSim", "ArmSim"]

@@ -10,9 +10,12 @@ pytest.importorskip("canopen")
 from acquisition.errors import TransportTimeout  # noqa: E402
 from acquisition.transport import virtual_pair  # noqa: E402
 from robots.clock import SimClock  # noqa: E402
-from robots.epos2.canopen_link import CanopenEmulatorNode, CanopenLink, PdoStream, virtual_network  # noqa: E402
-from robots.epos2.driver import Epos2, SerialV2Link  # noqa: E402
-from robots.epos2.emulator import Epos2Emulator, SerialGateway  # noqa: E402
+from robots.epos2.canopen_link import CanopenLink, PdoStream, virtual_network  # noqa: E402
+from robots.epos2.canopen_link_emulator import CanopenEmulatorNode  # noqa: E402
+from robots.epos2.driver import Epos2  # noqa: E402
+from robots.epos2.driver_emulator import Epos2Emulator  # noqa: E402
+from robots.epos2.serial_v2 import SerialV2Link  # noqa: E402
+from robots.epos2.serial_v2_emulator import SerialGateway  # noqa: E402
 from robots.epos2.objects import Cia402State, Mode  # noqa: E402
 from robots.errors import DriveFault, SdoAbort  # noqa: E402
 
@@ -108,3 +111,13 @@ def test_tpdo_stream_carries_state_position_velocity():
         srv.stop()
         hostnet.disconnect()
         devnet.disconnect()
+
+
+def test_both_links_implement_the_link_contract(drive):
+    """SerialV2Link and CanopenLink are robots.epos2.link.Link; an SDO refusal is an SdoAbort."""
+    from robots.epos2.link import Link
+    d, emu, clk = drive
+    assert isinstance(d.link, Link)
+    assert int.from_bytes(d.link.read_raw(4, 0x1000, 0), "little") == 0x00020192
+    with pytest.raises(SdoAbort, match="0x06010002"):
+        d.link.write_raw(4, 0x1000, 0, (1).to_bytes(4, "little"))     # device type is read-only

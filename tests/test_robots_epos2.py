@@ -6,8 +6,10 @@ from acquisition.errors import TransportTimeout
 from acquisition.transport import SerialTransport, pty_pair, virtual_pair
 from robots.clock import SimClock
 from robots.epos2 import objects as od
-from robots.epos2.driver import Epos2, SerialV2Link
-from robots.epos2.emulator import Epos2Emulator, MotorModel, SerialGateway
+from robots.epos2.driver import Epos2
+from robots.epos2.driver_emulator import Epos2Emulator, MotorModel
+from robots.epos2.serial_v2 import SerialV2Link
+from robots.epos2.serial_v2_emulator import SerialGateway
 from robots.epos2.objects import Cia402State, Mode
 from robots.errors import DriveFault, DriveStateError, SdoAbort
 from ultrasound.errors import ParameterError
@@ -242,3 +244,12 @@ def test_over_a_pseudo_terminal():
         gw.stop()
         port.close()
         master.close()
+
+
+def test_the_driver_refuses_what_is_not_a_link(rig):
+    """Epos2 talks through a robots.epos2.link.Link; a transport handed in by mistake is refused."""
+    from robots.epos2.link import Link
+    clk, emus, link = rig
+    assert isinstance(link, Link)
+    with pytest.raises(ParameterError, match="not a robots.epos2.link.Link"):
+        Epos2(link.transport, 0, clock=clk)

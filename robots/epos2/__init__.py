@@ -1,3 +1,21 @@
 """Maxon EPOS2 motor controllers: MAXON SERIAL V2 codec, CiA 402 object dictionary and
 state machine, an emulator (first-order motor + encoder) and one driver API over the
-serial and CANopen back ends."""
+serial and CANopen back ends.
+
+One rule, as in :mod:`acquisition.devices`: ``<name>.py`` is the host side, ``<name>_emulator.py``
+beside it the device side speaking the same protocol (it uses the host module's codec; the
+host side never imports its emulator).
+
+=====================  ===================================================  ==========================================
+module                 host side                                            device side (``<name>_emulator``)
+=====================  ===================================================  ==========================================
+``driver``             :class:`Epos2` (CiA 402 control over a link)         :class:`Epos2Emulator` (dictionary, state
+                                                                            machine, profile generator, motor)
+``serial_v2``          MAXON SERIAL V2 codec, :class:`SerialV2Link`         :class:`SerialGateway` (nodes on a transport)
+``canopen_link``       :class:`CanopenLink` (SDO), :class:`PdoStream`       :class:`CanopenEmulatorNode` (CANopen slave)
+=====================  ===================================================  ==========================================
+
+``link`` holds the link contract (:class:`robots.epos2.link.Link`, a Protocol: ``read_raw``,
+``write_raw``, ``close``) that both links implement and :class:`Epos2` talks through, and the
+abort-code texts; ``objects`` the object dictionary shared by both sides.
+"""

@@ -1,10 +1,13 @@
-"""CANopen back end of the EPOS2 driver (the ``canopen`` package on python-can).
+"""CANopen back end of the EPOS2 driver (the ``canopen`` package on python-can), host side.
 
-:class:`CanopenLink` moves the same object dictionary subset as the serial back end
-through SDO, so :class:`robots.epos2.driver.Epos2` runs unchanged on either. A TPDO
-stream (statusword, position actual, velocity actual) is received by
-:class:`PdoStream`. :class:`CanopenEmulatorNode` serves an :class:`Epos2Emulator` as a
-CANopen slave (``canopen.LocalNode``) on any python-can bus, e.g. the ``virtual`` one.
+:class:`CanopenLink` (a :class:`robots.epos2.link.Link`) moves the same object dictionary
+subset as the serial back end through SDO, so :class:`robots.epos2.driver.Epos2` runs
+unchanged on either. A TPDO stream (statusword, position actual, velocity actual) is
+received by :class:`PdoStream`. The device side,
+:class:`robots.epos2.canopen_link_emulator.CanopenEmulatorNode`, serves an
+:class:`~robots.epos2.driver_emulator.Epos2Emulator` as a CANopen slave
+(``canopen.LocalNode``) on any python-can bus, e.g. the ``virtual`` one
+(:func:`virtual_network`).
 
 Needs ``canopen`` (which brings ``python-can``); import errors are reported as
 :class:`ultrasound.errors.BackendError`.
@@ -20,17 +23,17 @@ from ultrasound.errors import BackendError, ParameterError
 
 from ..errors import SdoAbort
 from . import objects as od
-from .driver import abort_message
-from .emulator import SdoAbortCode
+from .link import abort_message
 
-__all__ = ["build_object_dictionary", "CanopenLink", "CanopenEmulatorNode", "PdoStream",
-           "virtual_network", "TPDO1_MAP"]
+__all__ = ["build_object_dictionary", "CanopenLink", "PdoStream", "virtual_network", "TPDO1_MAP",
+           "canopen_module"]
 
 #: The streamed objects of TPDO1 (same mapping configured on both ends).
 TPDO1_MAP = (od.STATUSWORD_IDX, od.POSITION_ACTUAL, od.VELOCITY_ACTUAL)
 
 
-def _canopen():
+def canopen_module():
+    """The ``canopen`` package, or :class:`~ultrasound.errors.BackendError` naming how to install it."""
     try:
         import canopen
     except ImportError as exc:   # pragma: no cover - depends on the environment
@@ -40,7 +43,7 @@ def _canopen():
 
 def build_object_dictionary():
     """A ``canopen.ObjectDictionary`` holding the EPOS2 subset of :mod:`robots.epos2.objects`."""
-    canopen = _canopen()
+    canopen = canopen_module()
     from canopen import objectdictionary as cod
 
     types = {"i8": cod.INTEGER8, "u8": cod.UNSIGNED8, "i16": cod.INTEGER16, "u16": cod.UNSIGNED16,
@@ -68,80 +71,11 @@ def build_object_dictionary():
 
 def virtual_network(channel: str):
     """A connected ``canopen.Network`` on python-can's in-process ``virtual`` bus ``channel``."""
-    canopen = _canopen()
+    canopen = canopen_module()
     net = canopen.Network()
     net.NOTIFIER_CYCLE = 0.02       # bus poll period: a quick disconnect() in tests
     net.connect(interface="virtual", channel=channel, receive_own_messages=False)
     return net
-
-
-class CanopenEmulatorNode:
-    """Serve an emulated EPOS2 as a CANopen slave on ``network``.
-
-    Parameters
-    ----------
-    network : canopen.Network
-    emulator : Epos2Emulator
-        Its ``node_id`` is the CAN node ID.
-    """
-
-    def __init__(self, network, emulator):
-        canopen = _canopen()
-        from canopen.sdo.exceptions import SdoAbortedError
-
-        self.emulator = emulator
-        self.node = canopen.LocalNode(emulator.node_id, build_object_dictionary())
-        network.add_node(self.node)
-        self._abort = SdoAbortedError
-
-        def on_read(index, subindex, od=None):
-            try:
-                return emulator.read(index, subindex)
-            except SdoAbortCode as exc:
-                raise SdoAbortedError(exc.code) from None
-
-        def on_write(index, subindex, od=None, data=b""):
-            o = _def(index, subindex)
-            try:
-                emulator.write(index, subindex, od_decode(o, data))
-            except SdoAbortCode as exc:
-                raise SdoAbortedError(exc.code) from None
-
-        def _def(index, subindex):
-            o = od.OBJECTS.get((index, subindex))
-            if o is None:
-                raise SdoAbortedError(od.ABORT["no_subindex"])
-            return o
-
-        od_decode = od.decode_value
-        self.node.add_read_callback(on_read)
-        self.node.add_write_callback(on_write)
-        self._tpdo_thread = None
-        self._stop = threading.Event()
-        self.network = network
-
-    def start_tpdo(self, period: float = 0.01) -> None:
-        """Transmit TPDO1 (:data:`TPDO1_MAP`, COB-ID 0x180 + node) every ``period`` s of host time."""
-        import can
-        period = positive("period", period, "s")
-        cob = 0x180 + self.emulator.node_id
-        sizes = [od.OBJECTS[k].size for k in TPDO1_MAP]
-
-        def run():
-            while not self._stop.wait(period):
-                raw = b"".join(od.encode_value(od.OBJECTS[k], self.emulator.read(*k)) for k in TPDO1_MAP)
-                assert len(raw) == sum(sizes)
-                try:
-                    self.network.bus.send(can.Message(arbitration_id=cob, data=raw, is_extended_id=False))
-                except can.CanError:
-                    return
-        self._tpdo_thread = threading.Thread(target=run, name="epos2-tpdo", daemon=True)
-        self._tpdo_thread.start()
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._tpdo_thread is not None:
-            self._tpdo_thread.join(timeout=2.0)
 
 
 class CanopenLink:
@@ -156,7 +90,8 @@ class CanopenLink:
     Example
     -------
     >>> from robots.clock import SimClock
-    >>> from robots.epos2.emulator import Epos2Emulator
+    >>> from robots.epos2.canopen_link_emulator import CanopenEmulatorNode
+    >>> from robots.epos2.driver_emulator import Epos2Emulator
     >>> dev, host = virtual_network("doc"), virtual_network("doc")
     >>> srv = CanopenEmulatorNode(dev, Epos2Emulator(SimClock(), node_id=5))
     >>> link = CanopenLink(host)
@@ -166,7 +101,7 @@ class CanopenLink:
     """
 
     def __init__(self, network, timeout: float = 0.5):
-        self.canopen = _canopen()
+        self.canopen = canopen_module()
         self.network = network
         self.timeout = positive("timeout", timeout, "s")
         self._nodes = {}

@@ -1,122 +1,29 @@
 """EPOS2 driver: one API over the MAXON SERIAL V2 (USB) and CANopen back ends.
 
-A *link* moves raw object values: ``read_raw(node, index, sub) -> bytes`` and
-``write_raw(node, index, sub, data)``, raising :class:`~robots.errors.SdoAbort` when the
-controller refuses. :class:`SerialV2Link` does it with ReadObject / WriteObject frames on
-an :mod:`acquisition.transport` transport; :class:`robots.epos2.canopen_link.CanopenLink`
-with SDO. :class:`Epos2` builds the device control on top: the CiA 402 state is always
-read back from the statusword, never assumed, and every blocking call has a timeout.
+:class:`Epos2` talks through a link, a :class:`robots.epos2.link.Link` (raw object values
+in and out, :class:`~robots.errors.SdoAbort` when the controller refuses):
+:class:`robots.epos2.serial_v2.SerialV2Link` (ReadObject / WriteObject frames on an
+:mod:`acquisition.transport` transport) or :class:`robots.epos2.canopen_link.CanopenLink`
+(SDO). It builds the device control on top: the CiA 402 state is always read back from
+the statusword, never assumed, and every blocking call has a timeout. The device side is
+:class:`robots.epos2.driver_emulator.Epos2Emulator`.
 """
 
 from __future__ import annotations
 
-import threading
-import time
 from dataclasses import dataclass
 
-from acquisition.errors import ProtocolError, TransportTimeout
+from acquisition.errors import TransportTimeout
 from ultrasound._validate import positive
 from ultrasound.errors import ParameterError
 
 from ..clock import WallClock
-from ..errors import DriveFault, DriveStateError, SdoAbort
+from ..errors import DriveFault, DriveStateError
 from . import objects as od
-from . import serial_v2 as sv2
+from .link import Link
 from .objects import CONTROLWORD, Cia402State, Command, Mode
 
-__all__ = ["SerialV2Link", "DriveState", "Epos2", "abort_message"]
-
-_ABORT_TEXT = {
-    0x06020000: "object does not exist",
-    0x06090011: "subindex does not exist",
-    0x06010002: "object is read-only",
-    0x06010001: "object is write-only",
-    0x06090030: "value range exceeded",
-    0x08000022: "not allowed in the present device state",
-    0x08000000: "general error",
-    0x0F00FFBF: "command illegal (maxon)",
-    0x0F00FFC0: "wrong NMT state (maxon)",
-    0x0F00FFBE: "password incorrect (maxon)",
-    0x0F00FFBC: "not in service mode (maxon)",
-    0x0F00FFB9: "node-ID error (maxon)",
-    0x05040000: "SDO protocol timed out",
-}
-
-
-def abort_message(code: int) -> str:
-    """Human text of a CiA 301 / maxon abort code."""
-    return f"0x{code:08X} ({_ABORT_TEXT.get(code, 'unknown abort code')})"
-
-
-class SerialV2Link:
-    """ReadObject / WriteObject over MAXON SERIAL V2 on a byte transport.
-
-    Parameters
-    ----------
-    transport : acquisition.transport.Transport
-        The host end (USB serial port, pseudo-terminal slave, virtual pair).
-    timeout : float
-        Limit for one whole request/answer exchange, s (the thesis used 500 ms).
-
-    Example
-    -------
-    >>> from acquisition.transport import virtual_pair
-    >>> from robots.clock import SimClock
-    >>> from robots.epos2.emulator import Epos2Emulator, SerialGateway
-    >>> host, dev = virtual_pair()
-    >>> gw = SerialGateway(dev, [Epos2Emulator(SimClock())]).start()
-    >>> link = SerialV2Link(host)
-    >>> hex(int.from_bytes(link.read_raw(0, 0x1000, 0), "little"))
-    '0x20192'
-    >>> gw.stop(); host.close()
-    """
-
-    def __init__(self, transport, timeout: float = 0.5):
-        self.transport = transport
-        self.timeout = positive("timeout", timeout, "s")
-        self._lock = threading.Lock()
-        self.exchanges = 0
-
-    def _exchange(self, request: bytes) -> sv2.Frame:
-        with self._lock:
-            self.transport.write(request)
-            dec = sv2.FrameDecoder()
-            deadline = time.monotonic() + self.timeout
-            while True:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise TransportTimeout(f"EPOS2 on {getattr(self.transport, 'name', 'transport')}: no complete "
-                                           f"answer within {self.timeout} s ({dec.pending} bytes pending)")
-                try:
-                    chunk = self.transport.read(4096, left)
-                except TransportTimeout:
-                    continue
-                frames = dec.feed(chunk)
-                if dec.errors:
-                    raise ProtocolError(f"EPOS2 answer rejected: {dec.last_error}")
-                if frames:
-                    if len(frames) > 1 or dec.pending or dec.discarded:
-                        raise ProtocolError(f"EPOS2 answer rejected: {len(frames)} frame(s), "
-                                            f"{dec.discarded} stray and {dec.pending} extra byte(s)")
-                    self.exchanges += 1
-                    return frames[0]
-
-    def read_raw(self, node_id: int, index: int, sub: int) -> bytes:
-        f = self._exchange(sv2.read_object_request(node_id, index, sub))
-        err, value = sv2.parse_read_object_response(f)
-        if err:
-            raise SdoAbort(f"node {node_id}: read 0x{index:04X}:{sub} refused: {abort_message(err)}", err)
-        return value
-
-    def write_raw(self, node_id: int, index: int, sub: int, data: bytes) -> None:
-        f = self._exchange(sv2.write_object_request(node_id, index, sub, data))
-        err = sv2.parse_write_object_response(f)
-        if err:
-            raise SdoAbort(f"node {node_id}: write 0x{index:04X}:{sub} refused: {abort_message(err)}", err)
-
-    def close(self) -> None:
-        self.transport.close()
-
+__all__ = ["DriveState", "Epos2"]
 
 @dataclass(frozen=True)
 class DriveState:
@@ -142,7 +49,8 @@ class Epos2:
 
     Parameters
     ----------
-    link : SerialV2Link or CanopenLink
+    link : robots.epos2.link.Link
+        :class:`~robots.epos2.serial_v2.SerialV2Link` or :class:`~robots.epos2.canopen_link.CanopenLink`.
     node_id : int
         0 = the USB-connected unit (serial link only), 1..127 = CAN node.
     clock : object with ``now()`` and ``sleep(dt)``
@@ -156,7 +64,9 @@ class Epos2:
     -------
     >>> from acquisition.transport import virtual_pair
     >>> from robots.clock import SimClock
-    >>> from robots.epos2.emulator import Epos2Emulator, SerialGateway
+    >>> from robots.epos2.driver_emulator import Epos2Emulator
+    >>> from robots.epos2.serial_v2 import SerialV2Link
+    >>> from robots.epos2.serial_v2_emulator import SerialGateway
     >>> clk = SimClock(); host, dev = virtual_pair()
     >>> emu = Epos2Emulator(clk); clk.register(emu)
     >>> gw = SerialGateway(dev, [emu]).start()
@@ -171,6 +81,9 @@ class Epos2:
     def __init__(self, link, node_id: int = 0, *, clock=None, timeout: float = 2.0, poll: float = 0.005):
         if not 0 <= int(node_id) <= 127:
             raise ParameterError(f"node_id = {node_id!r} must be in [0, 127]")
+        if not isinstance(link, Link):
+            raise ParameterError(f"link {type(link).__name__} is not a robots.epos2.link.Link "
+                                 "(read_raw, write_raw, close)")
         self.link = link
         self.node_id = int(node_id)
         self.clock = clock or WallClock()

@@ -1,5 +1,8 @@
 """An EPOS2 emulator: object dictionary, CiA 402 state machine, profile generator and a
-first-order motor + encoder model; served over MAXON SERIAL V2 on any transport.
+first-order motor + encoder model; the device side of :mod:`robots.epos2.driver`.
+
+It is served over MAXON SERIAL V2 by :class:`robots.epos2.serial_v2_emulator.SerialGateway`
+and over CANopen by :class:`robots.epos2.canopen_link_emulator.CanopenEmulatorNode`.
 
 The motor model: the velocity loop follows its command with a first-order lag
 ``tau`` (s); the profile generator (trapezoid with the profile velocity, acceleration and
@@ -17,15 +20,13 @@ from __future__ import annotations
 import math
 import threading
 
-from acquisition.errors import ProtocolError, TransportError, TransportTimeout
 from ultrasound._validate import positive
 from ultrasound.errors import ParameterError
 
 from . import objects as od
-from . import serial_v2 as sv2
 from .objects import ABORT, Cia402State, Command, Mode
 
-__all__ = ["MotorModel", "Epos2Emulator", "SerialGateway"]
+__all__ = ["MotorModel", "Epos2Emulator", "SdoAbortCode"]
 
 _S = Cia402State
 
@@ -392,95 +393,3 @@ class SdoAbortCode(Exception):
 
 def _clip32(v) -> int:
     return int(max(-(1 << 31), min((1 << 31) - 1, v)))
-
-
-class SerialGateway:
-    """Serves emulated nodes over MAXON SERIAL V2 on a transport (the device end).
-
-    Node-ID 0 addresses the USB-connected unit (``usb_node``); other IDs are forwarded
-    to the node with that CAN ID, as a real EPOS2 gateway does. Runs in a daemon thread
-    (:meth:`start` / :meth:`stop`), or call :meth:`handle` on raw request bytes.
-
-    Parameters
-    ----------
-    transport : acquisition.transport.Transport
-        The device end of the link.
-    nodes : sequence of Epos2Emulator
-    usb_node : int
-        CAN ID of the node the USB cable is plugged into.
-    """
-
-    def __init__(self, transport, nodes, usb_node: int | None = None):
-        self.transport = transport
-        self.nodes = {n.node_id: n for n in nodes}
-        if not self.nodes:
-            raise ParameterError("SerialGateway needs at least one node")
-        self.usb_node = int(usb_node) if usb_node is not None else min(self.nodes)
-        if self.usb_node not in self.nodes:
-            raise ParameterError(f"usb_node = {usb_node} is not among the nodes {sorted(self.nodes)}")
-        self.decoder = sv2.FrameDecoder()
-        self.requests = 0
-        self._thread = None
-        self._stop = threading.Event()
-
-    def handle_frame(self, frame: sv2.Frame) -> bytes:
-        """The wire reply to one decoded request frame."""
-        self.requests += 1
-        if frame.opcode == sv2.OP_READ_OBJECT and len(frame.data) == 4:
-            node, index, sub = sv2.parse_read_object_request(frame)
-            emu = self._node(node)
-            if emu is None:   # a forwarded SDO nobody answers
-                return sv2.read_object_response(ABORT["sdo_timeout"], b"")
-            try:
-                v = emu.read(index, sub)
-            except SdoAbortCode as exc:
-                return sv2.read_object_response(exc.code, b"")
-            d = od.OBJECTS[(index, sub)]
-            return sv2.read_object_response(0, od.encode_value(d, v))
-        if frame.opcode == sv2.OP_WRITE_OBJECT and len(frame.data) == 8:
-            node, index, sub, raw = sv2.parse_write_object_request(frame)
-            emu = self._node(node)
-            if emu is None:
-                return sv2.write_object_response(ABORT["sdo_timeout"])
-            d = od.OBJECTS.get((index, sub))
-            try:
-                if d is None:
-                    emu.write(index, sub, 0)     # raises the right abort code
-                emu.write(index, sub, od.decode_value(d, raw))
-            except SdoAbortCode as exc:
-                return sv2.write_object_response(exc.code)
-            return sv2.write_object_response(0)
-        # unknown opcode: answer with a general error so the host never hangs
-        return sv2.write_object_response(0x0F00FFBF)     # maxon: command illegal
-
-    def _node(self, node_id):
-        return self.nodes.get(self.usb_node if node_id == 0 else node_id)
-
-    def handle(self, chunk: bytes) -> bytes:
-        """Feed raw bytes; return the concatenated replies to the frames they complete."""
-        return b"".join(self.handle_frame(f) for f in self.decoder.feed(chunk))
-
-    def _serve(self):
-        while not self._stop.is_set():
-            try:
-                chunk = self.transport.read(4096, 0.05)
-            except TransportTimeout:
-                continue
-            except (TransportError, ProtocolError, OSError):
-                return
-            reply = self.handle(chunk)
-            if reply:
-                try:
-                    self.transport.write(reply)
-                except (TransportError, OSError):
-                    return
-
-    def start(self) -> "SerialGateway":
-        self._thread = threading.Thread(target=self._serve, name="epos2-gateway", daemon=True)
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)

@@ -1,4 +1,4 @@
-"""MAXON SERIAL V2 framing (EPOS2 over USB): encode, decode, CRC and byte stuffing.
+"""MAXON SERIAL V2 (EPOS2 over USB), host side: framing, CRC, byte stuffing and the link.
 
 Frame on the wire::
 
@@ -11,20 +11,27 @@ word in the CRC place (the manual's "augmented" formulation). A frame is valid w
 same computation with the received CRC in that place gives 0. Every 0x90 byte after the
 DLE STX header (CRC included) is doubled on the wire.
 
-The codec is pure (bytes in, bytes out); the device exchange lives in
-:mod:`robots.epos2.driver`.
+The codec is pure (bytes in, bytes out); :class:`SerialV2Link` (a
+:class:`robots.epos2.link.Link`) does the request/answer exchange on a byte transport.
+The device side is :class:`robots.epos2.serial_v2_emulator.SerialGateway`.
 """
 
 from __future__ import annotations
 
 import binascii
 import struct
+import threading
+import time
 from dataclasses import dataclass
 
-from acquisition.errors import ProtocolError
+from acquisition.errors import ProtocolError, TransportTimeout
+from ultrasound._validate import positive
 from ultrasound.errors import ParameterError
 
-__all__ = ["DLE", "STX", "OP_READ_OBJECT", "OP_WRITE_OBJECT", "OP_RESPONSE", "MAX_WORDS",
+from ..errors import SdoAbort
+from .link import abort_message
+
+__all__ = ["SerialV2Link", "DLE", "STX", "OP_READ_OBJECT", "OP_WRITE_OBJECT", "OP_RESPONSE", "MAX_WORDS",
            "Frame", "crc_ccitt_words", "frame_crc", "encode_frame", "decode_frame",
            "FrameDecoder", "read_object_request", "write_object_request",
            "parse_read_object_request", "parse_write_object_request",
@@ -345,3 +352,75 @@ def parse_write_object_response(frame: Frame) -> int:
     if frame.opcode != OP_RESPONSE or len(frame.data) != 4:
         raise ProtocolError(f"not a WriteObject answer: opcode 0x{frame.opcode:02x}, {len(frame.data)} bytes (4 expected)")
     return struct.unpack("<I", frame.data)[0]
+
+
+# --------------------------------------------------------------------------- the link (host side)
+class SerialV2Link:
+    """ReadObject / WriteObject over MAXON SERIAL V2 on a byte transport.
+
+    Parameters
+    ----------
+    transport : acquisition.transport.Transport
+        The host end (USB serial port, pseudo-terminal slave, virtual pair).
+    timeout : float
+        Limit for one whole request/answer exchange, s (the thesis used 500 ms).
+
+    Example
+    -------
+    >>> from acquisition.transport import virtual_pair
+    >>> from robots.clock import SimClock
+    >>> from robots.epos2.driver_emulator import Epos2Emulator
+    >>> from robots.epos2.serial_v2_emulator import SerialGateway
+    >>> host, dev = virtual_pair()
+    >>> gw = SerialGateway(dev, [Epos2Emulator(SimClock())]).start()
+    >>> link = SerialV2Link(host)
+    >>> hex(int.from_bytes(link.read_raw(0, 0x1000, 0), "little"))
+    '0x20192'
+    >>> gw.stop(); host.close()
+    """
+
+    def __init__(self, transport, timeout: float = 0.5):
+        self.transport = transport
+        self.timeout = positive("timeout", timeout, "s")
+        self._lock = threading.Lock()
+        self.exchanges = 0
+
+    def _exchange(self, request: bytes) -> Frame:
+        with self._lock:
+            self.transport.write(request)
+            dec = FrameDecoder()
+            deadline = time.monotonic() + self.timeout
+            while True:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TransportTimeout(f"EPOS2 on {getattr(self.transport, 'name', 'transport')}: no complete "
+                                           f"answer within {self.timeout} s ({dec.pending} bytes pending)")
+                try:
+                    chunk = self.transport.read(4096, left)
+                except TransportTimeout:
+                    continue
+                frames = dec.feed(chunk)
+                if dec.errors:
+                    raise ProtocolError(f"EPOS2 answer rejected: {dec.last_error}")
+                if frames:
+                    if len(frames) > 1 or dec.pending or dec.discarded:
+                        raise ProtocolError(f"EPOS2 answer rejected: {len(frames)} frame(s), "
+                                            f"{dec.discarded} stray and {dec.pending} extra byte(s)")
+                    self.exchanges += 1
+                    return frames[0]
+
+    def read_raw(self, node_id: int, index: int, sub: int) -> bytes:
+        f = self._exchange(read_object_request(node_id, index, sub))
+        err, value = parse_read_object_response(f)
+        if err:
+            raise SdoAbort(f"node {node_id}: read 0x{index:04X}:{sub} refused: {abort_message(err)}", err)
+        return value
+
+    def write_raw(self, node_id: int, index: int, sub: int, data: bytes) -> None:
+        f = self._exchange(write_object_request(node_id, index, sub, data))
+        err = parse_write_object_response(f)
+        if err:
+            raise SdoAbort(f"node {node_id}: write 0x{index:04X}:{sub} refused: {abort_message(err)}", err)
+
+    def close(self) -> None:
+        self.transport.close()
