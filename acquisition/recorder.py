@@ -231,9 +231,7 @@ class Recorder:
 
     def last_seq(self, stream: str) -> int:
         """Highest sequence number journalled on ``stream`` (durable or not yet); -1 if none."""
-        st = self._get(stream)
-        with st.lock:
-            return st.next_seq - 1
+        return self._get(stream).journal.last_seq
 
     # -------------------------------------------------------------------- durability
     def durable_seq(self, stream: str) -> int:

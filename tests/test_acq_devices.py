@@ -24,18 +24,27 @@ def wait_for(cond, timeout=20.0):
     return True
 
 
+def serve_in_thread(emu, transport):
+    """Serve ``emu`` on ``transport`` in a daemon thread; returns ``halt()`` (stops and joins it)."""
+    stop = threading.Event()
+    th = threading.Thread(target=emu.serve, args=(transport, stop), daemon=True)
+    th.start()
+
+    def halt():
+        stop.set()
+        th.join(5)
+    return halt
+
+
 @pytest.fixture
 def lidar():
     """A UTM-30LX emulator served on a pty master; the driver opens the slave with pyserial."""
     master, path = pty_pair("utm30lx")
     emu = scip_emulator.ScipEmulator(start_ms=1000)
-    stop = threading.Event()
-    th = threading.Thread(target=emu.serve, args=(master, stop), daemon=True)
-    th.start()
+    halt = serve_in_thread(emu, master)
     drv = scip.UTM30LX(SerialTransport(path), timeout=10.0)
     yield drv, emu
-    stop.set()
-    th.join(5)
+    halt()
     drv.close()
     master.close()
 
@@ -159,9 +168,7 @@ def test_un0rick_driver_checks(simulated_un0rick):
 def test_ultratek_round_trip_over_virtual_link():
     host, dev = virtual_pair("compactpulser")
     emu = ultratek_emulator.CompactPulserEmulator()
-    stop = threading.Event()
-    th = threading.Thread(target=emu.serve, args=(dev, stop), daemon=True)
-    th.start()
+    halt = serve_in_thread(emu, dev)
     with ultratek.CompactPulser(host) as p:
         p.configure(voltage=300, frequency=4e6, damping=3, mode=0, trigger=0, lowpass=7)
         p.start()
@@ -171,8 +178,7 @@ def test_ultratek_round_trip_over_virtual_link():
         assert emu.state == {"V": 300, "W": 125, "P": 500, "D": 3, "M": 0, "T": 0, "L": 7}
         assert emu.pulsing
     assert wait_for(lambda: not emu.pulsing) and emu.rejected == 0       # close() stopped the pulser
-    stop.set()
-    th.join(5)
+    halt()
 
 
 def test_virtual_unplug():
@@ -196,16 +202,8 @@ def _device_cases():
 
     def lidar_dev():
         host, dev = virtual_pair("contract-utm30lx")
-        emu = scip_emulator.ScipEmulator()
-        stop = threading.Event()
-        th = threading.Thread(target=emu.serve, args=(dev, stop), daemon=True)
-        th.start()
-
-        def cleanup():
-            stop.set()
-            th.join(5)
-            dev.close()
-        return scip.UTM30LX(host, timeout=10.0), cleanup
+        halt = serve_in_thread(scip_emulator.ScipEmulator(), dev)
+        return scip.UTM30LX(host, timeout=10.0), lambda: (halt(), dev.close())
 
     def sim_dev():
         d = SimulatedArrayDevice("demo-tank", n_samples=400)

@@ -63,10 +63,7 @@ class Epos2:
     Example
     -------
     >>> from acquisition.transport import virtual_pair
-    >>> from robots.clock import SimClock
-    >>> from robots.epos2.driver_emulator import Epos2Emulator
-    >>> from robots.epos2.serial_v2 import SerialV2Link
-    >>> from robots.epos2.serial_v2_emulator import SerialGateway
+    >>> from robots import Epos2Emulator, SerialGateway, SerialV2Link, SimClock
     >>> clk = SimClock(); host, dev = virtual_pair()
     >>> emu = Epos2Emulator(clk); clk.register(emu)
     >>> gw = SerialGateway(dev, [emu]).start()

@@ -14,17 +14,15 @@ WriteObject on a byte transport) and :class:`robots.epos2.canopen_link.CanopenLi
 
 Example
 -------
->>> from acquisition.transport import virtual_pair
->>> from robots.clock import SimClock
->>> from robots.epos2.driver_emulator import Epos2Emulator
->>> from robots.epos2.serial_v2 import SerialV2Link
->>> from robots.epos2.serial_v2_emulator import SerialGateway
->>> host, dev = virtual_pair()
->>> gw = SerialGateway(dev, [Epos2Emulator(SimClock())]).start()
->>> link = SerialV2Link(host)
->>> isinstance(link, Link), abort_message(0x06020000)
+Anything with the three methods is a link (``isinstance`` checks that they exist):
+
+>>> class Loopback:
+...     def __init__(self): self.objects = {}
+...     def read_raw(self, node_id, index, sub): return self.objects.get((node_id, index, sub), bytes(4))
+...     def write_raw(self, node_id, index, sub, data): self.objects[node_id, index, sub] = bytes(data)
+...     def close(self): self.objects.clear()
+>>> isinstance(Loopback(), Link), abort_message(0x06020000)
 (True, '0x06020000 (object does not exist)')
->>> gw.stop(); link.close()
 """
 
 from __future__ import annotations

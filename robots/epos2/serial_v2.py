@@ -368,9 +368,7 @@ class SerialV2Link:
     Example
     -------
     >>> from acquisition.transport import virtual_pair
-    >>> from robots.clock import SimClock
-    >>> from robots.epos2.driver_emulator import Epos2Emulator
-    >>> from robots.epos2.serial_v2_emulator import SerialGateway
+    >>> from robots import Epos2Emulator, SerialGateway, SimClock
     >>> host, dev = virtual_pair()
     >>> gw = SerialGateway(dev, [Epos2Emulator(SimClock())]).start()
     >>> link = SerialV2Link(host)
