@@ -6,6 +6,7 @@ Record                one timestamped measurement (stream, seq, host ns, device 
 Recorder              per-stream fsync-acknowledged journals, finalised into one HDF5 run file
 recover               rebuild run.h5 from the journals after a crash (reports torn tails)
 open_run              lazy, schema-checked reader of run files (FormatError names the dataset)
+open_recording        a run read for processing: every stream's times, metadata, attrs (RF schema), lazy payloads
 pump, ReconnectPolicy move a device's records into a recorder; raise or reconnect on unplug, with gaps
 acquisition.uff.export_uff  RF stream -> USTB UFF channel data (optional pyuff-ustb)
 
@@ -47,7 +48,7 @@ from .recorder import (DEFAULT_FSYNC_EVERY, DEFAULT_FSYNC_INTERVAL, DEFAULT_SEGM
                        recover)
 from .records import Record
 from .rfstream import RF_SCHEMA_VERSION, RFStreamInfo
-from .runfile import SCHEMA, SCHEMA_VERSION, RunFile, open_run, write_run
+from .runfile import SCHEMA, SCHEMA_VERSION, Recording, RunFile, StreamData, open_recording, open_run, write_run
 from .scene import Scene, available_scenes, load_scene
 from .simdevice import SimulatedArrayDevice, SimulatedEncoder
 from .transport import (FdTransport, SerialTransport, Transport, VirtualTransport, open_transport,
@@ -56,7 +57,8 @@ from .transport import (FdTransport, SerialTransport, Transport, VirtualTranspor
 __all__ = ["AcquisitionError", "DeviceUnplugged", "FormatError", "ProtocolError", "RecordingError",
            "TransportError", "TransportTimeout", "PumpStats", "ReconnectPolicy", "pump",
            "DEFAULT_FSYNC_EVERY", "DEFAULT_FSYNC_INTERVAL", "DEFAULT_SEGMENT_BYTES", "Recorder", "recover",
-           "Record", "SCHEMA", "SCHEMA_VERSION", "RunFile", "open_run", "write_run", "Scene",
+           "Record", "SCHEMA", "SCHEMA_VERSION", "RunFile", "open_run", "write_run", "Recording", "StreamData",
+           "open_recording", "Scene",
            "available_scenes", "load_scene", "ScipEmulator", "UTM30LX", "SimulatedArrayDevice",
            "SimulatedEncoder", "FdTransport", "SerialTransport", "Transport", "VirtualTransport",
            "open_transport", "pty_pair", "virtual_pair", "CompactPulser", "CompactPulserEmulator",

@@ -58,7 +58,10 @@ def _optional_positive(name: str, value) -> float | None:
 class RFStreamInfo:
     """How to read the samples of one RF stream (SI units).
 
-    Parameters
+    One per stream, stated once in its attributes: :meth:`to_attrs` writes them and
+    :meth:`from_attrs` reads them back, in this layout or a pre-schema one.
+
+    Attributes
     ----------
     fs_hz : float
         Sampling rate, Hz.

@@ -5,8 +5,10 @@ the recorder's finalisation and the crash recovery: the journals are the truth, 
 HDF5 file a product). It writes to ``<out>.partial`` and renames, so a reader never
 sees a half-written file. :func:`open_run` opens a run file lazily, checks the schema
 and version, and turns HDF5 read failures (bad Fletcher-32 chunk checksum, truncated
-file) into :class:`~acquisition.errors.FormatError` naming the dataset. The layout is
-documented in ``docs/format.md``.
+file) into :class:`~acquisition.errors.FormatError` naming the dataset.
+:func:`open_recording` reads a run for processing: every stream's times, metadata and
+attributes at once (:class:`Recording` of :class:`StreamData`), the payloads on demand. The
+layout is documented in ``docs/format.md``.
 """
 
 from __future__ import annotations
@@ -26,7 +28,8 @@ from .journal import KIND_GAP, KIND_RECORD, fsync_dir, scan_segment, segment_pat
 from .records import Record
 
 __all__ = ["SCHEMA", "SCHEMA_VERSION", "GAP_DTYPE", "RUN_FILE_NAME", "StreamReport",
-           "RunReport", "write_run", "open_run", "RunFile", "StreamView"]
+           "RunReport", "write_run", "open_run", "RunFile", "StreamView", "StreamData", "Recording",
+           "open_recording"]
 
 SCHEMA = "rhinous.run"
 SCHEMA_VERSION = 1
@@ -281,6 +284,32 @@ def write_run(run_dir: os.PathLike, out: os.PathLike | None = None) -> RunReport
 
 
 # ---------------------------------------------------------------------------------- reading
+class _StreamsByName:
+    """What both readers share: ``reader[name]``, ``name in reader`` (``_by_name``: name -> stream)
+    and ``with`` support (``__exit__`` calls ``close()``)."""
+
+    path: Path
+
+    @property
+    def _by_name(self) -> dict:
+        raise NotImplementedError
+
+    def __getitem__(self, name: str):
+        try:
+            return self._by_name[name]
+        except KeyError:
+            raise KeyError(f"{self.path} has no stream {name!r}; streams: {list(self._by_name)}") from None
+
+    def __contains__(self, name) -> bool:
+        return name in self._by_name
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
 class StreamView:
     """Lazy access to one stream of a run file; datasets are read only when indexed.
 
@@ -340,6 +369,61 @@ class StreamView:
             raise FormatError(f"{self._run.path}: /streams/{self.name}/meta_json row {i} is not JSON: "
                               f"{exc}") from None
 
+    def metadata_rows(self) -> list[dict]:
+        """The metadata dicts of every record (one read of ``meta_json``)."""
+        off = self.read("meta_offsets")
+        blob = self.read("meta_json").tobytes()
+        rows = []
+        for i in range(len(self)):
+            raw = blob[int(off[i]):int(off[i + 1])]
+            try:
+                rows.append(json.loads(raw) if raw else {})
+            except ValueError as exc:
+                raise FormatError(f"{self._run.path}: /streams/{self.name}/meta_json row {i} is not JSON: "
+                                  f"{exc}") from None
+        return rows
+
+    @property
+    def attrs(self) -> dict:
+        """The stream attributes (``attrs_json``: the device configuration), as written."""
+        try:
+            a = json.loads(self.group.attrs.get("attrs_json", "{}"))
+        except ValueError as exc:
+            raise FormatError(f"{self._run.path}: /streams/{self.name} attrs_json is not JSON: {exc}") from None
+        if not isinstance(a, dict):
+            raise FormatError(f"{self._run.path}: /streams/{self.name} attrs_json is not a JSON object")
+        return a
+
+    def rf_info(self, *require: str):
+        """The stream's RF schema (:class:`acquisition.rfstream.RFStreamInfo`).
+
+        Reads this schema and the pre-schema layouts (see :mod:`acquisition.rfstream`);
+        ``require`` names attributes that must be known (e.g. ``"c_m_s"``). Raises
+        :class:`FormatError` naming a missing attribute.
+        """
+        from .rfstream import RFStreamInfo
+        where = f"{self._run.path}: /streams/{self.name}"
+        info = RFStreamInfo.from_attrs(self.attrs, dtype=self.data.dtype, shape=self.data.shape[1:],
+                                       stream=self.name, source=where)
+        return info.require(*require, source=where)
+
+    def load(self) -> "StreamData":
+        """Times, metadata, attributes and gaps of every record now; the payload stays lazy.
+
+        ``attrs`` of an RF stream (one whose attributes hold a sampling rate: ``fs_hz``, or
+        ``settings.fs`` in recordings of ``rhinous acquire`` before the RF schema) has the
+        RF schema's names filled in (:meth:`rf_info`), so readers of either old layout see
+        the same keys.
+        """
+        attrs = self.attrs
+        rf = None
+        settings = attrs.get("settings")
+        if "fs_hz" in attrs or (isinstance(settings, dict) and "fs" in settings):
+            rf = self.rf_info()
+            attrs = {**attrs, **rf.to_attrs()}
+        return StreamData(self.name, self.read("t_host_ns").astype(np.int64), self.read("t_device"),
+                          self.metadata_rows(), attrs, self.units, self.gaps, rf, self)
+
     def record(self, i: int) -> Record:
         """Record ``i`` as a :class:`~acquisition.records.Record`."""
         n = len(self)
@@ -360,7 +444,7 @@ class StreamView:
         return len(self)
 
 
-class RunFile:
+class RunFile(_StreamsByName):
     """A run file opened read-only; ``run[name]`` gives a :class:`StreamView`.
 
     Example
@@ -405,14 +489,9 @@ class RunFile:
     def streams(self) -> list[str]:
         return list(self._views)
 
-    def __getitem__(self, name: str) -> StreamView:
-        try:
-            return self._views[name]
-        except KeyError:
-            raise KeyError(f"{self.path} has no stream {name!r}; streams: {self.streams}") from None
-
-    def __contains__(self, name) -> bool:
-        return name in self._views
+    @property
+    def _by_name(self) -> dict:
+        return self._views
 
     def verify(self) -> dict[str, int]:
         """Read all data of all streams; returns records per stream or raises FormatError."""
@@ -421,13 +500,83 @@ class RunFile:
     def close(self) -> None:
         self.h5.close()
 
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
 
 def open_run(path: os.PathLike) -> RunFile:
     """Open a run file lazily (see :class:`RunFile`); raises :class:`FormatError` if unusable."""
     return RunFile(path)
+
+
+# ---------------------------------------------------------------------------------- processing view
+@dataclass
+class StreamData:
+    """One stream read for processing (:meth:`StreamView.load`): times, metadata, attributes, gaps.
+
+    ``t_host_ns`` (int64 ns) and ``t_device`` (float64 s, NaN where none) are arrays,
+    ``metadata`` the list of per-record dicts, ``attrs`` the stream attributes, ``rf`` the
+    RF schema (:class:`acquisition.rfstream.RFStreamInfo`) of an RF stream, else None; the
+    payload is read on demand (:meth:`payload`).
+    """
+
+    name: str
+    t_host_ns: np.ndarray
+    t_device: np.ndarray
+    metadata: list
+    attrs: dict
+    units: str
+    gaps: np.ndarray
+    rf: object = None
+    view: StreamView = field(repr=False, default=None)
+
+    def __len__(self) -> int:
+        return int(self.t_host_ns.size)
+
+    def payload(self, sel=slice(None)) -> np.ndarray:
+        """Payload rows ``sel`` (read from the file now; FormatError on corruption)."""
+        return self.view.read("data", sel)
+
+
+@dataclass
+class Recording(_StreamsByName):
+    """A run read for processing (:func:`open_recording`); a context manager, or call :meth:`close`.
+
+    ``streams`` maps names to :class:`StreamData`; ``metadata`` is the run's ``run.json``.
+    """
+
+    path: Path
+    metadata: dict
+    streams: dict
+    _run: RunFile = field(repr=False, default=None)
+
+    def missing(self, *names: str) -> list[str]:
+        """The ``names`` that are not streams of the recording."""
+        return [n for n in names if n not in self.streams]
+
+    @property
+    def _by_name(self) -> dict:
+        return self.streams
+
+    def close(self) -> None:
+        if self._run is not None:
+            self._run.close()
+            self._run = None
+
+
+def open_recording(path: os.PathLike) -> Recording:
+    """Open a run (``run.h5`` or its run directory) and load every stream (:meth:`StreamView.load`).
+
+    Raises :class:`FormatError` if the file is unusable or an RF stream's attributes are invalid.
+
+    Example
+    -------
+    >>> with open_recording("runs/r1") as rec:          # doctest: +SKIP
+    ...     print(len(rec["rf"]), rec["rf"].rf.fs_hz)
+    """
+    p = Path(path)
+    if p.is_dir():
+        p = p / RUN_FILE_NAME
+    run = open_run(p)
+    try:
+        return Recording(p, run.metadata, {name: run[name].load() for name in run.streams}, run)
+    except BaseException:
+        run.close()
+        raise
