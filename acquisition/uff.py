@@ -92,14 +92,13 @@ def export_uff(run_path: os.PathLike, out: os.PathLike | None = None, *, stream:
         if stream not in run:
             raise FormatError(f"{p} has no stream {stream!r}; streams: {run.streams}")
         view = run[stream]
-        attrs = json.loads(view.group.attrs.get("attrs_json", "{}"))
+        attrs = view.attrs
+        rf = view.rf_info("prf_hz", "c_m_s", "probe")
+        c, probe_name = rf.c_m_s, rf.probe
         try:
-            settings = attrs["settings"]
             laws = np.asarray(attrs["delay_laws_s"], dtype=np.float64)
             apods = np.asarray(attrs["apodization"], dtype=np.float64)
             shots = attrs["scene"]["shots"]
-            c = float(attrs["c_m_s"])
-            probe_name = attrs["probe"]
         except (KeyError, TypeError, ValueError) as exc:
             raise FormatError(f"{p}: /streams/{stream} attrs_json does not describe a simulated-array "
                               f"recording (missing {exc})") from None
@@ -139,9 +138,9 @@ def export_uff(run_path: os.PathLike, out: os.PathLike | None = None, *, stream:
     info = {"coordinates": "UFF (x, y, z) = rhinous sensor (Y, Z, X)", "delay_laws_s": laws.tolist(),
             "apodization": apods.tolist(), "units": "RF counts (int16 full scale 32767)", "run": meta,
             "source_file": str(p), "stream": stream}
-    ch = pyuff.ChannelData(sampling_frequency=float(settings["fs"]), initial_time=float(settings["t0"]),
+    ch = pyuff.ChannelData(sampling_frequency=rf.fs_hz, initial_time=rf.t0_s,
                            sound_speed=c, modulation_frequency=0.0, sequence=waves, probe=probe, data=cube,
-                           PRF=float(settings["prf"]), N_active_elements=14,
+                           PRF=rf.prf_hz, N_active_elements=14,
                            pulse=pyuff.Pulse(center_frequency=float(sensor.upper.f0),
                                              fractional_bandwidth=float(sensor.upper.bandwidth),
                                              phase=0.0, waveform=np.zeros(0)),

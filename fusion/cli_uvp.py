@@ -131,6 +131,11 @@ def process_recording(path, *, stream: str = "rf", gate_length: float = 1.5e-3, 
 
     Returns ``(flow_map, truth, meta)``; ``truth`` holds NaN unless the recording's scene states a
     uniform particle velocity, which then is the truth at every gate.
+
+    The stream's sampling rate, first-sample time, speed of sound and probe come from its RF
+    stream schema (:meth:`acquisition.runfile.StreamView.rf_info`), in recordings written with
+    the schema or before it (``settings.fs`` / ``settings.t0``); a recording that lacks one of
+    them raises :class:`acquisition.FormatError` naming it.
     """
     from acquisition import open_run
 
@@ -142,15 +147,12 @@ def process_recording(path, *, stream: str = "rf", gate_length: float = 1.5e-3, 
     if stream not in run.streams:
         raise ParameterError(f"{path}: no stream {stream!r}; the recording holds {', '.join(run.streams) or 'none'}")
     view = run[stream]
-    attrs = json.loads(view.group.attrs.get("attrs_json", "{}"))
-    settings = attrs.get("settings")
-    if not settings or "probe" not in attrs or "c_m_s" not in attrs:
-        raise ParameterError(f"{path}: stream {stream!r} does not describe its device (fs, t0, PRF, probe, c); "
-                             "record it with rhinous acquire")
-    probe = load_probe(attrs["probe"])
+    attrs = view.attrs
+    info = view.rf_info("c_m_s", "probe")
+    probe = load_probe(info.probe)
     if not isinstance(probe, DualPlaneArray):
-        raise ParameterError(f"{path}: probe {attrs['probe']!r} is not a dual-plane probe")
-    fs, t0, c = float(settings["fs"]), float(settings["t0"]), float(attrs["c_m_s"])
+        raise ParameterError(f"{path}: probe {info.probe!r} is not a dual-plane probe")
+    fs, t0, c = info.fs_hz, info.t0_s, info.c_m_s
     n = len(view)
     shots = attrs.get("scene", {}).get("shots") or [{"subarray": "upper", "theta": 0.0, "focus_range": None}]
     data = view.read()

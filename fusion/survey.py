@@ -427,19 +427,26 @@ class _Survey:
             self.device.configure(**st)
         self.device.arm()
         self.rec = Recorder(run_dir, metadata=meta, fsync_every=256, fsync_interval=0.5)
-        common = {"probe": a["probe"], "c_m_s": self.c, "device": "acquisition.SimulatedArrayDevice",
-                  "counts_full_scale": 32767}
+        from acquisition import RFStreamInfo
+        up, lo = self.probe.upper, self.probe.lower
+        common = dict(n_channels=7, dtype="int16", prf_hz=a["prf"], c_m_s=self.c, probe=a["probe"],
+                      f0_hz=up.f0 if up.f0 == lo.f0 else None, counts_full_scale=32767,
+                      device="acquisition.SimulatedArrayDevice")
+        uvp = RFStreamInfo(fs_hz=a["fs"], n_samples=self.n_uvp_samples, t0_s=0.0, gain_db=a["gain_db"],
+                           stream="uvp_rf", channel_order="elements 0-6 of the firing sub-array (record "
+                                                          "metadata 'subarray')", **common)
+        fmc = RFStreamInfo(fs_hz=a["fmc_fs"], n_samples=self.n_fmc_samples, t0_s=self.fmc_t0,
+                           gain_db=a["fmc_gain_db"], stream="fmc",
+                           channel_order="receive elements 0-6 of the capturing sub-array, payload (transmit, "
+                                         "receive, sample) (record metadata 'subarray')", **common)
         self.rec.add_stream("uvp_rf", dtype="i2", shape=(7, self.n_uvp_samples), units="counts",
                             description="UVP RF of the firing sub-array, one record per pulse",
-                            attrs={**common, "fs_hz": a["fs"], "prf_hz": a["prf"], "t0_s": 0.0,
-                                   "n_pulses": a["n_pulses"], "gain_db": a["gain_db"],
-                                   "device_clock": "pulser (s)"})
+                            attrs={**uvp.to_attrs(), "n_pulses": a["n_pulses"], "device_clock": "pulser (s)"})
         self.rec.add_stream("fmc", dtype="i2", shape=(7, 7, self.n_fmc_samples), units="counts",
                             description="full-matrix capture (tx, rx, sample) of one sub-array",
-                            attrs={**common, "fs_hz": a["fmc_fs"], "t0_s": self.fmc_t0, "half_width_m": a["fmc_half_width"],
+                            attrs={**fmc.to_attrs(), "half_width_m": a["fmc_half_width"],
                                    "image_half_width_m": a["fmc_image_half_width"],
-                                   "slab_m": a["fmc_slab"], "gain_db": a["fmc_gain_db"],
-                                   "device_clock": "pulser (s)"})
+                                   "slab_m": a["fmc_slab"], "device_clock": "pulser (s)"})
         pose_units = "x, y (m), theta (rad), then the 3 x 3 covariance row-major (m^2, m rad, rad^2)"
         self.rec.add_stream("vo_pose", dtype="f8", shape=(12,), units=pose_units,
                             description="visual-odometry base pose, grating frame")
