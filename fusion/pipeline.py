@@ -3,9 +3,11 @@
 Stages, each a function of arrays and records (the run file is read once, by
 :func:`read_recording`):
 
-1. :func:`read_recording` -> :class:`Recording`: every stream's host / device times, metadata
-   and stream attributes; payloads stay in the file until a stage asks for them. A stream the
-   processing needs and the file lacks is refused (:class:`fusion.timebase.MissingStreamError`).
+1. :func:`read_recording` -> :class:`acquisition.runfile.Recording`: every stream's host /
+   device times, metadata and stream attributes (the RF ones with their
+   :class:`acquisition.RFStreamInfo`); payloads stay in the file until a stage asks for them. A
+   stream the processing needs and the file lacks is refused
+   (:class:`fusion.timebase.MissingStreamError`).
 2. :func:`align` -> :class:`Alignment`: the pulser clock fitted onto the host clock
    (:func:`fusion.timebase.fit_clock`, lower envelope), the VO latency against the wheel
    odometry by cross-correlating the shared motion (:func:`fusion.timebase.estimate_latency`),
@@ -33,15 +35,16 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from acquisition.progress import as_progress
+from acquisition.runfile import Recording, StreamData, open_recording
 from ultrasound.errors import DataError, ParameterError
 
-__all__ = ["Recording", "StreamData", "read_recording", "Alignment", "align", "sensor_poses",
+__all__ = ["Recording", "StreamData", "read_recording", "RF_REQUIRED", "Alignment", "align", "sensor_poses",
            "process_uvp", "process_fmc", "leak_map", "debris_products", "process_run", "REQUIRED",
            "DEFAULT_FRAMES"]
 
@@ -57,101 +60,50 @@ STILL_YAW_RATE = 0.02
 
 
 # ------------------------------------------------------------------------------ reading
-@dataclass
-class StreamData:
-    """One stream of a run file: times, metadata, attributes; the payload is read on demand."""
-
-    name: str
-    t_host_ns: np.ndarray
-    t_device: np.ndarray
-    metadata: list
-    attrs: dict
-    units: str
-    gaps: np.ndarray
-    view: object = field(repr=False, default=None)
-
-    def __len__(self) -> int:
-        return int(self.t_host_ns.size)
-
-    def payload(self, sel=slice(None)) -> np.ndarray:
-        """Payload rows ``sel`` (read from the file now)."""
-        return self.view.read("data", sel)
-
-
-@dataclass
-class Recording:
-    """A run file opened for processing (use as a context manager, or call :meth:`close`)."""
-
-    path: Path
-    metadata: dict
-    streams: dict
-    _run: object = field(repr=False, default=None)
-
-    def require(self, *names: str) -> None:
-        from .timebase import MissingStreamError
-        missing = [n for n in names if n not in self.streams]
-        if missing:
-            raise MissingStreamError(f"{self.path}: stream{'s' if len(missing) > 1 else ''} "
-                                     f"{', '.join(map(repr, missing))} missing from the recording "
-                                     f"(present: {', '.join(sorted(self.streams)) or 'none'})")
-
-    def __getitem__(self, name: str) -> StreamData:
-        self.require(name)
-        return self.streams[name]
-
-    def __contains__(self, name) -> bool:
-        return name in self.streams
-
-    def close(self) -> None:
-        if self._run is not None:
-            self._run.close()
-            self._run = None
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
+#: RF schema attributes (acquisition.RFStreamInfo) each RF stream must state for the stages.
+RF_REQUIRED = {"uvp_rf": ("c_m_s", "prf_hz"), "fmc": ("c_m_s",)}
 
 
 def read_recording(path) -> Recording:
     """Open a run file (``run.h5`` or its run directory) and read every stream's times and metadata.
 
+    The run is read through :func:`acquisition.runfile.open_recording`: RF streams carry their
+    :class:`acquisition.RFStreamInfo` (``rec[name].rf``) and their ``attrs`` hold its names,
+    for recordings written with the RF schema and before it alike.
+
     Raises
     ------
     acquisition.FormatError
-        Not a readable run file.
+        Not a readable run file, or an RF stream lacks an attribute of :data:`RF_REQUIRED`
+        (named in the message).
     fusion.timebase.MissingStreamError
         One of :data:`REQUIRED` is absent, or neither ``uvp_rf`` nor ``fmc`` is present.
 
     Example
     -------
     >>> with read_recording("demo/run/run.h5") as rec:          # doctest: +SKIP
-    ...     print(len(rec["uvp_rf"]), rec["uvp_rf"].attrs["prf_hz"])
+    ...     print(len(rec["uvp_rf"]), rec["uvp_rf"].rf.prf_hz)
     """
-    from acquisition import open_run
+    from acquisition import FormatError
 
-    p = Path(path)
-    if p.is_dir():
-        p = p / "run.h5"
-    run = open_run(p)
+    from .timebase import MissingStreamError
+
+    rec = open_recording(path)
     try:
-        streams = {}
-        for name in run.streams:
-            v = run[name]
-            n = len(v)
-            off = v.read("meta_offsets")
-            blob = v.read("meta_json").tobytes()
-            meta = [json.loads(blob[off[i]:off[i + 1]]) if off[i + 1] > off[i] else {} for i in range(n)]
-            streams[name] = StreamData(name, v.read("t_host_ns").astype(np.int64), v.read("t_device"), meta,
-                                       json.loads(v.group.attrs.get("attrs_json", "{}")), v.units, v.gaps, v)
-        rec = Recording(p, run.metadata, streams, run)
-        rec.require(*REQUIRED)
-        if "uvp_rf" not in streams and "fmc" not in streams:
-            rec.require("uvp_rf")
+        missing = rec.missing(*REQUIRED) or ([] if "uvp_rf" in rec or "fmc" in rec else ["uvp_rf"])
+        if missing:
+            raise MissingStreamError(f"{rec.path}: stream{'s' if len(missing) > 1 else ''} "
+                                     f"{', '.join(map(repr, missing))} missing from the recording "
+                                     f"(present: {', '.join(sorted(rec.streams)) or 'none'})")
+        for name, need in RF_REQUIRED.items():
+            if name in rec:
+                where = f"{rec.path}: /streams/{name}"
+                if rec[name].rf is None:
+                    raise FormatError(f"{where}: RF stream attribute 'fs_hz' is missing (no RF stream schema)")
+                rec[name].rf.require(*need, source=where)
         return rec
     except BaseException:
-        run.close()
+        rec.close()
         raise
 
 
