@@ -90,3 +90,44 @@ def test_recording_received_on_both_subarrays(recording, tmp_path):
     assert s["n_rx"] == 14 and s["receive"] == "both"
     with pytest.raises(ParameterError, match="receive"):
         process_recording(recording / "run.h5", receive="all")
+
+
+def _rewrite_rf_attrs(src, dst, edit):
+    """Copy a run file, replacing the rf stream's attrs_json by ``edit(attrs)``."""
+    import shutil
+
+    import h5py
+    shutil.copy(src, dst)
+    with h5py.File(dst, "r+") as f:
+        g = f["streams/rf"]
+        g.attrs["attrs_json"] = json.dumps(edit(json.loads(g.attrs["attrs_json"])))
+    return dst
+
+
+def test_recordings_before_the_rf_schema_still_read(recording, tmp_path):
+    """A recording of `rhinous acquire` from before the RF schema (settings.fs / settings.t0, no
+    rf_schema keys) gives the same flow map; one without c_m_s is refused naming it."""
+    from acquisition import FormatError, RFStreamInfo
+    from acquisition.rfstream import RF_SCHEMA_VERSION
+
+    src = recording / "run.h5"
+    new_keys = {f for f in RFStreamInfo.__dataclass_fields__} | {"rf_schema"}
+    legacy = {"device", "c_m_s", "probe", "counts_full_scale"}       # what the old describe() wrote
+
+    def old_layout(a):
+        assert a["rf_schema"] == RF_SCHEMA_VERSION and a["fs_hz"] == a["settings"]["fs"]
+        return {k: v for k, v in a.items() if k not in new_keys or k in legacy}
+
+    old = _rewrite_rf_attrs(src, tmp_path / "old.h5", old_layout)
+    fm_new, _, meta_new = process_recording(src)
+    fm_old, _, meta_old = process_recording(old)
+    np.testing.assert_array_equal(fm_old.velocity, fm_new.velocity)
+    assert meta_old["fs_hz"] == meta_new["fs_hz"] == 20e6
+    no_c = _rewrite_rf_attrs(src, tmp_path / "no_c.h5", lambda a: {k: v for k, v in old_layout(a).items()
+                                                                   if k != "c_m_s"})
+    with pytest.raises(FormatError, match="'c_m_s'"):
+        process_recording(no_c)
+    no_fs = _rewrite_rf_attrs(src, tmp_path / "no_fs.h5", lambda a: {**{k: v for k, v in old_layout(a).items()},
+                                                                     "settings": {}})
+    with pytest.raises(FormatError, match="'fs_hz'"):
+        process_recording(no_fs)
