@@ -9,7 +9,7 @@ see ``docs/format.md``), by :meth:`RFStreamInfo.to_attrs`; readers get it back w
 
 Writers: the simulated array device (:meth:`acquisition.SimulatedArrayDevice.describe`),
 the un0rick driver (:meth:`acquisition.Un0rick.describe`) and the simulated survey
-(``fusion.survey``). Readers: ``rhinous uvp RECORDING`` (``fusion.cli_uvp``), the survey
+(``fusion.sim.survey``). Readers: ``rhinous uvp RECORDING`` (``fusion.cli.uvp``), the survey
 pipeline (``fusion.pipeline.read_recording``) and the UFF export (``acquisition.uff``).
 
 Attribute names (schema version :data:`RF_SCHEMA_VERSION`, key ``rf_schema``): ``fs_hz``,

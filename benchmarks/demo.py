@@ -45,7 +45,7 @@ def main() -> int:
     ap.add_argument("--quiet", action="store_true", help=QUIET_HELP)
     args = ap.parse_args()
 
-    from fusion.cli_demo import run_demo
+    from fusion.cli.demo import run_demo
     from fusion.debris import VoxelGrid, compound
     from fusion.frames import load_frame_chain
     from fusion.pipeline import DEFAULT_FRAMES, align, process_fmc, read_recording, sensor_poses

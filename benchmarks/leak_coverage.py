@@ -12,7 +12,7 @@ Two kinds of repetition (``--mode``):
 ``vo``
     One recorded run (``--run``, e.g. ``rhinous demo --out D`` then ``D/run``): its UVP
     results are kept, only the VO pose stream is redrawn from the truth path with
-    :func:`fusion.survey._vo_track` (seeds 1000 + each of ``--seeds``) and the alignment
+    :func:`fusion.sim.survey._vo_track` (seeds 1000 + each of ``--seeds``) and the alignment
     rerun: the pose-error part of the coverage at one speckle realisation (about 2 s per seed).
 
 For each survey and each ``--methods`` (the ``pose_errors`` of :func:`fusion.pipeline.leak_map`)
@@ -53,7 +53,7 @@ def _seeds(text):
 def _prepare_full(seed, cache):
     """Play one flow-only full survey with ``seed``; align, process UVP; cache the inputs of the leak map."""
     from fusion import pipeline as P
-    from fusion.survey import load_survey, run_survey
+    from fusion.sim.survey import load_survey, run_survey
 
     f = cache / f"full_{seed}.pkl"
     if f.exists():
@@ -82,7 +82,7 @@ def _prepare_full(seed, cache):
 def _vo_items(run, seeds):
     """The recorded run's UVP results with the VO stream redrawn per seed (poses re-estimated)."""
     from fusion import pipeline as P
-    from fusion.survey import HOST_T0_NS, _vo_track
+    from fusion.sim.survey import HOST_T0_NS, _vo_track
 
     class _Payload:
         def __init__(self, a):

@@ -25,7 +25,7 @@ from .estimation import filter_depth, fuse_base_pose
 from .frames import FrameChain, load_frame_chain
 from .leak import LeakData, SinkFit, fit_sink, grid_flow, leak_data
 from .pipeline import process_run, read_recording
-from .survey import load_survey, run_survey
+from .sim.survey import load_survey, run_survey
 from .timebase import Timebase, Track, estimate_latency, fit_clock
 
 __all__ = ["Timebase", "Track", "fit_clock", "estimate_latency", "FrameChain", "load_frame_chain",

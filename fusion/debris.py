@@ -1059,7 +1059,7 @@ def simulate_view(array, vertices, faces, rotation, translation, *, c: float, la
 
     The mesh is taken to the sensor frame, cropped to the sub-array's elevation slab of
     +-``slab`` m (a 1-D array has no elevation focus: the slab stands for the elevation beam,
-    as in :func:`fusion.cli_image.debris_scene`), sampled at lambda/2 with back-face culling
+    as in :func:`fusion.cli.image.debris_scene`), sampled at lambda/2 with back-face culling
     toward the elements, simulated with :func:`ultrasound.simulate.full_matrix` and imaged with
     :func:`ultrasound.imaging.tfm` on ``array.plane_grid(lateral, depth)`` (envelope; with
     ``coherence=True`` weighted by the coherence factor, which suppresses the grating-lobe

@@ -14,7 +14,8 @@ import h5py
 import numpy as np
 import pytest
 
-from fusion import cli_demo, survey
+from fusion.cli import demo as cli_demo
+from fusion.sim import survey
 from fusion.frames import load_frame_chain
 from fusion.pipeline import DEFAULT_FRAMES, align, process_run, read_recording, sensor_poses
 from fusion.timebase import MissingStreamError

@@ -195,7 +195,7 @@ def test_uvp_of_a_recording_counts_its_shots(tmp_path, monkeypatch):
 def test_survey_and_processing_stages_report_their_totals(tmp_path):
     """A two-station survey: the survey stage counts every acquisition, UVP and TFM every record group."""
     from fusion.pipeline import align, process_fmc, process_uvp, read_recording
-    from fusion.survey import _CONFIGS, load_survey, run_survey
+    from fusion.sim.survey import _CONFIGS, load_survey, run_survey
 
     quick = (_CONFIGS / "survey-quick.toml").read_text()
     head = quick[:quick.index("[[station]]")]

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from fusion.cli import main
-from robots.cli import load_drive_script
+from fusion.cli.robot import load_drive_script
 from robots.config import config_dir
 from ultrasound.errors import ConfigError
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from fusion.cli import main
-from fusion.cli_uvp import process_recording
+from fusion.cli.uvp import process_recording
 from ultrasound import ParameterError
 
 SCENE = """

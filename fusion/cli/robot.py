@@ -79,8 +79,8 @@ def load_drive_script(path) -> tuple[list[dict], dict]:
 
 def run_drive(script, config="rhinous2-base", period: float = 0.02, echo=print) -> dict:
     """Run a drive script on the simulated base; returns the summary figures."""
-    from .base import load_base_config
-    from .sim import BaseSim
+    from robots.base import load_base_config
+    from robots.sim import BaseSim
 
     cfg = load_base_config(config)
     steps, simopt = load_drive_script(script)
@@ -127,8 +127,8 @@ def run_drive(script, config="rhinous2-base", period: float = 0.02, echo=print) 
 def run_winch(depth: float, *, config="rhinous2-winch", slip: float = 0.25, offset=(0.0, 0.0),
               closed_loop: bool = True, echo=print) -> dict:
     """Plan the lattice pass, turn the sensor, lower to ``depth`` on the simulated winch."""
-    from .sim import WinchSim
-    from .winch import load_winch_config, lower_through_lattice
+    from robots.sim import WinchSim
+    from robots.winch import load_winch_config, lower_through_lattice
 
     wcfg, rcfg, lcfg = load_winch_config(config)
     sim = WinchSim(wcfg, rcfg, slip=slip)
@@ -158,8 +158,8 @@ def run_winch(depth: float, *, config="rhinous2-winch", slip: float = 0.25, offs
 def run_arm(*, config="bwd-arm", rotation_speed_deg: float = 10.0, rate: float = 20.0, out=None,
             echo=print) -> dict:
     """The chapter-5 trajectory, streamed to the emulated arm motors; tracking figures."""
-    from .arm import BwdArm, load_arm_config, thesis_trajectory
-    from .sim import ArmSim
+    from robots.arm import BwdArm, load_arm_config, thesis_trajectory
+    from robots.sim import ArmSim
 
     if not 0 < rotation_speed_deg <= 180:
         raise ParameterError(f"--rotation-speed = {rotation_speed_deg!r} deg/s must be in (0, 180] deg/s")

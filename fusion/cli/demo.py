@@ -1,6 +1,6 @@
 """``rhinous demo [--quick] --out DIR`` and ``rhinous process RUN --out DIR``.
 
-``demo`` plays the simulated tank survey (:mod:`fusion.survey`) into a real recording in
+``demo`` plays the simulated tank survey (:mod:`fusion.sim.survey`) into a real recording in
 ``DIR/run`` (``run.h5`` + the truth beside it), processes it (:mod:`fusion.pipeline`) into
 ``DIR`` and prints and writes ``DIR/summary.json``: the outlet position error (mm) with its
 1-sigma, the debris accuracy / completeness at 20 mm and 5 mm, each stage's time, and the
@@ -97,8 +97,8 @@ def run_demo(out, *, quick: bool = False, backend: str = "numba", progress=None)
     ``progress``: an :class:`acquisition.progress.Progress` (bars on a terminal, else one line
     per stage), a ``callback(message)`` for the lines, or None (silent).
     """
-    from .pipeline import process_run
-    from .survey import load_survey, run_survey
+    from ..pipeline import process_run
+    from ..sim.survey import load_survey, run_survey
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -140,7 +140,7 @@ def _demo(args) -> int:
 
 
 def _process(args) -> int:
-    from .pipeline import DEFAULT_FRAMES, process_run
+    from ..pipeline import DEFAULT_FRAMES, process_run
     run = Path(args.run)
     if not run.exists():
         raise ParameterError(f"recording {str(run)!r} does not exist (give run.h5 or its run directory)")

@@ -18,7 +18,7 @@ def _lazy(name: str):
     """A command handler that imports the OpenCV-based implementation only when it runs,
     so ``rhinous --help`` and the other commands work without the ``vision`` extra."""
     def run(args) -> int:
-        return getattr(importlib.import_module("robots.vision.commands"), name)(args)
+        return getattr(importlib.import_module("fusion.cli.vo"), name)(args)
     run.__name__ = name
     return run
 

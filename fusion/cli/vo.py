@@ -1,6 +1,6 @@
 """Implementation of the ``rhinous vo``, ``dataset`` and ``metrics`` commands (needs OpenCV).
 
-The parsers live in :mod:`robots.cli_vision`, which imports this module only when a command runs.
+The parsers live in :mod:`fusion.cli._vision_parsers`, which imports this module only when a command runs.
 """
 
 from __future__ import annotations
@@ -10,16 +10,16 @@ import json
 import sys
 from pathlib import Path
 
-from ._cv import cv2
+from robots.vision._cv import cv2
 import numpy as np
 
 from ultrasound.errors import ConfigError, DataError
 
-from .calibration import load_calibration, save_calibration
-from .dataset import _frame_times, create_dataset, list_images
-from .grating import build_mosaic, detect_cells, grating_rate
-from .metrics import accuracy_completeness, read_ply
-from .vo import VOConfig, run_vo
+from robots.vision.calibration import load_calibration, save_calibration
+from robots.vision.dataset import _frame_times, create_dataset, list_images
+from robots.vision.grating import build_mosaic, detect_cells, grating_rate
+from robots.vision.metrics import accuracy_completeness, read_ply
+from robots.vision.vo import VOConfig, run_vo
 
 
 def _write_trajectory(path: Path, res) -> None:
@@ -69,8 +69,8 @@ def _cmd_vo(args) -> int:
     out = Path(args.out)
     cfg = VOConfig(min_features=args.min_features, min_match_ratio=args.min_match_ratio)
     if args.simulate:
-        from .render import CameraRig
-        from .simulate import calibrate_rig, demo_scenario, evaluate
+        from robots.vision.render import CameraRig
+        from robots.vision.simulate import calibrate_rig, demo_scenario, evaluate
         if args.frames_dir:
             raise ConfigError("give either FRAMES_DIR or --simulate, not both")
         out.mkdir(parents=True, exist_ok=True)

@@ -15,13 +15,13 @@ from ultrasound import RhinousError, __version__
 
 #: Modules that contribute subcommands, in the order they appear in ``rhinous --help``.
 COMMAND_MODULES = [
-    "fusion.cli_demo",
-    "fusion.cli_info",
-    "fusion.cli_image",
-    "acquisition.cli",
-    "robots.cli_vision",
-    "robots.cli",
-    "fusion.cli_uvp",
+    "fusion.cli.demo",
+    "fusion.cli.info",
+    "fusion.cli.image",
+    "fusion.cli.acquire",
+    "fusion.cli._vision_parsers",
+    "fusion.cli.robot",
+    "fusion.cli.uvp",
 ]
 
 

@@ -12,10 +12,10 @@ import numpy as np
 
 from ultrasound.errors import ParameterError
 
-from .policy import ReconnectPolicy, pump
-from .progress import QUIET_HELP, Progress
-from .recorder import DEFAULT_FSYNC_EVERY, DEFAULT_FSYNC_INTERVAL, Recorder, recover
-from .runfile import RUN_FILE_NAME, open_run
+from acquisition.policy import ReconnectPolicy, pump
+from acquisition.progress import QUIET_HELP, Progress
+from acquisition.recorder import DEFAULT_FSYNC_EVERY, DEFAULT_FSYNC_INTERVAL, Recorder, recover
+from acquisition.runfile import RUN_FILE_NAME, open_run
 
 
 def _rates(state) -> str:
@@ -26,8 +26,8 @@ def _rates(state) -> str:
 
 
 def _acquire(args) -> int:
-    from .scene import load_scene
-    from .simdevice import SimulatedArrayDevice, SimulatedEncoder
+    from acquisition.scene import load_scene
+    from acquisition.simdevice import SimulatedArrayDevice, SimulatedEncoder
 
     if args.records is None and args.duration is None:
         raise ParameterError("give --records N or --duration S")
@@ -153,7 +153,7 @@ def _recover(args) -> int:
 
 
 def _export_uff(args) -> int:
-    from .uff import export_uff
+    from acquisition.uff import export_uff
     res = export_uff(args.file, args.out, stream=args.stream)
     print(f"wrote {res['out']}: {res['waves']} wave(s) x {res['frames']} frame(s)"
           + (f", {res['dropped_records']} trailing record(s) of an incomplete cycle not exported"
