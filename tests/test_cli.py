@@ -58,3 +58,26 @@ def test_image_point_writes_products_and_meets_resolution(tmp_path, capsys):
 def test_image_requires_a_scene(tmp_path, capsys):
     assert main(["image", "--out", str(tmp_path)]) == 2
     assert "--simulate" in capsys.readouterr().err
+
+
+def test_one_module_per_command_one_handler_style():
+    """Every command module registers exactly one command whose handler is its own ``run``."""
+    import argparse
+    import importlib
+
+    from fusion.cli import COMMAND_MODULES
+    seen = set()
+    for name in COMMAND_MODULES:
+        mod = importlib.import_module(name)
+        p = argparse.ArgumentParser()
+        sub = p.add_subparsers(dest="command")
+        mod.register(sub)
+        assert len(sub.choices) == 1, (name, list(sub.choices))
+        (cmd, parser), = sub.choices.items()
+        assert cmd not in seen
+        seen.add(cmd)
+        actions = [parser] + [c for a in parser._actions if isinstance(a, argparse._SubParsersAction)
+                              for c in a.choices.values()]
+        handlers = {x.get_default("func") for x in actions} - {None}
+        assert handlers == {mod.run}, (name, handlers)
+    assert len(seen) == len(COMMAND_MODULES) == 15

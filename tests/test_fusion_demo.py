@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from fusion.cli import demo as cli_demo
+from fusion.cli import process as cli_process
 from fusion.sim import survey
 from fusion.frames import load_frame_chain
 from fusion.pipeline import DEFAULT_FRAMES, align, process_run, read_recording, sensor_poses
@@ -26,6 +27,7 @@ def _cli(argv):
     p = argparse.ArgumentParser(prog="rhinous")
     sub = p.add_subparsers(dest="command")
     cli_demo.register(sub)
+    cli_process.register(sub)
     args = p.parse_args(argv)
     return args.func(args)
 

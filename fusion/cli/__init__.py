@@ -1,8 +1,15 @@
-"""The ``rhinous`` command line: one entry point that assembles each package's subcommands.
+"""The ``rhinous`` command line: every command, one module each, assembled into one parser.
 
-Each module named in :data:`COMMAND_MODULES` defines ``register(subparsers)``; it adds
-its subcommand(s) with argparse and sets ``func`` on each parser, a callable taking the
-parsed arguments and returning an exit code.
+Each module named in :data:`COMMAND_MODULES` holds one command: ``register(subparsers)`` adds
+its parser (and sets ``func``), ``run(args) -> int`` runs it and returns the exit code. Heavy
+or optional dependencies (OpenCV for ``vo`` / ``dataset``, pyuff-ustb for ``export-uff``) are
+imported inside ``run``, so ``rhinous --help`` works with none of the extras. A
+:class:`~ultrasound.errors.RhinousError` raised by a command is printed as one line
+(``rhinous COMMAND: error: ...``) with exit code 1; anything else is a bug and keeps its
+traceback.
+
+Where to add a command: a new module here with ``register`` and ``run``, named in
+:data:`COMMAND_MODULES`; shared option groups live in the private helpers (``_robots``).
 """
 
 from __future__ import annotations
@@ -16,11 +23,19 @@ from ultrasound import RhinousError, __version__
 #: Modules that contribute subcommands, in the order they appear in ``rhinous --help``.
 COMMAND_MODULES = [
     "fusion.cli.demo",
+    "fusion.cli.process",
     "fusion.cli.info",
     "fusion.cli.image",
     "fusion.cli.acquire",
-    "fusion.cli._vision_parsers",
+    "fusion.cli.inspect",
+    "fusion.cli.recover",
+    "fusion.cli.export_uff",
+    "fusion.cli.vo",
+    "fusion.cli.dataset",
+    "fusion.cli.metrics",
     "fusion.cli.robot",
+    "fusion.cli.winch",
+    "fusion.cli.arm",
     "fusion.cli.uvp",
 ]
 

@@ -1,4 +1,4 @@
-"""``rhinous demo [--quick] --out DIR`` and ``rhinous process RUN --out DIR``.
+"""``rhinous demo [--quick] --out DIR``: the simulated tank survey end to end.
 
 ``demo`` plays the simulated tank survey (:mod:`fusion.sim.survey`) into a real recording in
 ``DIR/run`` (``run.h5`` + the truth beside it), processes it (:mod:`fusion.pipeline`) into
@@ -6,8 +6,6 @@
 1-sigma, the debris accuracy / completeness at 20 mm and 5 mm, each stage's time, and the
 acceptance checks (:func:`checks`; exit code 1 if one fails). ``--quick`` runs the reduced survey
 (``fusion/configs/demo/survey-quick.toml``, under a minute; the tests run it).
-
-``process`` runs the processing alone on any recording (``run.h5`` or its directory).
 """
 
 from __future__ import annotations
@@ -20,7 +18,6 @@ import time
 from pathlib import Path
 
 from acquisition.progress import QUIET_HELP, Progress, as_progress
-from ultrasound import ParameterError
 
 #: The acceptance bounds of issue 7 that the demo checks in its own summary.
 BOUNDS = {"outlet_error_exact_mm": 10.0, "outlet_error_mm": 30.0, "accuracy_5mm": 0.90, "completeness_5mm": 0.80}
@@ -60,7 +57,7 @@ def checks(summary: dict) -> dict:
     return out
 
 
-def _print_summary(s: dict, out: Path) -> None:
+def print_summary(s: dict, out: Path) -> None:
     lk = s.get("leak")
     if lk:
         sig = lk["sigma_xyz_mm"]
@@ -127,11 +124,12 @@ def run_demo(out, *, quick: bool = False, backend: str = "numba", progress=None)
     return summary
 
 
-def _demo(args) -> int:
+def run(args) -> int:
+    """``rhinous demo``: survey, processing, summary; exit 1 if a check fails."""
     print(f"rhinous demo{' --quick' if args.quick else ''}: simulated tank survey -> recording -> "
           "UVP + TFM -> leak and debris maps")
     s = run_demo(Path(args.out), quick=args.quick, backend=args.backend, progress=Progress(quiet=args.quiet))
-    _print_summary(s, Path(args.out))
+    print_summary(s, Path(args.out))
     if not s["all_checks_pass"]:
         failed = [k for k, c in s["checks"].items() if not c["pass"]]
         print(f"rhinous demo: {len(failed)} acceptance check(s) failed: {', '.join(failed)}", file=sys.stderr)
@@ -139,32 +137,11 @@ def _demo(args) -> int:
     return 0
 
 
-def _process(args) -> int:
-    from ..pipeline import DEFAULT_FRAMES, process_run
-    run = Path(args.run)
-    if not run.exists():
-        raise ParameterError(f"recording {str(run)!r} does not exist (give run.h5 or its run directory)")
-    out = Path(args.out)
-    print(f"rhinous process: {run}")
-    s = process_run(run, out, frames=args.frames or DEFAULT_FRAMES, backend=args.backend,
-                    progress=Progress(quiet=args.quiet))
-    (out / "summary.json").write_text(json.dumps(s, indent=2) + "\n")
-    _print_summary(s, out)
-    return 0
-
-
 def register(subparsers) -> None:
-    """Add ``rhinous demo`` and ``rhinous process`` to the command line."""
+    """Add ``rhinous demo`` to the command line."""
     d = subparsers.add_parser("demo", help="the simulated tank survey end to end: leak and debris maps, summary")
     d.add_argument("--quick", action="store_true", help="the reduced survey (under a minute)")
     d.add_argument("--out", default="demo-output", help="output folder (default demo-output)")
     d.add_argument("--backend", default="numba", choices=("numpy", "numba"), help="compute back end")
     d.add_argument("--quiet", action="store_true", help=QUIET_HELP)
-    d.set_defaults(func=_demo)
-    p = subparsers.add_parser("process", help="process a recording (run.h5): leak and debris maps, summary")
-    p.add_argument("run", help="run.h5 or its run directory")
-    p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--frames", default=None, help="frame-chain TOML (default: the demo rig's)")
-    p.add_argument("--backend", default="numba", choices=("numpy", "numba"), help="compute back end")
-    p.add_argument("--quiet", action="store_true", help=QUIET_HELP)
-    p.set_defaults(func=_process)
+    d.set_defaults(func=run)

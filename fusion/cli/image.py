@@ -192,7 +192,7 @@ def _print_summary(f: dict, out: Path) -> None:
     print(f"  wrote {out / 'image.png'}, {out / 'image.npz'}, {out / 'summary.json'}")
 
 
-def _image(args) -> int:
+def run(args) -> int:
     if not args.simulate:
         print("rhinous image: give --simulate point|debris (imaging recordings arrives with acquisition)",
               file=sys.stderr)
@@ -221,4 +221,4 @@ def register(subparsers) -> None:
     p.add_argument("--temperature", type=float, default=20.0, help="water temperature in degC")
     p.add_argument("--seed", type=int, default=0, help="random seed")
     _common(p)
-    p.set_defaults(func=_image)
+    p.set_defaults(func=run)

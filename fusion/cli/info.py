@@ -49,7 +49,7 @@ def gather() -> dict:
     return info
 
 
-def _run(args) -> int:
+def run(args) -> int:
     if args.clear_cache:
         from ultrasound._jit import clear_cache
         folder, n = clear_cache()
@@ -78,4 +78,4 @@ def register(subparsers) -> None:
     p.add_argument("--json", action="store_true", help="print machine-readable JSON")
     p.add_argument("--clear-cache", action="store_true",
                    help="delete the compiled numba kernels of rhinous (see docs/install.md)")
-    p.set_defaults(func=_run)
+    p.set_defaults(func=run)

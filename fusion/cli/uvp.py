@@ -311,7 +311,7 @@ def quiver_png(path: Path, fm, truth, meta) -> None:
     tmp.replace(path)
 
 
-def _run(args) -> int:
+def run(args) -> int:
     if bool(args.recording) == bool(args.simulate):
         raise ParameterError("give a RECORDING (run.h5 from rhinous acquire) or --simulate "
                              "uniform|rotation|pipe|sink, not both")
@@ -357,4 +357,4 @@ def register(subparsers) -> None:
                    help="a RECORDING or --simulate uniform|rotation: receive on the transmitting sub-array (own, "
                         "2-D vectors) or on both sub-arrays (both, 3-D vectors)")
     p.add_argument("--quiet", action="store_true", help=QUIET_HELP)
-    p.set_defaults(func=_run)
+    p.set_defaults(func=run)

@@ -1,25 +1,24 @@
-"""Implementation of the ``rhinous vo``, ``dataset`` and ``metrics`` commands (needs OpenCV).
+"""``rhinous vo``: top-view visual odometry with failure compensation (thesis ch. 3).
 
-The parsers live in :mod:`fusion.cli._vision_parsers`, which imports this module only when a command runs.
+* ``rhinous vo FRAMES_DIR --calib CALIB.toml --out DIR`` - top-view VO over a folder of
+  frames: ``trajectory.csv``, ``failures.json``, ``mosaic.png``, ``summary.json`` (with GR).
+* ``rhinous vo --simulate --out DIR`` - the same on the synthetic 1500 mm grating drive with
+  a fast stretch and a plain bridge; ``summary.json`` adds the end-point error per axis and
+  GR before / after compensation against the ground truth.
+
+OpenCV (extra ``vision``) is imported when the command runs, so ``rhinous --help`` and the
+other commands work without it.
 """
 
 from __future__ import annotations
 
 import csv
 import json
-import sys
 from pathlib import Path
 
-from robots.vision._cv import cv2
 import numpy as np
 
 from ultrasound.errors import ConfigError, DataError
-
-from robots.vision.calibration import load_calibration, save_calibration
-from robots.vision.dataset import _frame_times, create_dataset, list_images
-from robots.vision.grating import build_mosaic, detect_cells, grating_rate
-from robots.vision.metrics import accuracy_completeness, read_ply
-from robots.vision.vo import VOConfig, run_vo
 
 
 def _write_trajectory(path: Path, res) -> None:
@@ -36,6 +35,7 @@ def _write_trajectory(path: Path, res) -> None:
 
 
 def _gr(frames, poses, tv, idx, step, **kw):
+    from robots.vision.grating import build_mosaic, detect_cells, grating_rate
     m = build_mosaic(frames, poses, tv, step=step, frame_indices=idx)
     try:
         return float(grating_rate(detect_cells(m, **kw))), m
@@ -44,6 +44,7 @@ def _gr(frames, poses, tv, idx, step, **kw):
 
 
 def _write_outputs(out: Path, frames, res, tv, summary: dict, grating_kw=None) -> None:
+    from robots.vision._cv import cv2
     kw = grating_kw or {}
     n = len(frames)
     step = max(1, n // 200)
@@ -65,7 +66,13 @@ def _write_outputs(out: Path, frames, res, tv, summary: dict, grating_kw=None) -
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
 
 
-def _cmd_vo(args) -> int:
+def run(args) -> int:
+    """``rhinous vo``: VO over a frames folder or the simulated drive; needs OpenCV (extra ``vision``)."""
+    from robots.vision._cv import cv2
+    from robots.vision.calibration import load_calibration, save_calibration
+    from robots.vision.dataset import _frame_times, list_images
+    from robots.vision.vo import VOConfig, run_vo
+
     out = Path(args.out)
     cfg = VOConfig(min_features=args.min_features, min_match_ratio=args.min_match_ratio)
     if args.simulate:
@@ -126,29 +133,20 @@ def _cmd_vo(args) -> int:
     return 0
 
 
-def _cmd_dataset(args) -> int:
-    decisions = create_dataset(args.frames_dir, args.labels, args.out, fps=args.fps, threshold=args.threshold,
-                               settle_time=args.settle)
-    kept = sum(d.kept for d in decisions)
-    trans = sum(d.reason.startswith("transition") for d in decisions)
-    blur = sum(d.reason.startswith("blurred") for d in decisions)
-    print(f"rhinous dataset: kept {kept} of {len(decisions)} images ({trans} transition, {blur} blurred dropped); "
-          f"COLMAP folder {Path(args.out) / 'images'}")
-    return 0
-
-
-def _cmd_metrics(args) -> int:
-    s = accuracy_completeness(read_ply(args.reconstruction), read_ply(args.truth), args.threshold)
-    d = s.as_dict()
-    text = json.dumps(d, indent=2)
-    print(text)
-    if args.json:
-        Path(args.json).write_text(text + "\n")
-    return 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    parser = argparse.ArgumentParser(prog="rhinous")
-    register(parser.add_subparsers(dest="command"))
-    a = parser.parse_args()
-    sys.exit(a.func(a))
+def register(subparsers) -> None:
+    """Add ``rhinous vo`` to the command line."""
+    p = subparsers.add_parser("vo", help="top-view visual odometry with failure compensation",
+                              description="Top-view visual odometry (thesis ch. 3) over a frames folder, "
+                                          "or over a simulated grating drive with --simulate.")
+    p.add_argument("frames_dir", nargs="?", help="folder of frames (sorted by name; times from times.csv or --fps)")
+    p.add_argument("--calib", help="calibration TOML (floor homography, top view, R_c)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--simulate", action="store_true", help="run on the synthetic grating drive instead")
+    p.add_argument("--length", type=float, default=1.5, help="simulated drive length, m (default 1.5)")
+    p.add_argument("--no-failures", action="store_true", help="simulate without the fast stretch and bridge")
+    p.add_argument("--turns", action="store_true", help="simulate three legs with +/-20 deg turns")
+    p.add_argument("--save-frames", action="store_true", help="also write the simulated frames (PNG) and calib")
+    p.add_argument("--fps", type=float, default=None, help="frame rate when the folder has no times.csv")
+    p.add_argument("--min-features", type=int, default=250, help="F_n threshold (default 250)")
+    p.add_argument("--min-match-ratio", type=float, default=0.25, help="R_n threshold (default 0.25)")
+    p.set_defaults(func=run)

@@ -1,0 +1,42 @@
+"""``rhinous process RUN --out DIR``: the processing of ``rhinous demo`` alone, on any recording.
+
+Reads ``RUN`` (``run.h5`` or its run directory) through :mod:`acquisition.runfile`, runs
+:func:`fusion.pipeline.process_run` into ``DIR`` and prints and writes ``DIR/summary.json``
+(:func:`fusion.cli.demo.print_summary`).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from acquisition.progress import QUIET_HELP, Progress
+from ultrasound import ParameterError
+
+from .demo import print_summary
+
+
+def run(args) -> int:
+    """``rhinous process``: the maps and summary of one recording."""
+    from ..pipeline import DEFAULT_FRAMES, process_run
+    run = Path(args.run)
+    if not run.exists():
+        raise ParameterError(f"recording {str(run)!r} does not exist (give run.h5 or its run directory)")
+    out = Path(args.out)
+    print(f"rhinous process: {run}")
+    s = process_run(run, out, frames=args.frames or DEFAULT_FRAMES, backend=args.backend,
+                    progress=Progress(quiet=args.quiet))
+    (out / "summary.json").write_text(json.dumps(s, indent=2) + "\n")
+    print_summary(s, out)
+    return 0
+
+
+def register(subparsers) -> None:
+    """Add ``rhinous process`` to the command line."""
+    p = subparsers.add_parser("process", help="process a recording (run.h5): leak and debris maps, summary")
+    p.add_argument("run", help="run.h5 or its run directory")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--frames", default=None, help="frame-chain TOML (default: the demo rig's)")
+    p.add_argument("--backend", default="numba", choices=("numpy", "numba"), help="compute back end")
+    p.add_argument("--quiet", action="store_true", help=QUIET_HELP)
+    p.set_defaults(func=run)
