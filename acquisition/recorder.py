@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ultrasound import __version__
-from ultrasound._validate import positive
+from ultrasound.validate import positive
 from ultrasound.errors import ParameterError, ShapeError
 
 from .errors import RecordingError, TransportTimeout

@@ -23,7 +23,7 @@ import select
 import threading
 import time
 
-from ultrasound._validate import positive
+from ultrasound.validate import positive
 
 from .errors import DeviceUnplugged, TransportError, TransportTimeout
 

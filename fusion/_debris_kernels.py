@@ -5,7 +5,7 @@ the sums; one pass over the pixels is memory-bound and about 3x faster than the 
 sort + reduceat reference (see docs/debris_map.md).
 """
 
-from ultrasound._jit import njit
+from ultrasound.jit import njit
 
 
 @njit(cache=True)

@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from ultrasound.errors import DataError, GeometryError, ParameterError, ShapeError
-from ultrasound._validate import finite_array, in_range, points, positive
+from ultrasound.validate import finite_array, in_range, points, positive
 
 __all__ = ["VoxelGrid", "DebrisVolume", "DebrisMap", "View", "debris_map", "write_products", "compound", "merge", "fill_holes", "image_weight",
            "surface_level", "isosurface", "first_echo_points", "grating_ghost_mask", "truth_samples", "insonified_truth",

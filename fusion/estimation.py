@@ -31,7 +31,7 @@ import numpy as np
 from filterpy.kalman import KalmanFilter
 from scipy import stats
 
-from ultrasound._validate import finite_array, positive
+from ultrasound.validate import finite_array, positive
 from ultrasound.errors import DataError, ParameterError, ShapeError
 
 from .timebase import Track

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ultrasound._validate import finite_array, points as _points
+from ultrasound.validate import finite_array, points as _points
 from ultrasound.array import load_probe
 from ultrasound.config import TomlChecker, read_toml, shipped_names
 from ultrasound.errors import ConfigError, ShapeError

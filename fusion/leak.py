@@ -54,7 +54,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy import optimize, stats
 
-from ultrasound._validate import finite_array, in_range, points, positive
+from ultrasound.validate import finite_array, in_range, points, positive
 from ultrasound.errors import DataError, GeometryError, ParameterError, ShapeError
 
 __all__ = ["LeakData", "SharedErrors", "shared_errors", "leak_data", "from_line_result", "concat", "sink_velocity",

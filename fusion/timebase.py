@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import optimize, signal
 
-from ultrasound._validate import finite_array, positive
+from ultrasound.validate import finite_array, positive
 from ultrasound.errors import DataError, ParameterError, ShapeError
 
 __all__ = ["RigState", "ClockFit", "fit_clock", "LatencyEstimate", "estimate_latency", "se2_interpolate",

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ultrasound._validate import positive
+from ultrasound.validate import positive
 from ultrasound.config import TomlChecker
 from ultrasound.errors import ConfigError, GeometryError, ParameterError
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from acquisition.records import Record
-from ultrasound._validate import in_range, positive
+from ultrasound.validate import in_range, positive
 from ultrasound.config import TomlChecker, setting
 from ultrasound.errors import ConfigError
 

@@ -12,7 +12,7 @@ import math
 import threading
 import time
 
-from ultrasound._validate import positive
+from ultrasound.validate import positive
 from ultrasound.errors import ParameterError
 
 __all__ = ["WallClock", "SimClock"]

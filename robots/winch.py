@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from acquisition.records import Record
-from ultrasound._validate import positive
+from ultrasound.validate import positive
 from ultrasound.config import TomlChecker, setting
 from ultrasound.errors import ConfigError, ParameterError
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ultrasound import _jit
+from ultrasound import jit
 
 ROOT = Path(__file__).resolve().parent.parent
 KERNEL_MODULES = ["ultrasound._covariance", "ultrasound._uvp_fused", "ultrasound.imaging._prep",
@@ -36,7 +36,7 @@ def _dispatchers():
 def test_every_kernel_caches_in_the_user_cache_dir():
     found = list(_dispatchers())
     assert len(found) >= 20
-    want = str(_jit.cache_dir()) if not os.environ.get("NUMBA_CACHE_DIR") else os.environ["NUMBA_CACHE_DIR"]
+    want = str(jit.cache_dir()) if not os.environ.get("NUMBA_CACHE_DIR") else os.environ["NUMBA_CACHE_DIR"]
     for name, disp in found:
         path = disp._cache._cache_path
         assert path.startswith(want), f"{name} caches in {path}, not under {want}"
@@ -44,18 +44,18 @@ def test_every_kernel_caches_in_the_user_cache_dir():
 
 
 def test_no_kernel_bypasses_the_wrapper():
-    """Every numba decorator in the packages goes through ``ultrasound._jit.njit``."""
+    """Every numba decorator in the packages goes through ``ultrasound.jit.njit``."""
     direct = re.compile(r"(\bnb|\bnumba)\.(njit|jit|vectorize|guvectorize|cfunc)\b|from numba import .*\b(njit|jit)\b")
     bad = []
-    for pkg in _jit.PACKAGES:
+    for pkg in jit.PACKAGES:
         for f in (ROOT / pkg).rglob("*.py"):
-            if f.name == "_jit.py":
+            if f.relative_to(ROOT).as_posix() == "ultrasound/jit.py":
                 continue
             for i, line in enumerate(f.read_text().splitlines(), 1):
                 code = line.split("#")[0]
                 if direct.search(code):
                     bad.append(f"{f.relative_to(ROOT)}:{i}: {line.strip()}")
-    assert not bad, "decorate kernels with ultrasound._jit.njit:\n" + "\n".join(bad)
+    assert not bad, "decorate kernels with ultrasound.jit.njit:\n" + "\n".join(bad)
 
 
 def _run(code, env, cwd):
@@ -101,7 +101,7 @@ def test_fallback_when_cache_dir_is_a_file(tmp_path):
 def test_clear_cache(tmp_path, monkeypatch):
     monkeypatch.setenv("RHINOUS_CACHE_DIR", str(tmp_path))
     _run(COMPILE, {"RHINOUS_CACHE_DIR": str(tmp_path)}, tmp_path)
-    d, n = _jit.clear_cache()
+    d, n = jit.clear_cache()
     assert d == tmp_path / "numba" and n >= 2 and not d.exists()
 
 

@@ -41,3 +41,20 @@ def test_the_scan_sees_imports(tmp_path):
     f.write_text("import numpy\nfrom fusion.leak import x\n\ndef g():\n    import robots.base\n")
     assert [t for _, t in _imports(f)] == ["numpy", "fusion", "robots"]
 
+
+
+def test_no_private_module_of_another_package_is_imported():
+    """Across packages only public modules are imported (``ultrasound.validate``, not ``_validate``)."""
+    bad = []
+    for pkg in LAYERS:
+        for f in sorted((ROOT / pkg).rglob("*.py")):
+            tree = ast.parse(f.read_text(), filename=str(f))
+            for node in ast.walk(tree):
+                names = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                         [node.module] if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module
+                         else [])
+                for name in names:
+                    parts = name.split(".")
+                    if parts[0] in LAYERS and parts[0] != pkg and any(p.startswith("_") for p in parts[1:]):
+                        bad.append(f"{f.relative_to(ROOT)}:{node.lineno} imports {name}")
+    assert not bad, "\n".join(bad)

@@ -10,6 +10,11 @@ simulate  pulse-echo forward model: point scatterers, debris meshes, full-matrix
 imaging   delay-and-sum imaging: TFM, SAFT, sector scans (numpy / numba / opencl back ends)
 errors    the project's exception types
 
+The shared base every package uses (public, documented): ``errors`` (the exception types),
+``validate`` (input checks returning the value or raising an error that names the value and
+its allowed range), ``config`` (TOML files: ``read_toml``, ``TomlChecker``, ``setting``) and
+``__version__``.
+
 Nothing here imports from acquisition, robots or fusion.
 """
 

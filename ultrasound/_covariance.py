@@ -43,7 +43,7 @@ import math
 import numba as nb
 import numpy as np
 
-from ._jit import njit
+from .jit import njit
 
 __all__ = ["split_gate_covariance", "calibrate_line", "calibrate_prepare", "prepare_gate", "prepare_difference",
            "calibrate_finish", "line_work", "gate_stds", "line_stds", "eig_sym3"]

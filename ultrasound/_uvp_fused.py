@@ -43,7 +43,7 @@ import numpy as np
 
 from ._covariance import (calibrate_finish, eig_sym3, gate_stds, prepare_difference, prepare_gate,
                           split_gate_covariance)
-from ._jit import njit
+from .jit import njit
 
 _FM = {"contract", "reassoc", "nsz", "arcp", "afn"}
 

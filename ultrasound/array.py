@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._validate import in_range, positive
+from .validate import in_range, positive
 from .config import TomlChecker, read_toml, shipped_names
 from .errors import ConfigError, GeometryError, ParameterError
 

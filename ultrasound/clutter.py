@@ -39,7 +39,7 @@ from functools import lru_cache
 import numpy as np
 import scipy.signal as sps
 
-from ._validate import finite_array, in_range, positive
+from .validate import finite_array, in_range, positive
 from .errors import ConfigError, ParameterError, ShapeError
 
 __all__ = ["regression_basis", "regression_filter", "regression_response", "regression_cutoff",

@@ -60,7 +60,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ._validate import finite_array, in_range, positive
+from .validate import finite_array, in_range, positive
 from .errors import ParameterError, ShapeError
 
 __all__ = ["DopplerEstimate", "LoupasEstimate", "nyquist_velocity", "lag_correlation",

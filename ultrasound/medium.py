@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._validate import in_range, positive
+from .validate import in_range, positive
 
 __all__ = ["sound_speed_water", "attenuation_water", "Medium", "NP_TO_DB"]
 

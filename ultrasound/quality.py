@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._validate import finite_array
+from .validate import finite_array
 from .errors import ParameterError, ShapeError
 
 __all__ = ["width_at_level", "peak_position", "point_spread"]

@@ -24,7 +24,7 @@ import numpy as np
 import scipy.fft as sp_fft
 import scipy.signal as sps
 
-from ._validate import finite_array, in_range, positive
+from .validate import finite_array, in_range, positive
 from .errors import ParameterError, ShapeError
 
 __all__ = ["bandpass", "lowpass", "analytic", "iq_demodulate", "envelope", "tgc", "tgc_profile",

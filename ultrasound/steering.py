@@ -31,7 +31,7 @@ import math
 
 import numpy as np
 
-from ._validate import in_range, points, positive
+from .validate import in_range, points, positive
 from .errors import GratingLobeError, ParameterError
 
 __all__ = ["steering_angle", "element_delay", "beam_direction", "steering_delays",

@@ -47,7 +47,7 @@ import numpy as np
 
 from . import clutter as _clutter
 from . import doppler as _doppler
-from ._validate import finite_array, in_range, positive
+from .validate import finite_array, in_range, positive
 from .array import DualPlaneArray, LinearArray, receive_subarrays
 from .errors import BackendError, ConfigError, DataError, ParameterError, ShapeError
 from .vector import design_matrix, solve, unit_vectors
@@ -386,7 +386,7 @@ def _numba_kernels():
         import numba as nb
     except ImportError as exc:  # pragma: no cover - numba is a dependency
         raise BackendError(f"backend 'numba' needs numba: {exc}") from None
-    from ._jit import njit
+    from .jit import njit
 
     @njit(parallel=True, cache=True, fastmath=True)
     def gate_iq_k(rf, start, length, cos_t, sin_t, win, out):

@@ -46,7 +46,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ._validate import finite_array, positive
+from .validate import finite_array, positive
 from .errors import DataError, ParameterError, ShapeError
 
 __all__ = ["VectorFit", "reconstruct", "solve", "design_matrix", "angle_spread", "unit_vectors"]

@@ -10,7 +10,7 @@ import platform
 def _cache_folder() -> str:
     import os
 
-    from ultrasound._jit import cache_dir
+    from ultrasound.jit import cache_dir
     return os.environ.get("NUMBA_CACHE_DIR") or str(cache_dir())
 
 
@@ -51,7 +51,7 @@ def gather() -> dict:
 
 def run(args) -> int:
     if args.clear_cache:
-        from ultrasound._jit import clear_cache
+        from ultrasound.jit import clear_cache
         folder, n = clear_cache()
         print(f"removed {n} compiled-kernel cache file(s) from {folder} (the next run compiles again)")
         return 0

@@ -44,7 +44,8 @@ def _gr(frames, poses, tv, idx, step, **kw):
 
 
 def _write_outputs(out: Path, frames, res, tv, summary: dict, grating_kw=None) -> None:
-    from robots.vision._cv import cv2
+    from robots.vision import require_opencv
+    cv2 = require_opencv()
     kw = grating_kw or {}
     n = len(frames)
     step = max(1, n // 200)
@@ -68,7 +69,8 @@ def _write_outputs(out: Path, frames, res, tv, summary: dict, grating_kw=None) -
 
 def run(args) -> int:
     """``rhinous vo``: VO over a frames folder or the simulated drive; needs OpenCV (extra ``vision``)."""
-    from robots.vision._cv import cv2
+    from robots.vision import require_opencv
+    cv2 = require_opencv()
     from robots.vision.calibration import load_calibration, save_calibration
     from robots.vision.dataset import _frame_times, list_images
     from robots.vision.vo import VOConfig, run_vo

@@ -18,7 +18,7 @@ from __future__ import annotations
 import threading
 
 from acquisition.errors import TransportTimeout
-from ultrasound._validate import positive
+from ultrasound.validate import positive
 from ultrasound.errors import BackendError, ParameterError
 
 from ..errors import SdoAbort

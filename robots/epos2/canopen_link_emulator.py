@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import threading
 
-from ultrasound._validate import positive
+from ultrasound.validate import positive
 
 from . import objects as od
 from .canopen_link import TPDO1_MAP, build_object_dictionary, canopen_module

@@ -14,7 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from acquisition.errors import TransportTimeout
-from ultrasound._validate import positive
+from ultrasound.validate import positive
 from ultrasound.errors import ParameterError
 
 from ..clock import WallClock

@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 import threading
 
-from ultrasound._validate import positive
+from ultrasound.validate import positive
 from ultrasound.errors import ParameterError
 
 from . import objects as od

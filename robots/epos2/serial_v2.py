@@ -25,7 +25,7 @@ import time
 from dataclasses import dataclass
 
 from acquisition.errors import ProtocolError, TransportTimeout
-from ultrasound._validate import positive
+from ultrasound.validate import positive
 from ultrasound.errors import ParameterError
 
 from ..errors import SdoAbort

@@ -62,6 +62,7 @@ _WHERE = {
 }
 
 __all__ = [
+    "require_opencv",
     "blur_degree", "blur_map", "motion_blur", "singular_value_share",
     "TopView", "calibrate_intrinsics", "fit_homography", "ground_homography_from_checkerboard",
     "load_calibration", "save_calibration",
@@ -73,6 +74,13 @@ __all__ = [
     "FailureSpan", "PoseRecord", "PoseStream", "VOConfig", "VOResult", "VisualOdometry", "cluster_motion",
     "compensate", "motion_flag", "recognize_failures", "run_vo",
 ]
+
+
+def require_opencv():
+    """The ``cv2`` module, or :class:`~ultrasound.errors.MissingExtraError` naming the extra to
+    install (``pip install 'rhinous[vision]'``)."""
+    from ._cv import cv2
+    return cv2
 
 
 def __getattr__(name):

@@ -17,7 +17,7 @@ from ._cv import cv2
 import numpy as np
 
 from ultrasound.errors import ParameterError, ShapeError
-from ultrasound._validate import finite_array, in_range
+from ultrasound.validate import finite_array, in_range
 
 __all__ = ["singular_value_share", "blur_map", "blur_degree", "motion_blur"]
 

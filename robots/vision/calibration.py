@@ -24,7 +24,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from ultrasound.errors import ConfigError, GeometryError, ParameterError, ShapeError
-from ultrasound._validate import finite_array, positive
+from ultrasound.validate import finite_array, positive
 
 __all__ = ["fit_homography", "apply_homography", "calibrate_intrinsics",
            "ground_homography_from_checkerboard", "checkerboard_object_points", "TopView",

@@ -22,7 +22,7 @@ from ._cv import cv2
 import numpy as np
 
 from ultrasound.errors import ConfigError, DataError, ParameterError, ShapeError
-from ultrasound._validate import in_range, positive
+from ultrasound.validate import in_range, positive
 
 from .blur import blur_degree
 

@@ -18,7 +18,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ultrasound.errors import ConfigError, DataError, ParameterError, ShapeError
-from ultrasound._validate import finite_array, positive
+from ultrasound.validate import finite_array, positive
 
 __all__ = ["ReconstructionScore", "accuracy_completeness", "error_rate_per_1500", "read_ply", "write_ply"]
 

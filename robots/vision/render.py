@@ -20,7 +20,7 @@ from ._cv import cv2
 import numpy as np
 
 from ultrasound.errors import GeometryError, ParameterError
-from ultrasound._validate import in_range, positive
+from ultrasound.validate import in_range, positive
 
 from .calibration import TopView
 from .geometry import compose

@@ -28,7 +28,7 @@ from ._cv import cv2
 import numpy as np
 
 from ultrasound.errors import DataError, ParameterError, ShapeError
-from ultrasound._validate import in_range
+from ultrasound.validate import in_range
 
 from .calibration import TopView
 from .geometry import camera_to_robot_motion, fit_rigid_2d, integrate_increments

@@ -36,7 +36,7 @@ import math
 
 import numpy as np
 
-from .._validate import finite_array, in_range
+from ..validate import finite_array, in_range
 from ..array import LinearArray
 from ..errors import BackendError, GeometryError, ShapeError
 from ..signal import analytic, log_compress

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .._validate import finite_array, in_range, points, positive
+from ..validate import finite_array, in_range, points, positive
 from ..array import DualPlaneArray, LinearArray
 from ..errors import GeometryError, ParameterError, ShapeError
 

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import prange
 
-from .._jit import njit
+from ..jit import njit
 
 from ._job import Job
 

@@ -26,7 +26,7 @@ import math
 import numpy as np
 from numba import prange
 
-from .._jit import njit
+from ..jit import njit
 
 __all__ = ["fmc_kernel", "shots_kernel", "element_geometry"]
 

@@ -48,7 +48,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .._validate import finite_array, in_range, points, positive
+from ..validate import finite_array, in_range, points, positive
 from ..array import LinearArray, receive_subarrays
 from ..errors import GeometryError, ParameterError, ShapeError
 from .forward import signal_level, transmit

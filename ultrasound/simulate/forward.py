@@ -45,7 +45,7 @@ import math
 import numpy as np
 from scipy.signal import hilbert
 
-from .._validate import finite_array, in_range, points
+from ..validate import finite_array, in_range, points
 from ..array import DualPlaneArray, LinearArray
 from ..errors import DataError, GeometryError, ParameterError, ShapeError
 from ..medium import Medium, attenuation_water

@@ -48,7 +48,7 @@ import math
 
 import numpy as np
 
-from .._validate import finite_array, in_range, positive
+from ..validate import finite_array, in_range, positive
 from ..errors import ParameterError
 
 __all__ = ["tone_burst", "time_axis", "pulse_sigma_f", "pulse_sigma_t", "attenuated_pulse",

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .._validate import finite_array, in_range, points, positive
+from ..validate import finite_array, in_range, points, positive
 from ..errors import GeometryError, ParameterError, ShapeError
 
 __all__ = ["SurfaceScatterers", "mesh_scatterers", "plane_mesh", "debris_slug",
