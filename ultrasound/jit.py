@@ -74,7 +74,7 @@ def cache_dir() -> Path:
 
     Examples
     --------
-    >>> from ultrasound._jit import cache_dir
+    >>> from ultrasound.jit import cache_dir
     >>> cache_dir().name
     'numba'
     """

@@ -1,4 +1,21 @@
-"""Small input checks used across the ultrasound package (internal)."""
+"""Input checks shared by every rhinous package: each returns the checked value or raises the
+project's own error (:mod:`ultrasound.errors`) naming the bad value and the allowed range.
+
+Part of the shared base of the bottom layer, with :mod:`ultrasound.errors` (the error types),
+:mod:`ultrasound.config` (TOML files: :class:`~ultrasound.config.TomlChecker`,
+:func:`~ultrasound.config.setting`) and ``ultrasound.__version__``; ``acquisition``, ``robots``
+and ``fusion`` use these instead of writing their own.
+
+Examples
+--------
+>>> from ultrasound.validate import positive, in_range
+>>> positive("fs", 40e6, "Hz")
+40000000.0
+>>> in_range("yaw", 200.0, -180.0, 180.0, "deg")
+Traceback (most recent call last):
+...
+ultrasound.errors.ParameterError: yaw = 200.0 deg is outside the allowed range [-180, 180] deg
+"""
 
 from __future__ import annotations
 
@@ -7,6 +24,8 @@ import math
 import numpy as np
 
 from .errors import DataError, ParameterError, ShapeError
+
+__all__ = ["positive", "in_range", "finite_array", "points"]
 
 
 def positive(name: str, value, unit: str = "") -> float:
