@@ -12,7 +12,7 @@ run over their emulators in the tests), the simulated array device
 (:class:`acquisition.SimulatedArrayDevice`) and the simulated encoder
 (:class:`acquisition.SimulatedEncoder`). ``isinstance(dev, Device)`` checks that the
 attribute and methods exist (a runtime-checkable :class:`typing.Protocol`), not their
-behaviour; ``tests/test_acq_devices.py`` checks that.
+behaviour; ``tests/acquisition/test_devices.py`` checks that.
 
 Example
 -------

@@ -5,7 +5,7 @@ rotation (omega = 3.1 rad/s, along-beam 0.5 v_Ny), gates at 29-46 mm where the c
 spread is 20-30 deg. For each configuration prints and writes (``benchmarks/results/uvp_vector.json``)
 the RMS magnitude and direction errors of the vector fit over the gates and seeds, the median
 conditioning figure and the stated lateral standard deviation. Not a test (minutes of simulation);
-the tests pin single-seed cases of the same configurations (``tests/test_vector.py``).
+the tests pin single-seed cases of the same configurations (``tests/ultrasound/test_vector.py``).
 
 Run: ``.venv/bin/python benchmarks/uvp_vector.py [--quick]``
 """

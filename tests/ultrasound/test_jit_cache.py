@@ -12,7 +12,7 @@ import pytest
 
 from ultrasound import jit
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 KERNEL_MODULES = ["ultrasound._covariance", "ultrasound._uvp_fused", "ultrasound.imaging._prep",
                   "ultrasound.imaging._numba", "ultrasound.simulate._kernels", "fusion._debris_kernels"]
 

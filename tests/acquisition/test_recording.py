@@ -22,7 +22,7 @@ from acquisition.recorder import Recorder, recover
 from acquisition.runfile import SCHEMA_VERSION, open_run
 from ultrasound.errors import ParameterError, ShapeError
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def payload(seq: int) -> np.ndarray:

@@ -15,7 +15,7 @@ from ultrasound.array import DualPlaneArray, LinearArray, load_probe, receive_su
 from ultrasound.simulate import Uniform, ensemble
 from ultrasound.uvp import LineProcessor, MeasurementLine, effective_rows, gate_iq, nyquist_velocity, process_line
 from ultrasound.vector import angle_spread
-from test_vector import vector_errors  # noqa: E402  (tests/ is on sys.path under pytest: one definition)
+from .test_vector import vector_errors  # noqa: E402  (one definition)
 
 C, FS, PRF = 1480.0, 16e6, 2e3
 SEED = load_probe("rhinous-dual-4mhz")
@@ -24,7 +24,7 @@ VNY = nyquist_velocity(PRF, SEED.upper.f0, C)
 # 0.6 v_Ny at 29 deg in the upper plane's azimuth and 23 deg out of it: x, y and z all present
 V3 = 0.6 * VNY * np.array([math.cos(0.5) * math.cos(0.4), math.sin(0.5) * math.cos(0.4), math.sin(0.4)])
 
-# a dense dual-plane probe of the seed's layout (the dense-probe set-up of tests/test_vector.py for each
+# a dense dual-plane probe of the seed's layout (the dense-probe set-up of tests/ultrasound/test_vector.py for each
 # sub-array): 32 x 0.45 mm elements at 0.5 mm pitch, ~5-cycle burst (20 % bandwidth), Hann transmit taper
 _DENSE_KW = dict(n_elements=32, pitch=0.5e-3, f0=4e6, element_width=0.45e-3, bandwidth=0.2)
 DENSE_DUAL = DualPlaneArray(LinearArray(**_DENSE_KW, origin=SEED.upper.origin, axis=SEED.upper.axis, name="dense-up"),

@@ -26,7 +26,7 @@ UPPER = load_probe("rhinous-dual-4mhz").upper
 ZU = UPPER.origin[2]
 VNY = nyquist_velocity(PRF, UPPER.f0, C)
 V = 0.6 * VNY * np.array([math.cos(0.5), math.sin(0.5), 0.0])
-# the dense-probe set-up of tests/test_vector.py: 32 x 0.45 mm at 0.5 mm, ~5-cycle burst, Hann taper, focus 37 mm
+# the dense-probe set-up of tests/ultrasound/test_vector.py: 32 x 0.45 mm at 0.5 mm, ~5-cycle burst, Hann taper, focus 37 mm
 DENSE_BURST = LinearArray(32, 0.5e-3, 4e6, element_width=0.45e-3, bandwidth=0.2, origin=tuple(UPPER.origin),
                           name="dense-32-burst")
 HANN32 = tuple(np.hanning(34)[1:-1])
@@ -188,7 +188,7 @@ def _rms(z):
 
 
 def test_dense_probe_uniform_flow_covariance_is_calibrated():
-    """Dense probe (tests/test_vector.py set-up, seeding box +-8 mm across the beam for speed: the same
+    """Dense probe (tests/ultrasound/test_vector.py set-up, seeding box +-8 mm across the beam for speed: the same
     miscalibration as +-30 mm, 3.2 / 2.3 x in axial / lateral std). 8 realizations x 6 gates. Measured here:
     model RMS z 4.1 (x, axial) and 2.4 (y, lateral); calibrated 1.20 and 0.81, 94 % and 96 % inside 2 sigma
     (16 other seeds: 1.02 and 0.80; the +-30 mm box, 24 seeds: 0.77 and 0.79)."""
