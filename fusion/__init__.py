@@ -12,9 +12,9 @@ leak        leak map: world-frame along-beam components, gridded flow, outlet lo
             a robust sink-model fit with its ellipsoid and a "no outlet" test; PNG / VTK / HDF5
 debris      debris map: voxel compounding of TFM images, hole filling, isosurface, accuracy
             and completeness against a truth surface; VTK / PNG / HDF5
-survey      the simulated tank survey (robot, winch, lattice pass, acquisition into a recording)
 pipeline    processing of any recording into the products (``rhinous process``)
-cli         the ``rhinous`` entry point; ``cli_*`` modules hold the subcommands
+sim         the simulated tank survey (robot, winch, lattice pass, acquisition into a recording)
+cli         every ``rhinous`` command, one module each (``register`` + ``run``); the entry point
 
 Every stage is a function of arrays and records, so a campaign of recordings can be mapped
 over a cluster unchanged. fusion may import every other package; none imports it.

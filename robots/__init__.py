@@ -12,8 +12,9 @@ winch      winch depth control on the passive-roller encoder, slip detection, ro
            grating-lattice pass planner
 arm        the BWD wire-driven arm: tendon transmission, kinematics, chapter-5 trajectories
 sim        simulated rigs (base, winch, arm) speaking the real serial protocol
-vision     camera-side methods (top-view VO, blur-filtered datasets, metrics); needs the
-           ``vision`` extra (OpenCV), so import ``robots.vision`` explicitly
+vision     camera-side methods (top-view VO, blur-filtered datasets, metrics); its names load
+           on first use and the VO / blur / calibration ones need the ``vision`` extra (OpenCV);
+           the metrics do not
 
 Byte transports come from ``acquisition.transport``; pose, depth and angle streams are
 published as ``acquisition`` records for ``fusion``.
