@@ -29,6 +29,18 @@ def need_sim(args) -> None:
                              "line: pass --sim (hardware runs use the robots Python API with a real transport)")
 
 
+def sim_command(subparsers, name: str, help: str, action: str, action_help: str, config: str,
+                out_help: str, action_out_help: str | None = None):
+    """``rhinous NAME ACTION`` with the --sim / --config / --out options on both levels; returns
+    the ACTION parser (for its own arguments and ``set_defaults(func=run)``)."""
+    p = subparsers.add_parser(name, help=help)
+    sim_options(p, config, out_help, False)
+    sub = p.add_subparsers(dest="action", metavar="ACTION", required=True)
+    leaf = sub.add_parser(action, help=action_help)
+    sim_options(leaf, config, action_out_help or out_help, True)
+    return leaf
+
+
 def sim_options(parser, config_default, out_help, leaf: bool) -> None:
     """--sim, --config, --out on the command and again on its action (so they may come last)."""
     kw = {"default": argparse.SUPPRESS} if leaf else {}

@@ -12,7 +12,7 @@ import numpy as np
 
 from ultrasound.errors import ParameterError
 
-from ._robots import need_sim, sim_options, write_summary
+from ._robots import need_sim, sim_command, write_summary
 
 __all__ = ["register", "run", "run_arm"]
 
@@ -69,11 +69,9 @@ def run(args) -> int:
 
 def register(subparsers) -> None:
     """Add ``rhinous arm`` to the command line."""
-    a = subparsers.add_parser("arm", help="BWD arm: chapter-5 dataset trajectory on the emulated motors")
-    sim_options(a, "bwd-arm", "folder for summary.json and trajectory.npz", False)
-    asub = a.add_subparsers(dest="action", metavar="ACTION", required=True)
-    t = asub.add_parser("trajectory", help="overlapping J3 rotations joined by rapid transitions")
-    sim_options(t, "bwd-arm", "folder for summary.json, trajectory.npz and labels.csv", True)
+    t = sim_command(subparsers, "arm", "BWD arm: chapter-5 dataset trajectory on the emulated motors", "trajectory",
+                    "overlapping J3 rotations joined by rapid transitions", "bwd-arm",
+                    "folder for summary.json and trajectory.npz", "folder for summary.json, trajectory.npz and labels.csv")
     t.add_argument("--rotation-speed", type=float, default=10.0, help="deg/s of the recorded rotations")
     t.add_argument("--rate", type=float, default=20.0, help="sample rate, Hz")
     t.set_defaults(func=run)

@@ -28,7 +28,7 @@ import numpy as np
 
 from ultrasound.errors import ConfigError
 
-from ._robots import need_sim, sim_options, write_summary
+from ._robots import need_sim, sim_command, write_summary
 
 __all__ = ["register", "run", "run_drive", "load_drive_script"]
 
@@ -122,10 +122,7 @@ def run(args) -> int:
 
 def register(subparsers) -> None:
     """Add ``rhinous robot`` to the command line."""
-    p = subparsers.add_parser("robot", help="RhinoUS-II base: scripted drive with wheel odometry")
-    sim_options(p, "rhinous2-base", "folder for summary.json", False)
-    sub = p.add_subparsers(dest="action", metavar="ACTION", required=True)
-    d = sub.add_parser("drive", help="run a drive script (TOML [[step]] v, omega, duration)")
-    sim_options(d, "rhinous2-base", "folder for summary.json", True)
+    d = sim_command(subparsers, "robot", "RhinoUS-II base: scripted drive with wheel odometry", "drive",
+                    "run a drive script (TOML [[step]] v, omega, duration)", "rhinous2-base", "folder for summary.json")
     d.add_argument("script", help="drive script TOML")
     d.set_defaults(func=run)

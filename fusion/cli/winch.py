@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import math
 
-from ._robots import need_sim, sim_options, write_summary
+from ._robots import need_sim, sim_command, write_summary
 
 __all__ = ["register", "run", "run_winch"]
 
@@ -54,11 +54,8 @@ def run(args) -> int:
 
 def register(subparsers) -> None:
     """Add ``rhinous winch`` to the command line."""
-    w = subparsers.add_parser("winch", help="winch + rotation unit: lattice pass and closed-loop lowering")
-    sim_options(w, "rhinous2-winch", "folder for summary.json", False)
-    wsub = w.add_subparsers(dest="action", metavar="ACTION", required=True)
-    lw = wsub.add_parser("lower", help="lower the sensor to DEPTH m below the grating")
-    sim_options(lw, "rhinous2-winch", "folder for summary.json", True)
+    lw = sim_command(subparsers, "winch", "winch + rotation unit: lattice pass and closed-loop lowering", "lower",
+                     "lower the sensor to DEPTH m below the grating", "rhinous2-winch", "folder for summary.json")
     lw.add_argument("depth", type=float, help="m below the grating, [0, 3.8]")
     lw.add_argument("--slip", type=float, default=0.25, help="simulated drum slip fraction (default 0.25)")
     lw.add_argument("--offset", type=float, nargs=2, default=(0.0, 0.0), metavar=("X", "Y"),
