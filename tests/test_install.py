@@ -29,7 +29,7 @@ IGNORE = shutil.ignore_patterns(".git", "__pycache__", "build", "dist", "*.egg-i
 COMPILE = ("import numpy as np\n"
            "from ultrasound._covariance import eig_sym3\n"
            "eig_sym3(np.eye(3) * 2.0, np.zeros(3), np.zeros((3, 3)), np.zeros((3, 3)))\n"
-           "import fusion._debris_kernels\n")
+           "import fusion.debris._kernels\n")
 
 
 def _venv(tmp_path):

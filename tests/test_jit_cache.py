@@ -14,7 +14,7 @@ from ultrasound import _jit
 
 ROOT = Path(__file__).resolve().parent.parent
 KERNEL_MODULES = ["ultrasound._covariance", "ultrasound._uvp_fused", "ultrasound.imaging._prep",
-                  "ultrasound.imaging._numba", "ultrasound.simulate._kernels", "fusion._debris_kernels"]
+                  "ultrasound.imaging._numba", "ultrasound.simulate._kernels", "fusion.debris._kernels"]
 
 
 def _dispatchers():

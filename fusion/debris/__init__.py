@@ -221,7 +221,7 @@ _NUMBA_KERNEL = None
 def _numba_kernel():
     global _NUMBA_KERNEL
     if _NUMBA_KERNEL is None:
-        from ._debris_kernels import scatter_add
+        from ._kernels import scatter_add
         _NUMBA_KERNEL = scatter_add
     return _NUMBA_KERNEL
 
