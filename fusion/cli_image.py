@@ -156,7 +156,7 @@ def debris_scene(array, *, c, depth=0.045, snr_db=30.0, backend="numba", seed=0,
 def run_scene(scene: str, out: Path, *, probe: str, plane: str, backend: str, snr_db: float,
               temperature: float, seed: int) -> dict:
     """Run one simulated scene and write ``image.png``, ``image.npz`` and ``summary.json`` in ``out``."""
-    from .figures import save_bmode_png
+    from .products.png import save_bmode_png
 
     if scene not in SCENES:
         raise ParameterError(f"scene {scene!r} unknown; choose one of {', '.join(SCENES)}")

@@ -1,27 +1,21 @@
-"""Leak-map product writers: top-view PNG, VTK vectors (.vtp) and HDF5 (internal; see fusion.leak)."""
+"""Leak-map products: top-view PNG, VTK vectors (.vtp) and the ``/leak_map`` HDF5 group."""
 
 from __future__ import annotations
 
-import os
 import textwrap
 from pathlib import Path
 
 import numpy as np
 
+from fusion.leak.fit import ellipse_2d
 from ultrasound.errors import ParameterError
 
+from .hdf5 import dataset as _ds
+from .hdf5 import h5_target
+from .png import figure, save_png
+from .vtk import pyvista, save_mesh
 
-def _atomic(path: Path, write):
-    """Write via a temporary file in the same folder and rename: never a half-written product."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}{path.suffix}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
+__all__ = ["save_leak_png", "write_gates_vtp", "write_grid_vtp", "write_leak_hdf5"]
 
 
 def save_leak_png(path, grid=None, data=None, fit=None, *, truth=None, title="Leak map (top view)",
@@ -35,14 +29,7 @@ def save_leak_png(path, grid=None, data=None, fit=None, *, truth=None, title="Le
     covariance of ``fit``, or "no outlet" in the title) and the true outlet ``truth``
     (3,) m when given. ``bounds`` ((xmin, xmax), (ymin, ymax)) in m sets the axes.
     """
-    import matplotlib
-
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
-
-    from fusion.leak import ellipse_2d
-
-    fig, ax = plt.subplots(figsize=(7.0, 5.5), dpi=110)
+    fig, ax = figure((7.0, 5.5))
     if data is not None:
         p = data.positions * 1e3
         ax.plot(p[:, 0], p[:, 1], ".", color="0.6", ms=1.5, label=f"gates ({data.n} components)")
@@ -91,17 +78,7 @@ def save_leak_png(path, grid=None, data=None, fit=None, *, truth=None, title="Le
     ax.set_title(textwrap.fill(title, 70), fontsize=9)
     ax.legend(loc="best", fontsize=7)
     fig.tight_layout()
-    try:
-        return _atomic(Path(path), lambda tmp: fig.savefig(tmp, format="png"))
-    finally:
-        plt.close(fig)
-
-
-def _pyvista():
-    import pyvista
-
-    pyvista.OFF_SCREEN = True
-    return pyvista
+    return save_png(fig, path)
 
 
 def write_gates_vtp(path, data) -> Path:
@@ -110,7 +87,7 @@ def write_gates_vtp(path, data) -> Path:
     Point arrays: ``velocity_component`` (m/s), ``direction`` (unit), ``component_vector``
     (m/s, active vectors), ``std`` (m/s), ``group``, ``gate``.
     """
-    pv = _pyvista()
+    pv = pyvista()
     if data.n == 0:
         raise ParameterError("no components to write")
     mesh = pv.PolyData(np.ascontiguousarray(data.positions, dtype=np.float64))
@@ -121,7 +98,7 @@ def write_gates_vtp(path, data) -> Path:
     mesh.point_data["gate"] = data.gate
     mesh.point_data["component_vector"] = data.values[:, None] * data.directions
     mesh.set_active_vectors("component_vector")
-    return _atomic(Path(path), lambda tmp: mesh.save(str(tmp)))
+    return save_mesh(mesh, path)
 
 
 def write_grid_vtp(path, grid) -> Path:
@@ -130,7 +107,7 @@ def write_grid_vtp(path, grid) -> Path:
     Point arrays: ``velocity`` (m/s, active vectors; unmeasured components 0),
     ``counts``, ``rank``, ``speed_std`` (m/s, sqrt of the covariance trace).
     """
-    pv = _pyvista()
+    pv = pyvista()
     m = grid.counts > 0
     if not m.any():
         raise ParameterError("the grid holds no measurements")
@@ -140,14 +117,7 @@ def write_grid_vtp(path, grid) -> Path:
     mesh.point_data["rank"] = grid.rank[m]
     mesh.point_data["speed_std"] = np.sqrt(np.maximum(np.trace(grid.covariance[m], axis1=1, axis2=2), 0.0))
     mesh.set_active_vectors("velocity")
-    return _atomic(Path(path), lambda tmp: mesh.save(str(tmp)))
-
-
-def _ds(g, name, value, unit, desc):
-    d = g.create_dataset(name, data=value)
-    d.attrs["units"] = unit
-    d.attrs["description"] = desc
-    return d
+    return save_mesh(mesh, path)
 
 
 def write_leak_hdf5(target, data=None, grid=None, fit=None, *, truth=None, group="leak_map"):
@@ -160,8 +130,6 @@ def write_leak_hdf5(target, data=None, grid=None, fit=None, *, truth=None, group
     axes_dirs, background, background_cov, truth). Every dataset has a ``units`` attribute.
     A path is written to a temporary file and renamed when complete.
     """
-    import h5py
-
     def fill(root):
         if group in root:
             del root[group]
@@ -203,9 +171,6 @@ def write_leak_hdf5(target, data=None, grid=None, fit=None, *, truth=None, group
                 _ds(o, "truth", np.asarray(truth, dtype=np.float64).reshape(3), "m", "true outlet (3,)")
         return g
 
-    if isinstance(target, (str, os.PathLike)):
-        def write(tmp):
-            with h5py.File(tmp, "w") as f:
-                fill(f)
-        return _atomic(Path(target), write)
-    return fill(target)
+    with h5_target(target, "w") as root:
+        g = fill(root)
+    return g if root is target else Path(target)
