@@ -7,13 +7,13 @@ writes ``image.png``, ``image.npz`` and ``summary.json``.
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from acquisition.files import write_json
 from ultrasound import ParameterError
 from ultrasound.array import DualPlaneArray, load_probe
 from ultrasound.medium import sound_speed_water
@@ -75,14 +75,6 @@ def point_scene(array, *, c, depth=0.025, lateral=0.001, snr_db=30.0, backend="n
             "figures": figures}
 
 
-def _crop_faces(vertices, faces, keep):
-    """Faces (and only the vertices they use) whose centroid satisfies ``keep(centroids)``."""
-    cent = vertices[faces].mean(axis=1)
-    f = faces[keep(cent)]
-    used, inverse = np.unique(f, return_inverse=True)
-    return vertices[used], inverse.reshape(f.shape)
-
-
 def debris_scene(array, *, c, depth=0.045, snr_db=30.0, backend="numba", seed=0,
                  slab=1.5e-3, half_width=14e-3) -> dict:
     """Image a rugged debris slug (the thesis's ~100 mm x 40 mm mock debris) and locate its surface.
@@ -100,6 +92,8 @@ def debris_scene(array, *, c, depth=0.045, snr_db=30.0, backend="numba", seed=0,
     from ultrasound.imaging import tfm
     from ultrasound.simulate import SurfaceScatterers, debris_slug, full_matrix, mesh_scatterers
 
+    from .debris.simulate import crop_faces
+
     lam = array.wavelength(c)
     fs = _sampling(array)
     origin, axis, normal = np.asarray(array.origin), np.asarray(array.axis), np.asarray(array.normal)
@@ -110,8 +104,8 @@ def debris_scene(array, *, c, depth=0.045, snr_db=30.0, backend="numba", seed=0,
     vertices = origin + (v[:, :1] + depth) * normal + v[:, 1:2] * axis + v[:, 2:3] * elev
     in_slab = lambda p: (np.abs((p - origin) @ elev) < slab) & (np.abs((p - origin) @ axis) < half_width)
     # crop faces with a margin (faces are a few mm), then the samples exactly
-    vertices, faces = _crop_faces(vertices, faces, lambda p: (np.abs((p - origin) @ elev) < slab + 5e-3)
-                                  & (np.abs((p - origin) @ axis) < half_width + 5e-3))
+    vertices, faces = crop_faces(vertices, faces, lambda p: (np.abs((p - origin) @ elev) < slab + 5e-3)
+                                 & (np.abs((p - origin) @ axis) < half_width + 5e-3))
     surface = mesh_scatterers(vertices, faces, spacing=lam / 2, visible_from=array.positions)
     keep = in_slab(surface.positions)
     surface = SurfaceScatterers(surface.positions[keep], surface.normals[keep], surface.areas[keep],
@@ -172,7 +166,7 @@ def run_scene(scene: str, out: Path, *, probe: str, plane: str, backend: str, sn
     save_bmode_png(out / "image.png", db, res["lateral"], res["depth"], title=title, truth=res["truth"])
     np.savez_compressed(out / "image.npz", envelope=res["image"], lateral_m=res["lateral"],
                         depth_m=res["depth"], db=db)
-    (out / "summary.json").write_text(json.dumps(f, indent=2) + "\n")
+    write_json(out / "summary.json", f)
     return f
 
 
