@@ -12,13 +12,13 @@ acceptance checks (:func:`checks`; exit code 1 if one fails). ``--quick`` runs t
 
 from __future__ import annotations
 
-import json
 import math
 import shutil
 import sys
 import time
 from pathlib import Path
 
+from acquisition.files import write_json
 from acquisition.progress import QUIET_HELP, Progress, as_progress
 from ultrasound import ParameterError
 
@@ -123,7 +123,7 @@ def run_demo(out, *, quick: bool = False, backend: str = "numba", progress=None)
                           **summ["times_s"], "total": time.perf_counter() - t_all}
     summary["checks"] = checks(summary)
     summary["all_checks_pass"] = all(c["pass"] for c in summary["checks"].values())
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_json(out / "summary.json", summary)
     return summary
 
 
@@ -148,7 +148,7 @@ def _process(args) -> int:
     print(f"rhinous process: {run}")
     s = process_run(run, out, frames=args.frames or DEFAULT_FRAMES, backend=args.backend,
                     progress=Progress(quiet=args.quiet))
-    (out / "summary.json").write_text(json.dumps(s, indent=2) + "\n")
+    write_json(out / "summary.json", s)
     _print_summary(s, out)
     return 0
 

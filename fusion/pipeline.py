@@ -696,9 +696,7 @@ def process_run(run, out, *, frames=DEFAULT_FRAMES, backend: str = "numba", prog
     fmc_poses = sensor_poses(al, [f["t_ns"] for f in fmc])
     times["poses"] = time.perf_counter() - t0
     h5 = out / "products.h5"
-    tmp_h5 = out / "products.h5.partial"
-    if tmp_h5.exists():
-        tmp_h5.unlink()
+    h5_groups = []          # writers of the groups of products.h5: one new file at the end
     truth_outlet = None if truth is None else truth["outlet"]
     if uvp:
         t0 = time.perf_counter()
@@ -719,7 +717,7 @@ def process_run(run, out, *, frames=DEFAULT_FRAMES, backend: str = "numba", prog
                 if ex["fit"] is not None:
                     summary["leak_exact_poses"] = _fit_summary(ex["fit"], truth_outlet)
             t0 = time.perf_counter()
-            _write_leak(out, tmp_h5, lk, truth_outlet)
+            _write_leak(out, h5_groups, lk, truth_outlet)
             times["leak_products"] = time.perf_counter() - t0
     if fmc:
         t0 = time.perf_counter()
@@ -736,22 +734,24 @@ def process_run(run, out, *, frames=DEFAULT_FRAMES, backend: str = "numba", prog
             summary["debris_exact_poses"] = _debris_summary(dx)
         say(f"writing the debris products into {out}")
         t0 = time.perf_counter()
-        from .debris import write_products
+        from .products.debris import write_map_hdf5, write_surface_files, write_vti
         tank = None
         if truth is not None:
             tank = _tank_bounds(rec.metadata)
-        files = write_products(out, db["map"], h5_path=tmp_h5, tank_bounds=tank,
-                               truth_points=None if tr is None else tr[0])
+        write_vti(db["map"].volume, out / "debris_volume.vti")
+        h5_groups.append(lambda f, m=db["map"]: write_map_hdf5(f, m))
+        files = write_surface_files(out, db["map"], tank_bounds=tank, truth_points=None if tr is None else tr[0])
         summary["debris"]["renderer"] = files.get("renderer")
         times["debris_products"] = time.perf_counter() - t0
-    if tmp_h5.exists():
-        import h5py
-        with h5py.File(tmp_h5, "a") as f:
+    if h5_groups:
+        from .products.hdf5 import h5_target
+        with h5_target(h5, "w") as f:
+            for write in h5_groups:
+                write(f)
             f.attrs["schema"] = "rhinous.products"
             f.attrs["schema_version"] = 1
             f.attrs["run"] = str(rec.path)
             f.attrs["summary_json"] = json.dumps(_jsonable(summary))
-        tmp_h5.replace(h5)
     summary["refused"] = refused
     summary["times_s"] = times
     return _jsonable(summary)
@@ -791,13 +791,14 @@ def _debris_summary(db):
     return s
 
 
-def _write_leak(out, h5, lk, truth_outlet):
-    from .leak import save_leak_png, write_gates_vtp, write_grid_vtp, write_leak_hdf5
+def _write_leak(out, h5_groups, lk, truth_outlet):
+    """The leak map's PNG and VTK files in ``out``; its HDF5 group's writer onto ``h5_groups``."""
+    from .products.leak import save_leak_png, write_gates_vtp, write_grid_vtp, write_leak_hdf5
     save_leak_png(out / "leak_map.png", lk["grid"], lk["data"], lk["fit"], truth=truth_outlet,
                   title="Leak map (top view): UVP components, outlet estimate with 1- and 2-sigma ellipses")
     write_gates_vtp(out / "leak_gates.vtp", lk["data"])
     write_grid_vtp(out / "leak_grid.vtp", lk["grid"])
-    write_leak_hdf5(h5, lk["data"], lk["grid"], lk["fit"], truth=truth_outlet)
+    h5_groups.append(lambda f: write_leak_hdf5(f, lk["data"], lk["grid"], lk["fit"], truth=truth_outlet))
 
 
 def _jsonable(x):

@@ -59,6 +59,7 @@ from pathlib import Path
 
 import numpy as np
 
+from acquisition.files import atomic_path, write_json
 from ultrasound.config import TomlChecker, read_toml
 from ultrasound.errors import ConfigError, ParameterError
 
@@ -714,21 +715,20 @@ def run_survey(cfg, run_dir, *, progress=None) -> SurveyResult:
     ins = np.concatenate(sv.insonified) if sv.insonified else np.zeros((0, 4))
     acq = sv.acqs
     truth_file = run_dir / "truth.npz"
-    tmp = run_dir / "truth.tmp.npz"
-    np.savez_compressed(
-        tmp, outlet=cfg.outlet, q=np.float64(cfg.q), background=np.asarray(cfg.background),
-        debris_vertices=mesh[0], debris_faces=mesh[1], insonified=ins[:, :3], insonified_acq=ins[:, 3].astype(int),
-        acq_index=np.array([a["acq"] for a in acq], int),
-        acq_base=np.array([a["base"] for a in acq]).reshape(-1, 3),
-        acq_cable=np.array([a["cable"] for a in acq]), acq_yaw=np.array([a["yaw"] for a in acq]),
-        track_t_host_ns=sv.truth_track["t_host_ns"], track_base=sv.truth_track["base"],
-        track_cable=sv.truth_track["cable"], track_yaw=sv.truth_track["yaw"])
-    tmp.replace(truth_file)
-    (run_dir / "truth.json").write_text(json.dumps({
+    with atomic_path(truth_file) as tmp:
+        np.savez_compressed(
+            tmp, outlet=cfg.outlet, q=np.float64(cfg.q), background=np.asarray(cfg.background),
+            debris_vertices=mesh[0], debris_faces=mesh[1], insonified=ins[:, :3], insonified_acq=ins[:, 3].astype(int),
+            acq_index=np.array([a["acq"] for a in acq], int),
+            acq_base=np.array([a["base"] for a in acq]).reshape(-1, 3),
+            acq_cable=np.array([a["cable"] for a in acq]), acq_yaw=np.array([a["yaw"] for a in acq]),
+            track_t_host_ns=sv.truth_track["t_host_ns"], track_base=sv.truth_track["base"],
+            track_cable=sv.truth_track["cable"], track_yaw=sv.truth_track["yaw"])
+    write_json(run_dir / "truth.json", {
         "survey": cfg.to_dict(), "outlet_m": cfg.outlet.tolist(), "q_m3_s": cfg.q,
         "background_m_s": list(cfg.background), "acquisitions": acq,
         "device_clock": {"offset_s": cfg.errors["device_clock_offset"], "drift": cfg.errors["device_clock_drift"]},
-        "units": "m, s, rad; poses (x, y, theta) in the world (grating) frame"}, indent=1) + "\n")
+        "units": "m, s, rad; poses (x, y, theta) in the world (grating) frame"}, indent=1)
     sv.t_sim["truth"] = time.perf_counter() - t0
     return SurveyResult(run_dir, report.out, truth_file, sv.n_uvp, sv.n_fmc, report.records, dict(sv.t_sim),
                         sv.clipped_records)

@@ -16,7 +16,7 @@ from scipy import optimize, stats
 from ultrasound._validate import finite_array, in_range, points, positive
 from ultrasound.errors import GeometryError, ParameterError, ShapeError
 
-from .model import LeakData, SharedErrors, _model_k, leak_data, shared_errors
+from .model import LeakData, SharedErrors, _model_k
 
 __all__ = ["flow_line_intersection", "SinkFit", "fit_sink", "ellipse_2d"]
 

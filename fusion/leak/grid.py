@@ -10,7 +10,7 @@ import numpy as np
 from ultrasound._validate import finite_array
 from ultrasound.errors import ParameterError, ShapeError
 
-from .model import LeakData, leak_data
+from .model import LeakData, leak_data  # noqa: F401 - leak_data: grid_flow's docstring example
 
 __all__ = ["FlowGrid", "grid_flow"]
 

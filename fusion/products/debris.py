@@ -17,7 +17,7 @@ from .hdf5 import dataset, h5_target
 from .png import pyplot, save_png
 from .vtk import pyvista, save_mesh
 
-__all__ = ["write_products", "write_vti", "write_vtp", "write_hdf5", "render_png"]
+__all__ = ["write_products", "write_map_hdf5", "write_surface_files", "write_vti", "write_vtp", "write_hdf5", "render_png"]
 
 
 def write_products(out, result, *, h5_path=None, tank_bounds=None, truth_points=None,
@@ -32,13 +32,31 @@ def write_products(out, result, *, h5_path=None, tank_bounds=None, truth_points=
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     files = {"volume_vti": str(write_vti(result.volume, out / "debris_volume.vti"))}
-    written = write_hdf5(out / "products.h5" if h5_path is None else h5_path, result.volume, result.surface if result.surface.n_points else None, scores=result.scores)
+    written = write_map_hdf5(out / "products.h5" if h5_path is None else h5_path, result)
     files["hdf5"] = str(written) if isinstance(written, Path) else written.file.filename
-    if result.surface.n_points:
-        files["surface_vtp"] = str(write_vtp(result.surface, out / "debris_surface.vtp"))
-        files["renderer"] = render_png(out / "debris_surface.png", result.surface, tank_bounds=tank_bounds,
-                                       truth=truth_points, sensors=sensors, title=title)
-        files["surface_png"] = str(out / "debris_surface.png")
+    files.update(write_surface_files(out, result, tank_bounds=tank_bounds, truth_points=truth_points,
+                                     sensors=sensors, title=title))
+    return files
+
+
+def write_map_hdf5(target, result, *, mode: str = "a"):
+    """:func:`write_hdf5` of a :class:`fusion.debris.DebrisMap` (volume, surface if not
+    empty, scores) into ``target`` (a path or an open h5py group)."""
+    return write_hdf5(target, result.volume, result.surface if result.surface.n_points else None,
+                      scores=result.scores, mode=mode)
+
+
+def write_surface_files(out, result, *, tank_bounds=None, truth_points=None, sensors=None,
+                        title: str = "debris surface") -> dict:
+    """``debris_surface.vtp`` and ``debris_surface.png`` of a :class:`fusion.debris.DebrisMap`
+    in folder ``out`` (nothing if its surface is empty); ``{name: path}`` and the renderer."""
+    out = Path(out)
+    if not result.surface.n_points:
+        return {}
+    files = {"surface_vtp": str(write_vtp(result.surface, out / "debris_surface.vtp"))}
+    files["renderer"] = render_png(out / "debris_surface.png", result.surface, tank_bounds=tank_bounds,
+                                   truth=truth_points, sensors=sensors, title=title)
+    files["surface_png"] = str(out / "debris_surface.png")
     return files
 
 
