@@ -28,6 +28,7 @@ from ultrasound._validate import positive
 from ultrasound.errors import ParameterError, ShapeError
 
 from .errors import RecordingError, TransportTimeout
+from .files import write_text
 from .journal import StreamJournal, encode_gap_frame, encode_record_frame, fsync_dir
 from .records import Record, check_stream_name, now_ns
 from .runfile import RUN_FILE_NAME, RunReport, write_run
@@ -111,12 +112,7 @@ class Recorder:
             raw = json.dumps(run_json, indent=1, allow_nan=False)
         except (TypeError, ValueError) as exc:
             raise RecordingError(f"run metadata is not JSON-serialisable: {exc}") from None
-        tmp = self.run_dir / "run.json.tmp"
-        with open(tmp, "w") as fh:
-            fh.write(raw)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, self.run_dir / "run.json")
+        write_text(self.run_dir / "run.json", raw)
         jdir.mkdir()
         fsync_dir(self.run_dir)
         self._jdir = jdir

@@ -2,7 +2,7 @@
 
 :func:`write_run` converts a run directory's journals into one HDF5 file (it is both
 the recorder's finalisation and the crash recovery: the journals are the truth, the
-HDF5 file a product). It writes to ``<out>.partial`` and renames, so a reader never
+HDF5 file a product). It writes to a temporary name and renames (atomic_path), so a reader never
 sees a half-written file. :func:`open_run` opens a run file lazily, checks the schema
 and version, and turns HDF5 read failures (bad Fletcher-32 chunk checksum, truncated
 file) into :class:`~acquisition.errors.FormatError` naming the dataset. The layout is
@@ -22,7 +22,8 @@ import numpy as np
 from ultrasound import __version__
 
 from .errors import FormatError
-from .journal import KIND_GAP, KIND_RECORD, fsync_dir, scan_segment, segment_paths
+from .files import atomic_path
+from .journal import KIND_GAP, KIND_RECORD, scan_segment, segment_paths
 from .records import Record
 
 __all__ = ["SCHEMA", "SCHEMA_VERSION", "GAP_DTYPE", "RUN_FILE_NAME", "StreamReport",
@@ -176,7 +177,7 @@ def write_run(run_dir: os.PathLike, out: os.PathLike | None = None) -> RunReport
         A run directory written by :class:`~acquisition.recorder.Recorder` (it holds
         ``run.json`` and ``journal/<stream>/seg-*.rjl``).
     out : path, optional
-        Output file; default ``run_dir/run.h5``. Written as ``<out>.partial`` first and
+        Output file; default ``run_dir/run.h5``. Written to a temporary name first and
         renamed, so an existing file is only replaced by a complete one.
 
     Returns
@@ -202,9 +203,8 @@ def write_run(run_dir: os.PathLike, out: os.PathLike | None = None) -> RunReport
             run_meta = json.loads(rj.read_text())
         except ValueError as exc:
             raise FormatError(f"{rj} is not valid JSON: {exc}") from None
-    tmp = out.with_name(out.name + ".partial")
     reports: dict[str, StreamReport] = {}
-    with h5py.File(tmp, "w") as f:
+    with atomic_path(out) as tmp, h5py.File(tmp, "w") as f:
         f.attrs["schema"] = SCHEMA
         f.attrs["schema_version"] = SCHEMA_VERSION
         f.attrs["rhinous_version"] = __version__
@@ -273,10 +273,6 @@ def write_run(run_dir: os.PathLike, out: os.PathLike | None = None) -> RunReport
             gds = g.create_dataset("gaps", data=gt, maxshape=(None,), chunks=(256,), fletcher32=True)
             gds.attrs["units"] = "t_*: ns host monotonic; seq_*: -1 when unknown"
             rep.gaps = len(gt)
-    with open(tmp, "rb+") as fh:
-        os.fsync(fh.fileno())
-    os.replace(tmp, out)
-    fsync_dir(out.parent)
     return RunReport(out, reports)
 
 

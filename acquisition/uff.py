@@ -18,8 +18,8 @@ Mapping (UFF uses z as the axial direction):
 * the exact delay laws (s), the coordinate mapping and the run metadata are in the
   ``info`` string as JSON.
 
-UFF's writer does not roll back on error, so the file is written as ``<out>.partial``
-and renamed when complete.
+UFF's writer does not roll back on error, so the file is written to a temporary name
+(:func:`acquisition.files.atomic_path`) and renamed when complete.
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ import numpy as np
 from ultrasound.errors import MissingExtraError
 
 from .errors import FormatError
+from .files import atomic_path
 from .runfile import RUN_FILE_NAME, open_run
 
 __all__ = ["export_uff"]
@@ -147,14 +148,6 @@ def export_uff(run_path: os.PathLike, out: os.PathLike | None = None, *, stream:
                                              phase=0.0, waveform=np.zeros(0)),
                            name=f"rhinous {stream}", info=json.dumps(info), author="rhinous",
                            version="rhinous UFF export 1")
-    tmp = out.with_name(out.name + ".partial")
-    if tmp.exists():
-        tmp.unlink()
-    try:
+    with atomic_path(out) as tmp:
         ch.write(str(tmp), "channel_data", ignore_missing_compulsory_fields=True)
-    except BaseException:
-        if tmp.exists():
-            tmp.unlink()
-        raise
-    os.replace(tmp, out)
     return {"out": str(out), "waves": n_waves, "frames": n_frames, "dropped_records": n_rec - n_frames * n_waves}

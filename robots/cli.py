@@ -20,13 +20,13 @@ Drive script (TOML) for ``rhinous robot --sim drive SCRIPT.toml``::
 
 from __future__ import annotations
 
-import json
 import math
 import tomllib
 from pathlib import Path
 
 import numpy as np
 
+from acquisition.files import write_json
 from ultrasound.errors import ConfigError, ParameterError
 
 __all__ = ["register", "run_drive", "run_winch", "run_arm", "load_drive_script"]
@@ -38,9 +38,7 @@ def _write_summary(out, summary: dict) -> None:
     d = Path(out)
     try:
         d.mkdir(parents=True, exist_ok=True)
-        tmp = d / "summary.json.tmp"
-        tmp.write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
-        tmp.replace(d / "summary.json")          # never a half-written summary
+        write_json(d / "summary.json", summary, sort_keys=True)          # never a half-written summary
     except OSError as exc:
         raise ParameterError(f"--out {out!r}: cannot write summary.json: {exc}") from None
 

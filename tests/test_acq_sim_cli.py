@@ -359,4 +359,4 @@ def test_uff_export_reads_back_with_pyuff(tmp_path, small_scene, capsys):
     assert ch.sequence[1].source.elevation == pytest.approx(0.1)          # lower sub-array steered
     np.testing.assert_array_equal(ch.sequence[1].apodization.apodization_vector, np.r_[np.zeros(7), np.ones(7)])
     assert json.loads(ch.info)["coordinates"].startswith("UFF (x, y, z)")
-    assert not (tmp_path / "x.uff.partial").exists()
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".x.") or p.name.endswith(".partial")]  # no temporary left

@@ -21,6 +21,7 @@ from pathlib import Path
 from ._cv import cv2
 import numpy as np
 
+from acquisition.files import atomic_path, write_text
 from ultrasound.errors import ConfigError, DataError, ParameterError, ShapeError
 from ultrasound._validate import in_range, positive
 
@@ -213,16 +214,16 @@ def create_dataset(frames_dir, labels, out_dir, *, fps: float = 10.0, threshold:
     out = Path(out_dir)
     img_dir = out / "images"
     img_dir.mkdir(parents=True, exist_ok=True)
-    tmp_sel = out / "selection.csv.part"
-    with tmp_sel.open("w", newline="") as fh:
-        wr = csv.writer(fh)
-        wr.writerow(["name", "time_s", "kept", "reason", "motion", "blur_degree"])
-        for d in decisions:
-            wr.writerow([files[d.index].name, f"{d.time:.6f}", int(d.kept), d.reason, d.motion,
-                         "" if np.isnan(d.blur) else f"{d.blur:.4f}"])
-    kept = [files[d.index] for d in decisions if d.kept]
-    for f in kept:
-        shutil.copy2(f, img_dir / f.name)
-    (out / "image_list.txt").write_text("".join(f.name + "\n" for f in kept))
-    tmp_sel.replace(out / "selection.csv")
+    # selection.csv appears last (renamed into place when the images and the list are written)
+    with atomic_path(out / "selection.csv") as tmp_sel:
+        with tmp_sel.open("w", newline="") as fh:
+            wr = csv.writer(fh)
+            wr.writerow(["name", "time_s", "kept", "reason", "motion", "blur_degree"])
+            for d in decisions:
+                wr.writerow([files[d.index].name, f"{d.time:.6f}", int(d.kept), d.reason, d.motion,
+                             "" if np.isnan(d.blur) else f"{d.blur:.4f}"])
+        kept = [files[d.index] for d in decisions if d.kept]
+        for f in kept:
+            shutil.copy2(f, img_dir / f.name)
+        write_text(out / "image_list.txt", "".join(f.name + "\n" for f in kept))
     return decisions
