@@ -1,5 +1,9 @@
 """Processing of a survey recording: read the run file, align the streams, UVP + TFM, fusion products.
 
+(Over 600 lines: it holds every stage of ``rhinous process`` in order; the split into stage
+modules waits for the device-contract and uvp-settings branches, which edit these stages now.
+Its products are written by :mod:`fusion.products`.)
+
 Stages, each a function of arrays and records (the run file is read once, by
 :func:`read_recording`):
 

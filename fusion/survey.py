@@ -1,5 +1,8 @@
 """The simulated tank survey behind ``rhinous demo``: scene, robot drive, winch, acquisition, recording.
 
+(Over 600 lines: the survey configuration, its checks and the simulated drive belong
+together; not split in the products change, which only moved its truth-file writers.)
+
 :func:`run_survey` plays a survey configured in TOML (``fusion/configs/demo/survey.toml``;
 :func:`load_survey`) on the project's simulated robots and writes a real recording with
 :class:`acquisition.Recorder`, plus the ground truth beside it:

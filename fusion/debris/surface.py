@@ -7,10 +7,10 @@ import math
 
 import numpy as np
 
-from ultrasound.errors import DataError, ParameterError, ShapeError
-from ultrasound._validate import finite_array, in_range, positive
+from ultrasound.errors import DataError, ParameterError
+from ultrasound._validate import in_range, positive
 
-from .volume import DebrisVolume, VoxelGrid, compound  # noqa: F401 - VoxelGrid, compound: docstring examples
+from .volume import DebrisVolume, VoxelGrid, compound, image_points  # noqa: F401 - VoxelGrid, compound: docstring examples
 
 __all__ = ["surface_level", "image_data", "isosurface", "first_echo_points"]
 
@@ -137,12 +137,7 @@ def first_echo_points(envelope, positions, *, threshold_db: float = -20.0, refer
     >>> first_echo_points(env, pos)[0].tolist()
     [[4.0, 0.0, 0.0]]
     """
-    env = finite_array("envelope", envelope, dtype=np.float64)
-    if env.ndim != 2:
-        raise ShapeError(f"envelope must be a 2-D image (n_depth, n_lateral), got shape {env.shape}")
-    pos = np.asarray(positions, dtype=np.float64)
-    if pos.shape != env.shape + (3,):
-        raise ShapeError(f"positions must have shape {env.shape + (3,)}, got {pos.shape}")
+    env, pos = image_points(envelope, positions)
     if axis not in (0, 1):
         raise ParameterError(f"axis = {axis!r} must be 0 or 1")
     thr_db = in_range("threshold_db", threshold_db, -120.0, 0.0, "dB")

@@ -11,11 +11,23 @@ import numpy as np
 from ultrasound.errors import DataError, GeometryError, ParameterError, ShapeError
 from ultrasound._validate import finite_array, in_range, points, positive
 
-__all__ = ["MAX_VOXELS", "VoxelGrid", "DebrisVolume", "compound", "merge", "fill_holes", "image_weight",
+__all__ = ["image_points", "MAX_VOXELS", "VoxelGrid", "DebrisVolume", "compound", "merge", "fill_holes", "image_weight",
            "grating_ghost_mask"]
 
 MAX_VOXELS = 200_000_000
 
+
+
+def image_points(envelope, positions, name: str = "positions", hint: str = ""):
+    """A finite 2-D image (n_depth, n_lateral) and the (n_depth, n_lateral, 3) world positions
+    of its pixels as float arrays; :class:`ShapeError` naming ``name`` otherwise."""
+    env = finite_array("envelope", envelope, dtype=np.float64)
+    if env.ndim != 2:
+        raise ShapeError(f"envelope must be a 2-D image (n_depth, n_lateral), got shape {env.shape}")
+    pos = np.asarray(positions, dtype=np.float64)
+    if pos.shape != env.shape + (3,):
+        raise ShapeError(f"{name} must have shape {env.shape + (3,)}{hint}, got {pos.shape}")
+    return env, pos
 
 # --------------------------------------------------------------------------------------------
 # grid and volume
@@ -436,12 +448,7 @@ def grating_ghost_mask(envelope, array, grid, *, c: float, ratio: float = 0.7, o
     """
     from scipy import ndimage
 
-    env = finite_array("envelope", envelope, dtype=np.float64)
-    if env.ndim != 2:
-        raise ShapeError(f"envelope must be a 2-D image (n_depth, n_lateral), got shape {env.shape}")
-    g = np.asarray(grid, dtype=np.float64)
-    if g.shape != env.shape + (3,):
-        raise ShapeError(f"grid must have shape {env.shape + (3,)} (the image's shape + (3,)), got {g.shape}")
+    env, g = image_points(envelope, grid, "grid", " (the image's shape + (3,))")
     cc = positive("c", c, "m/s")
     rat = in_range("ratio", ratio, 1e-6, 1.0)
     bw = array.bandwidth if bandwidth is None else in_range("bandwidth", bandwidth, 0.0, 2.0)
