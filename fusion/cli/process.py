@@ -7,9 +7,9 @@ Reads ``RUN`` (``run.h5`` or its run directory) through :mod:`acquisition.runfil
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
+from acquisition.files import write_json
 from acquisition.progress import QUIET_HELP, Progress
 from ultrasound import ParameterError
 
@@ -26,7 +26,7 @@ def run(args) -> int:
     print(f"rhinous process: {run}")
     s = process_run(run, out, frames=args.frames or DEFAULT_FRAMES, backend=args.backend,
                     progress=Progress(quiet=args.quiet))
-    (out / "summary.json").write_text(json.dumps(s, indent=2) + "\n")
+    write_json(out / "summary.json", s)
     print_summary(s, out)
     return 0
 

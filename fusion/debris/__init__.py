@@ -1,0 +1,70 @@
+"""The debris map: aperture-synthesis images compounded into a world voxel grid, and its surface.
+
+Every function works on arrays (images, their pixels' world positions, weights, point clouds);
+none touches files: the writers live in :mod:`fusion.products.debris`. See ``docs/debris_map.md`` for the
+method, the definitions (known voxel, surface level, insonified truth) and measured figures.
+
+Pipeline
+--------
+1. ``compound(images, positions, weights, grid=VoxelGrid.around(...))``: pixel-nearest-voxel
+   (PNN) bin filling; per voxel the weighted mean, the maximum, the weight sum and the count.
+   Weights per image from :func:`image_weight` (SNR and position covariance).
+2. ``fill_holes(volume)``: normalised Gaussian convolution of unknown voxels where the share of
+   known voxels in the neighbourhood is at least ``min_known_ratio``.
+3. ``isosurface(volume)`` (pyvista ``contour``) at :func:`surface_level` (a fraction of a robust
+   maximum), and/or :func:`first_echo_points` (per-beam first echo peak picking).
+4. ``insonified_truth(...)`` and ``score_surface(...)``: accuracy and completeness (thesis
+   Eqs. 5.2, 5.3) at 20 mm and 5 mm, completeness against the insonified part of the truth.
+5. Writers (:mod:`fusion.products.debris`): :func:`write_vti`, :func:`write_vtp`,
+   :func:`write_hdf5`, :func:`render_png`, all of them :func:`write_products`; their names
+   are still importable from here, resolved on first use (this package never imports the
+   products package, which imports it).
+
+Modules
+-------
+volume    :class:`VoxelGrid`, :class:`DebrisVolume`, :func:`compound`, :func:`merge`,
+          :func:`fill_holes`, :func:`image_weight`, :func:`grating_ghost_mask`
+surface   :func:`surface_level`, :func:`isosurface`, :func:`first_echo_points`, :func:`image_data`
+score     :class:`View`, :func:`yaw_pose`, :func:`truth_samples`, :func:`insonified_truth`,
+          :func:`score_surface`
+mapping   :func:`debris_map` (all of the above in one call), :class:`DebrisMap`
+simulate  :func:`simulate_view` (tests, demo), :func:`crop_faces`
+_kernels  the numba scatter-add of :func:`compound`
+
+Example
+-------
+>>> import numpy as np
+>>> img = np.zeros((4, 5)); img[2, :] = 1.0
+>>> pix = np.stack(np.meshgrid(np.arange(5) * 1e-3, [0.0], np.arange(4) * 1e-3, indexing="ij"),
+...                axis=-1)[:, 0].transpose(1, 0, 2)          # (4, 5, 3): depth along z
+>>> grid = VoxelGrid.around(pix, spacing=1e-3)
+>>> vol = compound([img], [pix], grid=grid, backend="numpy")
+>>> int(vol.count.sum()), float(vol.maximum.max())
+(20, 1.0)
+"""
+
+from __future__ import annotations
+
+from .mapping import DebrisMap, debris_map
+from .score import View, insonified_truth, score_surface, truth_samples, yaw_pose
+from .simulate import simulate_view
+from .surface import first_echo_points, isosurface, surface_level
+from .volume import (MAX_VOXELS, DebrisVolume, VoxelGrid, compound, fill_holes,  # noqa: F401 - MAX_VOXELS as before
+                     grating_ghost_mask, image_weight, merge)
+
+__all__ = ["VoxelGrid", "DebrisVolume", "DebrisMap", "View", "debris_map", "write_products", "compound", "merge", "fill_holes", "image_weight",
+           "surface_level", "isosurface", "first_echo_points", "grating_ghost_mask", "truth_samples", "insonified_truth",
+           "score_surface", "simulate_view", "write_vti", "write_vtp", "write_hdf5", "render_png",
+           "yaw_pose"]
+
+_WRITERS = ("write_products", "write_vti", "write_vtp", "write_hdf5", "render_png")
+
+
+def __getattr__(name):
+    # the writers' old home: fusion.products.debris imports this package, so they are looked up
+    # on first use instead of at import (no import circle)
+    if name in _WRITERS:
+        from fusion.products import debris
+
+        return getattr(debris, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
