@@ -27,7 +27,7 @@ PACKAGES = ("ultrasound", "acquisition", "robots", "fusion")
 IGNORE = shutil.ignore_patterns(".git", "__pycache__", "build", "dist", "*.egg-info", ".pytest_cache",
                                 ".hypothesis", "demo-output", "*.nbi", "*.nbc")
 COMPILE = ("import numpy as np\n"
-           "from ultrasound._covariance import eig_sym3\n"
+           "from ultrasound.uvp._covariance import eig_sym3\n"
            "eig_sym3(np.eye(3) * 2.0, np.zeros(3), np.zeros((3, 3)), np.zeros((3, 3)))\n"
            "import fusion._debris_kernels\n")
 

@@ -13,7 +13,7 @@ import pytest
 from ultrasound import _jit
 
 ROOT = Path(__file__).resolve().parent.parent
-KERNEL_MODULES = ["ultrasound._covariance", "ultrasound._uvp_fused", "ultrasound.imaging._prep",
+KERNEL_MODULES = ["ultrasound.uvp._covariance", "ultrasound.uvp._fused", "ultrasound.imaging._prep",
                   "ultrasound.imaging._numba", "ultrasound.simulate._kernels", "fusion._debris_kernels"]
 
 
@@ -67,7 +67,7 @@ def _run(code, env, cwd):
 
 
 COMPILE = ("import numpy as np\n"
-           "from ultrasound._covariance import eig_sym3\n"
+           "from ultrasound.uvp._covariance import eig_sym3\n"
            "eig_sym3(np.eye(3) * 2.0, np.zeros(3), np.zeros((3, 3)), np.zeros((3, 3)))\n"
            "print(eig_sym3._cache._cache_path)\n")
 

@@ -290,7 +290,7 @@ def test_fused_line_processor_other_sampling_lag_and_filter_order(warm):
 
 def test_fused_atan2_equals_libm():
     """The inlined atan2 of the fused estimator = math.atan2 to rounding, every quadrant and edge."""
-    from ultrasound._uvp_fused import atan2
+    from ultrasound.uvp._fused import atan2
     rng = np.random.default_rng(5)
     y = rng.standard_normal(3000) * 10.0 ** rng.uniform(-8, 8, 3000)
     x = rng.standard_normal(3000) * 10.0 ** rng.uniform(-8, 8, 3000)

@@ -1,5 +1,5 @@
 """Calibration of the reported velocity covariance against Monte Carlo scatter (issue 3: "report both
-honestly through the covariance"), and the njit kernels of ultrasound._covariance against numpy.
+honestly through the covariance"), and the njit kernels of ultrasound.uvp._covariance against numpy.
 
 Monte Carlo: independent particle seeds, SNR 20 dB, 64 pulses. The normalised error ``(estimate - truth) /
 reported std`` must have an RMS near 1 and about 95 % of it inside 2 sigma. Measured (docs/uvp.md,
@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from ultrasound import ParameterError
-from ultrasound import _covariance as cv
+from ultrasound.uvp import _covariance as cv
 from ultrasound.array import LinearArray, load_probe
 from ultrasound.simulate import Uniform, ensemble
 from ultrasound.uvp import MeasurementLine, calibrated_covariance, effective_rows, nyquist_velocity, process_line

@@ -25,7 +25,7 @@ to finish and the chain has a single parallel region):
    (:func:`gate_fit`) the weighted least-squares vector with covariance, conditioning and
    principal direction: the arithmetic of :func:`ultrasound.uvp.process_line` and
    :func:`ultrasound.vector.solve`, with the eigen-decomposition of the all-valid geometry
-   computed once per line and the 3 x 3 Jacobi solver of :mod:`ultrasound._covariance` for gates
+   computed once per line and the 3 x 3 Jacobi solver of :mod:`ultrasound.uvp._covariance` for gates
    with invalid channels.
 
 Floating-point flags of the demodulation and correlation loops allow contraction and
@@ -43,7 +43,7 @@ import numpy as np
 
 from ._covariance import (calibrate_finish, eig_sym3, gate_stds, prepare_difference, prepare_gate,
                           split_gate_covariance)
-from ._jit import njit
+from .._jit import njit
 
 _FM = {"contract", "reassoc", "nsz", "arcp", "afn"}
 
@@ -225,7 +225,7 @@ def line(rf, bounds, k_lo, k_hi, k0, m_n, step, l_n, ri, rv, ii, iv, qt, lag, ph
     # gates of receiver i use (window k starts at RF sample step * k, l_n samples long); k0 (I, G) the first
     # grid point of each gate; ri, rv / ii, iv (taps, offsets and float32 values) of Re W / Im W; qt (P, N)
     # float32 orthonormal wall-filter basis (P may be 0); ph_r + 1j ph_i = exp(-2j pi f0 step / fs).
-    # calib: recalibrate the covariances into cov_cal (ultrasound._covariance: the split-gate estimate per
+    # calib: recalibrate the covariances into cov_cal (ultrasound.uvp._covariance: the split-gate estimate per
     # gate in the first parallel pass, the line passes in two more), axial_std / princ_std following them;
     # split ... have_diff its work arrays
     n_bl = bounds.shape[0] - 1

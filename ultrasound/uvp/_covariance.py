@@ -28,7 +28,7 @@ lower bound under its own assumption. The point estimate is not changed.
 
 Everything here is compiled with ``njit(cache=True)`` on scalars and small arrays, with no
 ``numpy.linalg`` (a 3 x 3 Jacobi eigen-solver instead), so the fused real-time kernel
-(:mod:`ultrasound._uvp_fused`) can call the same functions as the numpy reference chain
+(:mod:`ultrasound.uvp._fused`) can call the same functions as the numpy reference chain
 (:func:`ultrasound.uvp.process_line`):
 
 * per gate, once its ``cov`` is known: :func:`split_gate_covariance` (no allocation);
@@ -43,7 +43,7 @@ import math
 import numba as nb
 import numpy as np
 
-from ._jit import njit
+from .._jit import njit
 
 __all__ = ["split_gate_covariance", "calibrate_line", "calibrate_prepare", "prepare_gate", "prepare_difference",
            "calibrate_finish", "line_work", "gate_stds", "line_stds", "eig_sym3"]

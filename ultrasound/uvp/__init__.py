@@ -17,7 +17,7 @@ both sub-arrays, which makes the vector fit 3-D)::
       -> validity (coherence |R(k)| / R(0) >= min_coherence) per channel
       -> weighted least-squares vector per gate (:func:`ultrasound.vector.reconstruct`), its
          covariance recalibrated against the scatter of half-gate fits and of neighbouring
-         gates (:func:`calibrated_covariance`, :mod:`ultrasound._covariance`)
+         gates (:func:`calibrated_covariance`, :mod:`ultrasound.uvp._covariance`)
 
 Velocities: sensor frame, m/s; ``axial`` is the along-beam component, positive away
 from the probe.
@@ -45,12 +45,12 @@ from typing import NamedTuple
 
 import numpy as np
 
-from . import clutter as _clutter
-from . import doppler as _doppler
-from ._validate import finite_array, in_range, positive
-from .array import DualPlaneArray, LinearArray, receive_subarrays
-from .errors import BackendError, ConfigError, DataError, ParameterError, ShapeError
-from .vector import design_matrix, solve, unit_vectors
+from .. import clutter as _clutter
+from .. import doppler as _doppler
+from .._validate import finite_array, in_range, positive
+from ..array import DualPlaneArray, LinearArray, receive_subarrays
+from ..errors import BackendError, ConfigError, DataError, ParameterError, ShapeError
+from ..vector import design_matrix, solve, unit_vectors
 
 __all__ = ["nyquist_velocity", "max_depth", "max_prf", "depth_velocity_product", "pulse_length",
            "MeasurementLine", "check_configuration", "gate_iq", "LineResult", "process_line",
@@ -229,7 +229,7 @@ class MeasurementLine:
 
     def transmit_law(self, c):
         """``(delays (n_el,) s, apodization (n_el,))`` of the transmit."""
-        from .steering import delay_law
+        from ..steering import delay_law
         n = self.array.n_elements
         if self.transmit_element is None:
             ap = np.ones(n) if self.apodization is None else np.asarray(self.apodization, dtype=np.float64)
@@ -348,7 +348,7 @@ def _gate_starts(line, *, c, fs, t0, n_sub):
     centre = (tg - float(t0)) * fs                            # fractional sample
     # every window starts on the grid step * k (k integer), so that all gates of a receiver share
     # one sub-sample grid (the real-time kernel demodulates each grid point once, see
-    # ultrasound._uvp_fused); the gate's sub-samples are the n_sub grid points centred on it
+    # ultrasound.uvp._fused); the gate's sub-samples are the n_sub grid points centred on it
     # (within half a carrier period of the exact centre)
     k0 = np.round((centre - length / 2.0) / step - (n_sub - 1) / 2.0).astype(np.int64)
     start = step * (k0[..., None] + np.arange(n_sub))
@@ -386,7 +386,7 @@ def _numba_kernels():
         import numba as nb
     except ImportError as exc:  # pragma: no cover - numba is a dependency
         raise BackendError(f"backend 'numba' needs numba: {exc}") from None
-    from ._jit import njit
+    from .._jit import njit
 
     @njit(parallel=True, cache=True, fastmath=True)
     def gate_iq_k(rf, start, length, cos_t, sin_t, win, out):
@@ -693,7 +693,7 @@ def _estimate_var(rho, n_pairs, prf, lag):
 def calibrated_covariance(velocity, covariance, valid, rows, var, channel_valid, split=None, *, half=2):
     """Recalibrate the stated covariances of one line's vectors (the numpy reference of the fused kernel).
 
-    See :mod:`ultrasound._covariance`: per gate, the covariance of the fits of the two halves
+    See :mod:`ultrasound.uvp._covariance`: per gate, the covariance of the fits of the two halves
     of its sub-samples (``split``) and the second differences of neighbouring gates' vectors,
     each pooled over ``+-half`` gates relative to the stated covariance.
 
@@ -799,7 +799,7 @@ def process_line(rf, line: MeasurementLine, *, prf=None, c, fs, t0=0.0, pulse_ti
         ``"calibrated"`` (default): that covariance recalibrated per gate against the scatter
         of the fits of the two halves of each gate and of the second differences of the
         vectors of neighbouring gates, pooled over +-2 gates
-        (:mod:`ultrasound._covariance`); ``axial_std`` and ``principal_std`` follow it. The
+        (:mod:`ultrasound.uvp._covariance`); ``axial_std`` and ``principal_std`` follow it. The
         velocities are the same either way.
     check : bool
         Run :func:`check_configuration` first.
@@ -1005,7 +1005,7 @@ class LineProcessor:
     window times the carrier, as :func:`gate_iq`, with the carrier phase of each window's
     start factored out), the regression wall-filter basis and the vector-fit sensitivities
     (:func:`effective_rows`). Calling it on an RF ensemble runs one fused, parallel numba
-    kernel (see :mod:`ultrasound._uvp_fused`), one task per gate block: gated demodulation
+    kernel (see :mod:`ultrasound.uvp._fused`), one task per gate block: gated demodulation
     straight from the acquisition dtype (int16 or float32) over the samples the block's
     gates cover only, wall filter and correlations, then estimator, validity and the
     weighted least-squares vector of each of the block's gates. The result equals
@@ -1028,7 +1028,7 @@ class LineProcessor:
     lag, min_coherence, max_condition, geometry, rows, covariance
         As in :func:`process_line` (``covariance="calibrated"``, the default, recalibrates
         each gate's covariance against the scatter of its half-gate fits and of its
-        neighbours, :mod:`ultrasound._covariance`; ``"model"`` reports ``(A^T W A)^+``).
+        neighbours, :mod:`ultrasound.uvp._covariance`; ``"model"`` reports ``(A^T W A)^+``).
     backend : {"numba", "numpy"}
 
     Examples
@@ -1108,7 +1108,7 @@ class LineProcessor:
         G_, I_, M_ = start.shape
         step = length // 2                                # _gate_starts' grid: windows start at step * k
         self._step = step
-        # demodulation table W[s] = w[s] exp(-2j pi f0 s / fs) (see ultrasound._uvp_fused); taps zero to
+        # demodulation table W[s] = w[s] exp(-2j pi f0 s / fs) (see ultrasound.uvp._fused); taps zero to
         # rounding (half of them for fs = 4 f0) are dropped
         w_c = win.astype(np.float64) * np.exp(-2j * np.pi * f0 * np.arange(length) / self.fs)
         tol = 1e-6 * float(np.abs(w_c).max())
@@ -1230,5 +1230,5 @@ class LineProcessor:
 
 
 def _fused_kernels():
-    from ._uvp_fused import kernels
+    from ._fused import kernels
     return kernels()
