@@ -42,7 +42,7 @@ from acquisition.progress import QUIET_HELP, Progress
 from ultrasound.array import load_probe
 from ultrasound.simulate import ensemble
 from ultrasound.simulate.flow import Uniform
-from ultrasound.uvp import LineProcessor, MeasurementLine, effective_rows, max_depth, process_line
+from ultrasound.uvp import LineProcessor, MeasurementLine, UVPSettings, effective_rows, max_depth, process_line
 
 C, FS, PRF, N_PULSES, N_GATES = 1480.0, 16e6, 4e3, 64, 256
 
@@ -80,16 +80,17 @@ def main(argv=None):
     t = time.perf_counter()
     rows = effective_rows(line, C, return_centroids=True)
     t_rows = time.perf_counter() - t
-    kw = dict(prf=PRF, c=C, fs=FS, clutter="regression", clutter_order=2, estimator="loupas")
+    settings = UVPSettings(prf=PRF, c=C, fs=FS, clutter="regression", clutter_order=2, estimator="loupas")
     t = time.perf_counter()
-    fused = LineProcessor(line, n_samples=n_samples, n_pulses=N_PULSES, rows=rows, **kw)
+    fused = LineProcessor(line, settings, n_samples=n_samples, n_pulses=N_PULSES, rows=rows)
     t_setup = time.perf_counter() - t
-    ref = LineProcessor(line, n_samples=n_samples, n_pulses=N_PULSES, rows=rows, backend="numpy", **kw)
-    model = LineProcessor(line, n_samples=n_samples, n_pulses=N_PULSES, rows=rows, covariance="model", **kw)
+    ref = LineProcessor(line, settings.replace(backend="numpy"), n_samples=n_samples, n_pulses=N_PULSES, rows=rows)
+    model = LineProcessor(line, settings.replace(covariance="model"), n_samples=n_samples, n_pulses=N_PULSES,
+                          rows=rows)
     model(rf16)
     a, b = fused(rf16), ref(rf16)                                   # JIT warm-up / cache load + agreement
     fused(rf32)
-    process_line(rf32, line, backend="numba", rows=rows, **kw)
+    process_line(rf32, line, settings, rows=rows)
     agree = {
         "f_doppler_max_abs_hz": float(np.max(np.abs(a.f_doppler - b.f_doppler))),
         "velocity_max_abs_m_s": float(np.max(np.abs(a.velocity - b.velocity))),
@@ -105,7 +106,7 @@ def main(argv=None):
     numba.set_num_threads(1)
     best_f1, med_f1 = timed(lambda: fused(rf16), args.repeat, prog, "fused int16, 1 thread")
     numba.set_num_threads(n_threads)
-    best_pl, med_pl = timed(lambda: process_line(rf32, line, backend="numba", rows=rows, **kw),
+    best_pl, med_pl = timed(lambda: process_line(rf32, line, settings, rows=rows),
                             max(5, args.repeat // 20), prog, "process_line numba")
     best_np, med_np = timed(lambda: ref(rf16), max(3, args.repeat // 40), prog, "numpy reference")
     load1 = os.getloadavg()

@@ -24,7 +24,7 @@ from acquisition.progress import QUIET_HELP, Progress
 from ultrasound.array import LinearArray, load_probe
 from ultrasound.simulate import SolidBodyRotation, Uniform, ensemble
 from ultrasound.simulate.flow import FlowField
-from ultrasound.uvp import MeasurementLine, effective_rows, nyquist_velocity, process_line
+from ultrasound.uvp import MeasurementLine, UVPSettings, effective_rows, nyquist_velocity, process_line
 from ultrasound.vector import angle_spread, design_matrix
 
 C, FS, PRF = 1480.0, 16e6, 2e3
@@ -57,7 +57,7 @@ def case(progress, name, array, field, n_pulses, seeds, *, focus=0.037, apod=Non
     for s in progress.iter(list(seeds), f"{name}, N={n_pulses}", unit="seed"):
         ens = ensemble(array, field, n_pulses=n_pulses, prf=PRF, c=C, fs=FS, n_samples=n_s, region=box,
                        density=2e8, rng=s, snr_db=20, focus_range=focus, apodization=apod)
-        res = process_line(ens.rf, line, prf=PRF, c=C, fs=FS, rows=rows)
+        res = process_line(ens.rf, line, UVPSettings(prf=PRF, c=C, fs=FS), rows=rows)
         vt, vm = field(res.positions), res.velocity
         nt, nm = np.linalg.norm(vt, axis=1), np.linalg.norm(vm, axis=1)
         mag.append(nm / nt - 1)

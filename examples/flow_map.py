@@ -13,7 +13,7 @@ import numpy as np
 
 from ultrasound.array import LinearArray, load_probe
 from ultrasound.simulate import SolidBodyRotation, WallSink, ensemble
-from ultrasound.uvp import MeasurementLine, flow_map, max_depth, nyquist_velocity, process_line
+from ultrasound.uvp import MeasurementLine, UVPSettings, flow_map, max_depth, nyquist_velocity, process_line
 
 c, fs = 1480.0, 16e6
 
@@ -29,7 +29,7 @@ lines = [MeasurementLine(upper, theta=t, first_gate=0.035, gate_spacing=3e-3, ga
 rfs = [ensemble(upper, field, n_pulses=128, prf=prf, c=c, fs=fs, n_samples=1600, theta=ln.theta,
                 region=([0.015, -0.045, z - 0.0015], [0.085, 0.045, z + 0.0015]), density=2e8,
                 snr_db=20.0, rng=i).rf for i, ln in enumerate(lines)]
-fm = flow_map(rfs, lines, prf=prf, c=c, fs=fs)
+fm = flow_map(rfs, lines, UVPSettings(prf=prf, c=c, fs=fs))
 truth = np.einsum("gk,gk->g", field(fm.centroids), fm.principal_direction)   # where the volumes are
 err = np.sqrt(np.mean((fm.principal - truth) ** 2)) / np.sqrt(np.mean(truth**2))
 print(f"rotation: {fm.valid.sum()}/{fm.valid.size} valid gates, RMS error of the measured component "
@@ -44,7 +44,7 @@ sink = WallSink(q, outlet=(0.2, 0.0, 0.0), wall_normal=(-1.0, 0.0, 0.0))
 line = MeasurementLine(probe, first_gate=0.05, gate_spacing=10e-3, gate_length=1.5e-3, n_gates=11)
 ens = ensemble(probe, sink, n_pulses=512, prf=1e3, c=c, fs=fs, n_samples=3400,
                region=([0.02, -0.025, -0.001], [0.2, 0.025, 0.001]), density=5e8, snr_db=20.0, rng=7)
-res = process_line(ens.rf, line, prf=1e3, c=c, fs=fs, clutter="regression", cutoff=1.0)
+res = process_line(ens.rf, line, UVPSettings(prf=1e3, c=c, fs=fs, clutter="regression", cutoff=1.0))
 print("sink, Q = 14 L/min: distance from outlet (mm), measured / true speed toward it (mm/s)")
 for d, v, t in zip(0.2 - line.ranges, res.axial, WallSink.speed(q, 0.2 - line.ranges)):
     print(f"  {d * 1e3:5.0f}   {v * 1e3:6.2f} / {t * 1e3:6.2f}   ({100 * (v / t - 1):+.1f} %)")

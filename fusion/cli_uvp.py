@@ -35,7 +35,7 @@ from acquisition.progress import QUIET_HELP, Progress, as_progress
 from ultrasound import ParameterError
 from ultrasound.array import LinearArray, load_probe
 from ultrasound.simulate import PoiseuillePipe, SolidBodyRotation, Uniform, WallSink, ensemble
-from ultrasound.uvp import MeasurementLine, flow_map, nyquist_velocity
+from ultrasound.uvp import MeasurementLine, UVPSettings, flow_map, nyquist_velocity
 
 SCENARIOS = ("uniform", "rotation", "pipe", "sink")
 RECEIVE = ("own", "both")
@@ -104,7 +104,7 @@ def run_simulation(name: str, *, snr_db: float = 20.0, seed: int = 0, n_pulses: 
                        snr_db=snr_db, rng=seed + i, receivers=sc.get("receivers"))
         rfs.append(ens.rf)
     prog.log(f"UVP flow map of {len(rfs)} lines")
-    fm = flow_map(rfs, sc["lines"], prf=sc["prf"], c=C, fs=FS, **sc["process"])
+    fm = flow_map(rfs, sc["lines"], UVPSettings(prf=sc["prf"], c=C, fs=FS, **sc["process"]))
     v_true = sc["field"](fm.centroids)              # the field where each gate's volume is
     truth = {"velocity": v_true, "principal": np.einsum("gk,gk->g", v_true, fm.principal_direction),
              "axial": np.array([v_true[i] @ sc["lines"][fm.line_index[i]].direction for i in range(len(v_true))])}
@@ -196,7 +196,7 @@ def process_recording(path, *, stream: str = "rf", gate_length: float = 1.5e-3, 
     if np.ptp(prfs) > 1e-6 * max(prfs):
         raise ParameterError(f"{path}: the shots' ensembles have different PRFs {prfs}; process them separately")
     prog.log(f"UVP flow map of {len(lines)} lines")
-    fm = flow_map(ens, lines, prf=prfs[0], c=c, fs=fs, t0=t0, cutoff=cutoff)
+    fm = flow_map(ens, lines, UVPSettings(prf=prfs[0], c=c, fs=fs, t0=t0, cutoff=cutoff))
     v = (attrs.get("scene", {}).get("particles") or {}).get("velocity")
     v_true = (np.broadcast_to(np.asarray(v, dtype=np.float64), fm.positions.shape) if v is not None
               else np.full(fm.positions.shape, np.nan))

@@ -323,7 +323,7 @@ def process_uvp(rec: Recording, al: Alignment, *, backend: str = "numba", progre
     from the pulser clock), ``line`` (:class:`ultrasound.uvp.MeasurementLine`), ``result``
     (:class:`ultrasound.uvp.LineResult`, sensor frame), ``subarray``, ``station``.
     """
-    from ultrasound.uvp import MeasurementLine, process_line
+    from ultrasound.uvp import MeasurementLine, UVPSettings, process_line
 
     if "uvp_rf" not in rec:
         return []
@@ -352,7 +352,8 @@ def process_uvp(rec: Recording, al: Alignment, *, backend: str = "numba", progre
         line = MeasurementLine(probe.subarray(m0["subarray"]), theta=m0["theta"], first_gate=ln["first_gate"],
                                gate_spacing=ln["gate_spacing"], gate_length=ln["gate_length"], n_gates=ln["n_gates"])
         n_p = rf.shape[0]
-        res = process_line(rf, line, prf=prf, c=c, fs=fs, t0=t0, cutoff=max(1.0, 0.45 * prf / n_p), backend=backend)
+        res = process_line(rf, line,
+                           UVPSettings(prf=prf, c=c, fs=fs, t0=t0, cutoff=max(1.0, 0.45 * prf / n_p), backend=backend))
         t_mid = al.clock.to_host_ns(td[len(td) // 2]) if al.clock is not None else sd.t_host_ns[idx[len(idx) // 2]]
         out.append({"acq": acq, "t_ns": int(t_mid), "line": line, "result": res, "subarray": m0["subarray"],
                     "station": m0.get("station", -1)})

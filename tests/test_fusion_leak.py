@@ -327,7 +327,7 @@ def uvp_survey():
     """WallSink (14 L/min, outlet on the floor) ensembles through process_line from four poses."""
     from ultrasound.array import LinearArray
     from ultrasound.simulate import WallSink, ensemble
-    from ultrasound.uvp import MeasurementLine, process_line
+    from ultrasound.uvp import MeasurementLine, UVPSettings, process_line
 
     c, fs, prf = 1480.0, 16e6, 1e3
     probe = LinearArray(1, 1e-3, 4e6, element_width=5e-3, name="uvp-5mm")   # narrow-beam UVP transducer
@@ -345,7 +345,7 @@ def uvp_survey():
         ens = ensemble(probe, sink, n_pulses=256, prf=prf, c=c, fs=fs, n_samples=n_samples,
                        region=([0.02, -0.025, -0.001], [dist + 0.01, 0.025, 0.001]), density=5e8,
                        rng=10 + i, snr_db=20)
-        res = process_line(ens.rf, line, prf=prf, c=c, fs=fs, cutoff=1.8)
+        res = process_line(ens.rf, line, UVPSettings(prf=prf, c=c, fs=fs, cutoff=1.8))
         results.append((res, R, t))
         parts.append(from_line_result(res, R, t, group=i))
     return concat(parts), results

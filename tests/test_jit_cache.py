@@ -13,8 +13,9 @@ import pytest
 from ultrasound import _jit
 
 ROOT = Path(__file__).resolve().parent.parent
-KERNEL_MODULES = ["ultrasound.uvp._covariance", "ultrasound.uvp._fused", "ultrasound.imaging._prep",
-                  "ultrasound.imaging._numba", "ultrasound.simulate._kernels", "fusion._debris_kernels"]
+KERNEL_MODULES = ["ultrasound.uvp._covariance", "ultrasound.uvp._fused", "ultrasound.uvp._numba",
+                  "ultrasound.imaging._prep", "ultrasound.imaging._numba", "ultrasound.simulate._kernels",
+                  "fusion._debris_kernels"]
 
 
 def _dispatchers():
@@ -28,9 +29,6 @@ def _dispatchers():
                 for k, o in enumerate(obj):
                     if isinstance(o, CPUDispatcher):
                         yield f"{name}.{attr}[{k}]", o
-    from ultrasound.uvp import _numba_kernels
-    for attr, obj in _numba_kernels().items():
-        yield f"ultrasound.uvp._numba_kernels()[{attr!r}]", obj
 
 
 def test_every_kernel_caches_in_the_user_cache_dir():
@@ -111,7 +109,7 @@ import numpy as np
 from ultrasound.array import load_probe
 from ultrasound.imaging import tfm
 from ultrasound.simulate import Uniform, ensemble, full_matrix
-from ultrasound.uvp import LineProcessor, MeasurementLine, effective_rows
+from ultrasound.uvp import LineProcessor, MeasurementLine, UVPSettings, effective_rows
 C, FS = 1480.0, 16e6
 upper = load_probe("rhinous-dual-4mhz").upper
 z = upper.origin[2]
@@ -119,7 +117,7 @@ line = MeasurementLine(upper, first_gate=0.035, gate_spacing=2e-3, gate_length=1
 ens = ensemble(upper, Uniform((0.05, 0.02, 0.0)), n_pulses=32, prf=2e3, c=C, fs=FS, n_samples=1600,
                region=([0.015, -0.045, z - 0.0015], [0.085, 0.045, z + 0.0015]), density=1e8, rng=10, snr_db=20)
 rf16 = np.round(ens.rf * (8000.0 / np.abs(ens.rf).max())).astype(np.int16)
-proc = LineProcessor(line, prf=2e3, c=C, fs=FS, n_samples=1600, n_pulses=32,
+proc = LineProcessor(line, UVPSettings(prf=2e3, c=C, fs=FS), n_samples=1600, n_pulses=32,
                      rows=effective_rows(line, C, return_centroids=True))
 res = proc(rf16)
 array = load_probe("linear-64-5mhz")

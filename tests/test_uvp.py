@@ -14,7 +14,7 @@ import pytest
 from ultrasound import ConfigError, DataError, ParameterError, ShapeError
 from ultrasound.array import LinearArray, load_probe
 from ultrasound.simulate import PoiseuillePipe, SolidBodyRotation, Uniform, WallSink, ensemble
-from ultrasound.uvp import (LineProcessor, MeasurementLine, check_configuration, depth_velocity_product,
+from ultrasound.uvp import (LineProcessor, MeasurementLine, UVPSettings, check_configuration, depth_velocity_product,
                             effective_rows, flow_map, gate_iq, max_depth, nyquist_velocity, process_line,
                             pulse_length)
 from ultrasound.vector import design_matrix
@@ -49,7 +49,7 @@ def warm():
     line = MeasurementLine(UPPER, first_gate=0.03, n_gates=2, gate_length=1.5e-3)
     rf = np.zeros((8, 7, 1000), np.float32)
     rf[:, :, 500] = 1.0
-    process_line(rf, line, prf=2e3, c=C, fs=FS, clutter="none", backend="numba", geometry="point")
+    process_line(rf, line, UVPSettings(prf=2e3, c=C, fs=FS, clutter="none", backend="numba", geometry="point"))
     return True
 
 
@@ -82,7 +82,7 @@ def test_configuration_errors_name_the_limit():
     with pytest.raises(ParameterError):
         MeasurementLine(UPPER, transmit_element=7)
     with pytest.raises(ShapeError):
-        process_line(np.zeros((8, 6, 1000)), upper_line(), prf=2e3, c=C, fs=FS)
+        process_line(np.zeros((8, 6, 1000)), upper_line(), UVPSettings(prf=2e3, c=C, fs=FS))
 
 
 def test_uniform_flow_along_beam_error_at_20db(warm):
@@ -92,7 +92,7 @@ def test_uniform_flow_along_beam_error_at_20db(warm):
     line = upper_line()
     ens = ensemble(UPPER, Uniform(v), n_pulses=64, prf=prf, c=C, fs=FS, n_samples=1600, region=BOX,
                    density=2e8, rng=1, snr_db=20)
-    res = process_line(ens.rf, line, prf=prf, c=C, fs=FS)
+    res = process_line(ens.rf, line, UVPSettings(prf=prf, c=C, fs=FS))
     assert res.valid.all()
     truth = v @ line.direction
     assert rms_rel(res.axial[res.valid], truth) <= 0.02
@@ -108,7 +108,7 @@ def test_rotation_along_beam_error_at_20db(warm):
     line = upper_line(gate_spacing=3e-3, gate_length=3e-3, n_gates=11)
     ens = ensemble(UPPER, field, n_pulses=128, prf=prf, c=C, fs=FS, n_samples=1600, region=BOX, density=2e8,
                    rng=2, snr_db=20)
-    res = process_line(ens.rf, line, prf=prf, c=C, fs=FS)
+    res = process_line(ens.rf, line, UVPSettings(prf=prf, c=C, fs=FS))
     truth = field(res.positions) @ line.direction           # = omega * y0 all along the line
     assert np.allclose(truth, 0.5 * vny)
     assert res.valid.all()
@@ -123,11 +123,11 @@ def test_staggered_prt_dealiasing_to_1p8_nyquist(warm):
     line = upper_line(gate_length=3e-3, gate_spacing=3e-3, n_gates=11)
     ens = ensemble(UPPER, Uniform(v), n_pulses=64, stagger=(t1, t2), c=C, fs=FS, n_samples=1600, region=BOX,
                    density=2e8, rng=3, snr_db=20)
-    res = process_line(ens.rf, line, pulse_times=ens.pulse_times, dealias="staggered", c=C, fs=FS)
+    res = process_line(ens.rf, line, UVPSettings(dealias="staggered", c=C, fs=FS), pulse_times=ens.pulse_times)
     assert res.valid.all()
     assert rms_rel(res.axial, v[0]) <= 0.02
     with pytest.raises(ParameterError):
-        process_line(ens.rf, line, pulse_times=ens.pulse_times, c=C, fs=FS)
+        process_line(ens.rf, line, UVPSettings(c=C, fs=FS), pulse_times=ens.pulse_times)
 
 
 def test_extended_autocorrelation_dealiasing_to_1p6_nyquist(warm):
@@ -137,9 +137,9 @@ def test_extended_autocorrelation_dealiasing_to_1p6_nyquist(warm):
     line = upper_line(gate_length=3e-3, gate_spacing=3e-3, n_gates=11)
     ens = ensemble(UPPER, Uniform(v), n_pulses=64, prf=prf, c=C, fs=FS, n_samples=1600, region=BOX,
                    density=2e8, rng=4, snr_db=20)
-    plain = process_line(ens.rf, line, prf=prf, c=C, fs=FS)
+    plain = process_line(ens.rf, line, UVPSettings(prf=prf, c=C, fs=FS))
     assert np.all(np.abs(plain.axial - v[0]) > vny)           # aliased without dealiasing
-    res = process_line(ens.rf, line, prf=prf, c=C, fs=FS, dealias="eam", estimator="kasai")
+    res = process_line(ens.rf, line, UVPSettings(prf=prf, c=C, fs=FS, dealias="eam", estimator="kasai"))
     assert res.valid.all()
     assert rms_rel(res.axial, v[0]) <= 0.02
 
@@ -153,7 +153,7 @@ def test_poiseuille_pipe_profile(warm):
                            n_gates=int(2 * chord / 0.75e-3) + 1)
     ens = ensemble(UVP1, pipe, n_pulses=512, prf=prf, c=C, fs=FS, n_samples=1700,
                    region=([0.035, -0.025, -0.00075], [0.085, 0.025, 0.00075]), density=2e9, rng=5, snr_db=20)
-    res = process_line(ens.rf, line, prf=prf, c=C, fs=FS)
+    res = process_line(ens.rf, line, UVPSettings(prf=prf, c=C, fs=FS))
     rho = np.abs(line.ranges - 0.06) * math.sin(alpha)
     central = rho < 0.8 * r_pipe
     profile = res.axial / math.cos(alpha)
@@ -169,7 +169,7 @@ def test_wall_sink_14_l_per_min(warm):
     line = MeasurementLine(UVP1, first_gate=0.05, gate_spacing=5e-3, gate_length=1.5e-3, n_gates=21)
     ens = ensemble(UVP1, sink, n_pulses=512, prf=prf, c=C, fs=FS, n_samples=3400,
                    region=([0.02, -0.025, -0.001], [0.2, 0.025, 0.001]), density=5e8, rng=6, snr_db=20)
-    res = process_line(ens.rf, line, prf=prf, c=C, fs=FS, cutoff=1.0)
+    res = process_line(ens.rf, line, UVPSettings(prf=prf, c=C, fs=FS, cutoff=1.0))
     dist = 0.2 - line.ranges                                   # 50 .. 150 mm from the outlet
     truth = WallSink.speed(q, dist)                            # toward the outlet = away from the probe
     assert truth[0] == pytest.approx(1.65e-3, rel=0.01) and truth[-1] == pytest.approx(14.8e-3, rel=0.01)
@@ -182,17 +182,17 @@ def test_zero_flow_stays_in_the_noise_floor_and_noise_is_invalid(warm):
     line = upper_line()
     ens = ensemble(UPPER, Uniform((0.0, 0.0, 0.0)), n_pulses=64, prf=prf, c=C, fs=FS, n_samples=1600,
                    region=BOX, density=2e8, rng=7, snr_db=20)
-    res = process_line(ens.rf, line, prf=prf, c=C, fs=FS, clutter="none")
+    res = process_line(ens.rf, line, UVPSettings(prf=prf, c=C, fs=FS, clutter="none"))
     assert res.valid.all()
     assert np.all(np.abs(res.axial) <= 4 * res.axial_std)      # the stated noise floor, 4 sigma
     assert np.sqrt(np.mean((res.axial / res.axial_std) ** 2)) <= 2.0
     # with the wall filter on, stationary echoes are clutter: nothing is reported as flow
-    filt = process_line(ens.rf, line, prf=prf, c=C, fs=FS, clutter="regression", clutter_order=1)
+    filt = process_line(ens.rf, line, UVPSettings(prf=prf, c=C, fs=FS, clutter="regression", clutter_order=1))
     assert not filt.valid.any()
     noise = ensemble(UPPER, Uniform((0.1, 0.0, 0.0)), n_pulses=64, prf=prf, c=C, fs=FS, n_samples=1600,
                      region=BOX, density=2e8, rng=8, noise_only=True)
     for clutter in ("none", "regression"):
-        nres = process_line(noise.rf, line, prf=prf, c=C, fs=FS, clutter=clutter)
+        nres = process_line(noise.rf, line, UVPSettings(prf=prf, c=C, fs=FS, clutter=clutter))
         assert not nres.valid.any()
         assert not nres.channel_valid.any()
 
@@ -202,14 +202,16 @@ def test_numba_and_numpy_agree(warm):
     rng = np.random.default_rng(9)
     rf = rng.standard_normal((32, 7, 1700)).astype(np.float32)
     line = upper_line(n_gates=16)
-    a, _ = gate_iq(rf, line, c=C, fs=FS, backend="numba")
-    b, _ = gate_iq(rf, line, c=C, fs=FS, backend="numpy")
+    a, _ = gate_iq(rf, line, UVPSettings(prf=prf, c=C, fs=FS, backend="numba"))
+    b, _ = gate_iq(rf, line, UVPSettings(prf=prf, c=C, fs=FS, backend="numpy"))
     assert np.allclose(a, b, rtol=1e-4, atol=1e-4 * np.abs(b).max())
     ens = ensemble(UPPER, Uniform((0.05, 0.02, 0.0)), n_pulses=32, prf=prf, c=C, fs=FS, n_samples=1600,
                    region=BOX, density=1e8, rng=10, snr_db=20)
     for est in ("kasai", "loupas"):
-        ra = process_line(ens.rf, line, prf=prf, c=C, fs=FS, backend="numba", estimator=est, clutter_order=2)
-        rb = process_line(ens.rf, line, prf=prf, c=C, fs=FS, backend="numpy", estimator=est, clutter_order=2)
+        ra = process_line(ens.rf, line,
+                          UVPSettings(prf=prf, c=C, fs=FS, backend="numba", estimator=est, clutter_order=2))
+        rb = process_line(ens.rf, line,
+                          UVPSettings(prf=prf, c=C, fs=FS, backend="numpy", estimator=est, clutter_order=2))
         assert np.allclose(ra.f_doppler, rb.f_doppler, atol=1e-3)
         assert np.array_equal(ra.channel_valid, rb.channel_valid)
         assert np.allclose(ra.axial, rb.axial, atol=1e-5)
@@ -224,10 +226,11 @@ def test_fused_line_processor_equals_the_numpy_chain(warm):
     rf16 = np.round(ens.rf * (8000.0 / np.abs(ens.rf).max())).astype(np.int16)   # as the ADC delivers it
     rows = effective_rows(line, C, return_centroids=True)
     for est, order in (("loupas", 2), ("kasai", 0)):
-        proc = LineProcessor(line, prf=prf, c=C, fs=FS, n_samples=1600, n_pulses=32, estimator=est,
-                             clutter_order=order, rows=rows)
-        ref = process_line(rf16.astype(np.float32), line, prf=prf, c=C, fs=FS, backend="numpy", estimator=est,
-                           clutter_order=order, rows=rows)
+        proc = LineProcessor(line, UVPSettings(prf=prf, c=C, fs=FS, estimator=est, clutter_order=order),
+                             n_samples=1600, n_pulses=32, rows=rows)
+        ref = process_line(rf16.astype(np.float32), line,
+                           UVPSettings(prf=prf, c=C, fs=FS, backend="numpy", estimator=est, clutter_order=order),
+                           rows=rows)
         for rf in (rf16, rf16.astype(np.float32)):
             res = proc(rf)
             assert res.valid.all() and np.array_equal(res.channel_valid, ref.channel_valid)
@@ -254,14 +257,16 @@ def test_fused_line_processor_equals_the_numpy_chain(warm):
     with pytest.raises(DataError, match="receiver 2"):
         proc(bad)
     with pytest.raises(ParameterError):
-        LineProcessor(line, prf=prf, c=C, fs=FS, n_samples=1600, n_pulses=32, clutter="iir")
+        LineProcessor(line, UVPSettings(prf=prf, c=C, fs=FS, clutter="iir"), n_samples=1600, n_pulses=32)
     with pytest.raises(ConfigError, match="record"):
-        LineProcessor(line, prf=prf, c=C, fs=FS, n_samples=800, n_pulses=32)
+        LineProcessor(line, UVPSettings(prf=prf, c=C, fs=FS), n_samples=800, n_pulses=32)
     # other sampling rates (window length != 8) take the generic FIR
     line10 = upper_line(n_gates=4)
     rf = np.random.default_rng(3).standard_normal((16, 7, 2000)).astype(np.float32)
-    p10 = LineProcessor(line10, prf=prf, c=C, fs=20e6, n_samples=2000, n_pulses=16, geometry="point", clutter="none")
-    r10 = process_line(rf, line10, prf=prf, c=C, fs=20e6, backend="numpy", geometry="point", clutter="none")
+    p10 = LineProcessor(line10, UVPSettings(prf=prf, c=C, fs=20e6, geometry="point", clutter="none"), n_samples=2000,
+                        n_pulses=16)
+    r10 = process_line(rf, line10,
+                       UVPSettings(prf=prf, c=C, fs=20e6, backend="numpy", geometry="point", clutter="none"))
     assert np.allclose(p10(rf).power, r10.power, rtol=1e-4)
     assert np.allclose(p10(rf).coherence, r10.coherence, atol=1e-5)
     assert not p10(rf).valid.any()                                   # white noise is never flow
@@ -275,10 +280,12 @@ def test_fused_line_processor_other_sampling_lag_and_filter_order(warm):
     line = upper_line(n_gates=70, gate_spacing=0.6e-3)
     ens = ensemble(UPPER, Uniform((0.05, 0.02, 0.0)), n_pulses=33, prf=prf, c=C, fs=fs, n_samples=1900,
                    region=BOX, density=1e8, rng=12, snr_db=20)
-    proc = LineProcessor(line, prf=prf, c=C, fs=fs, n_samples=1900, n_pulses=33, clutter_order=1, lag=2,
-                         geometry="point")
-    assert len(proc._bounds) == 3 and proc._ph[1] != 0.0 and proc._step == 4         # the paths this test is for
-    ref = process_line(ens.rf, line, prf=prf, c=C, fs=fs, backend="numpy", clutter_order=1, lag=2, geometry="point")
+    proc = LineProcessor(line, UVPSettings(prf=prf, c=C, fs=fs, clutter_order=1, lag=2, geometry="point"),
+                         n_samples=1900, n_pulses=33)
+    plan = proc._plan
+    assert len(plan.bounds) == 3 and plan.ph_i != 0.0 and plan.step == 4            # the paths this test is for
+    ref = process_line(ens.rf, line,
+                       UVPSettings(prf=prf, c=C, fs=fs, backend="numpy", clutter_order=1, lag=2, geometry="point"))
     res = proc(ens.rf.astype(np.float32))
     assert res.valid.mean() > 0.9 and np.array_equal(res.channel_valid, ref.channel_valid)
     assert np.allclose(res.f_doppler, ref.f_doppler, atol=2e-3)
@@ -315,7 +322,7 @@ def test_measurement_volume_model_matches_the_simulator(warm):
     for seed in (11, 12):
         ens = ensemble(UPPER, Uniform(v), n_pulses=64, prf=prf, c=C, fs=FS, n_samples=1600, region=BOX,
                        density=2e8, rng=seed)
-        meas.append(process_line(ens.rf, line, prf=prf, c=C, fs=FS, clutter="none", rows=rows).f_doppler)
+        meas.append(process_line(ens.rf, line, UVPSettings(prf=prf, c=C, fs=FS, clutter="none"), rows=rows).f_doppler)
     fd = np.mean(meas, axis=(0, 1))                           # per-channel mean over gates and seeds
     err_volume = np.abs(fd - (rows @ v).mean(0))
     err_point = np.abs(fd - (point @ v).mean(0))
@@ -331,12 +338,12 @@ def test_flow_map_sweep(warm):
     lines = [upper_line(theta=t, n_gates=6, gate_spacing=4e-3) for t in (-0.1, 0.0, 0.1)]
     ens = [ensemble(UPPER, Uniform(v), n_pulses=32, prf=prf, c=C, fs=FS, n_samples=1600, region=BOX,
                     density=1e8, rng=20 + i, theta=ln.theta, snr_db=20).rf for i, ln in enumerate(lines)]
-    fm = flow_map(ens, lines, prf=prf, c=C, fs=FS)
+    fm = flow_map(ens, lines, UVPSettings(prf=prf, c=C, fs=FS))
     assert fm.positions.shape == (18, 3) and fm.covariance.shape == (18, 3, 3)
     assert np.array_equal(fm.line_index, np.repeat([0, 1, 2], 6))
     assert np.allclose(fm.theta[6:12], 0.0)
     with pytest.raises(ShapeError):
-        flow_map(ens[:2], lines, prf=prf, c=C, fs=FS)
+        flow_map(ens[:2], lines, UVPSettings(prf=prf, c=C, fs=FS))
 
 
 def test_steered_sparse_line_measures_the_principal_component(warm):
@@ -348,7 +355,7 @@ def test_steered_sparse_line_measures_the_principal_component(warm):
     line = upper_line(theta=0.25)
     ens = ensemble(UPPER, Uniform(v), n_pulses=64, prf=prf, c=C, fs=FS, n_samples=1600, theta=0.25, region=BOX,
                    density=2e8, rng=13, snr_db=20)
-    res = process_line(ens.rf, line, prf=prf, c=C, fs=FS)
+    res = process_line(ens.rf, line, UVPSettings(prf=prf, c=C, fs=FS))
     truth = res.principal_direction @ v
     assert rms_rel(res.principal, truth) <= 0.02
     assert np.all(np.abs(np.arctan2(res.principal_direction[:, 1], res.principal_direction[:, 0])) < 0.1)

@@ -13,7 +13,8 @@ import pytest
 from ultrasound import ParameterError, ShapeError
 from ultrasound.array import DualPlaneArray, LinearArray, load_probe, receive_subarrays
 from ultrasound.simulate import Uniform, ensemble
-from ultrasound.uvp import LineProcessor, MeasurementLine, effective_rows, gate_iq, nyquist_velocity, process_line
+from ultrasound.uvp import (LineProcessor, MeasurementLine, UVPSettings, effective_rows, gate_iq, nyquist_velocity,
+                            process_line)
 from ultrasound.vector import angle_spread
 from test_vector import vector_errors  # noqa: E402  (tests/ is on sys.path under pytest: one definition)
 
@@ -91,7 +92,7 @@ def test_bad_receivers_are_refused():
         ensemble(SEED.upper, Uniform(V3), n_pulses=3, prf=PRF, c=C, fs=FS, n_samples=1100, region=box,
                  density=3e7, receivers=DENSE_DUAL)
     with pytest.raises(ShapeError, match="14"):               # a 14-channel line needs 14-channel RF
-        process_line(np.zeros((8, 7, 1100)), seed_line(receivers=SEED), prf=PRF, c=C, fs=FS)
+        process_line(np.zeros((8, 7, 1100)), seed_line(receivers=SEED), UVPSettings(prf=PRF, c=C, fs=FS))
 
 
 @pytest.fixture(scope="module")
@@ -114,7 +115,7 @@ def test_3d_uniform_flow_with_a_dense_dual_plane_probe(dense_3d):
     6 % at every gate (calibrated std 1.4-3.5 mm/s of 43 mm/s; the model covariance said 0.7)."""
     line3, _, ens = dense_3d
     assert np.all(np.degrees(angle_spread(line3.e_rx())) >= 10.0)         # where the issue's bound applies
-    res = process_line(ens.rf, line3, prf=PRF, c=C, fs=FS)
+    res = process_line(ens.rf, line3, UVPSettings(prf=PRF, c=C, fs=FS))
     assert res.velocity.shape == (6, 3) and res.f_doppler.shape == (6, 64)
     assert res.valid.all() and res.channel_valid.all() and not res.flagged.any() and np.all(res.condition < 40)
     assert np.all(np.linalg.eigvalsh(res.covariance) > 0)                  # a 3-D fit: every direction claimed
@@ -132,7 +133,7 @@ def test_2d_fit_of_the_same_data_cannot_see_the_out_of_plane_component(dense_3d)
     against the 3-D truth it is off by the elevation: magnitude cos(23 deg) - 1 = -7.9 % (measured
     -6.6 % RMS) and direction 23 deg."""
     _, line2, ens = dense_3d
-    res = process_line(ens.rf[:, :32], line2, prf=PRF, c=C, fs=FS)
+    res = process_line(ens.rf[:, :32], line2, UVPSettings(prf=PRF, c=C, fs=FS))
     assert res.valid.all() and not res.flagged.any()
     assert np.all(res.velocity[:, 2] == 0.0) and np.all(res.covariance[:, 2, :] == 0.0)
     v_plane = V3 * [1.0, 1.0, 0.0]
@@ -156,15 +157,15 @@ def test_seed_probe_with_both_subarrays_is_flagged_not_silently_wrong():
         assert np.all(np.degrees(angle_spread(line.e_rx())) >= 10.0)
         ens = ensemble(SEED.upper, Uniform(V3), n_pulses=64, prf=PRF, c=C, fs=FS, n_samples=1250, region=box,
                        density=2e8, rng=1, snr_db=20, focus_range=focus, receivers=SEED)
-        res = process_line(ens.rf, line, prf=PRF, c=C, fs=FS)
+        res = process_line(ens.rf, line, UVPSettings(prf=PRF, c=C, fs=FS))
         assert res.valid.all() and res.flagged.all() and np.all(res.condition >= 300)
-        one = process_line(ens.rf[:, :7], seed_line(focus_range=focus), prf=PRF, c=C, fs=FS)
+        one = process_line(ens.rf[:, :7], seed_line(focus_range=focus), UVPSettings(prf=PRF, c=C, fs=FS))
         assert np.all(res.condition > one.condition)                    # the 3-D fit is no better conditioned
         sd = np.sqrt(np.diagonal(res.covariance, axis1=1, axis2=2))
         assert np.all(sd[:, 1] > 20 * sd[:, 2])                          # what is lost is y, not z
         assert abs(np.mean(res.velocity[:, 2]) / V3[2] - 1) <= 0.05 and np.all(sd[:, 2] < 0.25 * V3[2])
         assert np.sqrt(np.mean((res.principal / (res.principal_direction @ V3) - 1) ** 2)) <= 0.02
-        pt = process_line(ens.rf, line, prf=PRF, c=C, fs=FS, geometry="point")
+        pt = process_line(ens.rf, line, UVPSettings(prf=PRF, c=C, fs=FS, geometry="point"))
         assert not pt.flagged.any()                                      # well conditioned on paper ...
         _, ang = vector_errors(pt.velocity, np.broadcast_to(V3, pt.velocity.shape))
         assert ang >= 20.0 and np.mean(pt.velocity[:, 2]) < 0.9 * V3[2]  # ... and wrong in fact
@@ -184,13 +185,13 @@ def test_seed_probe_lower_transmit_upper_receivers_is_conditioned_but_loose():
     box = ([0.025, -0.0015, z - 0.035], [0.065, 0.0015, z + 0.035])
     ens = ensemble(SEED.lower, Uniform(v), n_pulses=64, prf=PRF, c=C, fs=FS, n_samples=1500, region=box,
                    density=2e8, rng=10, snr_db=20, receivers=SEED)
-    res = process_line(ens.rf, line, prf=PRF, c=C, fs=FS)
+    res = process_line(ens.rf, line, UVPSettings(prf=PRF, c=C, fs=FS))
     assert res.valid.all() and not res.flagged.any() and np.all((res.condition > 15) & (res.condition < 40))
     assert np.all(np.abs(res.velocity[:, 0] / v[0] - 1) <= 0.02)
     mean = res.velocity.mean(axis=0)
     assert abs(mean[1] / v[1] - 1) <= 0.2 and abs(mean[2] / v[2] - 1) <= 0.15
     sd = np.sqrt(np.diagonal(res.covariance, axis1=1, axis2=2))
-    model = process_line(ens.rf, line, prf=PRF, c=C, fs=FS, covariance="model")
+    model = process_line(ens.rf, line, UVPSettings(prf=PRF, c=C, fs=FS, covariance="model"))
     sd_model = np.sqrt(np.diagonal(model.covariance, axis1=1, axis2=2))
     z_rms = np.sqrt(np.mean((res.velocity - v) ** 2, axis=0))[2]
     assert z_rms > 1.2 * np.median(sd_model[:, 2])                    # looser than the model claims ...
@@ -203,17 +204,18 @@ def test_backends_agree_on_14_channels():
     box = ([0.05, -0.03, ZU - 0.0015], [0.1, 0.03, ZU + 0.0015])
     ens = ensemble(SEED.upper, Uniform((0.05, 0.02, 0.03)), n_pulses=32, prf=PRF, c=C, fs=FS, n_samples=2100,
                    region=box, density=1e8, rng=10, snr_db=20, receivers=SEED)
-    a, _ = gate_iq(ens.rf, line, c=C, fs=FS, backend="numba")
-    b, _ = gate_iq(ens.rf, line, c=C, fs=FS, backend="numpy")
+    a, _ = gate_iq(ens.rf, line, UVPSettings(prf=PRF, c=C, fs=FS, backend="numba"))
+    b, _ = gate_iq(ens.rf, line, UVPSettings(prf=PRF, c=C, fs=FS, backend="numpy"))
     assert a.shape[1] == 14 and np.allclose(a, b, rtol=1e-4, atol=1e-4 * np.abs(b).max())
     rows = effective_rows(line, C, return_centroids=True)
-    ref = process_line(ens.rf, line, prf=PRF, c=C, fs=FS, backend="numpy", clutter_order=2, rows=rows)
-    nb_ = process_line(ens.rf, line, prf=PRF, c=C, fs=FS, backend="numba", clutter_order=2, rows=rows)
-    proc = LineProcessor(line, prf=PRF, c=C, fs=FS, n_samples=2100, n_pulses=32, clutter_order=2, rows=rows)
+    ref = process_line(ens.rf, line, UVPSettings(prf=PRF, c=C, fs=FS, backend="numpy", clutter_order=2), rows=rows)
+    nb_ = process_line(ens.rf, line, UVPSettings(prf=PRF, c=C, fs=FS, backend="numba", clutter_order=2), rows=rows)
+    proc = LineProcessor(line, UVPSettings(prf=PRF, c=C, fs=FS, clutter_order=2), n_samples=2100, n_pulses=32,
+                         rows=rows)
     assert proc.line.n_rx == 14 and ref.channel_valid.mean() > 0.95
     rf16 = np.round(ens.rf * (8000.0 / np.abs(ens.rf).max())).astype(np.int16)
-    ref16 = process_line(rf16.astype(np.float32), line, prf=PRF, c=C, fs=FS, backend="numpy", clutter_order=2,
-                         rows=rows)
+    ref16 = process_line(rf16.astype(np.float32), line,
+                         UVPSettings(prf=PRF, c=C, fs=FS, backend="numpy", clutter_order=2), rows=rows)
     for res, want in ((nb_, ref), (proc(ens.rf), ref), (proc(rf16), ref16), (proc(rf16.astype(np.float32)), ref16)):
         assert res.f_doppler.shape == (16, 14)
         assert np.array_equal(res.channel_valid, want.channel_valid) and np.array_equal(res.flagged, want.flagged)
@@ -222,8 +224,8 @@ def test_backends_agree_on_14_channels():
         assert np.allclose(res.velocity, want.velocity, atol=1e-4)
         assert np.allclose(res.condition, want.condition, rtol=1e-6)
         assert np.allclose(res.principal, want.principal, atol=1e-5)
-    numpy_proc = LineProcessor(line, prf=PRF, c=C, fs=FS, n_samples=2100, n_pulses=32, clutter_order=2, rows=rows,
-                               backend="numpy")
+    numpy_proc = LineProcessor(line, UVPSettings(prf=PRF, c=C, fs=FS, clutter_order=2, backend="numpy"),
+                               n_samples=2100, n_pulses=32, rows=rows)
     assert np.allclose(numpy_proc(ens.rf).velocity, ref.velocity, atol=1e-12)
 
 

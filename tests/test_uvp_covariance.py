@@ -19,7 +19,8 @@ from ultrasound import ParameterError
 from ultrasound.uvp import _covariance as cv
 from ultrasound.array import LinearArray, load_probe
 from ultrasound.simulate import Uniform, ensemble
-from ultrasound.uvp import MeasurementLine, calibrated_covariance, effective_rows, nyquist_velocity, process_line
+from ultrasound.uvp import (MeasurementLine, UVPSettings, calibrated_covariance, effective_rows, nyquist_velocity,
+                            process_line)
 
 C, FS, PRF = 1480.0, 16e6, 2e3
 UPPER = load_probe("rhinous-dual-4mhz").upper
@@ -151,8 +152,8 @@ def test_model_option_and_velocities_unchanged():
     ens = ensemble(UPPER, Uniform(V), n_pulses=32, prf=PRF, c=C, fs=FS, n_samples=1300,
                    region=([0.025, -0.03, ZU - 0.0015], [0.06, 0.03, ZU + 0.0015]), density=2e8, rng=5, snr_db=20)
     rows = effective_rows(line, C, return_centroids=True)
-    cal = process_line(ens.rf, line, prf=PRF, c=C, fs=FS, rows=rows)
-    mod = process_line(ens.rf, line, prf=PRF, c=C, fs=FS, rows=rows, covariance="model")
+    cal = process_line(ens.rf, line, UVPSettings(prf=PRF, c=C, fs=FS), rows=rows)
+    mod = process_line(ens.rf, line, UVPSettings(prf=PRF, c=C, fs=FS, covariance="model"), rows=rows)
     assert np.array_equal(cal.velocity, mod.velocity) and np.array_equal(cal.var_doppler, mod.var_doppler)
     assert not np.allclose(cal.covariance, mod.covariance)
     u = line.direction
@@ -160,7 +161,7 @@ def test_model_option_and_velocities_unchanged():
     assert np.allclose(cal.principal_std, np.sqrt(np.einsum("gi,gij,gj->g", cal.principal_direction,
                                                             cal.covariance, cal.principal_direction)))
     with pytest.raises(ParameterError):
-        process_line(ens.rf, line, prf=PRF, c=C, fs=FS, rows=rows, covariance="sandwich")
+        process_line(ens.rf, line, UVPSettings(prf=PRF, c=C, fs=FS, covariance="sandwich"), rows=rows)
 
 
 # -- Monte Carlo calibration against the simulator truth ---------------------------------------------------
@@ -173,7 +174,7 @@ def _normalised_errors(line, array, seeds, region, rows, **sim):
         ens = ensemble(array, Uniform(V), n_pulses=64, prf=PRF, c=C, fs=FS, region=region, density=2e8, rng=seed,
                        snr_db=20, **sim)
         for kind in out:
-            res = process_line(ens.rf, line, prf=PRF, c=C, fs=FS, rows=rows, covariance=kind)
+            res = process_line(ens.rf, line, UVPSettings(prf=PRF, c=C, fs=FS, covariance=kind), rows=rows)
             assert res.valid.all()
             sd = np.sqrt(np.diagonal(res.covariance, axis1=1, axis2=2))
             out[kind].append(np.column_stack([(res.velocity[:, 0] - V[0]) / sd[:, 0],

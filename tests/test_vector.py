@@ -118,7 +118,7 @@ import math  # noqa: E402
 
 from ultrasound.array import LinearArray  # noqa: E402
 from ultrasound.simulate import SolidBodyRotation, Uniform, ensemble  # noqa: E402
-from ultrasound.uvp import MeasurementLine, effective_rows, nyquist_velocity, process_line  # noqa: E402
+from ultrasound.uvp import MeasurementLine, UVPSettings, effective_rows, nyquist_velocity, process_line  # noqa: E402
 
 FS, PRF = 16e6, 2e3
 SEED_UPPER = load_probe("rhinous-dual-4mhz").upper
@@ -147,10 +147,10 @@ def dense_run(array, field, n_pulses, seed, apodization=None, model=False):
     ens = ensemble(array, field, n_pulses=n_pulses, prf=PRF, c=C, fs=FS, n_samples=1250, region=box, density=2e8,
                    rng=seed, snr_db=20, focus_range=0.037, apodization=apodization)
     rows = effective_rows(line, C, return_centroids=True)
-    res = process_line(ens.rf, line, prf=PRF, c=C, fs=FS, rows=rows)
+    res = process_line(ens.rf, line, UVPSettings(prf=PRF, c=C, fs=FS), rows=rows)
     assert np.all(np.degrees(angle_spread(line.e_rx())) >= 10.0)   # where the bound applies
     if model:
-        return line, res, process_line(ens.rf, line, prf=PRF, c=C, fs=FS, rows=rows, covariance="model")
+        return line, res, process_line(ens.rf, line, UVPSettings(prf=PRF, c=C, fs=FS, covariance="model"), rows=rows)
     return line, res
 
 
@@ -198,9 +198,9 @@ def test_vector_limit_of_the_seed_probe_is_pinned():
         assert np.all(np.degrees(angle_spread(line.e_rx())) >= 10.0)
         ens = ensemble(SEED_UPPER, Uniform(v), n_pulses=64, prf=PRF, c=C, fs=FS, n_samples=1250, region=box,
                        density=2e8, rng=1, snr_db=20, focus_range=focus)
-        vol = process_line(ens.rf, line, prf=PRF, c=C, fs=FS)
+        vol = process_line(ens.rf, line, UVPSettings(prf=PRF, c=C, fs=FS))
         assert vol.valid.all() and vol.flagged.all() and np.all(vol.condition >= 300)
-        pt = process_line(ens.rf, line, prf=PRF, c=C, fs=FS, geometry="point")
+        pt = process_line(ens.rf, line, UVPSettings(prf=PRF, c=C, fs=FS, geometry="point"))
         assert not pt.flagged.any()                                  # well conditioned on paper ...
         mag, ang = vector_errors(pt.velocity, np.broadcast_to(v, pt.velocity.shape))
         assert mag >= 0.08 and ang >= 20.0                           # ... and wrong in fact

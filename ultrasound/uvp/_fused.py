@@ -37,15 +37,78 @@ it equals the numpy chain to rounding.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numba as nb
 import numpy as np
 
+from .._jit import njit
+from ._common import Channels, Correlations, Fit
+from ._settings import CALIBRATION_HALF
 from ._covariance import (calibrate_finish, eig_sym3, gate_stds, prepare_difference, prepare_gate,
                           split_gate_covariance)
-from .._jit import njit
 
 _FM = {"contract", "reassoc", "nsz", "arcp", "afn"}
+
+
+class Plan(NamedTuple):
+    """The demodulation and wall filter of one line (set up once by LineProcessor).
+
+    ``bounds`` (B + 1,) the gate blocks; ``k_lo``, ``k_hi`` (I, B) the grid points block b's gates of
+    receiver i use (window k starts at RF sample ``step * k``, ``l_n`` samples long); ``k0`` (I, G) the
+    first grid point of each gate, ``m_n`` its sub-samples; ``ri``, ``rv`` / ``ii``, ``iv`` the taps
+    (offsets and float32 values) of Re W / Im W; ``qt`` (P, N) float32 orthonormal wall-filter basis
+    (P may be 0); ``lag``; ``ph_r + 1j ph_i = exp(-2j pi f0 step / fs)``."""
+
+    bounds: np.ndarray
+    k_lo: np.ndarray
+    k_hi: np.ndarray
+    k0: np.ndarray
+    m_n: int
+    step: int
+    l_n: int
+    ri: np.ndarray
+    rv: np.ndarray
+    ii: np.ndarray
+    iv: np.ndarray
+    qt: np.ndarray
+    lag: int
+    ph_r: float
+    ph_i: float
+
+
+class Model(NamedTuple):
+    """The estimator and the vector fit: ``rows`` (G, I, 3) Hz per (m/s); ``lam_all``, ``vec_all`` the
+    eigen-decomposition of ``sum_i rows rows^T`` (all channels valid); ``u`` (3,) the beam; ``prf``,
+    ``f0`` Hz; ``loupas``; ``m_eff`` independent sub-samples; ``n_pairs`` pulse pairs x ``m_eff``;
+    ``min_coh``, ``max_cond`` the validity and conditioning limits."""
+
+    rows: np.ndarray
+    lam_all: np.ndarray
+    vec_all: np.ndarray
+    u: np.ndarray
+    prf: float
+    f0: float
+    loupas: bool
+    m_eff: float
+    n_pairs: float
+    min_coh: float
+    max_cond: float
+
+
+class Calibration(NamedTuple):
+    """Covariance recalibration (:mod:`._covariance`): ``on``; ``half`` the pooling half-width, gates;
+    ``split`` (G, 3, 3), ``have_split`` (G,), ``root``, ``inv_root``, ``k_split`` (G, 3, 3) work arrays;
+    ``cov_cal`` (G, 3, 3) (or (1, 3, 3) when off) receives the calibrated covariances."""
+
+    on: bool
+    half: int
+    split: np.ndarray
+    have_split: np.ndarray
+    root: np.ndarray
+    inv_root: np.ndarray
+    k_split: np.ndarray
+    cov_cal: np.ndarray
 
 
 @njit(cache=True, fastmath=_FM)
@@ -163,10 +226,13 @@ def _correlate(yr, yi, k_n, lag, acc):
 
 
 @njit(cache=True, fastmath=_FM)
-def block(b, rf, bounds, k_lo, k_hi, k0, m_n, step, l_n, ri, rv, ii, iv, qt, lag, ph_r, ph_i,
-          r0, rk, r10, rkm, r0m, xb, yr, yi, cr, ci, acc):
+def block(b, rf, plan, corr, work):
     # gates bounds[b]..bounds[b+1]-1, every receiver: demodulate the block's grid points, wall-filter,
-    # correlate per grid point, then sum each gate's n_sub grid points
+    # correlate per grid point, then sum each gate's n_sub grid points into corr (Correlations);
+    # work = (xb, yr, yi, cr, ci, acc) the block's scratch
+    bounds, k_lo, k_hi, k0, m_n, step, l_n, ri, rv, ii, iv, qt, lag, ph_r, ph_i = plan
+    r0, rk, r10, rkm, r0m = corr
+    xb, yr, yi, cr, ci, acc = work
     n_p, i_n, _ = rf.shape
     p_n = qt.shape[0]
     g0 = bounds[b]
@@ -217,17 +283,17 @@ def block(b, rf, bounds, k_lo, k_hi, k0, m_n, step, l_n, ri, rv, ii, iv, qt, lag
 
 
 @njit(parallel=True, cache=True, fastmath=_FM)
-def line(rf, bounds, k_lo, k_hi, k0, m_n, step, l_n, ri, rv, ii, iv, qt, lag, ph_r, ph_i, r0, rk, r10, rkm, r0m,
-         rows, lam_all, vec_all, u, prf, f0, loupas, m_eff, n_pairs, min_coh, max_cond, fd, var_fd, rho, f_mean,
-         ch_valid, vel, cov, cond, flagged, valid, axial, axial_std, pdir, princ, princ_std,
-         calib, half, split, have_split, root, inv_root, k_split, cov_cal):
-    # rf (N, I, S) int16/float32; bounds (B + 1,) gate blocks; k_lo, k_hi (I, B) the grid points block b's
-    # gates of receiver i use (window k starts at RF sample step * k, l_n samples long); k0 (I, G) the first
-    # grid point of each gate; ri, rv / ii, iv (taps, offsets and float32 values) of Re W / Im W; qt (P, N)
-    # float32 orthonormal wall-filter basis (P may be 0); ph_r + 1j ph_i = exp(-2j pi f0 step / fs).
-    # calib: recalibrate the covariances into cov_cal (ultrasound.uvp._covariance: the split-gate estimate per
-    # gate in the first parallel pass, the line passes in two more), axial_std / princ_std following them;
-    # split ... have_diff its work arrays
+def line(rf, plan, corr, model, ch, fit, cal):
+    # rf (N, I, S) int16/float32; plan (Plan) the demodulation and wall filter; corr (Correlations), ch
+    # (Channels), fit (Fit) the outputs; model (Model) the estimator and vector fit. cal (Calibration): if
+    # cal.on, recalibrate the covariances into cal.cov_cal (ultrasound.uvp._covariance: the split-gate estimate
+    # per gate in the first parallel pass, the line passes in two more), axial_std / princ_std following them
+    bounds, k_lo, k_hi, k0, m_n, step, l_n, ri, rv, ii, iv, qt, lag, ph_r, ph_i = plan
+    r0, rk, r10, rkm, r0m = corr
+    rows, lam_all, vec_all, u, prf, f0, loupas, m_eff, n_pairs, min_coh, max_cond = model
+    fd, var_fd, _power, rho, ch_valid, f_mean = ch
+    vel, cov, cond, flagged, valid, axial, axial_std, pdir, princ, princ_std = fit
+    calib, half, split, have_split, root, inv_root, k_split, cov_cal = cal
     n_bl = bounds.shape[0] - 1
     n_p = rf.shape[0]
     k_max = 0
@@ -261,16 +327,14 @@ def line(rf, bounds, k_lo, k_hi, k0, m_n, step, l_n, ri, rv, ii, iv, qt, lag, ph
         ws = np.empty((8, 3, 3))
         nw, ng, vec, sub, inv, t_, em = ws[0], ws[1], ws[3], ws[4], ws[5], ws[6], ws[7]
         rhs, lam, seen = ws[2, 0], ws[2, 1], ws[2, 2]
-        block(b, rf, bounds, k_lo, k_hi, k0, m_n, step, l_n, ri, rv, ii, iv, qt, lag, ph_r, ph_i,
-              r0, rk, r10, rkm, r0m, xb, yr, yi, cr, ci, acc)
+        block(b, rf, plan, corr, (xb, yr, yi, cr, ci, acc))
         j0 = bounds[b] * i_n
         j1 = bounds[b + 1] * i_n
-        channel_estimates(j0, j1, r0f, rkf, r10f, rkmf, r0mf, prf, lag, f0, loupas, m_eff, n_pairs, min_coh,
-                          fdf, varf, rhof, fmf, okf, sp_a, sp_w)
+        channel_estimates(j0, j1, (r0f, rkf, r10f, rkmf, r0mf), model, lag, (fdf, varf, r0f, rhof, okf, fmf),
+                          sp_a, sp_w)
         kf = prf / (2.0 * math.pi * lag)
         for g in range(bounds[b], bounds[b + 1]):
-            gate_fit(g, fd, var_fd, ch_valid, rows, lam_all, vec_all, u, max_cond, vel, cov, cond, flagged, valid,
-                     axial, axial_std, pdir, princ, princ_std, nw, ng, rhs, lam, seen, vec, sub, inv, t_, em)
+            gate_fit(g, ch, model, fit, (nw, ng, rhs, lam, seen, vec, sub, inv, t_, em))
             have_split[g] = False
             if calib:
                 if valid[g]:
@@ -326,11 +390,14 @@ def atan2(y, x):
 
 
 @njit(cache=True, fastmath=False)
-def channel_estimates(j0, j1, r0, rk, r10, rkm, r0m, prf, lag, f0, loupas, m_eff, n_pairs, min_coh,
-                      fd, var_fd, rho, f_mean, ch_valid, acc, wsum):
-    # channels j0..j1-1 of the flattened (gate, receiver) arrays: Kasai/Loupas frequency, variance, coherence,
+def channel_estimates(j0, j1, corr, model, lag, ch, acc, wsum):
+    # channels j0..j1-1 of the flattened (gate, receiver) arrays corr (r0, rk, r10, rkm, r0m) and ch (f_doppler,
+    # var_doppler, power, coherence, channel_valid, f_mean): Kasai/Loupas frequency, variance, coherence,
     # validity (the arithmetic of process_line). One store target per loop, branch-free bodies: every loop
     # vectorises. acc, wsum (>= j1 - j0,) float64 scratch
+    r0, rk, r10, rkm, r0m = corr
+    prf, f0, loupas, m_eff, n_pairs, min_coh = model[4], model[5], model[6], model[7], model[8], model[9]
+    fd, var_fd, _power, rho, ch_valid, f_mean = ch
     m_n = rkm.shape[1]
     kf = prf / (2.0 * math.pi * lag)
     pi2_3 = math.pi * math.pi / 3.0
@@ -377,11 +444,15 @@ def channel_estimates(j0, j1, r0, rk, r10, rkm, r0m, prf, lag, f0, loupas, m_eff
 
 
 @njit(cache=True, fastmath=False)
-def gate_fit(g, fd, var_fd, ch_valid, rows, lam_all, vec_all, u, max_cond, vel, cov, cond, flagged, valid, axial,
-             axial_std, pdir, princ, princ_std, nw, ng, rhs, lam, seen, vec, sub, inv, t_, em):
-    # gate g: WLS vector over the valid channels, covariance, conditioning (the arithmetic of
-    # ultrasound.vector.solve); nw ... em: (3, 3) / (3,) float64 scratch, views made once per block
-    # (a view per gate costs a reference count each)
+def gate_fit(g, ch, model, fit, scratch):
+    # gate g: WLS vector over the valid channels of ch (Channels), covariance, conditioning (the arithmetic of
+    # ultrasound.vector.solve) into fit (Fit); scratch = (nw, ng, rhs, lam, seen, vec, sub, inv, t_, em):
+    # (3, 3) / (3,) float64 views made once per block (a view per gate costs a reference count each)
+    fd, var_fd, _power, _rho, ch_valid, _f_mean = ch
+    rows, lam_all, vec_all, u = model[0], model[1], model[2], model[3]
+    max_cond = model[10]
+    vel, cov, cond, flagged, valid, axial, axial_std, pdir, princ, princ_std = fit
+    nw, ng, rhs, lam, seen, vec, sub, inv, t_, em = scratch
     i_n = fd.shape[1]
     nw[:, :] = 0.0
     ng[:, :] = 0.0
@@ -486,6 +557,26 @@ def gate_fit(g, fd, var_fd, ch_valid, rows, lam_all, vec_all, u, max_cond, vel, 
     princ_std[g] = math.sqrt(max(vp, 0.0))
 
 
-def kernels():
-    """The compiled kernel ``{"line"}`` (compiled, or loaded from the cache, on first use)."""
-    return {"line": line}
+def run(rf, plan: Plan, model: Model, calibrate: bool, work) -> tuple[Channels, Fit]:
+    """The fused chain on one ensemble ``rf`` (N, I, S) int16 or float32, C-contiguous.
+
+    ``work`` = ``(rk, r10, rkm, r0m, split, have_split, root, inv_root, k_split)``, the correlations and
+    calibration arrays a caller keeps between ensembles (not returned). Returns the channel estimates and
+    the vector fit; ``power`` (R(0)) holds NaN or inf where a gate window does.
+    """
+    G, I, _ = model.rows.shape
+    rk, r10, rkm, r0m, split, have_split, root, inv_root, k_split = work
+    corr = Correlations(r0=np.empty((G, I)), rk=rk, r10=r10, rkm=rkm, r0m=r0m)
+    ch = Channels(f_doppler=np.empty((G, I)), var_doppler=np.empty((G, I)), power=corr.r0,
+                  coherence=np.empty((G, I)), channel_valid=np.empty((G, I), dtype=np.bool_),
+                  f_mean=np.empty((G, I)))
+    fit = Fit(velocity=np.empty((G, 3)), covariance=np.empty((G, 3, 3)), condition=np.empty(G),
+              flagged=np.empty(G, dtype=np.bool_), valid=np.empty(G, dtype=np.bool_), axial=np.empty(G),
+              axial_std=np.empty(G), principal_direction=np.empty((G, 3)), principal=np.empty(G),
+              principal_std=np.empty(G))
+    cal = Calibration(on=bool(calibrate), half=CALIBRATION_HALF, split=split, have_split=have_split, root=root,
+                      inv_root=inv_root, k_split=k_split, cov_cal=np.empty((G, 3, 3) if calibrate else (1, 3, 3)))
+    line(rf, plan, corr, model, ch, fit, cal)
+    if calibrate:
+        fit = fit._replace(covariance=cal.cov_cal)
+    return ch, fit
