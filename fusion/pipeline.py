@@ -16,7 +16,7 @@ Stages, each a function of arrays and records (the run file is read once, by
    its host time; acquisitions whose time falls outside a stream or inside a gap, or during
    which the sensor moved (which is what a clock offset between streams looks like: the survey
    stops to measure), are *refused* and listed with the reason, never placed.
-4. :func:`process_uvp` (:func:`ultrasound.uvp.process_line` per ensemble) and
+4. :func:`process_uvp` (a :class:`ultrasound.uvp.LineProcessor` per line, run on its ensembles) and
    :func:`process_fmc` (:func:`ultrasound.imaging.tfm` per capture), in the sensor frame.
 5. :func:`leak_map` (world-frame components through :class:`fusion.frames.FrameChain` with
    position covariance, :func:`fusion.leak.fit_sink`, :func:`fusion.leak.grid_flow`) and
@@ -322,8 +322,15 @@ def process_uvp(rec: Recording, al: Alignment, *, backend: str = "numba", progre
     Returns a list of dicts: ``acq`` (index), ``t_ns`` (host time of the ensemble's middle pulse,
     from the pulser clock), ``line`` (:class:`ultrasound.uvp.MeasurementLine`), ``result``
     (:class:`ultrasound.uvp.LineResult`, sensor frame), ``subarray``, ``station``.
+
+    Each distinct line (sub-array, steering, gates) and ensemble shape is set up once as a
+    :class:`ultrasound.uvp.LineProcessor` (the measurement-volume sensitivities are most of a
+    line's cost) and run on every ensemble of it: the same results as
+    :func:`ultrasound.uvp.process_line` with these settings (regression wall filter, no
+    dealiasing) within the documented compiled-kernel tolerance (docs/install.md). A NaN or inf
+    is refused (DataError) only where a gate reads it.
     """
-    from ultrasound.uvp import MeasurementLine, UVPSettings, process_line
+    from ultrasound.uvp import LineProcessor, MeasurementLine, UVPSettings
 
     if "uvp_rf" not in rec:
         return []
@@ -332,6 +339,7 @@ def process_uvp(rec: Recording, al: Alignment, *, backend: str = "numba", progre
     fs, prf, c = sd.attrs["fs_hz"], sd.attrs["prf_hz"], sd.attrs["c_m_s"]
     t0 = sd.attrs.get("t0_s", 0.0)
     out = []
+    processors = {}
     groups = sorted(_groups(sd).items())
     for acq, idx in as_progress(progress).iter(groups, "UVP ensembles", unit="ensemble"):
         meta = [sd.metadata[i] for i in idx]
@@ -349,11 +357,17 @@ def process_uvp(rec: Recording, al: Alignment, *, backend: str = "numba", progre
         rf = sd.payload(slice(idx[0], idx[-1] + 1)).astype(np.float32)
         rf *= np.array([m["scale"] for m in meta], np.float32)[:, None, None]
         ln = m0["line"]
-        line = MeasurementLine(probe.subarray(m0["subarray"]), theta=m0["theta"], first_gate=ln["first_gate"],
-                               gate_spacing=ln["gate_spacing"], gate_length=ln["gate_length"], n_gates=ln["n_gates"])
-        n_p = rf.shape[0]
-        res = process_line(rf, line,
-                           UVPSettings(prf=prf, c=c, fs=fs, t0=t0, cutoff=max(1.0, 0.45 * prf / n_p), backend=backend))
+        key = (m0["subarray"], m0["theta"], ln["first_gate"], ln["gate_spacing"], ln["gate_length"], ln["n_gates"],
+               rf.shape)
+        if key not in processors:
+            line = MeasurementLine(probe.subarray(m0["subarray"]), theta=m0["theta"], first_gate=ln["first_gate"],
+                                   gate_spacing=ln["gate_spacing"], gate_length=ln["gate_length"],
+                                   n_gates=ln["n_gates"])
+            n_p = rf.shape[0]
+            settings = UVPSettings(prf=prf, c=c, fs=fs, t0=t0, cutoff=max(1.0, 0.45 * prf / n_p), backend=backend)
+            processors[key] = LineProcessor(line, settings, n_samples=rf.shape[2], n_pulses=n_p)
+        proc = processors[key]
+        line, res = proc.line, proc(rf)
         t_mid = al.clock.to_host_ns(td[len(td) // 2]) if al.clock is not None else sd.t_host_ns[idx[len(idx) // 2]]
         out.append({"acq": acq, "t_ns": int(t_mid), "line": line, "result": res, "subarray": m0["subarray"],
                     "station": m0.get("station", -1)})

@@ -86,7 +86,7 @@ Fit = namedtuple("Fit", "velocity covariance condition flagged valid axial axial
 def line_result(line: MeasurementLine, centroids, ch: Channels, fit: Fit) -> LineResult:
     """The :class:`LineResult` of ``line`` from its channel estimates and vector fit."""
     return LineResult(positions=line.positions, direction=np.array(line.direction, dtype=np.float64),
-                      centroids=np.asarray(centroids, dtype=np.float64), **ch._asdict(), **fit._asdict())
+                      centroids=np.array(centroids, dtype=np.float64), **ch._asdict(), **fit._asdict())
 
 
 def check_settings(settings) -> UVPSettings:
