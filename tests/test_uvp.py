@@ -403,3 +403,47 @@ def test_flow_fields_against_their_formulas():
     rot = SolidBodyRotation(2.0, center=(0.0, 0.0, 0.0))
     p = advect(rot, [[0.05, 0.0, 0.0]], math.pi / 4, substeps=50)[0]     # a quarter turn at 2 rad/s
     assert np.allclose(p, [0.0, 0.05, 0.0], atol=1e-7)
+
+
+def test_settings_are_validated_once_with_the_bad_value_and_the_range():
+    """UVPSettings refuses every bad choice or range on construction, naming the value and what is allowed;
+    the chain's entry points take nothing else."""
+    from ultrasound import BackendError
+    ok = dict(prf=2e3, c=C, fs=FS)
+    bad = [(dict(clutter="fir"), ParameterError, "clutter = 'fir' is not one of 'regression', 'iir', 'none'"),
+           (dict(estimator="mean"), ParameterError, "'loupas', 'kasai'"),
+           (dict(dealias="fold"), ParameterError, "None, 'staggered', 'eam'"),
+           (dict(geometry="cone"), ParameterError, "'volume', 'point'"),
+           (dict(covariance="sandwich"), ParameterError, "'calibrated', 'model'"),
+           (dict(backend="cuda"), BackendError, "'numba', 'numpy'"),
+           (dict(lag=0), ParameterError, "lag = 0 must be an integer >= 1"),
+           (dict(lag=1.5), ParameterError, "lag = 1.5"),
+           (dict(clutter_order=33), ParameterError, r"clutter_order = 33 must be an integer in \[0, 32\]"),
+           (dict(max_fold=-1), ParameterError, r"max_fold = -1 must be an integer in \[0, 16\]"),
+           (dict(min_coherence=1.0), ParameterError, r"min_coherence = 1.0 is outside the allowed range \(0, 1\)"),
+           (dict(max_condition=0.0), ParameterError, "max_condition = 0.0 must be a finite number > 0"),
+           (dict(cutoff=-1.0), ParameterError, "cutoff = -1.0 Hz"),
+           (dict(clutter="iir"), ParameterError, "needs cutoff"),
+           (dict(t0=math.nan), ParameterError, "t0 = nan s"),
+           (dict(prf=None), ParameterError, "prf = None"),
+           (dict(prf=-2e3), ParameterError, "prf = -2000.0 Hz"),
+           (dict(c=0.0), ParameterError, "c = 0.0 m/s"),
+           (dict(fs=math.inf), ParameterError, "fs = inf Hz")]
+    for change, err, msg in bad:
+        with pytest.raises(err, match=msg):
+            UVPSettings(**{**ok, **change})
+    s = UVPSettings(**ok, lag=2.0, clutter_order=1.0)
+    assert (s.lag, s.clutter_order) == (2, 1) and type(s.lag) is int        # normalised
+    assert UVPSettings(c=C, fs=FS, dealias="staggered").prf is None          # staggered: pulse_times instead
+    with pytest.raises(ParameterError, match="lag = 0"):
+        s.replace(lag=0)                                                      # variants are validated too
+    with pytest.raises(AttributeError):
+        s.lag = 3                                                             # frozen
+    line = upper_line(n_gates=4)
+    rf = np.zeros((16, 7, 1600), np.float32)
+    with pytest.raises(ParameterError, match="settings must be a UVPSettings"):
+        process_line(rf, line, dict(ok))
+    with pytest.raises(ParameterError, match="dealias = 'eam'"):
+        LineProcessor(line, s.replace(dealias="eam"), n_samples=1600, n_pulses=16)
+    with pytest.raises(TypeError):
+        process_line(rf, line, prf=2e3, c=C, fs=FS)                          # no keyword chain any more

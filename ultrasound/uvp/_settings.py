@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass, replace
 
 from .. import clutter as _clutter
@@ -28,8 +29,8 @@ def _choice(name, value, allowed, error=ParameterError):
 
 
 def _integer(name, value, lo, hi, unit=""):
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or int(value) != value \
-            or not lo <= int(value) <= hi:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value) \
+            or int(value) != value or not lo <= int(value) <= hi:
         raise ParameterError(f"{name} = {value!r} must be an integer in [{lo}, {hi}]{' ' + unit if unit else ''}")
     return int(value)
 
