@@ -1,11 +1,13 @@
 """Fused numba kernel of the real-time UVP chain (:class:`ultrasound.uvp.LineProcessor`).
 
-One parallel call, :func:`line`, compiled once (``cache=True``), one task per block of up
+One parallel call, :func:`line` (entered through :func:`run`; its arguments grouped in the
+namedtuples :class:`Plan`, ``Correlations``, :class:`Model`, ``Channels``, ``Fit`` and
+:class:`Calibration`), compiled once (``cache=True``), one task per block of up
 to 64 gates (all receivers and pulses of those gates, so every thread runs one block start
 to finish and the chain has a single parallel region):
 
 1. Demodulation on a sub-sample grid. Every IQ window starts on an RF sample ``step * k``
-   (``step = round(fs / f0)``, the carrier period; :func:`ultrasound.uvp._gate_starts`), so
+   (``step = round(fs / f0)``, the carrier period; :func:`ultrasound.uvp._common.gate_starts`), so
    the gates of one receiver share one grid of windows and each grid point is demodulated
    once: per (receiver, pulse) the block's RF samples are read once from the acquisition
    dtype (int16 or float32), then one FIR with the complex table
