@@ -48,7 +48,7 @@ def main() -> int:
     from fusion.cli.demo import run_demo
     from fusion.debris import VoxelGrid, compound
     from fusion.frames import load_frame_chain
-    from fusion.pipeline import DEFAULT_FRAMES, align, process_fmc, read_recording, sensor_poses
+    from fusion.pipeline import DEFAULT_FRAMES, Refusal, align, process_fmc, read_recording, sensor_poses
 
     prog = Progress(quiet=args.quiet)
     load0 = os.getloadavg()
@@ -61,12 +61,12 @@ def main() -> int:
         with read_recording(Path(tmp) / "demo" / "run") as rec:
             al = align(rec)
             fmc = process_fmc(rec, al)
-        poses = sensor_poses(al, [f["t_ns"] for f in fmc])
+        poses = sensor_poses(al, [f.t_ns for f in fmc])
         imgs, pix = [], []
         for it, ps in zip(fmc, poses):
-            if isinstance(ps, dict):
-                imgs.append(it["image"])
-                pix.append(chain.to_world(it["grid"], ps["pose"], ps["depth"], ps["angle"]))
+            if not isinstance(ps, Refusal):
+                imgs.append(it.image)
+                pix.append(chain.to_world(it.grid, ps.pose, ps.depth, ps.angle))
         grid = VoxelGrid.around(np.concatenate([p.reshape(-1, 3) for p in pix]), 1e-3, margin=2e-3)
         compound(imgs[:1], pix[:1], grid=grid, backend="numba")          # JIT warm-up
         t_nb, t_nb_med, vol = _best(lambda: compound(imgs, pix, grid=grid, backend="numba"), args.repeat, prog,

@@ -67,9 +67,9 @@ def _prepare_full(seed, cache):
         sv = run_survey(cfg, Path(tmp) / "run")
         with P.read_recording(sv.run_file) as rec:
             al = P.align(rec)
-            uvp = [u for u in P.process_uvp(rec, al) if "refused" not in u]
+            uvp = [u for u in P.process_uvp(rec, al) if not isinstance(u, P.Refusal)]
         truth = P._truth(sv.run_dir)
-    poses = P.sensor_poses(al, [u["t_ns"] for u in uvp])
+    poses = P.sensor_poses(al, [u.t_ns for u in uvp])
     item = {"seed": int(seed), "uvp": uvp, "poses": poses, "exact": P._true_poses(truth, uvp),
             "outlet": truth["outlet"], "background": truth["background"], "q": float(truth["q"]),
             "prepare_s": time.perf_counter() - t0}
@@ -96,7 +96,7 @@ def _vo_items(run, seeds):
     errors = json.loads((run / "truth.json").read_text())["survey"]["errors"]
     with P.read_recording(run) as rec:
         al = P.align(rec)
-        uvp = [u for u in P.process_uvp(rec, al) if "refused" not in u]
+        uvp = [u for u in P.process_uvp(rec, al) if not isinstance(u, P.Refusal)]
         t_sim = (truth["track_t_host_ns"] - HOST_T0_NS) * 1e-9
         sd = rec.streams["vo_pose"]
         if not np.array_equal(sd.t_host_ns, truth["track_t_host_ns"]):
@@ -107,7 +107,7 @@ def _vo_items(run, seeds):
             vo, vc = _vo_track(t_sim, truth["track_base"], errors, np.random.default_rng(1000 + seed))
             sd.view = _Payload(np.concatenate([vo, vc.reshape(-1, 9)], axis=1))
             a = P.align(rec)
-            yield {"seed": int(seed), "uvp": uvp, "poses": P.sensor_poses(a, [u["t_ns"] for u in uvp]),
+            yield {"seed": int(seed), "uvp": uvp, "poses": P.sensor_poses(a, [u.t_ns for u in uvp]),
                    "exact": exact, "outlet": truth["outlet"], "background": truth["background"],
                    "q": float(truth["q"])}
 
@@ -116,7 +116,7 @@ def _fit(item, poses, chain, method):
     from fusion import pipeline as P
     t0 = time.perf_counter()
     lk = P.leak_map(item["uvp"], poses, chain, pose_errors=method)
-    f = lk["fit"]
+    f = lk.fit
     s = P._fit_summary(f, item["outlet"])
     return {"d2_xy": s["mahalanobis_xy"] ** 2, "d2_3d": s["mahalanobis_3d"] ** 2, "error_mm": s["error_mm"],
             "error_xyz_mm": s["error_xyz_mm"], "sigma_xyz_mm": s["sigma_xyz_mm"], "scale": float(f.scale),

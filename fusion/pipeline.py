@@ -1,8 +1,9 @@
 """Processing of a survey recording: read the run file, align the streams, UVP + TFM, fusion products.
 
-(Over 600 lines: it holds every stage of ``rhinous process`` in order; the split into stage
-modules waits for the device-contract and uvp-settings branches, which edit these stages now.
-Its products are written by :mod:`fusion.products`.)
+(About 800 lines, over the project's 600: it holds every stage of ``rhinous process`` in the
+order they run, each a function of the typed records of :mod:`fusion.stages`; its products are
+written by :mod:`fusion.products`. Splitting alignment and the world-frame placement into
+their own modules is the next step, left for the leak and debris issues that rewrite them.)
 
 Stages, each a function of arrays and records (the run file is read once, by
 :func:`read_recording`):
@@ -19,7 +20,7 @@ Stages, each a function of arrays and records (the run file is read once, by
    (:func:`fusion.estimation.fuse_base_pose`), the roller depth filtered and cross-checked
    against the drum (:func:`fusion.estimation.filter_depth`), the rotation-unit angle unwrapped.
 3. :func:`sensor_poses` -> the pose, depth and angle (with variances) of every acquisition at
-   its host time; acquisitions whose time falls outside a stream or inside a gap, or during
+   its host time (a :class:`fusion.timebase.RigState`, or a :class:`~fusion.stages.Refusal`); acquisitions whose time falls outside a stream or inside a gap, or during
    which the sensor moved (which is what a clock offset between streams looks like: the survey
    stops to measure), are *refused* and listed with the reason, never placed.
 4. :func:`process_uvp` (a :class:`ultrasound.uvp.LineProcessor` per line, run on its ensembles) and
@@ -48,9 +49,12 @@ from acquisition.progress import as_progress
 from acquisition.runfile import Recording, StreamData, open_recording
 from ultrasound.errors import DataError, ParameterError
 
+from .stages import DebrisProducts, LeakMap, Refusal, Stopwatch, TFMImage, UVPLine
+from .timebase import ClockFit, LatencyEstimate, RigState, Track
+
 __all__ = ["Recording", "StreamData", "read_recording", "RF_REQUIRED", "Alignment", "align", "sensor_poses",
            "process_uvp", "process_fmc", "leak_map", "debris_products", "process_run", "REQUIRED",
-           "DEFAULT_FRAMES"]
+           "DEFAULT_FRAMES", "Refusal", "UVPLine", "TFMImage", "LeakMap", "DebrisProducts"]
 
 #: Streams the processing needs (the RF ones only when present: a run may hold flow or shape only).
 REQUIRED = ("vo_pose", "wheel_odometry", "winch_depth", "sensor_yaw")
@@ -116,16 +120,16 @@ def read_recording(path) -> Recording:
 class Alignment:
     """Streams on the host clock: the pulser clock fit, latencies, pose / depth / angle tracks."""
 
-    clock: object                 # ClockFit of the pulser (None without RF streams)
-    vo_latency: object            # LatencyEstimate of vo_pose against wheel_odometry (or None)
-    base: object                  # se2 Track with covariance (fused, smoothed)
-    odometry: object              # se2 Track of the wheel odometry (smooth: the stillness check)
-    depth: object                 # linear Track with variance
-    depth_rate: object            # linear Track, m/s
-    yaw: object                   # angle Track
-    yaw_var: float
+    clock: ClockFit | None               # the pulser clock on the host clock (None without RF streams)
+    vo_latency: LatencyEstimate | None   # of vo_pose against wheel_odometry (None: too little motion)
+    base: Track                          # se2, with covariance (fused, smoothed)
+    odometry: Track                      # se2, the wheel odometry (smooth: the stillness check)
+    depth: Track                         # linear, with variance, m
+    depth_rate: Track                    # linear, m/s
+    yaw: Track                           # angle, rad
+    yaw_var: float                       # rad^2
     drum_disagreement: bool
-    times: dict
+    times: dict                          # stage -> s
 
 
 def _pose_track(sd: StreamData, name, latency=0.0, max_gap=0.5):
@@ -225,9 +229,10 @@ def align(rec: Recording, *, max_gap: float = 0.5, max_lag: float = 0.5, yaw_std
 def sensor_poses(al: Alignment, t_ns, *, window: float = 0.05):
     """Pose, depth and angle (with variances) at each host time, or the reason it is refused.
 
-    Returns a list with, per time, either a dict ``pose (3,), pose_cov (3, 3), depth, depth_var,
-    angle, angle_var`` or a string (why the time cannot be placed: outside a stream, inside a
-    gap, or the sensor moving, i.e. streams whose clocks disagree).
+    Returns a list with, per time, either a :class:`fusion.timebase.RigState` (``pose (3,),
+    pose_cov (3, 3), depth, depth_var, angle, angle_var`` at that time) or a
+    :class:`~fusion.stages.Refusal` (``acq`` None) saying why the time cannot be placed: outside
+    a stream, inside a gap, or the sensor moving (streams whose clocks disagree).
     """
     from .timebase import GapError, OutOfSpanError
     out = []
@@ -243,15 +248,14 @@ def sensor_poses(al: Alignment, t_ns, *, window: float = 0.05):
             v_cable = abs(float(al.depth_rate.at(t)))
             w = abs(float(al.yaw.at(t + dt)) - float(al.yaw.at(t - dt))) / (2 * window)
         except (OutOfSpanError, GapError) as exc:
-            out.append(f"cannot be placed: {exc}")
+            out.append(Refusal(None, f"cannot be placed: {exc}"))
             continue
         if v_base > STILL_SPEED or v_cable > STILL_SPEED or w > STILL_YAW_RATE:
-            out.append(f"the sensor moved during the acquisition (base {v_base * 1e3:.1f} mm/s, cable "
-                       f"{v_cable * 1e3:.1f} mm/s, yaw {w:.3f} rad/s; the survey stops to measure, so the "
-                       "streams' clocks disagree): refused")
+            out.append(Refusal(None, f"the sensor moved during the acquisition (base {v_base * 1e3:.1f} mm/s, "
+                               f"cable {v_cable * 1e3:.1f} mm/s, yaw {w:.3f} rad/s; the survey stops to measure, "
+                               "so the streams' clocks disagree): refused"))
             continue
-        out.append({"pose": pose, "pose_cov": cov, "depth": d, "depth_var": dv, "angle": a,
-                    "angle_var": al.yaw_var})
+        out.append(RigState(t_ns=t, pose=pose, pose_cov=cov, depth=d, depth_var=dv, angle=a, angle_var=al.yaw_var))
     return out
 
 
@@ -275,9 +279,9 @@ def process_uvp(rec: Recording, al: Alignment, *, backend: str = "numba", progre
     ``progress`` (:class:`acquisition.progress.Progress`, a ``callback(message)`` or None)
     counts the ensembles.
 
-    Returns a list of dicts: ``acq`` (index), ``t_ns`` (host time of the ensemble's middle pulse,
-    from the pulser clock), ``line`` (:class:`ultrasound.uvp.MeasurementLine`), ``result``
-    (:class:`ultrasound.uvp.LineResult`, sensor frame), ``subarray``, ``station``.
+    Returns a list with a :class:`~fusion.stages.UVPLine` per ensemble (sensor frame), or a
+    :class:`~fusion.stages.Refusal` for an ensemble that lost pulses or whose pulse times are
+    not uniform at the PRF.
 
     Each distinct line (sub-array, steering, gates) and ensemble shape is set up once as a
     :class:`ultrasound.uvp.LineProcessor` (the measurement-volume sensitivities are most of a
@@ -303,12 +307,12 @@ def process_uvp(rec: Recording, al: Alignment, *, backend: str = "numba", progre
         n_exp = int(m0.get("n_pulses", len(idx)))
         pulses = [m["pulse"] for m in meta]
         if len(idx) != n_exp or pulses != list(range(n_exp)):
-            out.append({"acq": acq, "refused": f"ensemble {acq} has {len(idx)} of {n_exp} pulses "
-                        "(records lost or out of order): refused"})
+            out.append(Refusal(acq, f"ensemble {acq} has {len(idx)} of {n_exp} pulses "
+                               "(records lost or out of order): refused"))
             continue
         td = sd.t_device[idx]
         if np.any(np.abs(np.diff(td) - 1.0 / prf) > 0.05 / prf):
-            out.append({"acq": acq, "refused": f"ensemble {acq}: pulse times are not uniform at the PRF"})
+            out.append(Refusal(acq, f"ensemble {acq}: pulse times are not uniform at the PRF"))
             continue
         rf = sd.payload(slice(idx[0], idx[-1] + 1)).astype(np.float32)
         rf *= np.array([m["scale"] for m in meta], np.float32)[:, None, None]
@@ -325,8 +329,8 @@ def process_uvp(rec: Recording, al: Alignment, *, backend: str = "numba", progre
         proc = processors[key]
         line, res = proc.line, proc(rf)
         t_mid = al.clock.to_host_ns(td[len(td) // 2]) if al.clock is not None else sd.t_host_ns[idx[len(idx) // 2]]
-        out.append({"acq": acq, "t_ns": int(t_mid), "line": line, "result": res, "subarray": m0["subarray"],
-                    "station": m0.get("station", -1)})
+        out.append(UVPLine(acq=acq, t_ns=int(t_mid), line=line, result=res, subarray=m0["subarray"],
+                           station=m0.get("station", -1)))
     return out
 
 
@@ -339,8 +343,8 @@ def process_fmc(rec: Recording, al: Alignment, *, backend: str = "numba", latera
     7-element array's side and grating lobes of a bright echo dominate) and the recorded ranges.
     ``progress`` (as :func:`process_uvp`) counts the captures.
 
-    Returns a list of dicts: ``acq``, ``t_ns``, ``subarray``, ``image`` (n_depth, n_lateral),
-    ``grid`` (n_depth, n_lateral, 3) sensor-frame pixel positions, m.
+    Returns a list of :class:`~fusion.stages.TFMImage` (``image`` (n_depth, n_lateral),
+    ``grid`` (n_depth, n_lateral, 3) sensor-frame pixel positions, m).
     """
     from ultrasound.imaging import tfm
 
@@ -363,18 +367,18 @@ def process_fmc(rec: Recording, al: Alignment, *, backend: str = "numba", latera
         data = sd.payload(i).astype(np.float32) * np.float32(m["scale"])
         env = tfm(data, sub, grid, c=c, fs=fs, t0=t0, envelope=True, coherence=True, backend=backend)
         t = al.clock.to_host_ns(sd.t_device[i]) if al.clock is not None else sd.t_host_ns[i]
-        out.append({"acq": int(m.get("acq", i)), "t_ns": int(t), "subarray": m["subarray"], "image": env,
-                    "grid": grid, "station": m.get("station", -1), "slab": float(sd.attrs.get("slab_m", 1.5e-3))})
+        out.append(TFMImage(acq=int(m.get("acq", i)), t_ns=int(t), subarray=m["subarray"], image=env, grid=grid,
+                            station=m.get("station", -1), slab=float(sd.attrs.get("slab_m", 1.5e-3))))
     return out
 
 
 # ------------------------------------------------------------------------------ world-frame products
 def _place(chain, items, poses):
-    """Pair sensor-frame items with their pose dicts; split off the refused ones."""
+    """Pair sensor-frame items with their :class:`RigState`; split off the refused ones."""
     placed, refused = [], []
     for it, ps in zip(items, poses):
-        if isinstance(ps, str):
-            refused.append({"acq": it["acq"], "reason": ps})
+        if isinstance(ps, Refusal):
+            refused.append(Refusal(it.acq, ps.reason))
         else:
             placed.append((it, ps))
     return placed, refused
@@ -383,7 +387,7 @@ def _place(chain, items, poses):
 def _shared_pose_errors(chain, lines, *, rank_tol=1e-8):
     """First-order loadings (:class:`fusion.leak.SharedErrors`) of the rig's errors on the rows.
 
-    ``lines``: ``(LeakData, pose dict, t_ns)`` per placed line, in the row order of their
+    ``lines``: ``(LeakData, RigState, t_ns)`` per placed line, in the row order of their
     concatenation. The base pose comes from increments only (VO and wheel odometry, no
     absolute fix), so its error is a random walk along the drive: between consecutive
     acquisitions ``e_b = F e_a + w`` with ``F`` the SE(2) transport of a pose error from
@@ -401,8 +405,8 @@ def _shared_pose_errors(chain, lines, *, rank_tol=1e-8):
     order = sorted(range(len(lines)), key=lambda i: lines[i][2])
     n_a = len(lines)
     # joint covariance of the base errors (x, y, theta) at the acquisitions, in time order
-    S = [np.asarray(lines[i][1]["pose_cov"], dtype=np.float64) for i in order]
-    P = [np.asarray(lines[i][1]["pose"], dtype=np.float64) for i in order]
+    S = [np.asarray(lines[i][1].pose_cov, dtype=np.float64) for i in order]
+    P = [np.asarray(lines[i][1].pose, dtype=np.float64) for i in order]
     big = np.zeros((3 * n_a, 3 * n_a))
     big[:3, :3] = S[0]
     for k in range(1, n_a):
@@ -421,7 +425,7 @@ def _shared_pose_errors(chain, lines, *, rank_tol=1e-8):
     dep_src = np.zeros(n_a, dtype=np.int64)
     d_first, cur = None, -1
     for k, i in enumerate(order):
-        d, sd = float(lines[i][1]["depth"]), math.sqrt(float(lines[i][1]["depth_var"]))
+        d, sd = float(lines[i][1].depth), math.sqrt(float(lines[i][1].depth_var))
         if d_first is None or abs(d - d_first) > max(3.0 * sd, 1e-6):
             cur += 1
             d_first = d
@@ -430,11 +434,11 @@ def _shared_pose_errors(chain, lines, *, rank_tol=1e-8):
     cols, loads = [None] * n_a, [None] * n_a
     for k, i in enumerate(order):
         data, ps = lines[i][0], lines[i][1]
-        pose, depth, angle = ps["pose"], ps["depth"], ps["angle"]
+        pose, depth, angle = ps.pose, ps.depth, ps.angle
         J = chain.jacobian(chain.to_sensor(data.positions, pose, depth, angle), pose, depth, angle)
         loads[i] = np.concatenate([J[:, :, :3] @ B[3 * k:3 * k + 3],
-                                   J[:, :, 3:4] * math.sqrt(float(ps["depth_var"])),
-                                   J[:, :, 4:5] * math.sqrt(float(ps["angle_var"]))], axis=2)
+                                   J[:, :, 3:4] * math.sqrt(float(ps.depth_var)),
+                                   J[:, :, 4:5] * math.sqrt(float(ps.angle_var))], axis=2)
         c = np.concatenate([np.arange(r), [r + dep_src[k], r + n_dep + k]])
         cols[i] = np.broadcast_to(c, (data.n, c.size))
     return shared_errors(np.concatenate(cols), np.concatenate(loads), r + n_dep + n_a)
@@ -446,10 +450,10 @@ def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.
 
     Parameters
     ----------
-    uvp : list
-        From :func:`process_uvp` (refused entries are skipped).
-    poses : list
-        One entry per ``uvp`` item: the dict of :func:`sensor_poses` or a refusal string.
+    uvp : list of UVPLine
+        From :func:`process_uvp`, without its refusals.
+    poses : list of RigState or Refusal
+        One entry per ``uvp`` item (:func:`sensor_poses`).
     chain : fusion.frames.FrameChain
     component : {"principal", "axial"}
         Which measured component goes into the fit (the sparse seed probe determines the
@@ -468,9 +472,10 @@ def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.
 
     Returns
     -------
-    dict with ``data`` (LeakData), ``fit`` (SinkFit), ``grid`` (FlowGrid), ``refused`` (list of
-    acquisitions that could not be placed, with the reason) and ``no_flow`` (placed lines without
-    a single valid gate); when no line has a valid gate, ``fit`` is None: no outlet.
+    LeakMap
+        ``data``, ``fit``, ``grid``, ``refused`` (the lines that could not be placed) and
+        ``no_flow`` (placed lines without a single valid gate); when no line has a valid gate,
+        ``fit`` is None: no outlet.
     """
     from .leak import concat, fit_sink, from_line_result, grid_flow
 
@@ -479,28 +484,27 @@ def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.
     placed, refused = _place(chain, uvp, poses)
     if not placed:
         raise DataError("no UVP acquisition could be placed in the world: "
-                        + "; ".join(f"{r['acq']}: {r['reason']}" for r in refused[:3]))
+                        + "; ".join(f"{r.acq}: {r.reason}" for r in refused[:3]))
     datas, lines, no_flow = [], [], []
     prog = as_progress(progress)
     for it, ps in prog.iter(placed, "leak map: lines to the world frame", unit="line"):
-        res = it["result"]
-        origin, R = chain.sensor_pose(ps["pose"], ps["depth"], ps["angle"])
-        _, cov = chain.to_world_cov(res.centroids, ps["pose"], ps["depth"], ps["angle"], pose_cov=ps["pose_cov"],
-                                    depth_var=ps["depth_var"], angle_var=ps["angle_var"])
+        res = it.result
+        origin, R = chain.sensor_pose(ps.pose, ps.depth, ps.angle)
+        _, cov = chain.place(res.centroids, ps)
         try:
-            datas.append(from_line_result(res, R, origin, position_cov=cov, group=it["acq"], component=component))
-            lines.append((datas[-1], ps, it.get("t_ns", len(lines))))
+            datas.append(from_line_result(res, R, origin, position_cov=cov, group=it.acq, component=component))
+            lines.append((datas[-1], ps, it.t_ns))
         except DataError:
-            no_flow.append(it["acq"])            # every gate invalid: noise, no measurable flow
+            no_flow.append(it.acq)               # every gate invalid: noise, no measurable flow
     if not datas:
         # placed, but no gate saw a flow (all channels incoherent): there is no outlet to find
-        return {"data": None, "fit": None, "grid": None, "refused": refused, "no_flow": no_flow}
+        return LeakMap(None, None, None, refused, no_flow)
     data = concat(datas)
     shared = _shared_pose_errors(chain, lines) if pose_errors == "shared" else None
     prog.log(f"leak map: outlet fit to {len(datas)} lines")
     fit = fit_sink(data, model=model, level=level, shared=shared)
     grid = grid_flow(data, 0.02, top_view=True)
-    return {"data": data, "fit": fit, "grid": grid, "refused": refused, "no_flow": no_flow}
+    return LeakMap(data, fit, grid, refused, no_flow)
 
 
 #: Isosurface level of the debris map as a fraction of the robust maximum: -10 dB. The sparse
@@ -525,24 +529,22 @@ def debris_products(fmc, poses, chain, *, truth=None, c=None, views_truth=None, 
     placed, refused = _place(chain, fmc, poses)
     if not placed:
         raise DataError("no TFM image could be placed in the world: "
-                        + "; ".join(f"{r['acq']}: {r['reason']}" for r in refused[:3]))
+                        + "; ".join(f"{r.acq}: {r.reason}" for r in refused[:3]))
     imgs, pix, w = [], [], []
     prog = as_progress(progress)
     for it, ps in prog.iter(placed, "debris map: images to the world frame", unit="image"):
-        g = it["grid"]
-        centre = g[g.shape[0] // 2, g.shape[1] // 2]
-        _, cov = chain.to_world_cov(centre, ps["pose"], ps["depth"], ps["angle"], pose_cov=ps["pose_cov"],
-                                    depth_var=ps["depth_var"], angle_var=ps["angle_var"])
-        imgs.append(it["image"])
-        pix.append(chain.to_world(g, ps["pose"], ps["depth"], ps["angle"]))
+        g = it.grid
+        _, cov = chain.place(g[g.shape[0] // 2, g.shape[1] // 2], ps)
+        imgs.append(it.image)
+        pix.append(chain.to_world(g, ps.pose, ps.depth, ps.angle))
         w.append(image_weight(None, cov, resolution=spacing))
     views = None
     if views_truth is not None:
-        placed_acq = {it["acq"] for it, _ in placed}
+        placed_acq = {it.acq for it, _ in placed}
         views = [v for a, v in views_truth if a in placed_acq]
     prog.log(f"debris map: compounding {len(imgs)} images, surface, scores")
     m = debris_map(imgs, pix, w, spacing=spacing, truth=truth, views=views, c=c, level_fraction=level_fraction)
-    return {"map": m, "refused": refused, "n_images": len(imgs)}
+    return DebrisProducts(m, refused, len(imgs))
 
 
 # ------------------------------------------------------------------------------ the whole run
@@ -555,16 +557,17 @@ def _truth(run_dir: Path):
 
 
 def _true_poses(truth, items):
-    """Exact poses (dicts as :func:`sensor_poses`, zero variances) of acquisitions from the truth."""
+    """Exact poses (:class:`RigState` as :func:`sensor_poses`, zero variances) of acquisitions from the truth."""
     index = {int(a): k for k, a in enumerate(truth["acq_index"])}
     out = []
     for it in items:
-        k = index.get(int(it["acq"]))
+        k = index.get(int(it.acq))
         if k is None:
-            out.append("no truth for this acquisition")
+            out.append(Refusal(it.acq, "no truth for this acquisition"))
             continue
-        out.append({"pose": truth["acq_base"][k], "pose_cov": np.eye(3) * 1e-14, "depth": float(truth["acq_cable"][k]),
-                    "depth_var": 1e-14, "angle": float(truth["acq_yaw"][k]), "angle_var": 1e-14})
+        out.append(RigState(t_ns=it.t_ns, pose=truth["acq_base"][k], pose_cov=np.eye(3) * 1e-14,
+                            depth=float(truth["acq_cable"][k]), depth_var=1e-14, angle=float(truth["acq_yaw"][k]),
+                            angle_var=1e-14))
     return out
 
 
@@ -633,87 +636,78 @@ def process_run(run, out, *, frames=DEFAULT_FRAMES, backend: str = "numba", prog
     say = prog.log
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    times = {}
+    sw = Stopwatch()
     chain = load_frame_chain(frames)
-    t0 = time.perf_counter()
-    rec = read_recording(run)
-    times["read"] = time.perf_counter() - t0
+    with sw("read"):
+        rec = read_recording(run)
     summary = {"run": _product_path(rec.path, out), "frames": _product_path(frames, out)}
     c = next((float(rec[n].attrs["c_m_s"]) for n in ("fmc", "uvp_rf") if n in rec), None)
     truth = _truth(rec.path.parent)
     try:
         say(f"aligning {len(rec.streams)} streams ({', '.join(sorted(rec.streams))})")
-        t0 = time.perf_counter()
-        al = align(rec)
-        times["align"] = time.perf_counter() - t0
+        with sw("align"):
+            al = align(rec)
         summary["alignment"] = {
             "pulser_clock": None if al.clock is None else {"offset_s": al.clock.offset, "drift": al.clock.drift,
                                                            "jitter_s": al.clock.residual_std},
             "vo_latency_s": None if al.vo_latency is None else al.vo_latency.lag,
             "drum_roller_disagreement": al.drum_disagreement}
-        t0 = time.perf_counter()
-        uvp = process_uvp(rec, al, backend=backend, progress=prog)
-        times["uvp"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        fmc = process_fmc(rec, al, backend=backend, progress=prog)
-        times["tfm"] = time.perf_counter() - t0
+        with sw("uvp"):
+            uvp = process_uvp(rec, al, backend=backend, progress=prog)
+        with sw("tfm"):
+            fmc = process_fmc(rec, al, backend=backend, progress=prog)
     finally:
         rec.close()
-    refused = [{"acq": u["acq"], "reason": u["refused"]} for u in uvp if "refused" in u]
-    uvp = [u for u in uvp if "refused" not in u]
+    refused = [u for u in uvp if isinstance(u, Refusal)]
+    uvp = [u for u in uvp if not isinstance(u, Refusal)]
 
-    t0 = time.perf_counter()
-    uvp_poses = sensor_poses(al, [u["t_ns"] for u in uvp])
-    fmc_poses = sensor_poses(al, [f["t_ns"] for f in fmc])
-    times["poses"] = time.perf_counter() - t0
+    with sw("poses"):
+        uvp_poses = sensor_poses(al, [u.t_ns for u in uvp])
+        fmc_poses = sensor_poses(al, [f.t_ns for f in fmc])
     h5 = out / "products.h5"
     h5_groups = []          # writers of the groups of products.h5: one new file at the end
     truth_outlet = None if truth is None else truth["outlet"]
     if uvp:
-        t0 = time.perf_counter()
-        lk = leak_map(uvp, uvp_poses, chain, progress=prog)
-        times["leak_fit"] = time.perf_counter() - t0
-        refused += lk["refused"]
-        n_lines = len(uvp) - len(lk["refused"])
-        if lk["fit"] is None:
-            summary["leak"] = {"detected": False, "lines": n_lines, "lines_without_flow": len(lk["no_flow"]),
+        with sw("leak_fit"):
+            lk = leak_map(uvp, uvp_poses, chain, progress=prog)
+        refused += lk.refused
+        n_lines = len(uvp) - len(lk.refused)
+        if lk.fit is None:
+            summary["leak"] = {"detected": False, "lines": n_lines, "lines_without_flow": len(lk.no_flow),
                                "reason": "no gate of any line measured a flow (all channels incoherent): no outlet"}
         else:
-            summary["leak"] = _fit_summary(lk["fit"], truth_outlet)
+            summary["leak"] = _fit_summary(lk.fit, truth_outlet)
             summary["leak"]["lines"] = n_lines
-            summary["leak"]["lines_without_flow"] = len(lk["no_flow"])
+            summary["leak"]["lines_without_flow"] = len(lk.no_flow)
             if truth is not None and exact_poses:
                 say("leak map with the exact poses (truth)")
                 ex = leak_map(uvp, _true_poses(truth, uvp), chain)
-                if ex["fit"] is not None:
-                    summary["leak_exact_poses"] = _fit_summary(ex["fit"], truth_outlet)
-            t0 = time.perf_counter()
-            _write_leak(out, h5_groups, lk, truth_outlet)
-            times["leak_products"] = time.perf_counter() - t0
+                if ex.fit is not None:
+                    summary["leak_exact_poses"] = _fit_summary(ex.fit, truth_outlet)
+            with sw("leak_products"):
+                _write_leak(out, h5_groups, lk, truth_outlet)
     if fmc:
-        t0 = time.perf_counter()
-        tr = views = None
-        if truth is not None:
-            tr, views = _debris_truth(truth, fmc, chain, al)
-        db = debris_products(fmc, fmc_poses, chain, truth=tr, c=c, views_truth=views, progress=prog)
-        times["debris"] = time.perf_counter() - t0
+        with sw("debris"):
+            tr = views = None
+            if truth is not None:
+                tr, views = _debris_truth(truth, fmc, chain, al)
+            db = debris_products(fmc, fmc_poses, chain, truth=tr, c=c, views_truth=views, progress=prog)
         summary["debris"] = _debris_summary(db)
-        refused += db["refused"]
+        refused += db.refused
         if truth is not None and exact_poses:
             say("debris map with the exact poses (truth)")
             dx = debris_products(fmc, _true_poses(truth, fmc), chain, truth=tr, c=c, views_truth=views)
             summary["debris_exact_poses"] = _debris_summary(dx)
         say(f"writing the debris products into {out}")
-        t0 = time.perf_counter()
-        from .products.debris import write_map_hdf5, write_surface_files, write_vti
-        tank = None
-        if truth is not None:
-            tank = _tank_bounds(rec.metadata)
-        write_vti(db["map"].volume, out / "debris_volume.vti")
-        h5_groups.append(lambda f, m=db["map"]: write_map_hdf5(f, m))
-        files = write_surface_files(out, db["map"], tank_bounds=tank, truth_points=None if tr is None else tr[0])
+        with sw("debris_products"):
+            from .products.debris import write_map_hdf5, write_surface_files, write_vti
+            tank = None
+            if truth is not None:
+                tank = _tank_bounds(rec.metadata)
+            write_vti(db.map.volume, out / "debris_volume.vti")
+            h5_groups.append(lambda f, m=db.map: write_map_hdf5(f, m))
+            files = write_surface_files(out, db.map, tank_bounds=tank, truth_points=None if tr is None else tr[0])
         summary["debris"]["renderer"] = files.get("renderer")
-        times["debris_products"] = time.perf_counter() - t0
     if h5_groups:
         from .products.hdf5 import h5_target
         with h5_target(h5, "w") as f:
@@ -721,10 +715,10 @@ def process_run(run, out, *, frames=DEFAULT_FRAMES, backend: str = "numba", prog
                 write(f)
             f.attrs["schema"] = "rhinous.products"
             f.attrs["schema_version"] = 1
-            f.attrs["run"] = str(rec.path)
+            f.attrs["run"] = summary["run"]          # no machine paths in products
             f.attrs["summary_json"] = json.dumps(_jsonable(summary))
-    summary["refused"] = refused
-    summary["times_s"] = times
+    summary["refused"] = [r.as_dict() for r in refused]
+    summary["times_s"] = sw.times
     return _jsonable(summary)
 
 
@@ -747,29 +741,28 @@ def _debris_truth(truth, fmc, chain, al):
     exact = _true_poses(truth, fmc)
     views = []
     for it, ps in zip(fmc, exact):
-        if isinstance(ps, str):
+        if isinstance(ps, Refusal):
             continue
-        origin, R = chain.sensor_pose(ps["pose"], ps["depth"], ps["angle"])
-        px = chain.to_world(it["grid"], ps["pose"], ps["depth"], ps["angle"])
-        views.append((it["acq"], View(probe.subarray(it["subarray"]), R, origin, px, it["slab"])))
+        origin, R = chain.sensor_pose(ps.pose, ps.depth, ps.angle)
+        px = chain.to_world(it.grid, ps.pose, ps.depth, ps.angle)
+        views.append((it.acq, View(probe.subarray(it.subarray), R, origin, px, it.slab)))
     return (tp, tn), views
 
 
 def _debris_summary(db):
-    m = db["map"]
-    s = m.summary()
-    s["images"] = db["n_images"]
+    s = db.map.summary()
+    s["images"] = db.n_images
     return s
 
 
 def _write_leak(out, h5_groups, lk, truth_outlet):
     """The leak map's PNG and VTK files in ``out``; its HDF5 group's writer onto ``h5_groups``."""
     from .products.leak import save_leak_png, write_gates_vtp, write_grid_vtp, write_leak_hdf5
-    save_leak_png(out / "leak_map.png", lk["grid"], lk["data"], lk["fit"], truth=truth_outlet,
+    save_leak_png(out / "leak_map.png", lk.grid, lk.data, lk.fit, truth=truth_outlet,
                   title="Leak map (top view): UVP components, outlet estimate with 1- and 2-sigma ellipses")
-    write_gates_vtp(out / "leak_gates.vtp", lk["data"])
-    write_grid_vtp(out / "leak_grid.vtp", lk["grid"])
-    h5_groups.append(lambda f: write_leak_hdf5(f, lk["data"], lk["grid"], lk["fit"], truth=truth_outlet))
+    write_gates_vtp(out / "leak_gates.vtp", lk.data)
+    write_grid_vtp(out / "leak_grid.vtp", lk.grid)
+    h5_groups.append(lambda f: write_leak_hdf5(f, lk.data, lk.grid, lk.fit, truth=truth_outlet))
 
 
 def _jsonable(x):

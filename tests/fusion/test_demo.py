@@ -9,6 +9,7 @@ clocks that disagree) to show each is processed correctly or refused with a clea
 import argparse
 import json
 import math
+from types import SimpleNamespace
 
 import h5py
 import numpy as np
@@ -18,7 +19,8 @@ from fusion.cli import demo as cli_demo
 from fusion.cli import process as cli_process
 from fusion.sim import survey
 from fusion.frames import load_frame_chain
-from fusion.pipeline import DEFAULT_FRAMES, align, process_run, read_recording, sensor_poses
+from fusion.pipeline import DEFAULT_FRAMES, Refusal, align, process_run, read_recording, sensor_poses
+from fusion.timebase import RigState
 from fusion.timebase import MissingStreamError
 from ultrasound.errors import ConfigError, DataError
 
@@ -246,16 +248,17 @@ def test_stream_with_a_clock_offset_is_never_misplaced(quick_demo, tmp_path, str
             for i, m in enumerate(sd.metadata):
                 if m["acq"] not in seen:
                     seen.add(m["acq"])
-                    items.append({"acq": m["acq"], "t_ns": int(sd.t_host_ns[i])})
-    placed = sensor_poses(al, [it["t_ns"] for it in items])
+                    items.append(SimpleNamespace(acq=m["acq"], t_ns=int(sd.t_host_ns[i])))
+    placed = sensor_poses(al, [it.t_ns for it in items])
     truth = _true_poses(_truth(out / "run"), items)
     n_refused = 0
     for p, t in zip(placed, truth):
-        if isinstance(p, str):
+        if isinstance(p, Refusal):
             n_refused += 1
-            assert "refused" in p or "outside" in p or "gap" in p
+            assert p.acq is None and ("refused" in p.reason or "outside" in p.reason or "gap" in p.reason)
             continue
-        assert abs(p["depth"] - t["depth"]) < 5e-3 and abs(p["angle"] - t["angle"]) < 0.02, (p, t)
+        assert isinstance(p, RigState) and isinstance(t, RigState)
+        assert abs(p.depth - t.depth) < 5e-3 and abs(p.angle - t.angle) < 0.02, (p, t)
     assert n_refused >= 1
     if shift_s > 100:
         assert n_refused == len(items)
@@ -287,3 +290,37 @@ def test_survey_config_errors_name_the_key(tmp_path):
     bad.write_text(text + "\n[extra]\nx = 1\n")
     with pytest.raises(ConfigError, match="unknown key"):
         survey.load_survey(bad)
+
+
+def test_stages_take_and_return_typed_records(quick_demo):
+    """The pipeline's stages pass dataclasses, refusals included: UVPLine / TFMImage in the sensor
+    frame, a RigState (or Refusal) per acquisition, LeakMap and DebrisProducts; the world
+    positions of a line's gates are FrameChain.place of its RigState."""
+    from fusion.pipeline import (DebrisProducts, LeakMap, TFMImage, UVPLine, debris_products, leak_map,
+                                 process_fmc, process_uvp)
+    from fusion.timebase import ClockFit, Track
+
+    _, out, s = quick_demo
+    chain = load_frame_chain(DEFAULT_FRAMES)
+    with read_recording(out / "run" / "run.h5") as rec:
+        al = align(rec)
+        uvp, fmc = process_uvp(rec, al), process_fmc(rec, al)
+    assert isinstance(al.clock, ClockFit) and all(isinstance(t, Track) for t in (al.base, al.depth, al.yaw))
+    assert uvp and all(isinstance(u, UVPLine) for u in uvp) and all(isinstance(f, TFMImage) for f in fmc)
+    poses = sensor_poses(al, [u.t_ns for u in uvp])
+    assert all(isinstance(p, RigState) for p in poses)
+    pos, cov = chain.place(uvp[0].result.centroids, poses[0])
+    want, want_cov = chain.to_world_cov(uvp[0].result.centroids, poses[0].pose, poses[0].depth, poses[0].angle,
+                                        pose_cov=poses[0].pose_cov, depth_var=poses[0].depth_var,
+                                        angle_var=poses[0].angle_var)
+    np.testing.assert_array_equal(pos, want)
+    np.testing.assert_array_equal(cov, want_cov)
+    lk = leak_map(uvp, poses, chain)
+    assert isinstance(lk, LeakMap) and lk.refused == [] and lk.fit is not None
+    np.testing.assert_allclose(lk.fit.outlet, s["leak"]["outlet_m"], rtol=0, atol=1e-12)
+    # a refused pose becomes the line's Refusal, with its acquisition
+    bad = [Refusal(None, "cannot be placed: test")] + poses[1:]
+    lk2 = leak_map(uvp, bad, chain)
+    assert lk2.refused == [Refusal(uvp[0].acq, "cannot be placed: test")]
+    db = debris_products(fmc, sensor_poses(al, [f.t_ns for f in fmc]), chain)
+    assert isinstance(db, DebrisProducts) and db.n_images == len(fmc) and db.refused == []
