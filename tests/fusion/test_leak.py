@@ -470,6 +470,7 @@ def test_pipeline_shares_the_base_error_of_a_stop_and_correlates_stops_along_the
     is the full J S J^T), and two stops are correlated as a random walk: Cov(e_a, e_b) = S_a F^T."""
     from fusion.frames import load_frame_chain
     from fusion.pipeline import DEFAULT_FRAMES, _shared_pose_errors
+    from fusion.timebase import RigState
     chain = load_frame_chain(DEFAULT_FRAMES)
     s1 = np.diag([2.3e-3, 0.3e-3, 2.0e-3]) ** 2
     s2 = np.diag([2.9e-3, 0.5e-3, 2.3e-3]) ** 2
@@ -478,8 +479,8 @@ def test_pipeline_shares_the_base_error_of_a_stop_and_correlates_stops_along_the
     lines, jac = [], []
     for k, (angle, depth) in enumerate([(0.0, 0.50), (1.6, 0.50), (0.0, 0.46), (3.1, 0.46)] * 2):
         pose, cov = stops[k // 4]
-        ps = {"pose": np.array(pose), "pose_cov": cov, "depth": depth, "depth_var": 0.25e-6, "angle": angle,
-              "angle_var": 1e-6}
+        ps = RigState(t_ns=1000 * k, pose=np.array(pose), pose_cov=cov, depth=depth, depth_var=0.25e-6, angle=angle,
+                      angle_var=1e-6)
         w, wc = chain.to_world_cov(sens, pose, depth, angle, pose_cov=cov, depth_var=0.25e-6, angle_var=1e-6)
         lines.append((leak_data(w, np.tile(UP, (3, 1)), np.zeros(3), 1e-8, position_cov=wc), ps, 1000 * k))
         jac.append(chain.jacobian(sens, pose, depth, angle))
