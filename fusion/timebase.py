@@ -1,5 +1,9 @@
 """Time alignment: every stream on the host monotonic clock, then poses at query times.
 
+(About 680 lines, over the project's 600: the clock fit, the latency estimate and the track
+that answers "where at time t" share their error types and gap rules, and each is small; a
+split by step would spread one contract over three files.)
+
 Three steps, each a plain function of arrays:
 
 1. :func:`fit_clock` fits a device clock to the host clock, ``t_host = offset + (1 + drift)
