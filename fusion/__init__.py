@@ -12,6 +12,8 @@ leak        leak map: world-frame along-beam components, gridded flow, outlet lo
             a robust sink-model fit with its ellipsoid and a "no outlet" test; PNG / VTK / HDF5
 debris      debris map: voxel compounding of TFM images, hole filling, isosurface, accuracy
             and completeness against a truth surface; VTK / PNG / HDF5
+alignment   every stream on the host clock; the rig's state (pose, depth, angle) at any time
+stages      the typed records the processing stages pass (UVPLine, TFMImage, LeakMap, Refusal, ...)
 pipeline    processing of any recording into the products (``rhinous process``)
 sim         the simulated tank survey (robot, winch, lattice pass, acquisition into a recording)
 cli         every ``rhinous`` command, one module each (``register`` + ``run``); the entry point
