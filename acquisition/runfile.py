@@ -285,10 +285,7 @@ class _StreamsByName:
     and ``with`` support (``__exit__`` calls ``close()``)."""
 
     path: Path
-
-    @property
-    def _by_name(self) -> dict:
-        raise NotImplementedError
+    _by_name: dict        # name -> stream, provided by each reader
 
     def __getitem__(self, name: str):
         try:

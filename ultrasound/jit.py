@@ -53,13 +53,19 @@ def _user_cache_home() -> Path:
     return Path(base) / "rhinous"
 
 
+#: Folders already probed for writing (the probe runs once per folder, not once per kernel).
+_probed: dict[Path, bool] = {}
+
+
 def _writable(path: Path) -> bool:
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-        tempfile.TemporaryFile(dir=path).close()
-    except OSError:
-        return False
-    return True
+    if path not in _probed:
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+            tempfile.TemporaryFile(dir=path).close()
+            _probed[path] = True
+        except OSError:
+            _probed[path] = False
+    return _probed[path]
 
 
 def cache_dir() -> Path:
