@@ -15,10 +15,9 @@ Pipeline
    maximum), and/or :func:`first_echo_points` (per-beam first echo peak picking).
 4. ``insonified_truth(...)`` and ``score_surface(...)``: accuracy and completeness (thesis
    Eqs. 5.2, 5.3) at 20 mm and 5 mm, completeness against the insonified part of the truth.
-5. Writers (:mod:`fusion.products.debris`): :func:`write_vti`, :func:`write_vtp`,
-   :func:`write_hdf5`, :func:`render_png`, all of them :func:`write_products`; their names
-   are still importable from here, resolved on first use (this package never imports the
-   products package, which imports it).
+5. Writers: :mod:`fusion.products.debris` (``write_vti``, ``write_vtp``, ``write_hdf5``,
+   ``render_png``, all of them ``write_products``), which imports this package; nothing here
+   imports them back.
 
 Modules
 -------
@@ -52,19 +51,6 @@ from .surface import first_echo_points, isosurface, surface_level
 from .volume import (MAX_VOXELS, DebrisVolume, VoxelGrid, compound, fill_holes,  # noqa: F401 - MAX_VOXELS as before
                      grating_ghost_mask, image_weight, merge)
 
-__all__ = ["VoxelGrid", "DebrisVolume", "DebrisMap", "View", "debris_map", "write_products", "compound", "merge", "fill_holes", "image_weight",
+__all__ = ["VoxelGrid", "DebrisVolume", "DebrisMap", "View", "debris_map", "compound", "merge", "fill_holes", "image_weight",
            "surface_level", "isosurface", "first_echo_points", "grating_ghost_mask", "truth_samples", "insonified_truth",
-           "score_surface", "simulate_view", "write_vti", "write_vtp", "write_hdf5", "render_png",
-           "yaw_pose"]
-
-_WRITERS = ("write_products", "write_vti", "write_vtp", "write_hdf5", "render_png")
-
-
-def __getattr__(name):
-    # the writers' old home: fusion.products.debris imports this package, so they are looked up
-    # on first use instead of at import (no import circle)
-    if name in _WRITERS:
-        from fusion.products import debris
-
-        return getattr(debris, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+           "score_surface", "simulate_view", "yaw_pose"]

@@ -39,9 +39,8 @@ model   the components (:class:`LeakData`, :func:`leak_data`, :func:`from_line_r
 fit     :func:`fit_sink`, :class:`SinkFit`, :func:`flow_line_intersection`, :func:`ellipse_2d`
 grid    :func:`grid_flow`, :class:`FlowGrid`
 
-The product writers (PNG, VTK, HDF5) live in :mod:`fusion.products.leak`; their names are still
-importable from here (``from fusion.leak import save_leak_png``), resolved on first use, so this
-package never imports the products package (which imports it).
+The product writers (PNG, VTK, HDF5) live in :mod:`fusion.products.leak`, which imports this
+package; nothing here imports them back.
 
 Examples
 --------
@@ -65,17 +64,4 @@ from .model import MODELS  # noqa: F401 - fusion.leak.MODELS as before
 from .model import LeakData, SharedErrors, concat, from_line_result, leak_data, shared_errors, sink_velocity
 
 __all__ = ["LeakData", "SharedErrors", "shared_errors", "leak_data", "from_line_result", "concat", "sink_velocity",
-           "flow_line_intersection", "SinkFit", "fit_sink", "FlowGrid", "grid_flow", "ellipse_2d",
-           "save_leak_png", "write_gates_vtp", "write_grid_vtp", "write_leak_hdf5"]
-
-_WRITERS = ("save_leak_png", "write_gates_vtp", "write_grid_vtp", "write_leak_hdf5")
-
-
-def __getattr__(name):
-    # the writers' old home: fusion.products.leak imports this package, so they are looked up
-    # on first use instead of at import (no import circle)
-    if name in _WRITERS:
-        from fusion.products import leak
-
-        return getattr(leak, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+           "flow_line_intersection", "SinkFit", "fit_sink", "FlowGrid", "grid_flow", "ellipse_2d"]

@@ -14,6 +14,6 @@ uvp     the ``rhinous uvp`` flow map: HDF5 and quiver PNG
 JSON and text files go through :mod:`acquisition.files` (``write_json``, ``write_text``), and
 every file here through its :func:`acquisition.files.atomic_path`: a reader or a crash sees the
 old file or the new one, never a half-written product. The domain packages (``fusion.leak``,
-``fusion.debris``) hold arrays and records only; the writers import them, not the other way
-round (their old names ``fusion.leak.save_leak_png`` etc. are resolved lazily, see there).
+``fusion.debris``) hold arrays and records only; the writers import them, never the other way
+round.
 """

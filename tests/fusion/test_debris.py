@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from fusion import debris as D
+from fusion.products import debris as P
 from ultrasound.array import load_probe
 from ultrasound.errors import DataError, GeometryError, ParameterError, ShapeError
 from ultrasound.medium import sound_speed_water
@@ -354,7 +355,7 @@ def test_debris_map_pipeline_and_products(tmp_path, slug_survey):
     summ = m.summary()
     assert summ["pixels"] == sum(e.size for e in s["imgs"])       # every pixel is inside the grid
     assert summ["surface_points"] == m.surface.n_points and summ["pixels_per_s"] > 0
-    files = D.write_products(tmp_path / "out", m, tank_bounds=(-0.58, 0.58, -0.36, 0.36, -0.6, 0.0),
+    files = P.write_products(tmp_path / "out", m, tank_bounds=(-0.58, 0.58, -0.36, 0.36, -0.6, 0.0),
                              sensors=[t for _, t in s["poses"]])
     for key in ("volume_vti", "hdf5", "surface_vtp", "surface_png"):
         assert (tmp_path / "out" / files[key]).stat().st_size > 0
@@ -371,18 +372,18 @@ def test_writers_round_trip(tmp_path, slug_survey):
     s = slug_survey
     vol = D.fill_holes(D.compound(s["imgs"], s["pix"], grid=s["grid"]), radius=1, min_known_ratio=0.3)
     surf = D.isosurface(vol)
-    p_vti = D.write_vti(vol, tmp_path / "debris.vti")
+    p_vti = P.write_vti(vol, tmp_path / "debris.vti")
     img = pv.read(p_vti)
     assert tuple(img.dimensions) == vol.grid.shape
     np.testing.assert_allclose(np.asarray(img.point_data["maximum"]).reshape(vol.grid.shape, order="F"),
                                vol.maximum)
     np.testing.assert_allclose(img.origin, vol.grid.origin)
-    p_vtp = D.write_vtp(surf, tmp_path / "surface.vtp")
+    p_vtp = P.write_vtp(surf, tmp_path / "surface.vtp")
     back = pv.read(p_vtp)
     np.testing.assert_allclose(back.points, surf.points)
-    D.write_vtp(s["tp"][:100], tmp_path / "truth.vtp")
+    P.write_vtp(s["tp"][:100], tmp_path / "truth.vtp")
     score = D.score_surface(np.asarray(surf.points), s["tp"], s["ins"])
-    h5 = D.write_hdf5(tmp_path / "products.h5", vol, surf, scores=score, mode="w")
+    h5 = P.write_hdf5(tmp_path / "products.h5", vol, surf, scores=score, mode="w")
     with h5py.File(h5, "r") as f:
         np.testing.assert_array_equal(f["debris/volume/count"][()], vol.count)
         np.testing.assert_array_equal(f["debris/volume/filled"][()], vol.filled)
@@ -393,14 +394,14 @@ def test_writers_round_trip(tmp_path, slug_survey):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["debris.vti", "products.h5", "surface.vtp",
                                                           "truth.vtp"]      # no temporary files left
     png = tmp_path / "debris.png"
-    renderer = D.render_png(png, surf, tank_bounds=(-0.58, 0.58, -0.36, 0.36, -0.6, 0.0),
+    renderer = P.render_png(png, surf, tank_bounds=(-0.58, 0.58, -0.36, 0.36, -0.6, 0.0),
                             sensors=[t for _, t in s["poses"]])
     assert renderer in ("pyvista", "matplotlib")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
     with pytest.raises(ParameterError, match=".vti"):
-        D.write_vti(vol, tmp_path / "x.vtk")
+        P.write_vti(vol, tmp_path / "x.vtk")
     with pytest.raises(DataError, match="empty"):
-        D.render_png(png, pv.PolyData())
+        P.render_png(png, pv.PolyData())
 
 
 def test_render_falls_back_to_matplotlib_and_says_so(tmp_path, monkeypatch):
@@ -421,7 +422,7 @@ def test_render_falls_back_to_matplotlib_and_says_so(tmp_path, monkeypatch):
     monkeypatch.setattr(matplotlib.axes.Axes, "set_title",
                         lambda self, label, *a, **k: (titles.append(label), orig(self, label, *a, **k))[1])
     png = tmp_path / "fallback.png"
-    assert D.render_png(png, surf, sensors=[[0.0, 0.0, 0.01]]) == "matplotlib"
+    assert P.render_png(png, surf, sensors=[[0.0, 0.0, 0.01]]) == "matplotlib"
     assert png.read_bytes()[:4] == b"\x89PNG"
     assert any("matplotlib fallback" in t and "RuntimeError" in t for t in titles)
 
@@ -446,10 +447,10 @@ def test_headless_render_prints_no_vtk_display_warning(tmp_path):
     import os
     import subprocess
     import sys
-    code = ("import numpy as np\nfrom fusion import debris as D\n"
+    code = ("import numpy as np\nfrom fusion import debris as D\nfrom fusion.products import debris as P\n"
             "g = D.VoxelGrid((0.0, 0.0, 0.0), 1e-3, (9, 9, 9))\nc = g.centers().reshape(-1, 3)\n"
             "v = D.compound([np.linalg.norm(c - 4e-3, axis=1) < 3e-3], [c], grid=g, backend='numpy')\n"
-            "print(D.render_png('x.png', D.isosurface(v, 0.5)))\n")
+            "print(P.render_png('x.png', D.isosurface(v, 0.5)))\n")
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "VTK_DEFAULT_OPENGL_WINDOW")}
     r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True,
                        timeout=300)

@@ -14,9 +14,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from fusion.leak import (concat, fit_sink, flow_line_intersection, from_line_result, grid_flow,
-                         leak_data, save_leak_png, sink_velocity, write_gates_vtp, write_grid_vtp,
-                         write_leak_hdf5)
+from fusion.leak import concat, fit_sink, flow_line_intersection, from_line_result, grid_flow, leak_data, sink_velocity
+from fusion.products.leak import save_leak_png, write_gates_vtp, write_grid_vtp, write_leak_hdf5
 from ultrasound import DataError, GeometryError, ParameterError, ShapeError
 
 Q14 = 14e-3 / 60.0                       # 14 L/min in m**3/s
