@@ -33,6 +33,7 @@ from dataclasses import asdict, dataclass, fields
 import numpy as np
 
 from ultrasound.errors import ParameterError
+from ultrasound.validate import positive
 
 from .errors import FormatError
 
@@ -46,12 +47,8 @@ _LEGACY_SETTINGS = {"fs_hz": "fs", "t0_s": "t0", "prf_hz": "prf", "gain_db": "ga
 
 
 def _optional_positive(name: str, value) -> float | None:
-    if value is None:
-        return None
-    v = float(value)
-    if not (math.isfinite(v) and v > 0):
-        raise ParameterError(f"{name} = {value!r} must be a finite number > 0 or None")
-    return v
+    """:func:`ultrasound.validate.positive`, or None for a value the stream does not state."""
+    return None if value is None else positive(name, value)
 
 
 @dataclass(frozen=True)
