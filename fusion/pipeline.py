@@ -516,7 +516,7 @@ def process_run(run, out, *, frames=DEFAULT_FRAMES, backend: str = "numba", prog
         fmc_poses = sensor_poses(al, [f.t_ns for f in fmc])
     h5 = out / "products.h5"
     h5_groups = []          # writers of the groups of products.h5: one new file at the end
-    truth_outlet = None if truth is None else truth["outlet"]
+    truth_outlet = None if truth is None or truth["outlets"].shape[0] != 1 else truth["outlets"][0]
     if uvp:
         with sw("leak_fit"):
             lk = leak_map(uvp, uvp_poses, chain, progress=prog)

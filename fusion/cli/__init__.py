@@ -23,6 +23,7 @@ from ultrasound import RhinousError, __version__
 #: Modules that contribute subcommands, in the order they appear in ``rhinous --help``.
 COMMAND_MODULES = [
     "fusion.cli.demo",
+    "fusion.cli.survey",
     "fusion.cli.process",
     "fusion.cli.info",
     "fusion.cli.image",

@@ -1,4 +1,7 @@
-"""Simulated surveys: the tank scenario played through the real recorder (``survey``).
+"""Simulated surveys: scenarios (``scenario``) played through the real recorder (``survey``).
+
+:func:`~fusion.sim.scenario.load_survey` reads and checks a scenario TOML (tank, outlets,
+debris, rig, acquisition, errors, and the stations or the plan).
 
 :func:`~fusion.sim.survey.run_survey` drives the simulated robots, winch and rotation unit,
 fires the simulated pulser-receiver at each planned station and records everything through
@@ -7,6 +10,8 @@ configurations it reads ship in ``fusion/configs/demo/``. The maps (``fusion.lea
 ``fusion.debris``) never import this package: they see only recordings.
 """
 
-from .survey import SurveyConfig, SurveyResult, load_survey, run_survey
+from .scenario import OutletSpec, PlanSpec, SurveyConfig, load_survey
+from .survey import SurveyResult, flow_field, planned_stations, run_survey
 
-__all__ = ["SurveyConfig", "SurveyResult", "load_survey", "run_survey"]
+__all__ = ["SurveyConfig", "OutletSpec", "PlanSpec", "SurveyResult", "load_survey", "run_survey", "flow_field",
+           "planned_stations"]

@@ -53,211 +53,25 @@ tens of counts (the full survey's weakest: 17), above the 1-count quantisation s
 
 from __future__ import annotations
 
-import json
 import math
 import time
-from dataclasses import dataclass, field
-from importlib import resources
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from acquisition.files import atomic_path, write_json
-from ultrasound.config import TomlChecker, read_toml
-from ultrasound.errors import ConfigError, ParameterError
+
+from ..plan import Station, grid_stations
+from .scenario import _CONFIGS, FULL_SCALE, SurveyConfig, load_survey
 
 __all__ = ["SurveyConfig", "Station", "load_survey", "run_survey", "sensor_pose", "SurveyResult",
-           "HOST_T0_NS", "STREAMS", "debris_mesh"]
+           "HOST_T0_NS", "STREAMS", "debris_mesh", "planned_stations", "flow_field"]
 
 #: Host monotonic time of simulated time 0, ns (an arbitrary, realistic-looking origin).
 HOST_T0_NS = 5_000_000_000_000
 #: The streams a survey recording holds.
 STREAMS = ("uvp_rf", "fmc", "vo_pose", "wheel_odometry", "winch_depth", "sensor_yaw")
-
-_CONFIGS = resources.files("fusion") / "configs" / "demo"
-
-#: Input full scale of the simulated pulser-receiver at 0 dB gain, simulator units.
-FULL_SCALE = 10.0
-#: Default receiver gains (full scale at gain g: ``FULL_SCALE * 10**(-g / 20)`` units). UVP
-#: echoes (no spreading: an ideal TGC) peak at 8-19 units in the demo surveys: -10 dB (full
-#: scale 31.6 units) puts them at 0.25-0.6 of full scale. The slug's FMC echoes peak at
-#: 0.0007-1.07 units: +17 dB (full scale 1.41 units) keeps the strongest at 0.76 of full scale.
-UVP_GAIN_DB = -10.0
-FMC_GAIN_DB = 17.0
-
-
-@dataclass(frozen=True)
-class Station:
-    """One stop of the robot: winch exit (world x, y, m), depths (m), yaws (rad), what to acquire."""
-
-    exit: tuple
-    depths: tuple
-    yaws: tuple
-    flow: bool = False
-    fmc: tuple = ()
-
-
-@dataclass
-class SurveyConfig:
-    """A validated survey (see :func:`load_survey`); every length in m, angle in rad."""
-
-    name: str
-    source: str
-    seed: int
-    water_temperature: float
-    tank_size: tuple
-    tank_centre: tuple
-    floor_z: float
-    q: float
-    background: tuple
-    outlet_radius: float
-    debris_size: tuple
-    debris_centre: tuple
-    debris_roughness: float
-    debris_seed: int
-    exit_offset: tuple
-    mount_offset: tuple
-    true_wheel_diameter: float
-    true_roller_diameter: float
-    acquisition: dict
-    errors: dict
-    stations: list = field(default_factory=list)
-
-    @property
-    def c(self) -> float:
-        from ultrasound.medium import sound_speed_water
-        return float(sound_speed_water(self.water_temperature))
-
-    @property
-    def outlet(self) -> np.ndarray:
-        """The outlet (centre of the tank bottom), world frame, m."""
-        return np.array([self.tank_centre[0], self.tank_centre[1], self.floor_z])
-
-    def to_dict(self) -> dict:
-        d = {k: v for k, v in self.__dict__.items() if k != "stations"}
-        d["stations"] = [s.__dict__ for s in self.stations]
-        return json.loads(json.dumps(d))
-
-
-def load_survey(name_or_path="survey") -> SurveyConfig:
-    """Load and check a survey TOML (shipped names: ``survey``, ``survey-quick``).
-
-    Raises
-    ------
-    ConfigError
-        Naming the file, table, key and the allowed range.
-
-    Example
-    -------
-    >>> cfg = load_survey("survey-quick")
-    >>> cfg.tank_size, round(cfg.q * 60e3, 3), len(cfg.stations) > 0
-    ((1.16, 0.72), 14.0, True)
-    """
-    doc, where = read_toml(name_or_path, _CONFIGS, what="survey", label=None)
-    ck = TomlChecker(where)
-    ck.known(doc, "", {"survey", "tank", "flow", "debris", "rig", "acquisition", "errors", "station"})
-    sv, tk, fl, db = (ck.table(doc, s) for s in ("survey", "tank", "flow", "debris"))
-    rg, aq, er = (ck.table(doc, s) for s in ("rig", "acquisition", "errors"))
-    ck.known(sv, "survey", {"name", "seed", "water_temperature"})
-    ck.known(tk, "tank", {"size", "centre", "floor_z"})
-    ck.known(fl, "flow", {"q", "background", "outlet_radius"})
-    ck.known(db, "debris", {"size", "centre", "roughness", "seed"})
-    ck.known(rg, "rig", {"exit_offset", "mount_offset", "true_wheel_diameter", "true_roller_diameter"})
-
-    def pair(t, sect, key, lo, hi):
-        v = t.get(key)
-        if not (isinstance(v, list) and len(v) == 2 and all(
-                isinstance(x, (int, float)) and not isinstance(x, bool) and lo <= x <= hi for x in v)):
-            raise ck.err(f"[{sect}] {key}", f"= {v!r} must be 2 numbers in [{lo:g}, {hi:g}] m")
-        return tuple(float(x) for x in v)
-
-    cfg = SurveyConfig(
-        name=ck.string(sv, "survey", "name", default="survey"), source=where,
-        seed=ck.number(sv, "survey", "seed", int, 0, 2**31 - 1, 0),
-        water_temperature=ck.number(sv, "survey", "water_temperature", float, 0.0, 95.0, 20.0, "degC"),
-        tank_size=pair(tk, "tank", "size", 0.1, 20.0), tank_centre=pair(tk, "tank", "centre", -20.0, 20.0),
-        floor_z=ck.number(tk, "tank", "floor_z", float, -3.8, -0.05, None, "m"),
-        q=ck.number(fl, "flow", "q", float, 0.0, 0.1, None, "m^3/s"),
-        background=tuple(ck.vec3(fl, "flow", "background", 1.0, (0.0, 0.0, 0.0))),
-        outlet_radius=ck.number(fl, "flow", "outlet_radius", float, 1e-3, 0.1, 5e-3, "m"),
-        debris_size=tuple(ck.vec3(db, "debris", "size", 1.0)),
-        debris_centre=pair(db, "debris", "centre", -20.0, 20.0),
-        debris_roughness=ck.number(db, "debris", "roughness", float, 0.0, 0.01, 2e-3, "m"),
-        debris_seed=ck.number(db, "debris", "seed", int, 0, 2**31 - 1, 0),
-        exit_offset=tuple(ck.vec3(rg, "rig", "exit_offset", 2.0)),
-        mount_offset=tuple(ck.vec3(rg, "rig", "mount_offset", 0.5)),
-        true_wheel_diameter=ck.number(rg, "rig", "true_wheel_diameter", float, 0.05, 1.0, 0.3, "m"),
-        true_roller_diameter=ck.number(rg, "rig", "true_roller_diameter", float, 0.005, 0.5, 0.04, "m"),
-        acquisition={}, errors={})
-    if any(s <= 0 for s in cfg.debris_size):
-        raise ck.err("[debris] size", f"= {list(cfg.debris_size)} must be 3 positive lengths in m")
-    a = {
-        "probe": ck.string(aq, "acquisition", "probe", default="rhinous-dual-4mhz"),
-        "fs": ck.number(aq, "acquisition", "fs", float, 2e6, 200e6, 16e6, "Hz"),
-        "prf": ck.number(aq, "acquisition", "prf", float, 10.0, 20e3, 1e3, "Hz"),
-        "n_pulses": ck.number(aq, "acquisition", "n_pulses", int, 8, 4096, 64),
-        "density": ck.number(aq, "acquisition", "density", float, 1e6, 1e11, 2e8, "1/m^3"),
-        "snr_db": ck.number(aq, "acquisition", "snr_db", float, -10.0, 120.0, 20.0, "dB"),
-        "first_gate": ck.number(aq, "acquisition", "first_gate", float, 5e-3, 1.0, 0.03, "m"),
-        "gate_spacing": ck.number(aq, "acquisition", "gate_spacing", float, 2e-4, 0.1, 4e-3, "m"),
-        "gate_length": ck.number(aq, "acquisition", "gate_length", float, 2e-4, 0.1, 3e-3, "m"),
-        "fmc_fs": ck.number(aq, "acquisition", "fmc_fs", float, 2e6, 200e6, 20e6, "Hz"),
-        "fmc_snr_db": ck.number(aq, "acquisition", "fmc_snr_db", float, -10.0, 120.0, 30.0, "dB"),
-        "fmc_slab": ck.number(aq, "acquisition", "fmc_slab", float, 2e-4, 0.02, 1.5e-3, "m"),
-        "fmc_half_width": ck.number(aq, "acquisition", "fmc_half_width", float, 5e-3, 0.2, 0.03, "m"),
-        "fmc_image_half_width": ck.number(aq, "acquisition", "fmc_image_half_width", float, 2e-3, 0.2, 0.012, "m"),
-        "gain_db": ck.number(aq, "acquisition", "gain_db", float, -20.0, 80.0, UVP_GAIN_DB, "dB"),
-        "fmc_gain_db": ck.number(aq, "acquisition", "fmc_gain_db", float, -20.0, 80.0, FMC_GAIN_DB, "dB"),
-    }
-    ck.known(aq, "acquisition", set(a) | {"thetas"})
-    th = aq.get("thetas", [0.0])
-    if not (isinstance(th, list) and th and all(isinstance(x, (int, float)) and not isinstance(x, bool)
-                                                 and abs(x) <= 0.6 for x in th)):
-        raise ck.err("[acquisition] thetas", f"= {th!r} must be a non-empty list of angles in [-0.6, 0.6] rad")
-    a["thetas"] = [float(x) for x in th]
-    cfg.acquisition = a
-    e = {
-        "vo_scale": ck.number(er, "errors", "vo_scale", float, -0.2, 0.2, 0.0),
-        "vo_heading_walk": ck.number(er, "errors", "vo_heading_walk", float, 0.0, 0.5, 0.0, "rad/sqrt(m)"),
-        "vo_noise": ck.number(er, "errors", "vo_noise", float, 0.0, 0.1, 0.0, "m/sqrt(m)"),
-        "vo_rate": ck.number(er, "errors", "vo_rate", float, 1.0, 200.0, 20.0, "Hz"),
-        "pose_rate": ck.number(er, "errors", "pose_rate", float, 1.0, 500.0, 20.0, "Hz"),
-        "device_clock_offset": ck.number(er, "errors", "device_clock_offset", float, -1e6, 1e6, 0.0, "s"),
-        "device_clock_drift": ck.number(er, "errors", "device_clock_drift", float, -1e-3, 1e-3, 0.0),
-    }
-    ck.known(er, "errors", set(e) | {"host_latency"})
-    e["host_latency"] = pair(er, "errors", "host_latency", 0.0, 1.0) if "host_latency" in er else (0.0, 0.0)
-    if e["host_latency"][1] < e["host_latency"][0]:
-        raise ck.err("[errors] host_latency", f"= {list(e['host_latency'])} must be [min, max] with min <= max")
-    cfg.errors = e
-    sts = doc.get("station", [])
-    if not isinstance(sts, list) or not sts:
-        raise ck.err("[[station]]", "must be a non-empty list of tables")
-    for i, t in enumerate(sts):
-        sect = f"station {i}"
-        ck.known(t, sect, {"exit", "depths", "yaws", "flow", "fmc"})
-        deps, yaws = t.get("depths"), t.get("yaws")
-        if not (isinstance(deps, list) and deps and all(
-                isinstance(x, (int, float)) and 0.01 <= x <= 3.8 for x in deps)):
-            raise ck.err(f"[{sect}] depths", f"= {deps!r} must be a non-empty list of depths in [0.01, 3.8] m")
-        if not (isinstance(yaws, list) and yaws and all(
-                isinstance(x, (int, float)) and abs(x) <= 720 for x in yaws)):
-            raise ck.err(f"[{sect}] yaws", f"= {yaws!r} must be a non-empty list of angles in [-720, 720] deg")
-        fmc = t.get("fmc", [])
-        if not (isinstance(fmc, list) and all(s in ("upper", "lower") for s in fmc)):
-            raise ck.err(f"[{sect}] fmc", f"= {fmc!r} must list sub-arrays 'upper' / 'lower'")
-        flow = t.get("flow", False)
-        if not isinstance(flow, bool):
-            raise ck.err(f"[{sect}] flow", f"= {flow!r} must be true or false")
-        st = Station(pair(t, sect, "exit", -20.0, 20.0), tuple(float(d) for d in deps),
-                     tuple(math.radians(float(y)) for y in yaws), flow, tuple(fmc))
-        for d in st.depths:
-            if -d <= cfg.floor_z + 0.02:
-                raise ck.err(f"[{sect}] depths", f"= {d} m puts the sensor within 20 mm of the tank floor "
-                             f"(z = {cfg.floor_z} m); the sensor must stay above z = {cfg.floor_z + 0.02:g} m")
-        cfg.stations.append(st)
-    return cfg
-
 
 # ------------------------------------------------------------------------------ geometry (truth)
 def _rz(phi: float) -> np.ndarray:
@@ -295,12 +109,50 @@ def sensor_pose(cfg: SurveyConfig, base_pose, depth: float, yaw: float) -> tuple
 
 
 def debris_mesh(cfg: SurveyConfig) -> tuple[np.ndarray, np.ndarray]:
-    """The slug's closed mesh in the world frame (long side along x, resting on the floor)."""
+    """The slug's closed mesh in the world frame (long side along x turned by ``[debris] yaw``,
+    resting on the floor)."""
     from ultrasound.simulate import debris_slug
     v, f = debris_slug(size=cfg.debris_size, position=(0.0, 0.0, 0.0), roughness=cfg.debris_roughness,
                        seed=cfg.debris_seed)
+    if cfg.debris_yaw:
+        v = v @ _rz(cfg.debris_yaw).T
     v = v + np.array([cfg.debris_centre[0], cfg.debris_centre[1], cfg.floor_z - v[:, 2].min()])
     return v, f
+
+
+def flow_field(cfg: SurveyConfig, R=np.eye(3), t=np.zeros(3)):
+    """The scenario's flow field in the frame ``p_world = R @ p + t`` (default: the world frame).
+
+    Its outlets (:class:`ultrasound.simulate.WallSink` for one, :class:`~ultrasound.simulate.WallSinks`
+    for several; with none a zero sink at the tank centre keeps the floor as the wall) plus the
+    uniform background current.
+    """
+    from ultrasound.simulate import WallSink, WallSinks
+    R, t = np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64)
+    wall = tuple(R.T @ np.array([0.0, 0.0, 1.0]))
+    bg = tuple(R.T @ np.asarray(cfg.background))
+    xs = cfg.outlet_positions
+    if xs.shape[0] == 0:
+        xs = np.array([[cfg.tank_centre[0], cfg.tank_centre[1], cfg.floor_z]])
+        qs = np.zeros(1)
+    else:
+        qs = cfg.outlet_q
+    local = (xs - t) @ R
+    if local.shape[0] == 1:
+        return WallSink(float(qs[0]), outlet=tuple(local[0]), wall_normal=wall, background=bg, r_min=cfg.outlet_radius)
+    return WallSinks(tuple(qs), tuple(map(tuple, local)), wall_normal=wall, background=bg, r_min=cfg.outlet_radius)
+
+
+def planned_stations(cfg: SurveyConfig) -> list[Station]:
+    """The stations the survey visits before any measurement: the scenario's ``[[station]]``
+    tables, or the grid of :func:`fusion.plan.grid_stations` (``[plan] mode = "grid"``; the
+    adaptive plan's coarse pass) from the tank, the lattice and the margin only."""
+    if cfg.plan.mode == "stations":
+        return list(cfg.stations)
+    p = cfg.plan
+    return grid_stations(cfg.tank_bounds, spacing=p.spacing, margin=p.margin, pitch=p.lattice_pitch,
+                         origin=p.lattice_origin, depths=p.depths, yaws=p.yaws,
+                         label="grid cell" if p.mode == "grid" else "coarse pass cell")
 
 
 # ------------------------------------------------------------------------------ simulated rig
@@ -346,6 +198,7 @@ class SurveyResult:
     records: int
     times: dict
     clipped_records: int = 0
+    stations: tuple = ()
 
 
 def _vo_track(t, truth, err, rng):
@@ -398,6 +251,7 @@ class _Survey:
         from ultrasound.array import load_probe
 
         self.cfg = cfg
+        self.stations = planned_stations(cfg)
         self.progress = as_progress(progress)
         self.bar = None               # the survey stage while it runs: one count per acquisition
         self.rng = np.random.default_rng(cfg.seed)
@@ -474,16 +328,19 @@ class _Survey:
         n = int((h - 0.015 - a["first_gate"]) // a["gate_spacing"]) + 1
         return max(1, n)
 
+    def _all_depths(self):
+        return [d for s in self.stations for d in s.depths] + list(self.cfg.plan.depths)
+
     def _uvp_samples(self):
         a = self.cfg.acquisition
-        hmax = max(-(self.cfg.floor_z + d) for s in self.cfg.stations for d in s.depths)
+        hmax = max(-(self.cfg.floor_z + d) for d in self._all_depths())
         return int(math.ceil((2 * (hmax + 0.01) / self.c + 6e-6) * a["fs"]))
 
     def _fmc_window(self):
         a = self.cfg.acquisition
         v, _ = debris_mesh(self.cfg)
         top = float(v[:, 2].max())
-        ds = [d for s in self.cfg.stations if s.fmc for d in s.depths] or [0.5]
+        ds = [d for s in self.stations if s.fmc for d in s.depths] or [0.5]
         r_min = min(-d - top for d in ds) - 0.01
         r_max = max(-d - self.cfg.floor_z for d in ds) + 0.005
         r_max = math.hypot(r_max, a["fmc_half_width"] + 0.01)
@@ -523,21 +380,73 @@ class _Survey:
             base.heartbeat()
             base.update()
 
+    def _step(self, v, omega):
+        base = self.base_sim.base
+        base.command(v, omega)
+        self.clock.sleep(0.02)
+        base.heartbeat()
+        base.update()
+
+    def _settle(self):
+        base = self.base_sim.base
+        base.command(0.0, 0.0)
+        for _ in range(25):
+            self.clock.sleep(0.02)
+            base.heartbeat()
+            base.update()
+
+    def turn_to(self, heading: float):
+        """Turn on the spot until the odometry heading is ``heading`` (rad)."""
+        base = self.base_sim.base
+        for _ in range(20000):
+            err = math.remainder(heading - base.odometry.pose[2], 2 * math.pi)
+            if abs(err) < 5e-4:
+                break
+            w = float(np.clip(2.0 * err, -0.6, 0.6))
+            if abs(w) < 0.03:
+                w = math.copysign(0.03, err)
+            self._step(0.0, w)
+        self._settle()
+
+    def drive_across_to(self, y_target: float):
+        """Drive (heading +-90 deg) until the odometry says the base is at ``y_target``, steering
+        to hold the heading."""
+        base = self.base_sim.base
+        h = math.copysign(math.pi / 2, y_target - base.odometry.pose[1])
+        for _ in range(20000):
+            err = (y_target - base.odometry.pose[1]) * math.copysign(1.0, h)
+            if abs(err) < 5e-4:
+                break
+            v = float(np.clip(1.5 * err, -0.2, 0.2))
+            if abs(v) < 0.01:
+                v = math.copysign(0.01, err)
+            w = float(np.clip(2.0 * math.remainder(h - base.odometry.pose[2], 2 * math.pi), -0.3, 0.3))
+            self._step(v, w)
+        self._settle()
+
+    def go_to(self, exit_xy):
+        """Put the winch exit over ``exit_xy`` (world, m) with the base at heading 0: across the
+        tank first (turn, drive, turn back) when the exit is off the current line, then along x."""
+        cfg = self.cfg
+        base = self.base_sim.base
+        by = exit_xy[1] - cfg.exit_offset[1]
+        if abs(by - base.odometry.pose[1]) > 2e-3:
+            self.turn_to(math.copysign(math.pi / 2, by - base.odometry.pose[1]))
+            self.drive_across_to(by)
+            self.turn_to(0.0)
+        self.drive_to(exit_xy[0] - cfg.exit_offset[0])
+
     def truth_state(self):
         return self.base_sim.truth.copy(), float(self.winch_sim.cable_length), float(self.winch_sim.sensor_yaw)
 
     # -- acquisitions
     def acquire_uvp(self, station_index, sub_name):
-        from ultrasound.simulate import WallSink
         a = self.cfg.acquisition
         base, cable, yaw = self.truth_state()
         R, t = sensor_pose(self.cfg, base, cable, yaw)
         sub = self.probe.subarray(sub_name)
         # the flow field in the sensor frame (rigid motion of the outlet, the floor normal, the current)
-        field = WallSink(self.cfg.q, outlet=tuple(R.T @ (self.cfg.outlet - t)),
-                         wall_normal=tuple(R.T @ np.array([0.0, 0.0, 1.0])),
-                         background=tuple(R.T @ np.asarray(self.cfg.background)),
-                         r_min=self.cfg.outlet_radius)
+        field = flow_field(self.cfg, R, t)
         h = -(self.cfg.floor_z - t[2])
         n_gates = self._gate_max(-t[2])
         o, ax, nr = np.asarray(sub.origin), np.asarray(sub.axis), np.asarray(sub.normal)
@@ -625,44 +534,44 @@ class _Survey:
         self.winch_sim.winch.enable()
         self.winch_sim.rotation.enable()
         self.clock.sleep(0.5)
-        mesh = debris_mesh(cfg) if any(s.fmc for s in cfg.stations) else None
-        n_acq = sum(len(s.depths) * len(s.yaws) * ((len(cfg.acquisition["thetas"]) if s.flow else 0) + len(s.fmc))
-                    for s in cfg.stations)
-        with self.progress.stage(f"survey of {len(cfg.stations)} stations", total=n_acq, unit="acquisition") as bar:
+        mesh = debris_mesh(cfg) if any(s.fmc for s in self.stations) else None
+        n_acq = sum(self._n_acq(s) for s in self.stations)
+        with self.progress.stage(f"survey of {len(self.stations)} stations", total=n_acq, unit="acquisition") as bar:
             self.bar = bar
-            self._stations(mesh)
+            for k, st in enumerate(self.stations):
+                self.visit(k, st, mesh)
         self.clock.sleep(0.5)
         self.t_sim["robots"] += time.perf_counter() - t0
         self.write_pose_streams()
 
-    def _stations(self, mesh):
-        """Drive, lower and acquire at every station (the body of :meth:`run`)."""
-        from robots.winch import lower_through_lattice
-        cfg = self.cfg
-        for k, st in enumerate(cfg.stations):
-            x_base = st.exit[0] - cfg.exit_offset[0]
-            self.bar.note(f"station {k + 1}/{len(cfg.stations)} at x = {x_base:.3f} m: {len(st.depths)} depth(s) x "
-                          f"{len(st.yaws)} yaw(s){', UVP' if st.flow else ''}{', FMC ' + '+'.join(st.fmc) if st.fmc else ''}")
-            self.drive_to(x_base)
-            w, rot = self.winch_sim.winch, self.winch_sim.rotation
-            # a station sits at a lattice opening's centre (offset 0): align, then lower
-            lower_through_lattice(w, rot, st.depths[0], (0.0, 0.0), self.lattice)
-            for d in st.depths:
-                w.lower_to(d)
-                for yaw in st.yaws:
-                    rot.rotate_to(yaw)
-                    self.clock.sleep(0.3)          # let the sensor settle
-                    t1 = time.perf_counter()
-                    if st.flow:
-                        self.acquire_uvp(k, "upper")
-                    for sub in st.fmc:
-                        self.acquire_fmc(k, sub, mesh)
-                    self.clock.sleep(0.3)          # still while the data are read out
-                    self.t_sim["robots"] -= time.perf_counter() - t1
-            # back up through the lattice before the robot moves on
-            from robots.winch import plan_yaw
-            rot.rotate_to(plan_yaw(rot.angle(), (0.0, 0.0), self.lattice))
-            w.lower_to(0.0)
+    def _n_acq(self, st):
+        return len(st.depths) * len(st.yaws) * ((len(self.cfg.acquisition["thetas"]) if st.flow else 0) + len(st.fmc))
+
+    def visit(self, k, st, mesh):
+        """Drive to station ``k``, lower, acquire at every depth and yaw, and come back up."""
+        from robots.winch import lower_through_lattice, plan_yaw
+        self.bar.note(f"station {k + 1}/{len(self.stations)} at exit ({st.exit[0]:.3f}, {st.exit[1]:.3f}) m: "
+                      f"{len(st.depths)} depth(s) x {len(st.yaws)} yaw(s){', UVP' if st.flow else ''}"
+                      f"{', FMC ' + '+'.join(st.fmc) if st.fmc else ''}")
+        self.go_to(st.exit)
+        w, rot = self.winch_sim.winch, self.winch_sim.rotation
+        # a station sits at a lattice opening's centre (offset 0): align, then lower
+        lower_through_lattice(w, rot, st.depths[0], (0.0, 0.0), self.lattice)
+        for d in st.depths:
+            w.lower_to(d)
+            for yaw in st.yaws:
+                rot.rotate_to(yaw)
+                self.clock.sleep(0.3)          # let the sensor settle
+                t1 = time.perf_counter()
+                if st.flow:
+                    self.acquire_uvp(k, "upper")
+                for sub in st.fmc:
+                    self.acquire_fmc(k, sub, mesh)
+                self.clock.sleep(0.3)          # still while the data are read out
+                self.t_sim["robots"] -= time.perf_counter() - t1
+        # back up through the lattice before the robot moves on
+        rot.rotate_to(plan_yaw(rot.angle(), (0.0, 0.0), self.lattice))
+        w.lower_to(0.0)
 
     def write_pose_streams(self):
         from acquisition import Record
@@ -683,6 +592,12 @@ class _Survey:
                                    np.array([rows[i, 20], math.remainder(rows[i, 20], 2 * math.pi)]), {}))
         self.truth_track = {"t_host_ns": np.array([self.host_ns(v) for v in t], np.int64), "base": truth,
                             "cable": rows[:, 4], "yaw": rows[:, 5], "vo": vo}
+
+
+def _station_dict(k, st):
+    return {"index": k, "exit_m": list(st.exit), "depths_m": list(st.depths),
+            "yaws_deg": [round(math.degrees(y), 6) for y in st.yaws], "flow": st.flow, "fmc": list(st.fmc),
+            "reason": st.reason}
 
 
 def run_survey(cfg, run_dir, *, progress=None) -> SurveyResult:
@@ -727,7 +642,8 @@ def run_survey(cfg, run_dir, *, progress=None) -> SurveyResult:
     truth_file = run_dir / "truth.npz"
     with atomic_path(truth_file) as tmp:
         np.savez_compressed(
-            tmp, outlet=cfg.outlet, q=np.float64(cfg.q), background=np.asarray(cfg.background),
+            tmp, outlets=cfg.outlet_positions, outlet_q=cfg.outlet_q, q=np.float64(cfg.q),
+            background=np.asarray(cfg.background),
             debris_vertices=mesh[0], debris_faces=mesh[1], insonified=ins[:, :3], insonified_acq=ins[:, 3].astype(int),
             acq_index=np.array([a["acq"] for a in acq], int),
             acq_base=np.array([a["base"] for a in acq]).reshape(-1, 3),
@@ -735,10 +651,12 @@ def run_survey(cfg, run_dir, *, progress=None) -> SurveyResult:
             track_t_host_ns=sv.truth_track["t_host_ns"], track_base=sv.truth_track["base"],
             track_cable=sv.truth_track["cable"], track_yaw=sv.truth_track["yaw"])
     write_json(run_dir / "truth.json", {
-        "survey": cfg.to_dict(), "outlet_m": cfg.outlet.tolist(), "q_m3_s": cfg.q,
+        "survey": cfg.to_dict(),
+        "outlets": [{"position_m": x.tolist(), "q_m3_s": float(q)} for x, q in zip(cfg.outlet_positions, cfg.outlet_q)],
+        "q_m3_s": cfg.q, "stations": [_station_dict(k, st) for k, st in enumerate(sv.stations)],
         "background_m_s": list(cfg.background), "acquisitions": acq,
         "device_clock": {"offset_s": cfg.errors["device_clock_offset"], "drift": cfg.errors["device_clock_drift"]},
         "units": "m, s, rad; poses (x, y, theta) in the world (grating) frame"}, indent=1)
     sv.t_sim["truth"] = time.perf_counter() - t0
     return SurveyResult(run_dir, report.out, truth_file, sv.n_uvp, sv.n_fmc, report.records, dict(sv.t_sim),
-                        sv.clipped_records)
+                        sv.clipped_records, tuple(sv.stations))

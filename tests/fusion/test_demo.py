@@ -64,7 +64,7 @@ def test_quick_demo_meets_the_issue_bounds(quick_demo, capsys):
     truth = json.loads((out / "run" / "truth.json").read_text())
     lk, lx = s["leak"], s["leak_exact_poses"]
     # recompute the error from the truth beside the recording (not the summary's own figure)
-    err = np.linalg.norm(np.array(lk["outlet_m"]) - np.array(truth["outlet_m"])) * 1e3
+    err = np.linalg.norm(np.array(lk["outlet_m"]) - np.array(truth["outlets"][0]["position_m"])) * 1e3
     assert err == pytest.approx(lk["error_mm"]) and err <= 30.0
     assert lx["error_mm"] <= 10.0 and lk["detected"]
     assert lk["mahalanobis_xy"] <= cli_demo.GROSS_MAHALANOBIS_XY and lk["mahalanobis_3d"] >= lk["mahalanobis_xy"]
@@ -268,7 +268,7 @@ def test_stream_with_a_clock_offset_is_never_misplaced(quick_demo, tmp_path, str
 
 def test_no_outlet_when_nothing_flows(tmp_path):
     cfg = survey.load_survey("survey-quick")
-    cfg.q = 0.0
+    cfg.outlets = ()
     cfg.background = (0.004, 0.0, -0.004)      # a current the beams see (4 mm/s down), but no sink
     cfg.stations = [st for st in cfg.stations if st.flow]
     res = survey.run_survey(cfg, tmp_path / "run")

@@ -34,7 +34,7 @@ __all__ = ["tone_burst", "time_axis", "full_matrix", "transmit", "add_noise", "s
 
 # UVP flow ensembles (issue 3, ultrasound/simulate/flow.py)
 from .flow import (Ensemble, FlowField, PoiseuillePipe, RoundJet, SolidBodyRotation, Uniform,  # noqa: E402
-                   WallSink, advect, ensemble, pulse_times)
+                   WallSink, WallSinks, advect, ensemble, pulse_times)
 
 __all__ += ["ensemble", "Ensemble", "FlowField", "Uniform", "SolidBodyRotation", "PoiseuillePipe",
-            "WallSink", "RoundJet", "advect", "pulse_times"]
+            "WallSink", "WallSinks", "RoundJet", "advect", "pulse_times"]

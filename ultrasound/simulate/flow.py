@@ -53,7 +53,7 @@ from ..array import LinearArray, receive_subarrays
 from ..errors import GeometryError, ParameterError, ShapeError
 from .forward import signal_level, transmit
 
-__all__ = ["FlowField", "Uniform", "SolidBodyRotation", "PoiseuillePipe", "WallSink", "RoundJet",
+__all__ = ["FlowField", "Uniform", "SolidBodyRotation", "PoiseuillePipe", "WallSink", "WallSinks", "RoundJet",
            "Ensemble", "ensemble", "advect", "pulse_times"]
 
 
@@ -198,6 +198,68 @@ class WallSink(FlowField):
     def speed(q, r):
         """Sink speed ``q / (2 pi r**2)`` (m/s) at distance ``r`` (m) for flow rate ``q`` (m**3/s)."""
         return float(q) / (2.0 * math.pi * np.asarray(r, dtype=np.float64) ** 2)
+
+
+@dataclass(frozen=True)
+class WallSinks(FlowField):
+    """Several outlets on one wall: the sum of :class:`WallSink` fields plus ``background``.
+
+    ``outlets`` (n, 3) m and ``q`` (n,) m^3/s; every outlet lies on the wall through
+    ``outlets[0]`` with normal ``wall_normal`` (pointing into the water). With one outlet the
+    velocity is :class:`WallSink`'s. Swallowed particles come back beyond 90 % of the box's
+    largest distance from its nearest outlet.
+
+    Example
+    -------
+    >>> f = WallSinks(q=(1e-4, 1e-4), outlets=((-0.1, 0.0, 0.0), (0.1, 0.0, 0.0)), wall_normal=(0, 0, 1))
+    >>> v = f([[0.0, 0.0, 0.05]])          # the x components cancel midway
+    >>> abs(float(v[0, 0])) < 1e-15, float(v[0, 2]) < 0
+    (True, True)
+    """
+
+    q: tuple
+    outlets: tuple
+    wall_normal: tuple = (1.0, 0.0, 0.0)
+    background: tuple = (0.0, 0.0, 0.0)
+    r_min: float = 5e-3
+
+    def __post_init__(self):
+        qs = finite_array("q", self.q, dtype=np.float64).reshape(-1)
+        xs = finite_array("outlets", self.outlets, dtype=np.float64).reshape(-1, 3)
+        if qs.size == 0 or xs.shape[0] != qs.size:
+            raise ShapeError(f"need one flow rate per outlet and at least one outlet: got {qs.size} q for "
+                             f"{xs.shape[0]} outlets")
+        for v in qs:
+            in_range("q", float(v), 0.0, 1.0, "m^3/s")
+        positive("r_min", self.r_min, "m")
+        object.__setattr__(self, "q", tuple(float(v) for v in qs))
+        object.__setattr__(self, "outlets", tuple(tuple(float(c) for c in x) for x in xs))
+        object.__setattr__(self, "wall_normal", tuple(_unit3("wall_normal", self.wall_normal)))
+        object.__setattr__(self, "background", tuple(_vec3("background", self.background)))
+        n = np.asarray(self.wall_normal)
+        off = (xs - xs[0]) @ n
+        if np.any(np.abs(off) > 1e-9):
+            raise GeometryError(f"the outlets must lie on one wall: offsets {off.tolist()} m along its normal")
+
+    def velocity(self, p):
+        v = np.broadcast_to(np.asarray(self.background), p.shape).copy()
+        for q, x0 in zip(self.q, self.outlets):
+            d = p - np.asarray(x0)
+            r = np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), float(self.r_min))
+            v -= q / (2.0 * math.pi * r**2) * d / r
+        return v
+
+    def _nearest(self, p):
+        return np.min(np.stack([np.linalg.norm(p - np.asarray(x0), axis=-1) for x0 in self.outlets]), axis=0)
+
+    def inside(self, p):
+        d = p - np.asarray(self.outlets[0])
+        return (d @ np.asarray(self.wall_normal) > 0) & (self._nearest(p) > float(self.r_min))
+
+    def inflow(self, p, lo, hi):
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        r_far = float(np.max(self._nearest(corners)))
+        return self.inside(p) & (self._nearest(p) > 0.9 * r_far)
 
 
 @dataclass(frozen=True)
