@@ -71,7 +71,7 @@ def _prepare_full(seed, cache):
         truth = P._truth(sv.run_dir)
     poses = P.sensor_poses(al, [u.t_ns for u in uvp])
     item = {"seed": int(seed), "uvp": uvp, "poses": poses, "exact": P._true_poses(truth, uvp),
-            "outlet": truth["outlet"], "background": truth["background"], "q": float(truth["q"]),
+            "outlet": truth["outlets"][0], "background": truth["background"], "q": float(truth["q"]),
             "prepare_s": time.perf_counter() - t0}
     cache.mkdir(parents=True, exist_ok=True)
     with open(f, "wb") as fh:
@@ -108,7 +108,7 @@ def _vo_items(run, seeds):
             sd.view = _Payload(np.concatenate([vo, vc.reshape(-1, 9)], axis=1))
             a = P.align(rec)
             yield {"seed": int(seed), "uvp": uvp, "poses": P.sensor_poses(a, [u.t_ns for u in uvp]),
-                   "exact": exact, "outlet": truth["outlet"], "background": truth["background"],
+                   "exact": exact, "outlet": truth["outlets"][0], "background": truth["background"],
                    "q": float(truth["q"])}
 
 
