@@ -53,7 +53,7 @@ from .stages import DebrisProducts, LeakMap, Refusal, Stopwatch, TFMImage, UVPLi
 from .timebase import RigState
 
 __all__ = ["Recording", "StreamData", "read_recording", "RF_REQUIRED", "Alignment", "align", "sensor_poses",
-           "process_uvp", "process_fmc", "leak_map", "debris_products", "process_run", "REQUIRED",
+           "process_uvp", "uvp_ensemble", "process_fmc", "leak_map", "debris_products", "process_run", "REQUIRED",
            "DEFAULT_FRAMES", "Refusal", "UVPLine", "TFMImage", "LeakMap", "DebrisProducts"]
 
 #: Streams the processing needs (the RF ones only when present: a run may hold flow or shape only).
@@ -123,6 +123,30 @@ def _probe(rec: Recording, sd: StreamData):
     return load_probe(sd.attrs.get("probe", "rhinous-dual-4mhz"))
 
 
+def uvp_ensemble(rf, meta, probe, processors, *, fs, prf, c, t0=0.0, backend="numba"):
+    """One ensemble through the UVP chain: ``(MeasurementLine, LineResult)`` in the sensor frame.
+
+    ``rf`` (n_pulses, 7, n_samples) float32 in simulator units (counts times the record's
+    scale), ``meta`` the first record's metadata (``subarray``, ``theta``, ``line``), ``probe``
+    the stream's probe; ``processors`` is a dict the caller keeps across ensembles (one
+    :class:`ultrasound.uvp.LineProcessor` per distinct line and ensemble shape). The settings are
+    the pipeline's: regression wall filter at 0.45 PRF / n_pulses, no dealiasing. Used by
+    :func:`process_uvp` and by a survey that maps the flow while it goes (the adaptive plan).
+    """
+    from ultrasound.uvp import LineProcessor, MeasurementLine, UVPSettings
+    ln = meta["line"]
+    key = (meta["subarray"], meta["theta"], ln["first_gate"], ln["gate_spacing"], ln["gate_length"], ln["n_gates"],
+           rf.shape)
+    if key not in processors:
+        line = MeasurementLine(probe.subarray(meta["subarray"]), theta=meta["theta"], first_gate=ln["first_gate"],
+                               gate_spacing=ln["gate_spacing"], gate_length=ln["gate_length"], n_gates=ln["n_gates"])
+        n_p = rf.shape[0]
+        settings = UVPSettings(prf=prf, c=c, fs=fs, t0=t0, cutoff=max(1.0, 0.45 * prf / n_p), backend=backend)
+        processors[key] = LineProcessor(line, settings, n_samples=rf.shape[2], n_pulses=n_p)
+    proc = processors[key]
+    return proc.line, proc(rf)
+
+
 def process_uvp(rec: Recording, al: Alignment, *, backend: str = "numba", progress=None) -> list:
     """Run the UVP chain on every ensemble of ``uvp_rf``.
 
@@ -140,8 +164,6 @@ def process_uvp(rec: Recording, al: Alignment, *, backend: str = "numba", progre
     dealiasing) within the documented compiled-kernel tolerance (docs/install.md). A NaN or inf
     is refused (DataError) only where a gate reads it.
     """
-    from ultrasound.uvp import LineProcessor, MeasurementLine, UVPSettings
-
     if "uvp_rf" not in rec:
         return []
     sd = rec["uvp_rf"]
@@ -166,18 +188,7 @@ def process_uvp(rec: Recording, al: Alignment, *, backend: str = "numba", progre
             continue
         rf = sd.payload(slice(idx[0], idx[-1] + 1)).astype(np.float32)
         rf *= np.array([m["scale"] for m in meta], np.float32)[:, None, None]
-        ln = m0["line"]
-        key = (m0["subarray"], m0["theta"], ln["first_gate"], ln["gate_spacing"], ln["gate_length"], ln["n_gates"],
-               rf.shape)
-        if key not in processors:
-            line = MeasurementLine(probe.subarray(m0["subarray"]), theta=m0["theta"], first_gate=ln["first_gate"],
-                                   gate_spacing=ln["gate_spacing"], gate_length=ln["gate_length"],
-                                   n_gates=ln["n_gates"])
-            n_p = rf.shape[0]
-            settings = UVPSettings(prf=prf, c=c, fs=fs, t0=t0, cutoff=max(1.0, 0.45 * prf / n_p), backend=backend)
-            processors[key] = LineProcessor(line, settings, n_samples=rf.shape[2], n_pulses=n_p)
-        proc = processors[key]
-        line, res = proc.line, proc(rf)
+        line, res = uvp_ensemble(rf, m0, probe, processors, fs=fs, prf=prf, c=c, t0=t0, backend=backend)
         t_mid = al.clock.to_host_ns(td[len(td) // 2]) if al.clock is not None else sd.t_host_ns[idx[len(idx) // 2]]
         out.append(UVPLine(acq=acq, t_ns=int(t_mid), line=line, result=res, subarray=m0["subarray"],
                            station=m0.get("station", -1)))

@@ -9,9 +9,13 @@ outlet, no flow rate and no debris.
 :func:`lattice_openings`  opening centres of the grating inside the reach (world x, y, m)
 :func:`grid_stations`     a coarse grid of openings over the whole tank, visited row by row
                           (serpentine, so the robot does not drive back across the tank)
+:func:`predicted_information`  the Fisher information a planned sweep would add about an
+                          outlet fitted so far (its gates' model gradients, only where the
+                          predicted speed along the beam is above the detection limit)
 :func:`next_station`      the adaptive step: the opening whose planned UVP sweep shrinks the
-                          outlet's 1-sigma major axis most, predicted from the current fit's
-                          Fisher information (see its docstring)
+                          outlet's 1-sigma major axis most (see its docstring)
+:func:`farthest_opening`  before any outlet is detected: the opening farthest from every
+                          station visited (space filling)
 
 :class:`Station` is one stop: winch exit (world x, y), depths, yaws, what to acquire, and why
 it was chosen.
@@ -35,7 +39,8 @@ import numpy as np
 from ultrasound.errors import ParameterError
 from ultrasound.validate import positive
 
-__all__ = ["Station", "lattice_openings", "grid_stations", "next_station"]
+__all__ = ["Station", "lattice_openings", "grid_stations", "next_station", "predicted_information",
+           "farthest_opening"]
 
 
 @dataclass(frozen=True)
@@ -180,3 +185,51 @@ def next_station(candidates, info_rows, outlet_cov, *, visited=(), floor_fractio
     if best < 0:
         raise ParameterError(f"all {len(candidates)} candidate stations have been visited")
     return best, best_s
+
+
+def predicted_information(positions, directions, *, outlet, q, background, variance, v_detect, k):
+    """Fisher information (3, 3), m^-2, that planned gates would add about a fitted outlet.
+
+    For a sink ``-k q (x - x0) / |x - x0|**3`` plus the background ``U``, each planned gate at
+    ``p`` measuring along ``e`` adds ``g g^T / variance`` with ``g = d(e . V)/d x0``, but only
+    when its predicted component ``|e . V(p)|`` reaches ``v_detect`` (m/s): slower gates fall
+    below the wall filter and measure nothing (the survey's UVP reports them invalid).
+
+    Parameters
+    ----------
+    positions, directions : (n, 3) array_like
+        Planned gate centres (m) and unit measurement directions, world frame.
+    outlet : (3,) array_like
+        The current fit's outlet, m.
+    q : float
+        Its flow rate, m^3/s.
+    background : (3,) array_like
+        The fitted background current, m/s.
+    variance : float
+        Predicted variance of one gate's component, (m/s)^2.
+    v_detect : float
+        Smallest component the chain measures, m/s.
+    k : float
+        The sink model's constant (1 / (2 pi) for a wall sink).
+    """
+    p = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    e = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+    d = p - np.asarray(outlet, dtype=np.float64).reshape(3)
+    r = np.maximum(np.linalg.norm(d, axis=1), 2e-3)
+    ed = np.einsum("ij,ij->i", e, d)
+    m = -k * q * ed / r**3 + e @ np.asarray(background, dtype=np.float64).reshape(3)
+    seen = np.isfinite(m) & (np.abs(m) >= float(v_detect))
+    g = k * q * (e / r[:, None] ** 3 - 3.0 * ed[:, None] * d / r[:, None] ** 5)
+    g = g[seen]
+    return g.T @ g / positive("variance", variance, "(m/s)^2")
+
+
+def farthest_opening(candidates, visited_xy) -> tuple[int, float]:
+    """Index of the candidate (n, 2) farthest from every visited station (m, 2), and that distance (m)."""
+    c = np.asarray(candidates, dtype=np.float64).reshape(-1, 2)
+    v = np.asarray(visited_xy, dtype=np.float64).reshape(-1, 2)
+    if v.size == 0:
+        return 0, math.inf
+    dist = np.min(np.linalg.norm(c[:, None, :] - v[None, :, :], axis=2), axis=1)
+    j = int(np.argmax(dist))
+    return j, float(dist[j])

@@ -116,7 +116,8 @@ def run_scenario(scenario, out, *, backend: str = "numba", progress=None) -> dic
     progress("[process] " + str(sv.run_file))
     summ = process_run(sv.run_file, out, backend=backend, progress=prog)
     summary = {"scenario": cfg.name, "survey_config": cfg.source, "run": str(sv.run_file),
-               "plan": {"mode": cfg.plan.mode, "stations": [_station_summary(k, st) for k, st in enumerate(sv.stations)]},
+               "plan": {"mode": cfg.plan.mode, "stations": [_station_summary(k, st) for k, st in enumerate(sv.stations)],
+                        "notes": list(sv.plan_notes)},
                **summ}
     summary["times_s"] = {"survey": t_survey, **{f"survey_{k}": v for k, v in sv.times.items()},
                           **summ["times_s"], "total": time.perf_counter() - t_all}

@@ -70,6 +70,10 @@ __all__ = ["SurveyConfig", "Station", "load_survey", "run_survey", "sensor_pose"
 
 #: Host monotonic time of simulated time 0, ns (an arbitrary, realistic-looking origin).
 HOST_T0_NS = 5_000_000_000_000
+#: The adaptive plan's live rig state: the roller depth and rotation-unit angle standard
+#: deviations the robot assumes on line (m, rad).
+LIVE_DEPTH_STD = 5e-4
+LIVE_ANGLE_STD = 1e-3
 #: The streams a survey recording holds.
 STREAMS = ("uvp_rf", "fmc", "vo_pose", "wheel_odometry", "winch_depth", "sensor_yaw")
 
@@ -199,6 +203,7 @@ class SurveyResult:
     times: dict
     clipped_records: int = 0
     stations: tuple = ()
+    plan_notes: tuple = ()
 
 
 def _vo_track(t, truth, err, rng):
@@ -263,6 +268,10 @@ class _Survey:
         wcfg, rcfg, self.lattice = load_winch_config(str(_CONFIGS / "winch.toml"))
         self.winch_sim = WinchSim(wcfg, rcfg, true_roller_diameter=cfg.true_roller_diameter, clock=self.clock)
         self.sampler = _Sampler(self, self.base_sim, self.winch_sim)
+        from ..frames import load_frame_chain
+        from ..pipeline import DEFAULT_FRAMES
+        self.chain = load_frame_chain(DEFAULT_FRAMES)        # the processing's frame chain (plans on line)
+        self.plan_notes = []
         self.clock.register(self.sampler)
         a = cfg.acquisition
         self.n_uvp_samples = self._uvp_samples()
@@ -315,6 +324,8 @@ class _Survey:
                                         "positive down from the grating")
         self.rec.add_stream("sensor_yaw", dtype="f8", shape=(2,), units="rad",
                             description="rotation-unit angle [unwrapped, wrapped], about the cable (z down)")
+        self.live = [] if cfg.plan.mode == "adaptive" else None   # (UVPLine, RigState) as the robot knows them
+        self._processors = {}
         self.acqs = []            # truth per acquisition
         self.insonified = []
         self.n_uvp = self.n_fmc = 0
@@ -472,6 +483,8 @@ class _Survey:
             for r in recs:
                 self._check_clipped(r)
                 self.rec.append(r)
+            if self.live is not None:
+                self._map_live(acq, station_index, recs)
             self.acqs.append({"kind": "uvp", "acq": acq, "station": station_index, "subarray": sub_name,
                               "theta": theta, "t_start": t_start, "base": base.tolist(), "cable": cable,
                               "yaw": yaw, "n_gates": n_gates})
@@ -536,10 +549,17 @@ class _Survey:
         self.clock.sleep(0.5)
         mesh = debris_mesh(cfg) if any(s.fmc for s in self.stations) else None
         n_acq = sum(self._n_acq(s) for s in self.stations)
-        with self.progress.stage(f"survey of {len(self.stations)} stations", total=n_acq, unit="acquisition") as bar:
+        p = cfg.plan
+        if p.mode == "adaptive":      # at most this many: the plan may stop early
+            n_acq += max(0, p.max_stations - len(self.stations)) * self._n_acq(Station((0, 0), p.depths, p.yaws, True))
+        what = f"{len(self.stations)} stations" if p.mode != "adaptive" else \
+            f"{len(self.stations)} + up to {max(0, p.max_stations - len(self.stations))} adaptive stations"
+        with self.progress.stage(f"survey of {what}", total=n_acq, unit="acquisition") as bar:
             self.bar = bar
             for k, st in enumerate(self.stations):
                 self.visit(k, st, mesh)
+            if p.mode == "adaptive":
+                self.adapt(mesh)
         self.clock.sleep(0.5)
         self.t_sim["robots"] += time.perf_counter() - t0
         self.write_pose_streams()
@@ -572,6 +592,118 @@ class _Survey:
         # back up through the lattice before the robot moves on
         rot.rotate_to(plan_yaw(rot.angle(), (0.0, 0.0), self.lattice))
         w.lower_to(0.0)
+
+    # -- the adaptive plan: the robot maps the flow as it goes, from what it knows itself
+    def _map_live(self, acq, station_index, recs):
+        """Process one ensemble as the robot would on line: the UVP chain, and the rig state from
+        its own wheel odometry, roller depth and rotation-unit angle (never the truth)."""
+        from ..pipeline import uvp_ensemble
+        from ..stages import UVPLine
+        from ..timebase import RigState
+        m0 = recs[0].metadata
+        rf = np.stack([r.payload for r in recs]).astype(np.float32)
+        rf *= np.array([r.metadata["scale"] for r in recs], np.float32)[:, None, None]
+        a = self.cfg.acquisition
+        line, res = uvp_ensemble(rf, m0, self.probe, self._processors, fs=a["fs"], prf=a["prf"], c=self.c, t0=0.0)
+        base = self.base_sim.base
+        w, rot = self.winch_sim.winch, self.winch_sim.rotation
+        t_ns = self.host_ns(self.clock.now())
+        ps = RigState(t_ns=t_ns, pose=base.odometry.pose.copy(), pose_cov=base.odometry.cov.copy(),
+                      depth=float(w.depth()), depth_var=LIVE_DEPTH_STD**2, angle=float(rot.angle_unwrapped()),
+                      angle_var=LIVE_ANGLE_STD**2)
+        self.live.append((UVPLine(acq=acq, t_ns=t_ns, line=line, result=res, subarray=m0["subarray"],
+                                  station=station_index), ps))
+
+    def _live_fit(self):
+        """The leak map of the live lines (:func:`fusion.pipeline.leak_map`); None without a flow."""
+        from ultrasound.errors import RhinousError
+        from ..pipeline import leak_map
+        try:
+            lk = leak_map([u for u, _ in self.live], [p for _, p in self.live], self.chain, model="wall")
+        except RhinousError:
+            return None, None
+        return lk.fit, lk.data
+
+    def _templates(self):
+        """Sensor-frame gate centres and beam direction of each line shape measured so far."""
+        out = {}
+        for u, ps in self.live:
+            res = u.result
+            pos = res.centroids if res.centroids is not None else res.positions
+            out[(round(float(ps.depth), 2), float(u.line.theta))] = (np.asarray(pos), np.asarray(res.direction))
+        return out
+
+    def _information(self, exit_xy, fit, templates, variance, v_detect):
+        from ..leak.model import MODELS
+        from ..plan import predicted_information
+        p = self.cfg.plan
+        base = (exit_xy[0] - self.cfg.exit_offset[0], exit_xy[1] - self.cfg.exit_offset[1], 0.0)
+        pos, dirs = [], []
+        for d in p.depths:
+            for yaw in p.yaws:
+                origin, R = self.chain.sensor_pose(base, d, yaw)
+                for th in self.cfg.acquisition["thetas"]:
+                    tpl = templates.get((round(float(d), 2), float(th)))
+                    if tpl is None:
+                        continue
+                    pos.append(tpl[0] @ np.asarray(R).T + origin)
+                    dirs.append(np.broadcast_to(np.asarray(R) @ tpl[1], tpl[0].shape))
+        if not pos:
+            return np.zeros((3, 3))
+        return predicted_information(np.concatenate(pos), np.concatenate(dirs), outlet=fit.outlet, q=fit.q,
+                                     background=fit.background, variance=variance, v_detect=v_detect,
+                                     k=MODELS["wall"])
+
+    def adapt(self, mesh):
+        """After the coarse pass: choose each next station from the live leak map until the
+        outlet's 1-sigma major axis is below ``[plan] target_sigma`` or ``max_stations`` are done.
+
+        Once some line has measured a flow toward a sink (the live fit's ``Q > 0``, significant
+        or not yet), the next station is the lattice opening whose planned sweep shrinks the
+        outlet's major axis most at the current estimate (:func:`fusion.plan.next_station` on
+        :func:`fusion.plan.predicted_information`: the live gates' median variance, and gates
+        predicted slower than 5 of their standard deviations measure nothing); before that, the
+        opening farthest from every station visited. Reads the plan, the tank, the rig and the
+        live data only.
+        """
+        from ..plan import farthest_opening, lattice_openings, next_station
+        p = self.cfg.plan
+        ops = lattice_openings(self.cfg.tank_bounds, margin=p.margin, pitch=p.lattice_pitch, origin=p.lattice_origin)
+        self.plan_notes = []
+        while True:
+            fit, data = self._live_fit()
+            major = float(fit.axes[0]) if fit is not None and fit.detected else math.inf
+            if major <= p.target_sigma:
+                self.plan_notes.append(f"stopped after {len(self.stations)} stations: the outlet's 1-sigma major axis "
+                                       f"{major * 1e3:.1f} mm is below the target {p.target_sigma * 1e3:.1f} mm")
+                return
+            if len(self.stations) >= p.max_stations:
+                self.plan_notes.append(f"stopped at max_stations = {p.max_stations}: the outlet's 1-sigma major axis "
+                                       + (f"is {major * 1e3:.1f} mm" if math.isfinite(major) else "is undefined "
+                                          "(no outlet detected)") + f" (target {p.target_sigma * 1e3:.1f} mm)")
+                return
+            visited = np.array([s.exit for s in self.stations]).reshape(-1, 2)
+            free = np.flatnonzero(np.min(np.linalg.norm(ops[:, None, :] - visited[None], axis=2), axis=1) > 1e-6)
+            if free.size == 0:
+                self.plan_notes.append("stopped: every lattice opening in reach has been visited")
+                return
+            if fit is None or not fit.q > 0 or not np.all(np.isfinite(fit.outlet_cov)):
+                j, dist = farthest_opening(ops[free], visited)
+                reason = (f"adaptive: no flow toward an outlet yet; the opening farthest from every station visited "
+                          f"({dist * 1e3:.0f} mm)")
+            else:                    # plan on the best estimate so far, detected or not yet
+                std = np.sqrt(data.variances)
+                var, v_det = float(np.median(std) ** 2), 5.0 * float(np.median(std))
+                tpl = self._templates()
+                infos = [self._information(ops[i], fit, tpl, var, v_det) for i in free]
+                j, s_pred = next_station(free, infos, fit.outlet_cov)
+                now = (f"the outlet's 1-sigma major axis is {major * 1e3:.1f} mm" if math.isfinite(major) else
+                       f"an outlet not yet significant near ({fit.outlet[0]:.3f}, {fit.outlet[1]:.3f}) m, 1-sigma "
+                       f"major axis {float(fit.axes[0]) * 1e3:.0f} mm")
+                reason = f"adaptive: {now}; {s_pred * 1e3:.1f} mm predicted after this station"
+            st = Station(tuple(round(float(v), 9) for v in ops[free[j]]), p.depths, p.yaws, flow=True, reason=reason)
+            self.stations.append(st)
+            self.visit(len(self.stations) - 1, st, mesh)
 
     def write_pose_streams(self):
         from acquisition import Record
@@ -654,9 +786,10 @@ def run_survey(cfg, run_dir, *, progress=None) -> SurveyResult:
         "survey": cfg.to_dict(),
         "outlets": [{"position_m": x.tolist(), "q_m3_s": float(q)} for x, q in zip(cfg.outlet_positions, cfg.outlet_q)],
         "q_m3_s": cfg.q, "stations": [_station_dict(k, st) for k, st in enumerate(sv.stations)],
+        "plan_notes": list(sv.plan_notes),
         "background_m_s": list(cfg.background), "acquisitions": acq,
         "device_clock": {"offset_s": cfg.errors["device_clock_offset"], "drift": cfg.errors["device_clock_drift"]},
         "units": "m, s, rad; poses (x, y, theta) in the world (grating) frame"}, indent=1)
     sv.t_sim["truth"] = time.perf_counter() - t0
     return SurveyResult(run_dir, report.out, truth_file, sv.n_uvp, sv.n_fmc, report.records, dict(sv.t_sim),
-                        sv.clipped_records, tuple(sv.stations))
+                        sv.clipped_records, tuple(sv.stations), tuple(sv.plan_notes))
