@@ -58,10 +58,12 @@ Examples
 
 from __future__ import annotations
 
-from .fit import SinkFit, ellipse_2d, fit_sink, flow_line_intersection
+from .fit import (MAX_OUTLETS, CountStep, FitOptions, Outlet, OutletCount, SinkFit, count_outlets, ellipse_2d,
+                  fit_sink, flow_line_intersection)
 from .grid import FlowGrid, grid_flow
 from .model import MODELS  # noqa: F401 - fusion.leak.MODELS as before
 from .model import LeakData, SharedErrors, concat, from_line_result, leak_data, shared_errors, sink_velocity
 
 __all__ = ["LeakData", "SharedErrors", "shared_errors", "leak_data", "from_line_result", "concat", "sink_velocity",
-           "flow_line_intersection", "SinkFit", "fit_sink", "FlowGrid", "grid_flow", "ellipse_2d"]
+           "flow_line_intersection", "FitOptions", "Outlet", "SinkFit", "fit_sink", "CountStep", "OutletCount",
+           "count_outlets", "MAX_OUTLETS", "FlowGrid", "grid_flow", "ellipse_2d"]

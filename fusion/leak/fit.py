@@ -7,7 +7,9 @@ and :func:`ellipse_2d` (the outline of a 2-D marginal of its covariance). See
 
 from __future__ import annotations
 
+import copy
 import math
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
@@ -18,7 +20,8 @@ from ultrasound.errors import GeometryError, ParameterError, ShapeError
 
 from .model import LeakData, SharedErrors, _model_k
 
-__all__ = ["flow_line_intersection", "SinkFit", "fit_sink", "ellipse_2d"]
+__all__ = ["flow_line_intersection", "FitOptions", "Outlet", "SinkFit", "fit_sink", "CountStep", "OutletCount",
+           "count_outlets", "MAX_OUTLETS", "ellipse_2d"]
 
 def flow_line_intersection(data: LeakData, *, wall=None):
     """Weighted least-squares intersection of the flow lines, m.
@@ -83,24 +86,125 @@ def _wall_frame(wall):
     return o, nrm, np.stack([t1, t2], axis=1)
 
 
+#: The most outlets one fit holds (:func:`fit_sink`'s ``n_outlets``, :func:`count_outlets`'s ``max_outlets``).
+MAX_OUTLETS = 3
+
+
+def _count(name, value, lo, hi):
+    """``value`` as int, raising :class:`ParameterError` unless an integer in [lo, hi]."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or not lo <= value <= hi:
+        raise ParameterError(f"{name} = {value!r} is outside the allowed range: an integer in [{lo}, {hi}]")
+    return int(value)
+
+
+@dataclass(frozen=True)
+class FitOptions:
+    """Solver settings of :func:`fit_sink` and :func:`count_outlets` (the defaults are the tested ones).
+
+    Parameters
+    ----------
+    loss : {"soft_l1", "huber", "cauchy", "linear"}
+        Robust loss on the whitened residuals.
+    f_scale : float
+        Where the loss turns robust, in standard deviations of a whitened residual.
+    n_grid : int
+        Points per axis of the grid of start candidates over the search box (0..50; 0: none,
+        the first outlet then starts from the flow-line intersection alone; a second or
+        third outlet needs the grid).
+    max_passes : int
+        Re-evaluations of the effective-variance whitening at the current fit (0..100).
+    solver : {"lm", "scipy"}
+        The built-in Levenberg-Marquardt (IRLS weights, small normal equations) or
+        ``scipy.optimize.least_squares`` (trf) on the same residuals, loss and bounds; they
+        reach the same minimum, "lm" is 10-100x faster on a loaded machine (scipy's trust
+        region takes an SVD of the tall Jacobian every step).
+
+    Raises
+    ------
+    ParameterError
+        An unknown loss or solver, ``f_scale <= 0``, or a count outside its range.
+    """
+
+    loss: str = "soft_l1"
+    f_scale: float = 2.0
+    n_grid: int = 7
+    max_passes: int = 4
+    solver: str = "lm"
+
+    def __post_init__(self):
+        _robust_weight(np.zeros(1), self.loss)
+        object.__setattr__(self, "f_scale", positive("f_scale", self.f_scale))
+        _count("n_grid", self.n_grid, 0, 50)
+        _count("max_passes", self.max_passes, 0, 100)
+        if self.solver not in ("lm", "scipy"):
+            raise ParameterError(f"solver = {self.solver!r}; choose 'lm' or 'scipy'")
+
+
+class Outlet(NamedTuple):
+    """One fitted outlet of a :class:`SinkFit` (world frame).
+
+    position : (3,) m; cov : (3, 3) m**2 (its marginal covariance; rank 2 in a wall);
+    q : flow rate, m**3/s (>= 0, into the outlet); q_std : m**3/s; z_q : q / q_std;
+    p_wald : one-sided Wald p-value of q > 0;
+    axes : (3,) 1-sigma semi-axes of the position ellipsoid, m, descending;
+    axes_dirs : (3, 3) their unit directions as columns;
+    at_bound : the position ended on the boundary of the search box (a bearing, not a location).
+    """
+
+    position: np.ndarray
+    cov: np.ndarray
+    q: float
+    q_std: float
+    z_q: float
+    p_wald: float
+    axes: np.ndarray
+    axes_dirs: np.ndarray
+    at_bound: bool
+
+    def mahalanobis(self, point) -> float:
+        """Mahalanobis distance of ``point`` (3,) m from the outlet (within the fitted subspace)."""
+        return _mahalanobis(point, self.position, self.cov)
+
+
+def _mahalanobis(point, centre, cov):
+    d = points("point", point).reshape(3) - centre
+    return float(math.sqrt(max(d @ np.linalg.pinv(cov, rcond=1e-10, hermitian=True) @ d, 0.0)))
+
+
 class SinkFit(NamedTuple):
     """Result of :func:`fit_sink`.
 
-    detected : bool, the sink is significant at ``level`` and localised (its 1-sigma major
-    axis is shorter than the search box); otherwise "no outlet" (see ``p_wald``, ``p_lr`` and
-    ``axes`` for which).
+    The single-outlet fields (``outlet`` .. ``axes_dirs``, ``z_q``, ``p_wald``, ``init``,
+    ``at_bound``) describe ``outlets[0]``, the strongest outlet; with ``n_outlets = 0`` they
+    describe no outlet (``q = 0``, ``q_std = 0``, ``z_q = 0``, ``p_wald = 1``, NaN position,
+    covariance and axes).
+
+    detected : bool, the model's outlets are significant against the background-only model at
+    ``level`` (``p_lr``) and at least one is significant by itself (``p_wald``) and localised
+    (its 1-sigma major axis is shorter than the search box); otherwise "no outlet". Whether each
+    of several outlets is real is :func:`count_outlets`'s question.
     outlet : (3,) m; q : m**3/s; background : (3,) m/s.
     outlet_cov : (3, 3) m**2; q_std : m**3/s; background_cov : (3, 3) (m/s)**2;
-    covariance : full parameter covariance (outlet 3 or 2 in-wall coordinates, q, background).
+    covariance : full parameter covariance: per outlet (in ``outlets`` order) its position (3, or
+    2 in-wall coordinates) and q, then the background (3).
     axes : (3,) 1-sigma semi-axes of the outlet ellipsoid, m, descending;
     axes_dirs : (3, 3) their unit directions as columns.
-    z_q : Q / sigma_Q; deviance : 2 (cost0 - cost1) against the background-only model;
-    p_wald, p_lr : one-sided Wald and likelihood-ratio p-values; level : the test level.
+    z_q : Q / sigma_Q; deviance : 2 (cost0 - cost1) / s**2 against the background-only model
+    (same whitening); p_wald : one-sided Wald p-value of outlets[0]; p_lr : likelihood-ratio
+    p-value of the deviance (chi2, df = n_outlets (outlet dims + 1)); level : the test level.
     chi2 : whitened residual sum of squares; dof; scale : the sqrt(max(1, chi2 / dof)) applied;
-    n_rows; n_outliers (|whitened residual| > 3); init : (3,) the start point and
-    init_method ("flow lines", "grid" or "given"); model; success; message;
-    at_bound : the outlet ended on the boundary of the search box (the sink the data
-    want lies outside it: treat the position as a bearing, not a location).
+    n_rows; n_outliers (|whitened residual| > 3); init : the start point, (3,) with one outlet,
+    (n_outlets, 3) otherwise; init_method ("flow lines", "grid" or "given"; one per outlet joined
+    by "+"; "none" without an outlet); model; success; message;
+    at_bound : outlets[0] ended on the boundary of the search box (the sink the data want lies
+    outside it: treat the position as a bearing, not a location).
+    n_outlets : the number of outlets in the model.
+    outlets : tuple of :class:`Outlet`, ordered by q descending.
+    background_std : (3,) 1-sigma of the background current per world axis (x, y, z), m/s.
+    background_constrained : (3,) bool, the data constrain that component: its posterior sigma
+    is below half the prior's ``background_sigma`` (below 0.05 m/s without a prior; all False
+    when no background is fitted). An unconstrained component is not a measurement of the
+    current (its value is the prior's 0, or arbitrary without a prior): never report it.
     """
 
     detected: bool
@@ -129,23 +233,27 @@ class SinkFit(NamedTuple):
     success: bool
     message: str
     at_bound: bool = False
+    n_outlets: int = 1
+    outlets: tuple = ()
+    background_std: np.ndarray = None
+    background_constrained: np.ndarray = None
 
     def mahalanobis(self, point) -> float:
         """Mahalanobis distance of ``point`` (3,) m from the outlet (within the fitted subspace)."""
-        d = points("point", point).reshape(3) - self.outlet
-        return float(math.sqrt(max(d @ np.linalg.pinv(self.outlet_cov, rcond=1e-10, hermitian=True) @ d, 0.0)))
+        return _mahalanobis(point, self.outlet, self.outlet_cov)
 
 
 class _Problem:
-    """Model, Jacobian and whitening of the sink fit for fixed data.
+    """Model, Jacobian and whitening of the sink fit for fixed data and ``n_out`` outlets.
 
-    Parameters: outlet (3, or 2 in-wall coordinates), q, background (3 or none), then the
-    ``m`` standardised sources ``z`` of the shared position errors, each with a unit
-    Gaussian prior (``m`` extra residual rows): row ``i`` is displaced by
-    ``sum_c L_ic z_{col_ic}``. Without ``shared`` these are 3 per pose group: the group's gates
-    are displaced by ``A_g z_g`` with ``A_g A_g^T`` the group's mean position covariance.
+    Parameters: per outlet its position (3, or 2 in-wall coordinates) and q, then the
+    background (3 or none), then the ``m`` standardised sources ``z`` of the shared position
+    errors, each with a unit Gaussian prior (``m`` extra residual rows): row ``i`` is displaced
+    by ``sum_c L_ic z_{col_ic}``. Without ``shared`` these are 3 per pose group: the group's
+    gates are displaced by ``A_g z_g`` with ``A_g A_g^T`` the group's mean position covariance.
     What a gate's covariance holds beyond its shared part (and all of an independent gate's)
-    enters its variance through the model gradient (effective variance).
+    enters its variance through the model gradient (effective variance); the outlets share the
+    background and the position errors.
     """
 
     def __init__(self, data, k, wall, background, r_core, background_sigma=None, shared=None):
@@ -161,7 +269,6 @@ class _Problem:
         else:
             self.o, self.nrm, self.T = np.zeros(3), None, np.eye(3)
         self.n_pos = self.T.shape[1]
-        self.n_main = self.n_pos + 1 + (3 if background else 0)
         n = data.n
         if shared is None:
             labels = np.unique(data.group[data.group >= 0])
@@ -182,10 +289,25 @@ class _Problem:
             lam, u = np.linalg.eigh(0.5 * (excess + np.swapaxes(excess, 1, 2)))
             excess = np.einsum("nij,nj,nkj->nik", u, np.maximum(lam, 0.0), u)   # rounding: PSD
         self.cols, self.load = cols, load
-        self.n_par = self.n_main + self.n_lat
         self.excess_sqrt = self._sqrt_cov(0.5 * (excess + np.swapaxes(excess, 1, 2)))
         self.excess_r = np.sqrt(np.maximum(np.trace(excess, axis1=1, axis2=2), 0.0))
-        self.w = 1.0 / np.sqrt(data.variances)
+        self._layout(1)
+
+    def _layout(self, n_out):
+        self.n_out = int(n_out)
+        s = self.n_pos + 1
+        self.i_u = self.n_out * s                              # first background column
+        self.n_main = self.i_u + (3 if self.bg else 0)
+        self.n_par = self.n_main + self.n_lat
+        self.pos_idx = [np.arange(j * s, j * s + self.n_pos) for j in range(self.n_out)]
+        self.q_idx = np.array([j * s + self.n_pos for j in range(self.n_out)], dtype=np.int64)
+        self.w = 1.0 / np.sqrt(self.d.variances)
+
+    def with_outlets(self, n_out):
+        """The same data and errors with ``n_out`` outlets (plain whitening)."""
+        p = copy.copy(self)
+        p._layout(n_out)
+        return p
 
     @staticmethod
     def _sqrt_cov(c):
@@ -193,11 +315,12 @@ class _Problem:
         return u * np.sqrt(np.maximum(lam, 0.0))[..., None, :]      # A with A A^T = c
 
     def unpack(self, th):
-        x0 = self.o + self.T @ th[: self.n_pos]
-        q = th[self.n_pos]
-        u = th[self.n_pos + 1: self.n_main] if self.bg else np.zeros(3)
+        """Outlet positions (n_out, 3) m, q (n_out,), U (3,), z."""
+        xs = np.array([self.o + self.T @ th[i] for i in self.pos_idx]).reshape(self.n_out, 3)
+        qs = th[self.q_idx]
+        u = th[self.i_u: self.n_main] if self.bg else np.zeros(3)
         z = th[self.n_main:]
-        return x0, q, u, z
+        return xs, qs, u, z
 
     def offsets(self, z):
         if not self.n_lat:
@@ -205,75 +328,101 @@ class _Problem:
         return np.einsum("nik,nk->ni", self.load, np.asarray(z).reshape(-1)[self.cols])
 
     def parts(self, th, r_floor=None):
-        """Model values (n,), d m / d x0 (n, 3), d m / d q (n,)."""
-        x0, q, u, z = self.unpack(th)
+        """Model values (n,), per outlet d m / d x_j (n, 3) and d m / d q_j (n,)."""
+        xs, qs, u, z = self.unpack(th)
         e = self.d.directions
-        dv = self.d.positions - self.offsets(z) - x0
-        r = np.linalg.norm(dv, axis=1)
+        base = self.d.positions - self.offsets(z)
         lim = self.r_core if r_floor is None else np.maximum(self.r_core, r_floor)
-        inside = r < lim
-        r = np.maximum(r, lim)
-        ed = np.einsum("ij,ij->i", e, dv)
-        h = -self.k * ed / r**3                                     # model per unit q
-        m = q * h + e @ u
-        g_x0 = self.k * q * (e / r[:, None] ** 3 - np.where(inside, 0.0, 3.0)[:, None] * ed[:, None] * dv
-                             / r[:, None] ** 5)
-        return m, g_x0, h
+        m = e @ u
+        g_x, h_q = [], []
+        for x0, q in zip(xs, qs):
+            dv = base - x0
+            r = np.linalg.norm(dv, axis=1)
+            inside = r < lim
+            r = np.maximum(r, lim)
+            ed = np.einsum("ij,ij->i", e, dv)
+            h = -self.k * ed / r**3                                 # model per unit q
+            m = q * h + m
+            g_x.append(self.k * q * (e / r[:, None] ** 3 - np.where(inside, 0.0, 3.0)[:, None] * ed[:, None] * dv
+                                     / r[:, None] ** 5))
+            h_q.append(h)
+        return m, g_x, h_q
+
+    @staticmethod
+    def _sum(gs, n):
+        """d m / d (shift of all outlets) = - d m / d (gate position), (n, 3)."""
+        if not gs:
+            return np.zeros((n, 3))
+        g = gs[0]
+        for gj in gs[1:]:
+            g = g + gj
+        return g
 
     def set_whitening(self, th):
         # gradient with distances floored at twice the position spread (first order fails closer)
-        _, g_x0, _ = self.parts(th, r_floor=2.0 * self.excess_r)
-        b = np.einsum("ij,ijk->ik", g_x0, self.excess_sqrt)
+        _, g_x, _ = self.parts(th, r_floor=2.0 * self.excess_r)
+        b = np.einsum("ij,ijk->ik", self._sum(g_x, self.d.n), self.excess_sqrt)
         self.w = 1.0 / np.sqrt(self.d.variances + np.einsum("ij,ij->i", b, b))
 
     def resid(self, th):
         m, _, _ = self.parts(th)
-        prior = th[self.n_pos + 1: self.n_main] * self.u_prior if self.n_prior else np.zeros(0)
+        prior = th[self.i_u: self.n_main] * self.u_prior if self.n_prior else np.zeros(0)
         return np.concatenate([self.w * (m - self.d.values), th[self.n_main:], prior])
 
     def jac(self, th):
-        _, g_x0, h = self.parts(th)
+        _, g_x, h_q = self.parts(th)
         n = self.d.n
         J = np.zeros((n + self.n_lat + self.n_prior, self.n_par))
-        J[:n, : self.n_pos] = g_x0 @ self.T
-        J[:n, self.n_pos] = h
+        for j in range(self.n_out):
+            J[:n, self.pos_idx[j]] = g_x[j] @ self.T
+            J[:n, self.q_idx[j]] = h_q[j]
         if self.bg:
-            J[:n, self.n_pos + 1: self.n_main] = self.d.directions
+            J[:n, self.i_u: self.n_main] = self.d.directions
         if self.n_lat:
-            gz = np.einsum("ij,ijk->ik", g_x0, self.load)
+            gz = np.einsum("ij,ijk->ik", self._sum(g_x, n), self.load)
             blk = np.zeros((n, self.n_lat))
             np.add.at(blk, (np.arange(n)[:, None], self.cols), gz)
             J[:n, self.n_main:] = blk
             J[n: n + self.n_lat, self.n_main:] = np.eye(self.n_lat)
         if self.n_prior:
-            J[n + self.n_lat:, self.n_pos + 1: self.n_main] = self.u_prior * np.eye(3)
+            J[n + self.n_lat:, self.i_u: self.n_main] = self.u_prior * np.eye(3)
         J[:n] *= self.w[:, None]
         return J
 
     def prior_rows(self, n_cols):
-        """Rows (n_prior, n_cols) of the U prior for a linear system [q, U] (q column first)."""
+        """Rows (n_prior, n_cols) of the U prior for a linear system [q_1 .. q_m, U] (U last)."""
         P = np.zeros((self.n_prior, n_cols))
         if self.n_prior:
-            P[:, 1:4] = self.u_prior * np.eye(3)
+            P[:, n_cols - 3: n_cols] = self.u_prior * np.eye(3)
         return P
 
-    def linear_qu(self, x0s):
-        """Best (q >= 0, U) and chi2 at fixed candidate outlets (n_c, 3), plain variances."""
-        e, p = self.d.directions, self.d.positions
+    def h(self, x0):
+        """Model per unit q of an outlet at ``x0`` (3,) at the measured positions, (n,)."""
+        dv = self.d.positions - x0
+        r = np.maximum(np.linalg.norm(dv, axis=1), self.r_core)
+        return -self.k * np.einsum("ij,ij->i", self.d.directions, dv) / r**3
+
+    def linear_qu(self, x0s, fixed=()):
+        """Best (q_1 .. q_m >= 0, U) and chi2 with an outlet at each candidate (n_c, 3) in
+        turn and the ``fixed`` outlets (m - 1, 3), plain variances. A q that comes out
+        negative (a source, not a sink) is set to 0 (most negative first) and the rest re-solved."""
+        e = self.d.directions
         sw = 1.0 / np.sqrt(self.d.variances)
         y = self.d.values * sw
+        hf = [self.h(np.asarray(x, dtype=np.float64)) for x in fixed]
         out = np.empty(len(x0s))
         for j, x0 in enumerate(x0s):
-            dv = p - x0
-            r = np.maximum(np.linalg.norm(dv, axis=1), self.r_core)
-            h = -self.k * np.einsum("ij,ij->i", e, dv) / r**3
-            A = np.concatenate([h[:, None], e], axis=1) if self.bg else h[:, None]
+            hq = np.stack(hf + [self.h(x0)], axis=1)
+            A = np.concatenate([hq, e], axis=1) if self.bg else hq
             Aw = np.concatenate([A * sw[:, None], self.prior_rows(A.shape[1])])
             yw = np.concatenate([y, np.zeros(self.n_prior)])
             sol, *_ = np.linalg.lstsq(Aw, yw, rcond=None)
-            if sol[0] < 0:                                          # a source, not a sink: q = 0
-                Aw = Aw[:, 1:]
-                sol = np.linalg.lstsq(Aw, yw, rcond=None)[0]
+            nq = hq.shape[1]
+            while nq and np.min(sol[:nq]) < 0:                      # a source, not a sink: q = 0
+                drop = int(np.argmin(sol[:nq]))
+                Aw = np.delete(Aw, drop, axis=1)
+                nq -= 1
+                sol = np.linalg.lstsq(Aw, yw, rcond=None)[0] if Aw.shape[1] else np.zeros(0)
             out[j] = np.sum((yw - Aw @ sol) ** 2) if Aw.shape[1] else np.sum(y**2)
         return out
 
@@ -353,75 +502,46 @@ def _lm(fun, jac, x, lb, ub, loss, f_scale, max_iter=200):
     return x, False, f"stopped after {max_iter} iterations"
 
 
-def fit_sink(data: LeakData, *, model="point", wall=None, background=True, background_sigma=0.1,
-             loss="soft_l1", f_scale=2.0, level=0.01, r_core=2e-3, init=None, n_grid=7, search=None,
-             max_passes=4, solver="lm", shared=None) -> SinkFit:
-    """Locate an outlet by robust nonlinear least squares of a sink model.
+class _Setup(NamedTuple):
+    """Validated inputs shared by the fits of one data set."""
 
-    Parameters
-    ----------
-    data : LeakData
-        World-frame components (:func:`leak_data`, :func:`from_line_result`, :func:`concat`).
-    model : {"point", "wall"}
-        Point sink ``Q / (4 pi r**2)`` or wall sink ``Q / (2 pi r**2)``.
-    wall : (point (3,), normal (3,)), optional
-        Constrain the outlet to this plane (a floor or wall; m). Without it the outlet
-        is free in 3-D.
-    background : bool
-        Fit a uniform background current ``U`` (3 components).
-    background_sigma : float or None
-        Standard deviation (m/s) of a weak zero-mean prior on each component of ``U``
-        (default 0.1 m/s, far above any current in still vessel water). It only matters
-        for components that no beam sees: they stay at 0 with this uncertainty instead
-        of running off to arbitrary values. None: no prior.
-    loss : {"soft_l1", "huber", "cauchy", "linear"}
-        Robust loss on the whitened residuals (``f_scale`` in standard deviations).
-    level : float
-        Test level of the "no outlet" decision (0 < level < 0.5).
-    r_core : float
-        Outlet core radius, m: the model speed is clipped inside it.
-    init : (3,) array_like, optional
-        Start point (skips the flow-line intersection and the grid).
-    n_grid : int
-        Points per axis of the guard grid of start candidates (0: none).
-    search : ((3,), (3,)) array_like, optional
-        Box for the guard grid and the bounds of the outlet, m (default: the gates' box
-        grown by half its size). An outlet found on its boundary means the outlet is
-        outside it (``at_bound``).
-    max_passes : int
-        Re-evaluations of the effective-variance whitening at the current fit.
-    solver : {"lm", "scipy"}
-        The built-in Levenberg-Marquardt (IRLS weights, small normal equations) or
-        ``scipy.optimize.least_squares`` (trf) on the same residuals, loss and bounds;
-        they reach the same minimum, "lm" is 10-100x faster on a loaded machine (scipy's
-        trust region takes an SVD of the tall Jacobian every step).
-    shared : SharedErrors, optional
-        The rows' shared position errors as loadings on independent standard-normal sources
-        (:func:`shared_errors`), fitted as nuisance parameters with unit priors; what
-        ``data.position_cov`` holds beyond ``L L^T`` enters each row's variance through the
-        model gradient. Replaces the pose groups' shared translation (``data.group`` is then
-        only a label). Use it when the errors are not one translation per group: a heading
-        error's lever arm, or one pose error shared by (or correlated between) several groups.
+    data: LeakData
+    prob: _Problem
+    model: str
+    wall: object
+    background: bool
+    background_sigma: object
+    level: float
+    opt: FitOptions
+    lo: np.ndarray
+    hi: np.ndarray
+    lb_pos: np.ndarray
+    ub_pos: np.ndarray
 
-    Returns
-    -------
-    SinkFit
 
-    Raises
-    ------
-    ShapeError
-        Fewer components than parameters.
-    """
+class _Raw(NamedTuple):
+    """One solved model: parameters, its problem (with the final whitening), bounds, start."""
+
+    th: np.ndarray
+    prob: _Problem
+    lb: np.ndarray
+    ub: np.ndarray
+    ok: bool
+    msg: str
+    x_init: np.ndarray
+    method: str
+
+
+def _setup(data, model, wall, background, background_sigma, level, r_core, search, shared, options):
     if not isinstance(data, LeakData):
         raise ParameterError(f"data must be a LeakData (see leak_data), got {type(data).__name__}")
     k = _model_k(model)
     level = in_range("level", level, 0.0, 0.5, lo_open=True, hi_open=True)
-    f_scale = positive("f_scale", f_scale)
+    if options is None:
+        options = FitOptions()
+    elif not isinstance(options, FitOptions):
+        raise ParameterError(f"options must be a FitOptions, got {type(options).__name__}")
     r_core = positive("r_core", r_core, "m")
-    _robust_weight(np.zeros(1), loss)
-    if solver not in ("lm", "scipy"):
-        raise ParameterError(f"solver = {solver!r}; choose 'lm' or 'scipy'")
-    _solve = _lm if solver == "lm" else _scipy
     if background_sigma is not None:
         background_sigma = positive("background_sigma", background_sigma, "m/s")
     if shared is not None:
@@ -430,14 +550,6 @@ def fit_sink(data: LeakData, *, model="point", wall=None, background=True, backg
         if shared.columns.shape[0] != data.n:
             raise ShapeError(f"shared has {shared.columns.shape[0]} rows, data has {data.n}")
     prob = _Problem(data, k, wall, bool(background), r_core, background_sigma, shared)
-    n, npar = data.n, prob.n_par
-    if n <= prob.n_main:
-        raise ShapeError(f"{n} components cannot determine {prob.n_main} parameters; need more than {prob.n_main}")
-
-    # ---- start point: flow-line intersection, guarded by a coarse grid of linear fits
-    def to_local(x):
-        return prob.T.T @ (np.asarray(x, dtype=np.float64) - prob.o)
-
     if search is None:
         lo, hi = data.positions.min(axis=0), data.positions.max(axis=0)
         span = np.maximum(hi - lo, 0.02)
@@ -449,71 +561,131 @@ def fit_sink(data: LeakData, *, model="point", wall=None, background=True, backg
         lo, hi = box
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
     loc = (corners - prob.o) @ prob.T
-    lb_pos, ub_pos = loc.min(axis=0), loc.max(axis=0)
+    return _Setup(data, prob, model, wall, bool(background), background_sigma, level, options, lo, hi,
+                  loc.min(axis=0), loc.max(axis=0))
 
-    if init is not None:
-        x_init = points("init", init).reshape(3)
-        if wall is not None:
-            x_init = prob.o + prob.T @ to_local(x_init)
-        method = "given"
-    else:
-        cands, labels = [], []
-        try:
-            x_lines, _ = flow_line_intersection(data, wall=wall)
-            cands.append(x_lines)
-            labels.append("flow lines")
-        except GeometryError:
-            pass
-        if n_grid:
-            ax = [np.linspace(lo[i], hi[i], int(n_grid)) for i in range(3)]
-            g = np.stack(np.meshgrid(*ax, indexing="ij"), axis=-1).reshape(-1, 3)
-            if wall is not None:
-                g = np.unique(np.round(prob.o + ((g - prob.o) @ prob.T) @ prob.T.T, 12), axis=0)
-            cands.extend(g)
-            labels.extend(["grid"] * len(g))
-        if not cands:
-            raise GeometryError("no start point: the flow lines are parallel and n_grid = 0")
-        chi = prob.linear_qu(np.asarray(cands))
-        best = int(np.argmin(chi))
-        if labels[0] == "flow lines" and chi[0] <= chi[best] * (1 + 1e-9) + 1e-12:
-            best = 0
-        x_init, method = np.asarray(cands[best]), labels[best]
-    # initial q, U at x_init (linear)
+
+def _check_rows(s, n_out):
+    nm = s.prob.with_outlets(n_out).n_main
+    if s.data.n <= nm:
+        raise ShapeError(f"{s.data.n} components cannot determine {nm} parameters; need more than {nm}")
+
+
+def _grid(s):
+    """The start candidates of the search box (n_grid per axis; projected onto the wall)."""
+    prob, lo, hi = s.prob, s.lo, s.hi
+    ax = [np.linspace(lo[i], hi[i], int(s.opt.n_grid)) for i in range(3)]
+    g = np.stack(np.meshgrid(*ax, indexing="ij"), axis=-1).reshape(-1, 3)
+    if s.wall is not None:
+        g = np.unique(np.round(prob.o + ((g - prob.o) @ prob.T) @ prob.T.T, 12), axis=0)
+    return g
+
+
+def _first_start(s):
+    """Start of a one-outlet fit: flow-line intersection, guarded by the grid of linear fits."""
+    cands, labels = [], []
+    try:
+        x_lines, _ = flow_line_intersection(s.data, wall=s.wall)
+        cands.append(x_lines)
+        labels.append("flow lines")
+    except GeometryError:
+        pass
+    if s.opt.n_grid:
+        g = _grid(s)
+        cands.extend(g)
+        labels.extend(["grid"] * len(g))
+    if not cands:
+        raise GeometryError("no start point: the flow lines are parallel and n_grid = 0")
+    chi = s.prob.linear_qu(np.asarray(cands))
+    best = int(np.argmin(chi))
+    if labels[0] == "flow lines" and chi[0] <= chi[best] * (1 + 1e-9) + 1e-12:
+        best = 0
+    return np.asarray(cands[best]), labels[best]
+
+
+def _next_start(s, fixed):
+    """Start of one more outlet beside the ``fixed`` ones (m, 3): the grid point where the
+    linear (q_1 .. q_m+1, U) fit with the others fixed leaves the least chi2."""
+    if not s.opt.n_grid:
+        raise GeometryError(f"no start point for outlet {len(fixed) + 1}: n_grid = 0 (give init or n_grid > 0)")
+    g = _grid(s)
+    chi = s.prob.linear_qu(g, fixed=fixed)
+    return g[int(np.argmin(chi))]
+
+
+def _solve(s, n_out, x_starts, method, z_start=None):
+    """Fit the ``n_out``-outlet model from the starts (n_out, 3) m; q, U solved linearly there."""
+    data, opt = s.data, s.opt
+    prob = s.prob.with_outlets(n_out)
+    solve = _lm if opt.solver == "lm" else _scipy
+    loss, f_scale = opt.loss, opt.f_scale
+    xs = np.asarray(x_starts, dtype=np.float64).reshape(n_out, 3)
+
+    def to_local(x):
+        return prob.T.T @ (np.asarray(x, dtype=np.float64) - prob.o)
+
+    # initial q_j, U at the starts (linear)
     e = data.directions
-    dv = data.positions - x_init
-    r = np.maximum(np.linalg.norm(dv, axis=1), r_core)
-    h = -k * np.einsum("ij,ij->i", e, dv) / r**3
-    A = np.concatenate([h[:, None], e], axis=1) if background else h[:, None]
+    hq = [prob.h(x) for x in xs]
+    A = np.stack(hq, axis=1) if hq else np.zeros((data.n, 0))
+    if s.background:
+        A = np.concatenate([A, e], axis=1)
     sw = 1.0 / np.sqrt(data.variances)
-    sol = np.linalg.lstsq(np.concatenate([A * sw[:, None], prob.prior_rows(A.shape[1])]),
-                          np.concatenate([data.values * sw, np.zeros(prob.n_prior)]), rcond=None)[0]
-    th = np.concatenate([to_local(x_init) if wall is not None else x_init, [max(sol[0], 0.0)], sol[1:],
-                         np.zeros(prob.n_lat)])
-    q_scale = max(abs(th[prob.n_pos]), 1e-6)
-    th[prob.n_pos] = max(th[prob.n_pos], 1e-3 * q_scale)
+    if A.shape[1]:
+        sol = np.linalg.lstsq(np.concatenate([A * sw[:, None], prob.prior_rows(A.shape[1])]),
+                              np.concatenate([data.values * sw, np.zeros(prob.n_prior)]), rcond=None)[0]
+    else:
+        sol = np.zeros(0)
+    pieces = []
+    for j, x in enumerate(xs):
+        pieces += [to_local(x) if s.wall is not None else x, [max(sol[j], 0.0)]]
+    z0 = np.zeros(prob.n_lat) if z_start is None else np.asarray(z_start, dtype=np.float64)
+    th = np.concatenate(pieces + [sol[n_out:], z0])
+    qi = prob.q_idx
+    q_scale = max(float(np.max(np.abs(th[qi]))) if n_out else 0.0, 1e-6)
+    th[qi] = np.maximum(th[qi], 1e-3 * q_scale)
 
+    npar, nm = prob.n_par, prob.n_main
     lb = np.full(npar, -np.inf)
     ub = np.full(npar, np.inf)
-    lb[prob.n_pos] = 0.0
-    lb[: prob.n_pos], ub[: prob.n_pos] = lb_pos, ub_pos
-    pad = 1e-6 * (ub_pos - lb_pos)
-    th[: prob.n_pos] = np.clip(th[: prob.n_pos], lb_pos + pad, ub_pos - pad)
+    lb[qi] = 0.0
+    pad = 1e-6 * (s.ub_pos - s.lb_pos)
+    for pi in prob.pos_idx:
+        lb[pi], ub[pi] = s.lb_pos, s.ub_pos
+        th[pi] = np.clip(th[pi], s.lb_pos + pad, s.ub_pos - pad)
+    pos_all = np.concatenate(prob.pos_idx) if n_out else np.zeros(0, dtype=np.int64)
     ok, msg = False, "not run"
-    nm = prob.n_main
     if prob.n_lat:                     # first without the pose offsets: a fast, well-conditioned start
         prob.set_whitening(th)
-        z0 = th[nm:]
-        th[:nm], _, _ = _solve(lambda t: prob.resid(np.concatenate([t, z0])),
-                               lambda t: prob.jac(np.concatenate([t, z0]))[:, :nm], th[:nm], lb[:nm],
-                               ub[:nm], loss, f_scale)
-    for _ in range(int(max_passes)):
+        zf = th[nm:]
+        th[:nm], _, _ = solve(lambda t: prob.resid(np.concatenate([t, zf])),
+                              lambda t: prob.jac(np.concatenate([t, zf]))[:, :nm], th[:nm], lb[:nm],
+                              ub[:nm], loss, f_scale)
+    for _ in range(int(opt.max_passes)):
         prob.set_whitening(th)
-        x_new, ok, msg = _solve(prob.resid, prob.jac, th, lb, ub, loss, f_scale)
+        x_new, ok, msg = solve(prob.resid, prob.jac, th, lb, ub, loss, f_scale)
         step = np.abs(x_new - th)
         th = x_new
-        if np.all(step[: prob.n_pos] < 1e-5) and step[prob.n_pos] < 1e-4 * q_scale:
+        if np.all(step[pos_all] < 1e-5) and np.all(step[qi] < 1e-4 * q_scale):
             break
     prob.set_whitening(th)
+    return _Raw(th, prob, lb, ub, bool(ok), msg, xs, method)
+
+
+def _cost_with(s, raw, w):
+    """Robust cost of ``raw``'s model refitted with the row whitening ``w`` held fixed."""
+    prob = copy.copy(raw.prob)
+    prob.w = w
+    solve = _lm if s.opt.solver == "lm" else _scipy
+    th, _, _ = solve(prob.resid, prob.jac, raw.th, raw.lb, raw.ub, s.opt.loss, s.opt.f_scale)
+    return _cost(prob.resid(th), s.opt.loss, s.opt.f_scale)
+
+
+def _result(s, raw) -> SinkFit:
+    """The statistics of a solved model: covariance, tests, outlets (ordered by q), background."""
+    data, prob, th = s.data, raw.prob, raw.th
+    loss, f_scale = s.opt.loss, s.opt.f_scale
+    n, nm, n_out = data.n, prob.n_main, prob.n_out
     rw = prob.resid(th)
     J = prob.jac(th)
     w = _robust_weight((rw / f_scale) ** 2, loss)
@@ -530,8 +702,9 @@ def fit_sink(data: LeakData, *, model="point", wall=None, background=True, backg
     cov = (cov * s2)[:nm, :nm]
     cost1 = _cost(rw, loss, f_scale)
     # background-only model with the same whitening (linear, robust; no position dependence)
+    e = data.directions
     y = -prob.w * data.values
-    if background:
+    if s.background:
         E = np.concatenate([prob.w[:, None] * e, prob.prior_rows(4)[:, 1:]])
         y0 = np.concatenate([y, np.zeros(prob.n_prior)])
         u0, _, _ = _lm(lambda u: E @ u + y0, lambda u: E, np.zeros(3), np.full(3, -np.inf), np.full(3, np.inf),
@@ -539,26 +712,304 @@ def fit_sink(data: LeakData, *, model="point", wall=None, background=True, backg
         cost0 = _cost(E @ u0 + y0, loss, f_scale)
     else:
         cost0 = _cost(y, loss, f_scale)
-    dev = max(2.0 * (cost0 - cost1) / s2, 0.0)
-    x0, q, u, _ = prob.unpack(th)
-    iq = prob.n_pos
-    q_std = float(math.sqrt(max(cov[iq, iq], 0.0)))
-    z_q = float(q / q_std) if q_std > 0 else (math.inf if q > 0 else 0.0)
-    p_wald = float(stats.norm.sf(z_q))
-    p_lr = float(stats.chi2.sf(dev, df=prob.n_pos + 1))
+    dev = max(2.0 * (cost0 - cost1) / s2, 0.0) if n_out else 0.0
+    xs, qs, u, _ = prob.unpack(th)
+    p_lr = float(stats.chi2.sf(dev, df=n_out * (prob.n_pos + 1))) if n_out else 1.0
     T = prob.T
-    ocov = T @ cov[: prob.n_pos, : prob.n_pos] @ T.T
-    bcov = cov[iq + 1:, iq + 1:] if background else np.zeros((3, 3))
-    lam, vec = np.linalg.eigh(ocov)
-    order = np.argsort(lam)[::-1]
-    axes = np.sqrt(np.maximum(lam[order], 0.0))
+    box = float(np.max(s.hi - s.lo))
+    outlets = []
+    for j in range(n_out):
+        iq, ip = prob.q_idx[j], prob.pos_idx[j]
+        q = float(qs[j])
+        q_std = float(math.sqrt(max(cov[iq, iq], 0.0)))
+        z_q = float(q / q_std) if q_std > 0 else (math.inf if q > 0 else 0.0)
+        ocov = T @ cov[np.ix_(ip, ip)] @ T.T
+        lam, vec = np.linalg.eigh(ocov)
+        order = np.argsort(lam)[::-1]
+        at_b = bool(np.any(np.isclose(th[ip], s.lb_pos, rtol=0, atol=1e-6) |
+                           np.isclose(th[ip], s.ub_pos, rtol=0, atol=1e-6)))
+        outlets.append(Outlet(xs[j], ocov, q, q_std, z_q, float(stats.norm.sf(z_q)),
+                              np.sqrt(np.maximum(lam[order], 0.0)), vec[:, order], at_b))
+    rank = sorted(range(n_out), key=lambda j: -outlets[j].q)              # stable: q descending
+    if rank != list(range(n_out)):
+        perm = np.concatenate([np.append(prob.pos_idx[j], prob.q_idx[j]) for j in rank]
+                              + [np.arange(prob.i_u, nm)]).astype(np.int64)
+        cov = cov[np.ix_(perm, perm)]
+        outlets = [outlets[j] for j in rank]
+        x_init = raw.x_init[rank]
+        method = "+".join(np.asarray(raw.method.split("+"))[rank])
+    else:
+        x_init, method = raw.x_init, raw.method
+    bcov = cov[prob.i_u:, prob.i_u:] if s.background else np.zeros((3, 3))
+    b_std = np.sqrt(np.maximum(np.diag(bcov), 0.0))
+    ref = s.background_sigma if s.background_sigma is not None else 0.1
+    b_ok = (b_std < 0.5 * ref) if s.background else np.zeros(3, bool)
     # significant, and localised: the 1-sigma ellipsoid is smaller than the search box
-    detected = bool(q > 0 and p_wald < level and p_lr < level and axes[0] < float(np.max(hi - lo)))
-    return SinkFit(detected, x0, float(q), np.asarray(u, dtype=np.float64), ocov, q_std, bcov, cov, axes,
-                   vec[:, order], z_q, float(dev), p_wald, p_lr, level, chi2, int(dof), float(math.sqrt(s2)), n,
-                   int(np.sum(np.abs(rw[:n]) > 3.0)), np.asarray(x_init, dtype=np.float64), method, model,
-                   bool(ok), msg, bool(np.any(np.isclose(th[: prob.n_pos], lb_pos, rtol=0, atol=1e-6) |
-                                              np.isclose(th[: prob.n_pos], ub_pos, rtol=0, atol=1e-6))))
+    detected = bool(p_lr < s.level and any(o.q > 0 and o.p_wald < s.level and o.axes[0] < box for o in outlets))
+    n_outl = int(np.sum(np.abs(rw[:n]) > 3.0))
+    if n_out:
+        o = outlets[0]
+        single = (o.position, o.q, o.cov, o.q_std, o.axes, o.axes_dirs, o.z_q, o.p_wald, o.at_bound)
+        init = x_init[0] if n_out == 1 else x_init
+    else:
+        nan3 = np.full(3, np.nan)
+        single = (nan3, 0.0, np.full((3, 3), np.nan), 0.0, nan3.copy(), np.full((3, 3), np.nan), 0.0, 1.0, False)
+        init, method = np.zeros((0, 3)), "none"
+    x0, q, ocov, q_std, axes, axes_dirs, z_q, p_wald, at_bound = single
+    return SinkFit(detected, x0, q, np.asarray(u, dtype=np.float64), ocov, q_std, bcov, cov, axes, axes_dirs, z_q,
+                   float(dev), p_wald, p_lr, s.level, chi2, int(dof), float(math.sqrt(s2)), n, n_outl,
+                   np.asarray(init, dtype=np.float64), method, s.model, raw.ok, raw.msg, at_bound, n_out,
+                   tuple(outlets), b_std, b_ok)
+
+
+def _fits(s, n_max, init=None, zero=False):
+    """Solved models with 1 (0 if ``zero`` or ``n_max = 0``) .. ``n_max`` outlets in turn (a
+    generator), each started from the one before.
+
+    ``init`` (n_max, 3): given starts for the ``n_max``-outlet model (only that one is solved).
+    """
+    if init is not None:
+        _check_rows(s, n_max)
+        yield _solve(s, n_max, init, "+".join(["given"] * n_max))
+        return
+    prev = None
+    for n_out in range(0 if (zero or n_max == 0) else 1, n_max + 1):
+        _check_rows(s, n_out)
+        if n_out == 0:
+            raw = _solve(s, 0, np.zeros((0, 3)), "none")
+        elif n_out == 1:
+            x, method = _first_start(s)
+            raw = _solve(s, 1, x[None], method)
+        else:
+            fixed = prev.prob.unpack(prev.th)[0]
+            x = _next_start(s, fixed)
+            raw = _solve(s, n_out, np.concatenate([fixed, x[None]]), prev.method + "+grid",
+                         z_start=prev.th[prev.prob.n_main:])
+        prev = raw
+        yield raw
+
+
+def fit_sink(data: LeakData, *, n_outlets=1, model="point", wall=None, background=True, background_sigma=0.1,
+             level=0.01, r_core=2e-3, init=None, search=None, shared=None, options=None) -> SinkFit:
+    """Locate outlets by robust nonlinear least squares of a sum of sinks plus a background.
+
+    The model is ``V(x) = sum_j -k Q_j (x - x_j) / |x - x_j|**3 + U`` with ``n_outlets``
+    sinks ``(x_j, Q_j >= 0)`` sharing one background current ``U`` and the shared
+    position-error sources (see :mod:`fusion.leak`). With more than one outlet the fit
+    starts from the fit with one outlet fewer, the new one at the point of the search grid
+    where the linear fit of (Q_1 .. Q_k, U) with the other positions fixed leaves the least
+    chi2. How many outlets the data support is :func:`count_outlets`'s question.
+
+    Parameters
+    ----------
+    data : LeakData
+        World-frame components (:func:`leak_data`, :func:`from_line_result`, :func:`concat`).
+    n_outlets : int
+        Number of sinks in the model, 0 (background only) .. 3.
+    model : {"point", "wall"}
+        Point sink ``Q / (4 pi r**2)`` or wall sink ``Q / (2 pi r**2)``.
+    wall : (point (3,), normal (3,)), optional
+        Constrain every outlet to this plane (a floor or wall; m). Without it the outlets
+        are free in 3-D.
+    background : bool
+        Fit a uniform background current ``U`` (3 components).
+    background_sigma : float or None
+        Standard deviation (m/s) of a weak zero-mean prior on each component of ``U``
+        (default 0.1 m/s, far above any current in still vessel water). It only matters
+        for components that no beam sees: they stay at 0 with this uncertainty instead
+        of running off to arbitrary values (``background_constrained`` says which). None: no prior.
+    level : float
+        Test level of the "no outlet" decision (0 < level < 0.5).
+    r_core : float
+        Outlet core radius, m: the model speed is clipped inside it.
+    init : (3,) or (n_outlets, 3) array_like, optional
+        Start points, m (skips the flow-line intersection and the grid).
+    search : ((3,), (3,)) array_like, optional
+        Box for the start grid and the bounds of the outlets, m (default: the gates' box
+        grown by half its size). An outlet found on its boundary means the outlet is
+        outside it (``at_bound``).
+    shared : SharedErrors, optional
+        The rows' shared position errors as loadings on independent standard-normal sources
+        (:func:`shared_errors`), fitted as nuisance parameters with unit priors; what
+        ``data.position_cov`` holds beyond ``L L^T`` enters each row's variance through the
+        model gradient. Replaces the pose groups' shared translation (``data.group`` is then
+        only a label). Use it when the errors are not one translation per group: a heading
+        error's lever arm, or one pose error shared by (or correlated between) several groups.
+    options : FitOptions, optional
+        Loss, ``f_scale``, start grid, whitening passes and solver (default ``FitOptions()``).
+
+    Returns
+    -------
+    SinkFit
+        With ``n_outlets = 1`` the numbers are those of the one-outlet fit this function
+        always made.
+
+    Raises
+    ------
+    ParameterError
+        ``n_outlets`` outside 0..3, a bad ``level``, ``model``, ``r_core`` or ``background_sigma``.
+    ShapeError
+        Fewer components than parameters; ``init`` of the wrong shape.
+    GeometryError
+        No start point (parallel flow lines and ``n_grid = 0``).
+    """
+    n_outlets = _count("n_outlets", n_outlets, 0, MAX_OUTLETS)
+    s = _setup(data, model, wall, background, background_sigma, level, r_core, search, shared, options)
+    x_init = None
+    if init is not None and n_outlets:
+        x_init = points("init", init)
+        if x_init.size != 3 * n_outlets:
+            raise ShapeError(f"init must be {n_outlets} point(s) (3,) in m, got shape {x_init.shape}")
+        x_init = x_init.reshape(n_outlets, 3)
+        if wall is not None:
+            p = s.prob
+            x_init = np.array([p.o + p.T @ (p.T.T @ (x - p.o)) for x in x_init])
+    raw = None
+    for raw in _fits(s, n_outlets, x_init):
+        pass
+    return _result(s, raw)
+
+
+class CountStep(NamedTuple):
+    """One step of :func:`count_outlets`: the model with ``n_outlets`` against one outlet fewer.
+
+    n_outlets : the larger model's count; deviance : 2 (cost_small - cost_large) / s**2 of the
+    larger model (both with its whitening); df : the new outlet's parameters (position 3, or 2
+    in a wall, + 1 for Q); p_lr : chi2 p-value of the deviance; p_wald : (n_outlets,) each
+    outlet's one-sided Wald p-value; major_axis : (n_outlets,) each outlet's 1-sigma major
+    semi-axis, m; at_bound : (n_outlets,) bool; min_distance : the smallest distance between two
+    of its outlets, m (inf with one); accepted : bool; reason : why (a short sentence).
+    """
+
+    n_outlets: int
+    deviance: float
+    df: int
+    p_lr: float
+    p_wald: tuple
+    major_axis: tuple
+    at_bound: tuple
+    min_distance: float
+    accepted: bool
+    reason: str
+
+
+class OutletCount(NamedTuple):
+    """Result of :func:`count_outlets`.
+
+    n_outlets : the number of outlets the data support (0 .. max_outlets);
+    fit : the :class:`SinkFit` with that many (``fit.outlets`` the outlets, q descending);
+    fits : every model tried, with 0, 1, .. outlets (``fits[n_outlets] is fit``);
+    steps : one :class:`CountStep` per model with one more outlet that was tested;
+    reason : why the count stopped there; level, min_separation (m): the rule's settings.
+    """
+
+    n_outlets: int
+    fit: SinkFit
+    fits: tuple
+    steps: tuple
+    reason: str
+    level: float
+    min_separation: float
+
+
+def count_outlets(data: LeakData, *, max_outlets=3, level=0.01, min_separation=0.05, model="point", wall=None,
+                  background=True, background_sigma=0.1, r_core=2e-3, search=None, shared=None,
+                  options=None) -> OutletCount:
+    """How many outlets the flow supports (0 .. ``max_outlets``), and the fit with that many.
+
+    The rule (forward selection, stop at the first rejection). Start with the background-only
+    model (0 outlets). Fit ``k + 1`` outlets (:func:`fit_sink`, started from the ``k``-outlet
+    fit) and accept it over ``k`` only if
+
+    (a) the likelihood-ratio test passes: the deviance
+        ``D = 2 (cost_k - cost_k+1) / s**2`` (robust costs, the ``k``-outlet model refitted with
+        the ``k + 1`` model's effective-variance whitening; ``s**2 = max(1, chi2 / dof)`` of the
+        larger model) has ``chi2.sf(D, df) < level`` with ``df`` the new outlet's parameters
+        (3 free or 2 in a wall, + 1 for Q);
+    (b) every outlet of the ``k + 1`` fit is significant by itself (one-sided Wald test,
+        ``p_wald < level``) and localised (1-sigma major semi-axis shorter than the search box's
+        largest side, and not on the search box's boundary);
+    (c) no two of its outlets are closer than ``min_separation``.
+
+    Otherwise the count is ``k``. The LR statistic is not exactly chi2 here (the new outlet's
+    position is not identified when its Q is 0, and Q >= 0 is a boundary), so the false-detection
+    rate is measured, not assumed: with no outlet in the data, ``level = 0.01`` gives "no
+    outlet" in 100 % of 200 seeded synthetic surveys (``tests/fusion/test_leak_multi.py``,
+    ``docs/leak_map.md``).
+
+    Parameters
+    ----------
+    data : LeakData
+        World-frame components.
+    max_outlets : int
+        The most outlets to consider, 0 .. 3.
+    level : float
+        Test level of (a) and (b) (0 < level < 0.5).
+    min_separation : float
+        Smallest distance between two outlets, m (> 0): closer, they are one outlet fitted twice.
+    model, wall, background, background_sigma, r_core, search, shared, options
+        As for :func:`fit_sink`.
+
+    Returns
+    -------
+    OutletCount
+
+    Raises
+    ------
+    ParameterError
+        ``max_outlets`` outside 0..3, ``min_separation`` not > 0, and as :func:`fit_sink`.
+    ShapeError
+        Too few components for the background-only model.
+    """
+    max_outlets = _count("max_outlets", max_outlets, 0, MAX_OUTLETS)
+    min_separation = positive("min_separation", min_separation, "m")
+    s = _setup(data, model, wall, background, background_sigma, level, r_core, search, shared, options)
+    box = float(np.max(s.hi - s.lo))
+    df = s.prob.n_pos + 1
+    fits, steps = [], []
+    gen = _fits(s, max_outlets, zero=True)
+    prev_raw = next(gen)
+    fits.append(_result(s, prev_raw))
+    chosen, reason = 0, "max_outlets = 0"
+    for k1 in range(1, max_outlets + 1):
+        try:
+            raw = next(gen)
+        except (ShapeError, GeometryError, np.linalg.LinAlgError) as exc:
+            reason = f"{k1} outlets not fitted: {exc}"
+            break
+        fit = _result(s, raw)
+        fits.append(fit)
+        cost_small = _cost_with(s, prev_raw, raw.prob.w)
+        cost_large = _cost(raw.prob.resid(raw.th), s.opt.loss, s.opt.f_scale)
+        dev = max(2.0 * (cost_small - cost_large) / fit.scale**2, 0.0)
+        p_lr = float(stats.chi2.sf(dev, df=df))
+        pos = np.array([o.position for o in fit.outlets])
+        dmin = min((float(np.linalg.norm(pos[i] - pos[j])) for i in range(k1) for j in range(i)), default=math.inf)
+        p_w = tuple(o.p_wald for o in fit.outlets)
+        ax = tuple(float(o.axes[0]) for o in fit.outlets)
+        atb = tuple(bool(o.at_bound) for o in fit.outlets)
+        ok = False
+        if not p_lr < level:
+            why = f"{k1} outlets rejected: likelihood ratio p = {p_lr:.3g} >= level {level:g} (D = {dev:.3g}, df {df})"
+        elif not max(p_w) < level:
+            j = int(np.argmax(p_w))
+            why = f"{k1} outlets rejected: outlet {j + 1} not significant (Wald p = {p_w[j]:.3g} >= {level:g})"
+        elif not max(ax) < box:
+            j = int(np.argmax(ax))
+            why = f"{k1} outlets rejected: outlet {j + 1} not localised (1-sigma axis {ax[j]:.3g} m >= box {box:.3g} m)"
+        elif any(atb):
+            why = f"{k1} outlets rejected: outlet {atb.index(True) + 1} on the search-box boundary"
+        elif not dmin >= min_separation:
+            why = f"{k1} outlets rejected: two outlets {dmin:.3g} m apart < min_separation {min_separation:g} m"
+        else:
+            ok, why = True, f"{k1} outlet{'s' if k1 > 1 else ''} accepted (likelihood ratio p = {p_lr:.3g})"
+        steps.append(CountStep(k1, float(dev), int(df), p_lr, p_w, ax, atb, float(dmin), ok, why))
+        if not ok:
+            reason = why
+            break
+        chosen, prev_raw = k1, raw
+        reason = why if k1 < max_outlets else f"{why}; max_outlets = {max_outlets} reached"
+    return OutletCount(chosen, fits[chosen], tuple(fits), tuple(steps), reason, s.level, min_separation)
 
 
 def ellipse_2d(cov, n_sigma=1.0, n_points=73):

@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from fusion.leak import concat, fit_sink, flow_line_intersection, from_line_result, grid_flow, leak_data, sink_velocity
+from fusion.leak import (FitOptions, concat, fit_sink, flow_line_intersection, from_line_result, grid_flow, leak_data,
+                         sink_velocity)
 from fusion.products.leak import save_leak_png, write_gates_vtp, write_grid_vtp, write_leak_hdf5
 from ultrasound import DataError, GeometryError, ParameterError, ShapeError
 
@@ -22,6 +23,7 @@ Q14 = 14e-3 / 60.0                       # 14 L/min in m**3/s
 OUTLET = np.array([0.0, 0.0, 0.0])
 FLOOR = (OUTLET, (0.0, 0.0, 1.0))
 UP = np.array([0.0, 0.0, 1.0])
+NO_GRID = FitOptions(n_grid=0)           # start from the flow lines only
 
 
 def rot_z(a):
@@ -152,10 +154,10 @@ def test_outlet_inside_two_sigma_with_pose_errors_and_coverage_is_calibrated():
     d2, d2_naive = [], []
     for s in range(16):
         data, _ = survey(seed=100 + s, pose_sigma=8e-3, n_poses=4)
-        fit = fit_sink(data, model="wall", wall=FLOOR, n_grid=0)
+        fit = fit_sink(data, model="wall", wall=FLOOR, options=NO_GRID)
         d2.append(fit.mahalanobis(OUTLET) ** 2)
         naive = fit_sink(data._replace(position_cov=np.zeros_like(data.position_cov)), model="wall",
-                         wall=FLOOR, n_grid=0)
+                         wall=FLOOR, options=NO_GRID)
         d2_naive.append(naive.mahalanobis(OUTLET) ** 2)
     d2 = np.asarray(d2)
     inside = np.mean(d2 <= stats.chi2.ppf(0.95, 2))
@@ -165,7 +167,7 @@ def test_outlet_inside_two_sigma_with_pose_errors_and_coverage_is_calibrated():
     assert np.mean(d2_naive) > 1.5 * np.mean(d2)
     # VO-like errors: 5 mm and 1.5 deg of heading per pose (lever arm up to 150 mm)
     d2 = [fit_sink(survey(seed=400 + s, pose_sigma=5e-3, yaw_sigma=math.radians(1.5), n_poses=4)[0],
-                   model="wall", wall=FLOOR, n_grid=0).mahalanobis(OUTLET) ** 2 for s in range(10)]
+                   model="wall", wall=FLOOR, options=NO_GRID).mahalanobis(OUTLET) ** 2 for s in range(10)]
     assert np.mean(np.asarray(d2) <= stats.chi2.ppf(0.95, 2)) >= 0.8
     assert 0.7 < np.mean(d2) < 4.0
 
@@ -173,8 +175,8 @@ def test_outlet_inside_two_sigma_with_pose_errors_and_coverage_is_calibrated():
 def test_built_in_solver_reaches_scipy_least_squares_minimum():
     data, _ = survey(seed=13, pose_sigma=5e-3, n_poses=3)
     for loss in ("soft_l1", "huber"):
-        a = fit_sink(data, model="wall", wall=FLOOR, loss=loss, n_grid=0)
-        b = fit_sink(data, model="wall", wall=FLOOR, loss=loss, n_grid=0, solver="scipy")
+        a = fit_sink(data, model="wall", wall=FLOOR, options=FitOptions(loss=loss, n_grid=0))
+        b = fit_sink(data, model="wall", wall=FLOOR, options=FitOptions(loss=loss, n_grid=0, solver="scipy"))
         assert a.success and b.success
         assert a.outlet == pytest.approx(b.outlet, abs=1e-5)
         assert a.q == pytest.approx(b.q, rel=1e-3)
@@ -232,7 +234,7 @@ def test_outliers_do_not_move_the_outlet():
     fit = fit_sink(data._replace(values=v), model="wall", wall=FLOOR)
     assert fit.detected and np.linalg.norm(fit.outlet - OUTLET) < 0.010
     assert fit.n_outliers >= bad.size // 2
-    lin = fit_sink(data._replace(values=v), model="wall", wall=FLOOR, loss="linear")
+    lin = fit_sink(data._replace(values=v), model="wall", wall=FLOOR, options=FitOptions(loss="linear"))
     assert np.linalg.norm(lin.outlet - OUTLET) > np.linalg.norm(fit.outlet - OUTLET)
 
 
@@ -285,7 +287,7 @@ def test_bad_input_is_refused():
     with pytest.raises(ParameterError, match="level"):
         fit_sink(data, level=0.7)
     with pytest.raises(ParameterError, match="loss"):
-        fit_sink(data, loss="l2")
+        FitOptions(loss="l2")
 
 
 def test_products(tmp_path):
@@ -431,8 +433,8 @@ def test_shared_loadings_reproduce_the_pose_groups():
         lam, u = np.linalg.eigh(data.position_cov[i].mean(axis=0))
         cols[i] = 3 * j + np.arange(3)
         load[i] = u * np.sqrt(np.maximum(lam, 0.0))
-    a = fit_sink(data, model="wall", wall=FLOOR, n_grid=0)
-    b = fit_sink(data, model="wall", wall=FLOOR, n_grid=0, shared=shared_errors(cols, load))
+    a = fit_sink(data, model="wall", wall=FLOOR, options=NO_GRID)
+    b = fit_sink(data, model="wall", wall=FLOOR, options=NO_GRID, shared=shared_errors(cols, load))
     assert b.outlet == pytest.approx(a.outlet, abs=1e-9)
     assert b.chi2 == pytest.approx(a.chi2, rel=1e-9)
     assert b.outlet_cov == pytest.approx(a.outlet_cov, rel=1e-6)
@@ -452,10 +454,10 @@ def test_errors_shared_by_the_poses_of_a_stop_keep_the_ellipse_calibrated():
     d2_pose, d2_stop = [], []
     for s in range(16):
         data, cols, load = station_survey(300 + s)
-        fit = fit_sink(data, model="wall", wall=FLOOR, n_grid=0, shared=shared_errors(cols, load))
+        fit = fit_sink(data, model="wall", wall=FLOOR, options=NO_GRID, shared=shared_errors(cols, load))
         d2_stop.append(fit.mahalanobis(OUTLET) ** 2)
         if s < 8:                       # the per-pose fit is the slow one (effective variance, 8 groups)
-            d2_pose.append(fit_sink(data, model="wall", wall=FLOOR, n_grid=0).mahalanobis(OUTLET) ** 2)
+            d2_pose.append(fit_sink(data, model="wall", wall=FLOOR, options=NO_GRID).mahalanobis(OUTLET) ** 2)
     d2_pose, d2_stop = np.asarray(d2_pose), np.asarray(d2_stop)
     assert np.mean(d2_stop <= stats.chi2.ppf(0.95, 2)) >= 0.8           # nominal 95 %; measured 100 %
     assert 0.8 < np.mean(d2_stop) < 3.5                                 # nominal 2; measured 1.53
