@@ -467,6 +467,9 @@ def _scipy(fun, jac, x, lb, ub, loss, f_scale, max_iter=200):
 def _lm(fun, jac, x, lb, ub, loss, f_scale, max_iter=200):
     """Levenberg-Marquardt on the robust cost (IRLS weights), bounds by projection.
 
+    A variable on its bound whose descent direction points outward is held there for that
+    step (the others are solved without it).
+
     Small dense normal equations (no SVD of the tall Jacobian: a threaded LAPACK SVD is
     slow on a loaded machine). Returns ``(x, converged, message)``.
     """
@@ -480,9 +483,17 @@ def _lm(fun, jac, x, lb, ub, loss, f_scale, max_iter=200):
         g = J.T @ (w * r)
         N = J.T @ (w[:, None] * J)
         d = np.maximum(np.diag(N), 1e-300)
+        # variables on a bound that the descent pushes outward stay there (active set): solving
+        # for them too and clipping afterwards spoils the other variables' step
+        act = ((x <= lb) & (g > 0)) | ((x >= ub) & (g < 0))
         while True:
             try:
-                step = -np.linalg.solve(N + lam * np.diag(d), g)
+                if act.any():
+                    free = ~act
+                    step = np.zeros_like(x)
+                    step[free] = -np.linalg.solve((N + lam * np.diag(d))[np.ix_(free, free)], g[free])
+                else:
+                    step = -np.linalg.solve(N + lam * np.diag(d), g)
             except np.linalg.LinAlgError:
                 step = np.zeros_like(x)
             x_new = np.clip(x + step, lb, ub)
