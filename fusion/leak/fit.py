@@ -168,6 +168,8 @@ class Outlet(NamedTuple):
 
 def _mahalanobis(point, centre, cov):
     d = points("point", point).reshape(3) - centre
+    if not np.all(np.isfinite(d)):
+        return math.nan                                             # no outlet (n_outlets = 0)
     return float(math.sqrt(max(d @ np.linalg.pinv(cov, rcond=1e-10, hermitian=True) @ d, 0.0)))
 
 
@@ -239,7 +241,8 @@ class SinkFit(NamedTuple):
     background_constrained: np.ndarray = None
 
     def mahalanobis(self, point) -> float:
-        """Mahalanobis distance of ``point`` (3,) m from the outlet (within the fitted subspace)."""
+        """Mahalanobis distance of ``point`` (3,) m from the outlet (within the fitted subspace);
+        NaN without an outlet."""
         return _mahalanobis(point, self.outlet, self.outlet_cov)
 
 
