@@ -32,11 +32,20 @@ misfit widens the ellipse and never narrows it). "No outlet" is reported
 z(level)`` and a likelihood-ratio (deviance) test against the background-only model
 at ``level``.
 
+Several outlets: ``fit_sink(n_outlets=k)`` fits ``V(x) = sum_j -k Q_j (x - x_j) / |x - x_j|**3 + U``
+with 0..3 sinks sharing the background and the pose errors (each new one started from the
+fit with one fewer); :func:`count_outlets` decides how many the data support (forward
+selection: likelihood ratio, Wald test and localisation of every outlet, ``min_separation``;
+the rule in its docstring and ``docs/leak_map.md``). ``SinkFit.outlets`` lists them
+(:class:`Outlet`, ``q`` descending); ``background_std`` and ``background_constrained`` say
+which components of ``U`` the data determine. Solver settings: :class:`FitOptions`.
+
 Modules
 -------
 model   the components (:class:`LeakData`, :func:`leak_data`, :func:`from_line_result`,
         :func:`concat`), the shared pose errors (:func:`shared_errors`) and :func:`sink_velocity`
-fit     :func:`fit_sink`, :class:`SinkFit`, :func:`flow_line_intersection`, :func:`ellipse_2d`
+fit     :func:`fit_sink`, :class:`SinkFit`, :class:`Outlet`, :class:`FitOptions`, :func:`count_outlets`,
+        :class:`OutletCount`, :class:`CountStep`, :func:`flow_line_intersection`, :func:`ellipse_2d`
 grid    :func:`grid_flow`, :class:`FlowGrid`
 
 The product writers (PNG, VTK, HDF5) live in :mod:`fusion.products.leak`, which imports this

@@ -1,7 +1,9 @@
-"""Outlet localisation: the robust sink-model fit with its ellipsoid and the "no outlet" test.
+"""Outlet localisation: the robust sink-model fit with its ellipsoids and the "no outlet" test.
 
-:func:`fit_sink` (start point :func:`flow_line_intersection`), its result :class:`SinkFit`,
-and :func:`ellipse_2d` (the outline of a 2-D marginal of its covariance). See
+:func:`fit_sink` (0..3 outlets sharing one background; start point :func:`flow_line_intersection`;
+solver settings :class:`FitOptions`), its result :class:`SinkFit` with one :class:`Outlet` per
+sink, :func:`count_outlets` (how many outlets the data support: :class:`OutletCount`,
+:class:`CountStep`), and :func:`ellipse_2d` (the outline of a 2-D marginal of a covariance). See
 :mod:`fusion.leak` for the method.
 """
 
@@ -948,8 +950,8 @@ def count_outlets(data: LeakData, *, max_outlets=3, level=0.01, min_separation=0
     Otherwise the count is ``k``. The LR statistic is not exactly chi2 here (the new outlet's
     position is not identified when its Q is 0, and Q >= 0 is a boundary), so the false-detection
     rate is measured, not assumed: with no outlet in the data, ``level = 0.01`` gives "no
-    outlet" in 100 % of 200 seeded synthetic surveys (``tests/fusion/test_leak_multi.py``,
-    ``docs/leak_map.md``).
+    outlet" in 199 of 200 seeded synthetic tank surveys (``tests/fusion/test_leak_multi.py``,
+    ``docs/leak_map.md``), two outlets 200 mm apart are both counted in 100 of 100.
 
     Parameters
     ----------
@@ -974,6 +976,23 @@ def count_outlets(data: LeakData, *, max_outlets=3, level=0.01, min_separation=0
         ``max_outlets`` outside 0..3, ``min_separation`` not > 0, and as :func:`fit_sink`.
     ShapeError
         Too few components for the background-only model.
+
+    Examples
+    --------
+    Two 14 L/min wall sinks 220 mm apart, 600 random components with 0.3 mm/s noise:
+
+    >>> import numpy as np
+    >>> from fusion.leak import leak_data, sink_velocity, count_outlets
+    >>> rng = np.random.default_rng(1)
+    >>> p = rng.uniform([-0.3, -0.2, 0.01], [0.3, 0.2, 0.1], (600, 3))
+    >>> e = rng.normal(size=(600, 3)); e /= np.linalg.norm(e, axis=1, keepdims=True)
+    >>> v = sum(sink_velocity(p, x, 14e-3 / 60, model="wall") for x in ([-0.1, 0, 0], [0.1, 0.05, 0]))
+    >>> v = np.einsum("ij,ij->i", v, e) + 3e-4 * rng.standard_normal(600)
+    >>> c = count_outlets(leak_data(p, e, v, 9e-8), model="wall", wall=([0, 0, 0], [0, 0, 1]))
+    >>> c.n_outlets, [(np.round(o.position[:2], 3) + 0.0).tolist() for o in c.fit.outlets]
+    (2, [[0.1, 0.05], [-0.1, 0.0]])
+    >>> c.reason[:22]
+    '3 outlets rejected: li'
     """
     max_outlets = _count("max_outlets", max_outlets, 0, MAX_OUTLETS)
     min_separation = positive("min_separation", min_separation, "m")

@@ -133,7 +133,7 @@ def test_off_centre_outlet_found_within_its_stated_sigma():
         zq.append((o.q - Q14) / o.q_std)
     d2 = np.asarray(d2)
     # in the floor plane d**2 follows chi2(2): mean 2, 86.5 % inside 2 sigma (measured over 100 draws:
-    # mean 2.00, 88 %, largest d 3.4)
+    # mean 2.00, 88 %, largest d 3.4; error median 3.6 mm, 95th percentile 14 mm; Q: z mean 0.06, sd 1.01)
     assert 1.0 < np.mean(d2) < 3.5
     assert np.mean(d2 <= 4.0) >= 0.75
     assert np.all(d2 <= stats.chi2.ppf(0.9999, 2))
@@ -154,8 +154,9 @@ def test_off_centre_outlet_with_shared_station_errors():
 @pytest.mark.parametrize("chunk", range(4))
 def test_no_outlet_is_reported_as_no_outlet(chunk):
     """200 noise-only surveys (4 x 50) with a 0-5 mm/s background: "no outlet" in >= 95 %
-    (measured: 200 of 200 at level 0.01; the 0 -> 1 deviance averages 4.9 against the nominal 3
-    of chi2(3), the look-elsewhere effect of an outlet position that is not identified at Q = 0)."""
+    (measured: 199 of 200 at level 0.01; the 0 -> 1 deviance averages 4.96 against the nominal 3
+    of chi2(3), 99th percentile 12.7 against 11.3: the look-elsewhere effect of an outlet position
+    that is not identified at Q = 0; the Wald test and the localisation keep the rate down)."""
     false = 0
     for s in range(50 * chunk, 50 * chunk + 50):
         rng = np.random.default_rng(1000 + s)
@@ -170,9 +171,10 @@ def test_no_outlet_is_reported_as_no_outlet(chunk):
 
 # ------------------------------------------------------------------- two outlets 200 mm apart
 def test_two_outlets_200_mm_apart_are_both_found():
-    """Found: two outlets counted, each truth inside 3 sigma of its own fitted outlet (measured:
-    100 of 100 counted two; 99 % of the truths inside 3 sigma, 85 % inside 2 sigma (nominal 86.5 %),
-    87 % with both errors below 10 mm each)."""
+    """Found: two outlets counted, each truth inside 3 sigma of its own fitted outlet (measured over
+    100 draws: 100 counted two; both inside 3 sigma in 97; 85 % of the truths inside 2 sigma
+    (nominal 86.5 %) but mean d**2 5.9 (nominal 2): a tail of a few outlets seen by few gates;
+    both errors below 10 mm in 69)."""
     found, d2 = 0, []
     for s in range(30):
         rng = np.random.default_rng(3000 + s)
