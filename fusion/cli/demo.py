@@ -28,9 +28,13 @@ def run_demo(out, *, quick: bool = False, backend: str = "numba", progress=None)
     :class:`acquisition.progress.Progress` (bars on a terminal, else one line per stage), a
     ``callback(message)`` for the lines, or None (silent).
     """
+    from acquisition.files import write_json
+
     from .survey import run_scenario
     s = run_scenario("survey-quick" if quick else "survey", out, backend=backend, progress=progress)
-    return {"demo": s.pop("scenario"), "quick": bool(quick), **s}
+    s = {"demo": s.pop("scenario"), "quick": bool(quick), **s}
+    write_json(Path(out) / "summary.json", s)
+    return s
 
 
 def run(args) -> int:

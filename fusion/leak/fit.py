@@ -115,6 +115,12 @@ class FitOptions:
         third outlet needs the grid).
     max_passes : int
         Re-evaluations of the effective-variance whitening at the current fit (0..100).
+    n_starts : int
+        Nonlinear fits run per model from the best distinct start candidates (the flow-line
+        intersection and the grid points ranked by their linear chi2, at least one grid step
+        apart), keeping the lowest robust cost (1..20). One start is enough when the gates
+        surround the outlet; gates to one side of it (a survey that has not found it yet) leave
+        local minima on the search box's boundary.
     solver : {"lm", "scipy"}
         The built-in Levenberg-Marquardt (IRLS weights, small normal equations) or
         ``scipy.optimize.least_squares`` (trf) on the same residuals, loss and bounds; they
@@ -132,12 +138,14 @@ class FitOptions:
     n_grid: int = 7
     max_passes: int = 4
     solver: str = "lm"
+    n_starts: int = 4
 
     def __post_init__(self):
         _robust_weight(np.zeros(1), self.loss)
         object.__setattr__(self, "f_scale", positive("f_scale", self.f_scale))
         _count("n_grid", self.n_grid, 0, 50)
         _count("max_passes", self.max_passes, 0, 100)
+        _count("n_starts", self.n_starts, 1, 20)
         if self.solver not in ("lm", "scipy"):
             raise ParameterError(f"solver = {self.solver!r}; choose 'lm' or 'scipy'")
 
@@ -597,8 +605,25 @@ def _grid(s):
     return g
 
 
-def _first_start(s):
-    """Start of a one-outlet fit: flow-line intersection, guarded by the grid of linear fits."""
+def _distinct(cands, chi, m, min_dist):
+    """Indices of the ``m`` lowest-chi2 candidates, each at least ``min_dist`` from those before."""
+    order = np.argsort(chi, kind="stable")
+    keep = []
+    for i in order:
+        if all(np.linalg.norm(cands[i] - cands[j]) >= min_dist for j in keep):
+            keep.append(int(i))
+            if len(keep) == m:
+                break
+    return keep
+
+
+def _grid_step(s):
+    return float(np.min((s.hi - s.lo) / max(int(s.opt.n_grid) - 1, 1)))
+
+
+def _first_starts(s):
+    """Starts of a one-outlet fit: the flow-line intersection (when it is at least as good as
+    the best grid point, it leads) and the best distinct points of the grid of linear fits."""
     cands, labels = [], []
     try:
         x_lines, _ = flow_line_intersection(s.data, wall=s.wall)
@@ -612,21 +637,47 @@ def _first_start(s):
         labels.extend(["grid"] * len(g))
     if not cands:
         raise GeometryError("no start point: the flow lines are parallel and n_grid = 0")
-    chi = s.prob.linear_qu(np.asarray(cands))
+    cands = np.asarray(cands)
+    chi = s.prob.linear_qu(cands)
     best = int(np.argmin(chi))
     if labels[0] == "flow lines" and chi[0] <= chi[best] * (1 + 1e-9) + 1e-12:
         best = 0
-    return np.asarray(cands[best]), labels[best]
+    chi = chi.copy()
+    chi[best] = -np.inf
+    out = [(cands[i], labels[i]) for i in _distinct(cands, chi, int(s.opt.n_starts), 0.99 * _grid_step(s))]
+    if int(s.opt.n_starts) > 1:
+        # the sink is fastest next to the outlet: the gate with the strongest component (in its
+        # standard deviations), moved onto the search box's face nearest the floor side of it
+        snr = np.abs(s.data.values) / np.sqrt(s.data.variances)
+        g = s.data.positions[int(np.argmax(snr))]
+        p = s.prob
+        x = np.clip(g, s.lo, s.hi)
+        if s.wall is not None:
+            x = p.o + p.T @ (p.T.T @ (x - p.o))
+        else:
+            v = s.data.values[int(np.argmax(snr))] * s.data.directions[int(np.argmax(snr))]
+            k = int(np.argmax(np.abs(v)))
+            x[k] = s.lo[k] if v[k] < 0 else s.hi[k]     # downstream along the flow's main axis
+        out[-1] = (x, "strongest gate")
+    return out
 
 
-def _next_start(s, fixed):
-    """Start of one more outlet beside the ``fixed`` ones (m, 3): the grid point where the
-    linear (q_1 .. q_m+1, U) fit with the others fixed leaves the least chi2."""
+def _next_starts(s, fixed):
+    """Starts of one more outlet beside the ``fixed`` ones (m, 3): the grid points where the
+    linear (q_1 .. q_m+1, U) fit with the others fixed leaves the least chi2, distinct."""
     if not s.opt.n_grid:
         raise GeometryError(f"no start point for outlet {len(fixed) + 1}: n_grid = 0 (give init or n_grid > 0)")
     g = _grid(s)
     chi = s.prob.linear_qu(g, fixed=fixed)
-    return g[int(np.argmin(chi))]
+    return [g[i] for i in _distinct(g, chi, int(s.opt.n_starts), 0.99 * _grid_step(s))]
+
+
+def _best(s, raws):
+    """The solved model with the lowest robust cost (the first of equals: the leading start)."""
+    if len(raws) == 1:
+        return raws[0]
+    costs = [_cost(r.prob.resid(r.th), s.opt.loss, s.opt.f_scale) for r in raws]
+    return raws[int(np.argmin(costs))]
 
 
 def _solve(s, n_out, x_starts, method, z_start=None):
@@ -794,13 +845,11 @@ def _fits(s, n_max, init=None, zero=False):
         if n_out == 0:
             raw = _solve(s, 0, np.zeros((0, 3)), "none")
         elif n_out == 1:
-            x, method = _first_start(s)
-            raw = _solve(s, 1, x[None], method)
+            raw = _best(s, [_solve(s, 1, x[None], method) for x, method in _first_starts(s)])
         else:
             fixed = prev.prob.unpack(prev.th)[0]
-            x = _next_start(s, fixed)
-            raw = _solve(s, n_out, np.concatenate([fixed, x[None]]), prev.method + "+grid",
-                         z_start=prev.th[prev.prob.n_main:])
+            raw = _best(s, [_solve(s, n_out, np.concatenate([fixed, x[None]]), prev.method + "+grid",
+                                   z_start=prev.th[prev.prob.n_main:]) for x in _next_starts(s, fixed)])
         prev = raw
         yield raw
 

@@ -9,6 +9,7 @@ gate closer than 20 mm to an outlet (UVP aliases there). About 1020 components. 
 is the tank. The truth is only used to generate the data and to score the fits.
 """
 
+import dataclasses
 import math
 
 import numpy as np
@@ -104,8 +105,15 @@ def _old_case(name):
 
 @pytest.mark.parametrize("name", sorted(OLD))
 def test_one_outlet_fit_is_the_previous_fit(name):
+    """With one start (the old code's) the fit is the old one to 1e-9; with the default starts
+    it reaches the same minimum, within 1e-4 of its own sigma."""
     data, kw = _old_case(name)
-    fit = fit_sink(data, **kw)
+    opt = kw.pop("options", FitOptions())
+    fit = fit_sink(data, options=dataclasses.replace(opt, n_starts=1), **kw)
+    multi = fit_sink(data, options=opt, **kw)
+    sig = np.sqrt(np.maximum(np.diag(fit.outlet_cov), 1e-30))
+    assert np.all(np.abs(multi.outlet - fit.outlet) <= 1e-4 * sig + 1e-12)
+    assert abs(multi.q - fit.q) <= 1e-4 * fit.q_std
     x0, q, var, chi2 = OLD[name]
     assert fit.outlet == pytest.approx(x0, rel=1e-9, abs=1e-15)
     assert fit.q == pytest.approx(q, rel=1e-9)
