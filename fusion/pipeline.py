@@ -306,7 +306,7 @@ def _shared_pose_errors(chain, lines, *, rank_tol=1e-8):
 
 
 def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.01, progress=None,
-             pose_errors="shared"):
+             pose_errors="shared", max_outlets=3):
     """World-frame components of every placed UVP line, the outlet fit and the gridded field.
 
     Parameters
@@ -330,6 +330,9 @@ def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.
         acquisition (its gates' mean position covariance) plus per-gate effective variance;
         it understates the outlet covariance when many acquisitions share one stop (the full
         demo: 16 per station; see ``docs/leak_map.md``).
+    max_outlets : int
+        The most outlets :func:`fusion.leak.count_outlets` looks for (0 to 3; its rule decides
+        how many the data support).
 
     Returns
     -------
@@ -338,7 +341,7 @@ def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.
         ``no_flow`` (placed lines without a single valid gate); when no line has a valid gate,
         ``fit`` is None: no outlet.
     """
-    from .leak import concat, fit_sink, from_line_result, grid_flow
+    from .leak import concat, count_outlets, from_line_result, grid_flow
 
     if pose_errors not in ("shared", "per_acquisition"):
         raise ParameterError(f"pose_errors = {pose_errors!r}; choose 'shared' or 'per_acquisition'")
@@ -362,10 +365,10 @@ def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.
         return LeakMap(None, None, None, refused, no_flow)
     data = concat(datas)
     shared = _shared_pose_errors(chain, lines) if pose_errors == "shared" else None
-    prog.log(f"leak map: outlet fit to {len(datas)} lines")
-    fit = fit_sink(data, model=model, level=level, shared=shared)
+    prog.log(f"leak map: counting and fitting outlets (0 to {max_outlets}) to {len(datas)} lines")
+    count = count_outlets(data, max_outlets=max_outlets, model=model, level=level, shared=shared)
     grid = grid_flow(data, 0.02, top_view=True)
-    return LeakMap(data, fit, grid, refused, no_flow)
+    return LeakMap(data, count.fit, grid, refused, no_flow, count)
 
 
 #: Isosurface level of the debris map as a fraction of the robust maximum: -10 dB. The sparse
@@ -432,23 +435,68 @@ def _true_poses(truth, items):
     return out
 
 
-def _fit_summary(fit, truth_outlet):
-    s = {"detected": bool(fit.detected), "outlet_m": fit.outlet.tolist(), "q_m3_s": float(fit.q),
-         "q_l_min": float(fit.q) * 6e4, "q_std_l_min": float(fit.q_std) * 6e4, "z_q": float(fit.z_q),
-         "p_wald": float(fit.p_wald), "p_lr": float(fit.p_lr), "background_m_s": fit.background.tolist(),
-         "sigma_axes_mm": (np.asarray(fit.axes) * 1e3).tolist(),
-         "sigma_xyz_mm": (np.sqrt(np.maximum(np.diag(fit.outlet_cov), 0.0)) * 1e3).tolist(),
-         "n_rows": int(fit.n_rows), "chi2_per_dof": float(fit.chi2 / max(fit.dof, 1))}
-    if truth_outlet is not None:
-        err = fit.outlet - truth_outlet
-        s["error_mm"] = float(np.linalg.norm(err) * 1e3)
-        s["error_xyz_mm"] = (err * 1e3).tolist()
-        s["mahalanobis_3d"] = fit.mahalanobis(truth_outlet)
-        cxy = np.asarray(fit.outlet_cov)[:2, :2]
-        dxy = err[:2]
-        s["mahalanobis_xy"] = float(math.sqrt(max(dxy @ np.linalg.pinv(cxy, hermitian=True) @ dxy, 0.0)))
-        # the top-view ellipse of the leak-map PNG: the x-y marginal at 2 sigma
-        s["within_2_sigma"] = bool(s["mahalanobis_xy"] <= 2.0)
+def _outlet_summary(o) -> dict:
+    return {"position_m": o.position.tolist(), "cov_m2": np.asarray(o.cov).tolist(), "q_m3_s": float(o.q),
+            "q_l_min": float(o.q) * 6e4, "q_std_l_min": float(o.q_std) * 6e4, "z_q": float(o.z_q),
+            "p_wald": float(o.p_wald), "sigma_axes_mm": (np.asarray(o.axes) * 1e3).tolist(),
+            "sigma_xyz_mm": (np.sqrt(np.maximum(np.diag(o.cov), 0.0)) * 1e3).tolist(), "at_bound": bool(o.at_bound)}
+
+
+def _against_truth(o, x, q=None) -> dict:
+    err = o.position - x
+    cxy = np.asarray(o.cov)[:2, :2]
+    mxy = float(math.sqrt(max(err[:2] @ np.linalg.pinv(cxy, hermitian=True) @ err[:2], 0.0)))
+    s = {"error_mm": float(np.linalg.norm(err) * 1e3), "error_xyz_mm": (err * 1e3).tolist(),
+         "mahalanobis_3d": float(o.mahalanobis(x)), "mahalanobis_xy": mxy,
+         # the top-view ellipse of the leak-map PNG: the x-y marginal at 2 sigma
+         "within_2_sigma": bool(mxy <= 2.0)}
+    if q is not None:
+        s["q_error_l_min"] = float(o.q - q) * 6e4
+    return s
+
+
+def _fit_summary(fit, truth=None, count=None):
+    """The leak summary: every outlet found (q descending) and, with a truth (``outlets`` (n, 3),
+    ``outlet_q`` (n,), ``background``), each matched to a true outlet (least total distance).
+    The flat keys (``outlet_m``, ``error_mm``, ...) repeat the strongest outlet's figures."""
+    outs = list(fit.outlets)
+    bstd = fit.background_std if fit.background_std is not None else np.full(3, np.nan)
+    s = {"detected": bool(fit.detected and outs), "n_outlets": len(outs),
+         "outlets": [_outlet_summary(o) for o in outs],
+         "background_m_s": fit.background.tolist(), "background_std_m_s": np.asarray(bstd).tolist(),
+         "background_constrained": [bool(v) for v in (fit.background_constrained
+                                                      if fit.background_constrained is not None else [False] * 3)],
+         "p_lr": float(fit.p_lr), "n_rows": int(fit.n_rows), "chi2_per_dof": float(fit.chi2 / max(fit.dof, 1))}
+    if count is not None:
+        s["count_reason"] = count.reason
+        s["count_steps"] = [{"n_outlets": int(st.n_outlets), "p_lr": float(st.p_lr), "accepted": bool(st.accepted),
+                             "reason": st.reason} for st in count.steps]
+    if outs:
+        s.update({"outlet_m": outs[0].position.tolist(), "q_m3_s": float(outs[0].q),
+                  "q_l_min": float(outs[0].q) * 6e4, "q_std_l_min": float(outs[0].q_std) * 6e4,
+                  "z_q": float(outs[0].z_q), "p_wald": float(outs[0].p_wald),
+                  "sigma_axes_mm": s["outlets"][0]["sigma_axes_mm"], "sigma_xyz_mm": s["outlets"][0]["sigma_xyz_mm"]})
+    if truth is not None:
+        from scipy.optimize import linear_sum_assignment
+        xs, qs = np.asarray(truth["outlets"]).reshape(-1, 3), np.asarray(truth["outlet_q"]).reshape(-1)
+        bg = np.asarray(truth["background"], dtype=np.float64)
+        s["truth"] = {"outlets": [{"position_m": x.tolist(), "q_l_min": float(q) * 6e4} for x, q in zip(xs, qs)],
+                      "background_m_s": bg.tolist()}
+        s["background_error_sigma"] = [float(abs(b - t) / sd) if sd > 0 else None
+                                       for b, t, sd in zip(fit.background, bg, bstd)]
+        missed = list(range(len(xs)))
+        if outs and len(xs):
+            D = np.linalg.norm(np.array([o.position for o in outs])[:, None, :] - xs[None], axis=2)
+            rows, cols = linear_sum_assignment(D)
+            for i, j in zip(rows, cols):
+                s["outlets"][i].update({"truth_index": int(j), **_against_truth(outs[i], xs[j], qs[j])})
+                missed.remove(int(j))
+        s["missed_truth"] = missed
+        s["false_outlets"] = [i for i, o in enumerate(s["outlets"]) if "truth_index" not in o]
+        if outs and "truth_index" in s["outlets"][0]:
+            o0 = s["outlets"][0]
+            s.update({k: o0[k] for k in ("error_mm", "error_xyz_mm", "mahalanobis_3d", "mahalanobis_xy",
+                                          "within_2_sigma")})
     return s
 
 
@@ -534,17 +582,20 @@ def process_run(run, out, *, frames=DEFAULT_FRAMES, backend: str = "numba", prog
         refused += lk.refused
         n_lines = len(uvp) - len(lk.refused)
         if lk.fit is None:
-            summary["leak"] = {"detected": False, "lines": n_lines, "lines_without_flow": len(lk.no_flow),
+            summary["leak"] = {"detected": False, "n_outlets": 0, "outlets": [], "lines": n_lines,
+                               "lines_without_flow": len(lk.no_flow),
                                "reason": "no gate of any line measured a flow (all channels incoherent): no outlet"}
+            if truth is not None:
+                summary["leak"]["missed_truth"] = list(range(truth["outlets"].shape[0]))
         else:
-            summary["leak"] = _fit_summary(lk.fit, truth_outlet)
+            summary["leak"] = _fit_summary(lk.fit, truth, lk.count)
             summary["leak"]["lines"] = n_lines
             summary["leak"]["lines_without_flow"] = len(lk.no_flow)
             if truth is not None and exact_poses:
                 say("leak map with the exact poses (truth)")
                 ex = leak_map(uvp, _true_poses(truth, uvp), chain)
                 if ex.fit is not None:
-                    summary["leak_exact_poses"] = _fit_summary(ex.fit, truth_outlet)
+                    summary["leak_exact_poses"] = _fit_summary(ex.fit, truth, ex.count)
             with sw("leak_products"):
                 _write_leak(out, h5_groups, lk, truth_outlet)
     if fmc:
@@ -619,11 +670,12 @@ def _debris_summary(db):
 def _write_leak(out, h5_groups, lk, truth_outlet):
     """The leak map's PNG and VTK files in ``out``; its HDF5 group's writer onto ``h5_groups``."""
     from .products.leak import save_leak_png, write_gates_vtp, write_grid_vtp, write_leak_hdf5
-    save_leak_png(out / "leak_map.png", lk.grid, lk.data, lk.fit, truth=truth_outlet,
+    fit = lk.fit if lk.fit is not None and lk.fit.outlets else None
+    save_leak_png(out / "leak_map.png", lk.grid, lk.data, fit, truth=truth_outlet,
                   title="Leak map (top view): UVP components, outlet estimate with 1- and 2-sigma ellipses")
     write_gates_vtp(out / "leak_gates.vtp", lk.data)
     write_grid_vtp(out / "leak_grid.vtp", lk.grid)
-    h5_groups.append(lambda f: write_leak_hdf5(f, lk.data, lk.grid, lk.fit, truth=truth_outlet))
+    h5_groups.append(lambda f: write_leak_hdf5(f, lk.data, lk.grid, fit, truth=truth_outlet))
 
 
 def _jsonable(x):

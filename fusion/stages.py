@@ -78,10 +78,12 @@ class TFMImage:
 class LeakMap:
     """The leak map of the placed UVP lines.
 
-    ``data`` (:class:`fusion.leak.LeakData`), ``fit`` (:class:`fusion.leak.SinkFit`), ``grid``
+    ``data`` (:class:`fusion.leak.LeakData`), ``fit`` (:class:`fusion.leak.SinkFit`: the model
+    with as many outlets as the data support, ``fit.outlets``), ``grid``
     (:class:`fusion.leak.FlowGrid`): None when no placed line had a valid gate (no outlet to
     find). ``refused``: the lines that could not be placed; ``no_flow``: the acquisitions placed
-    without a single valid gate.
+    without a single valid gate. ``count``: the :class:`fusion.leak.OutletCount` behind ``fit``
+    (the models tried and why the count stopped).
     """
 
     data: Any
@@ -89,6 +91,7 @@ class LeakMap:
     grid: Any
     refused: list = field(default_factory=list)
     no_flow: list = field(default_factory=list)
+    count: Any = None
 
 
 @dataclass(frozen=True)

@@ -30,24 +30,37 @@ GROSS_MAHALANOBIS_XY = math.sqrt(-2.0 * math.log(1e-6))
 
 
 def checks(summary: dict) -> dict:
-    """The acceptance checks evaluated on a demo summary: ``{name: {value, bound, pass}}``.
+    """The acceptance checks evaluated on a survey summary: ``{name: {value, bound, pass}}``.
 
     Each is a bound a correct system meets in every run (the exit status means "the survey
-    ran and its results are within their bounds"). The outlet's Mahalanobis distances (top
-    view and 3-D) are reported in ``summary["leak"]`` (``mahalanobis_xy``, ``mahalanobis_3d``,
-    ``within_2_sigma``) but only a gross miss (:data:`GROSS_MAHALANOBIS_XY`) fails the run.
+    ran and its results are within their bounds"). With a truth: the number of outlets found
+    equals the true number (``outlet_count``), and each true outlet matched by a found one is
+    within 30 mm (estimated poses; 10 mm with the exact poses) with a top-view Mahalanobis
+    distance below the gross bound :data:`GROSS_MAHALANOBIS_XY` (the 2-sigma coverage itself is
+    judged over many runs, ``benchmarks/leak_coverage.py``). With one true outlet the checks keep
+    their single names (``outlet_estimated_poses_within_30mm``, ...); with several they are
+    numbered by the true outlet (``outlet_1_...``).
     """
     out = {}
     lk, lx = summary.get("leak"), summary.get("leak_exact_poses")
-    if lx is not None and "error_mm" in lx:
-        out["outlet_exact_poses_within_10mm"] = {"value": lx["error_mm"], "bound": BOUNDS["outlet_error_exact_mm"],
-                                                 "pass": bool(lx["detected"] and lx["error_mm"] <= 10.0)}
-    if lk is not None and "error_mm" in lk:
-        out["outlet_estimated_poses_within_30mm"] = {"value": lk["error_mm"], "bound": BOUNDS["outlet_error_mm"],
-                                                     "pass": bool(lk["detected"] and lk["error_mm"] <= 30.0)}
-        out["outlet_estimated_poses_covariance_not_grossly_wrong"] = {
-            "value": lk["mahalanobis_xy"], "bound": GROSS_MAHALANOBIS_XY,
-            "pass": bool(lk["mahalanobis_xy"] <= GROSS_MAHALANOBIS_XY)}
+    truth = (lk or {}).get("truth")
+    if lk is not None and truth is not None:
+        n_true = len(truth["outlets"])
+        n_found = len(lk.get("outlets", [])) if lk.get("detected") else 0
+        out["outlet_count"] = {"value": n_found, "bound": n_true, "pass": bool(n_found == n_true)}
+        for j in range(n_true):
+            tag = "outlet" if n_true == 1 else f"outlet_{j + 1}"
+            for key, s, bound in (("estimated_poses", lk, BOUNDS["outlet_error_mm"]),
+                                  ("exact_poses", lx, BOUNDS["outlet_error_exact_mm"])):
+                if s is None:
+                    continue
+                o = next((o for o in s.get("outlets", []) if o.get("truth_index") == j), None)
+                err = math.inf if o is None or not s.get("detected") else o["error_mm"]
+                out[f"{tag}_{key}_within_{bound:g}mm"] = {"value": err, "bound": bound, "pass": bool(err <= bound)}
+                if key == "estimated_poses":
+                    m = math.inf if o is None else o["mahalanobis_xy"]
+                    out[f"{tag}_estimated_poses_covariance_not_grossly_wrong"] = {
+                        "value": m, "bound": GROSS_MAHALANOBIS_XY, "pass": bool(m <= GROSS_MAHALANOBIS_XY)}
     dx = summary.get("debris_exact_poses")
     if dx is not None and "scores" in dx:
         s = dx["scores"]["5mm"]
@@ -59,21 +72,29 @@ def checks(summary: dict) -> dict:
 
 
 def print_summary(s: dict, out: Path) -> None:
+    """The summary's main figures, one line each, and the checks."""
     lk = s.get("leak")
     if lk:
-        sig = lk["sigma_xyz_mm"]
-        if "error_mm" in lk:
-            print(f"  outlet          error {lk['error_mm']:6.1f} mm (1-sigma x/y/z {sig[0]:.1f} / {sig[1]:.1f} / "
-                  f"{sig[2]:.1f} mm; Mahalanobis {lk['mahalanobis_xy']:.2f} in the top view, "
-                  f"{lk['mahalanobis_3d']:.2f} in 3-D), "
-                  f"Q = {lk['q_l_min']:.1f} +- {lk['q_std_l_min']:.1f} L/min"
-                  f"{'' if lk['detected'] else ' (NOT significant: no outlet)'}")
-        else:
-            print(f"  outlet          at {[round(v, 4) for v in lk['outlet_m']]} m (1-sigma {sig} mm), "
-                  f"detected {lk['detected']}")
+        if not lk.get("detected"):
+            print(f"  outlets         none found ({lk.get('count_reason', lk.get('reason', 'no significant sink'))})")
+        for i, o in enumerate(lk.get("outlets", []) if lk.get("detected") else []):
+            sig = o["sigma_xyz_mm"]
+            where = (f"error {o['error_mm']:6.1f} mm (Mahalanobis {o['mahalanobis_xy']:.2f} in the top view, "
+                     f"{o['mahalanobis_3d']:.2f} in 3-D)" if "error_mm" in o else
+                     f"at {[round(v, 4) for v in o['position_m']]} m")
+            print(f"  outlet {i + 1}        {where}, 1-sigma x/y/z {sig[0]:.1f} / {sig[1]:.1f} / {sig[2]:.1f} mm, "
+                  f"Q = {o['q_l_min']:.1f} +- {o['q_std_l_min']:.1f} L/min")
+        if lk.get("truth") is not None and lk.get("missed_truth"):
+            print(f"  outlets missed  {len(lk['missed_truth'])} of {len(lk['truth']['outlets'])} true outlet(s)")
+        if "background_m_s" in lk:
+            bg = ", ".join(f"{1e3 * v:.2f} +- {1e3 * sd:.2f}" if ok else "unconstrained"
+                           for v, sd, ok in zip(lk["background_m_s"], lk["background_std_m_s"],
+                                                lk["background_constrained"]))
+            print(f"  background      x / y / z: {bg} mm/s")
         lx = s.get("leak_exact_poses")
-        if lx and "error_mm" in lx:
-            print(f"  outlet (exact poses) error {lx['error_mm']:6.1f} mm")
+        if lx and lx.get("outlets") and "error_mm" in lx["outlets"][0]:
+            errs = ", ".join(f"{o['error_mm']:.1f}" for o in lx["outlets"] if "error_mm" in o)
+            print(f"  outlet (exact poses) error {errs} mm")
     for key, label in (("debris", "debris"), ("debris_exact_poses", "debris (exact poses)")):
         d = s.get(key)
         if d and "scores" in d:

@@ -977,6 +977,10 @@ class OutletCount(NamedTuple):
     min_separation: float
 
 
+#: Test-level divisor for every outlet after the first in :func:`count_outlets`.
+LOOK_ELSEWHERE = 10.0
+
+
 def count_outlets(data: LeakData, *, max_outlets=3, level=0.01, min_separation=0.05, model="point", wall=None,
                   background=True, background_sigma=0.1, r_core=2e-3, search=None, shared=None,
                   options=None) -> OutletCount:
@@ -996,7 +1000,12 @@ def count_outlets(data: LeakData, *, max_outlets=3, level=0.01, min_separation=0
         largest side, and not on the search box's boundary);
     (c) no two of its outlets are closer than ``min_separation``.
 
-    Otherwise the count is ``k``. The LR statistic is not exactly chi2 here (the new outlet's
+    Otherwise the count is ``k``. Every outlet after the first is tested at ``level /
+    LOOK_ELSEWHERE`` (:data:`LOOK_ELSEWHERE` = 10) in (a) and (b): its position is searched over
+    the whole box while the others already explain the strong flow, and what is left is where a
+    model error shows (on the simulated survey's UVP, gates seen across a strong horizontal flow
+    read up to 1.2-1.6 times the sink's component: a second "outlet" of 0.7 L/min at Wald
+    p = 0.005 beside a 14 L/min one). The LR statistic is not exactly chi2 here (the new outlet's
     position is not identified when its Q is 0, and Q >= 0 is a boundary), so the false-detection
     rate is measured, not assumed: with no outlet in the data, ``level = 0.01`` gives "no
     outlet" in 199 of 200 seeded synthetic tank surveys (``tests/fusion/test_leak_multi.py``,
@@ -1071,11 +1080,12 @@ def count_outlets(data: LeakData, *, max_outlets=3, level=0.01, min_separation=0
         ax = tuple(float(o.axes[0]) for o in fit.outlets)
         atb = tuple(bool(o.at_bound) for o in fit.outlets)
         ok = False
-        if not p_lr < level:
-            why = f"{k1} outlets rejected: likelihood ratio p = {p_lr:.3g} >= level {level:g} (D = {dev:.3g}, df {df})"
-        elif not max(p_w) < level:
+        lv = level if k1 == 1 else level / LOOK_ELSEWHERE
+        if not p_lr < lv:
+            why = f"{k1} outlets rejected: likelihood ratio p = {p_lr:.3g} >= level {lv:g} (D = {dev:.3g}, df {df})"
+        elif not max(p_w) < lv:
             j = int(np.argmax(p_w))
-            why = f"{k1} outlets rejected: outlet {j + 1} not significant (Wald p = {p_w[j]:.3g} >= {level:g})"
+            why = f"{k1} outlets rejected: outlet {j + 1} not significant (Wald p = {p_w[j]:.3g} >= {lv:g})"
         elif not max(ax) < box:
             j = int(np.argmax(ax))
             why = f"{k1} outlets rejected: outlet {j + 1} not localised (1-sigma axis {ax[j]:.3g} m >= box {box:.3g} m)"

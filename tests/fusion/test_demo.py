@@ -41,26 +41,44 @@ def quick_demo(tmp_path_factory):
     return rc, out, json.loads((out / "summary.json").read_text())
 
 
+def _leak(outlets, n_true=1, detected=True):
+    return {"detected": detected, "outlets": outlets,
+            "truth": {"outlets": [{"position_m": [0.0, 0.0, 0.0], "q_l_min": 14.0}] * n_true}}
+
+
 def test_demo_checks_fail_only_on_bounds_a_correct_system_meets():
     """A 3-sigma outlet is reported, not failed (a calibrated 2-sigma ellipse misses 13.5 % of runs);
-    a miss a calibrated covariance makes once in a million runs fails; so do the error bounds."""
+    a miss a calibrated covariance makes once in a million runs fails; so do the error bounds and a
+    wrong count of outlets."""
     assert cli_demo.GROSS_MAHALANOBIS_XY == pytest.approx(5.2565, abs=1e-4)
     assert math.exp(-cli_demo.GROSS_MAHALANOBIS_XY ** 2 / 2) == pytest.approx(1e-6)
-    leak = {"error_mm": 2.3, "detected": True, "mahalanobis_xy": 3.07, "within_2_sigma": False}
-    c = cli_demo.checks({"leak": leak, "leak_exact_poses": {"error_mm": 0.1, "detected": True}})
-    assert all(v["pass"] for v in c.values()) and len(c) == 3
-    c = cli_demo.checks({"leak": {**leak, "mahalanobis_xy": 6.0}})
+    o = {"error_mm": 2.3, "mahalanobis_xy": 3.07, "within_2_sigma": False, "truth_index": 0}
+    exact = _leak([{**o, "error_mm": 0.1}])
+    c = cli_demo.checks({"leak": _leak([o]), "leak_exact_poses": exact})
+    assert all(v["pass"] for v in c.values()) and len(c) == 4, c
+    c = cli_demo.checks({"leak": _leak([{**o, "mahalanobis_xy": 6.0}])})
     assert not c["outlet_estimated_poses_covariance_not_grossly_wrong"]["pass"]
-    c = cli_demo.checks({"leak": {**leak, "error_mm": 31.0}})
+    c = cli_demo.checks({"leak": _leak([{**o, "error_mm": 31.0}])})
     assert not c["outlet_estimated_poses_within_30mm"]["pass"]
-    c = cli_demo.checks({"leak": {**leak, "detected": False}, "leak_exact_poses": {"error_mm": 0.1, "detected": False}})
+    c = cli_demo.checks({"leak": _leak([o], detected=False), "leak_exact_poses": _leak([o], detected=False)})
     assert not c["outlet_exact_poses_within_10mm"]["pass"] and not c["outlet_estimated_poses_within_30mm"]["pass"]
+    assert not c["outlet_count"]["pass"]
+    # a second, false outlet fails the count; a missed one fails its own checks
+    c = cli_demo.checks({"leak": _leak([o, {"error_mm": 150.0, "mahalanobis_xy": 9.0}])})
+    assert not c["outlet_count"]["pass"] and c["outlet_estimated_poses_within_30mm"]["pass"]
+    c = cli_demo.checks({"leak": _leak([o], n_true=2)})
+    assert not c["outlet_count"]["pass"] and c["outlet_1_estimated_poses_within_30mm"]["pass"]
+    assert not c["outlet_2_estimated_poses_within_30mm"]["pass"]
+    # no outlet in the scenario and none found: the count passes and nothing else is checked
+    c = cli_demo.checks({"leak": _leak([], n_true=0, detected=False)})
+    assert c == {"outlet_count": {"value": 0, "bound": 0, "pass": True}}
 
 
 def test_quick_demo_meets_the_issue_bounds(quick_demo, capsys):
     rc, out, s = quick_demo
     assert rc == 0, s["checks"]
-    assert s["all_checks_pass"] and len(s["checks"]) == 5
+    assert s["all_checks_pass"] and len(s["checks"]) == 6
+    assert s["leak"]["n_outlets"] == 1 and s["checks"]["outlet_count"]["pass"]
     truth = json.loads((out / "run" / "truth.json").read_text())
     lk, lx = s["leak"], s["leak_exact_poses"]
     # recompute the error from the truth beside the recording (not the summary's own figure)
