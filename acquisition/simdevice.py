@@ -214,10 +214,10 @@ class SimulatedArrayDevice:
         self._t_arm = time.monotonic()
 
     def _rf(self, k_shot: int, t: float) -> np.ndarray:
-        from ultrasound.simulate import add_noise, transmit
+        from ultrasound.simulate import ReceiveWindow, add_noise, transmit
         s = self.settings
         delays, apod = self._laws[k_shot]
-        kw = dict(c=self.c, fs=s["fs"], n_samples=s["n_samples"], t0=s["t0"], apodization=apod)
+        kw = dict(window=ReceiveWindow(self.c, s["fs"], s["n_samples"], s["t0"]), apodization=apod)
         if k_shot not in self._static:
             static = np.zeros((14, s["n_samples"]), np.float64)
             if len(self.scene.points):
@@ -360,7 +360,7 @@ class SimulatedArrayDevice:
         >>> len(recs), recs[0].payload.shape, recs[1].t_device - recs[0].t_device
         (8, (7, 1200), 0.001)
         """
-        from ultrasound.simulate import ensemble
+        from ultrasound.simulate import Firing, PulseTrain, ReceiveWindow, Seeding, ensemble
 
         self._check_armed()
         arr = self._subarray(subarray)
@@ -371,10 +371,11 @@ class SimulatedArrayDevice:
         s = self.settings
         t_first = self._now()
         host_first = now_ns()
-        ens = ensemble(arr, field, n_pulses=n, prf=s["prf"], c=self.c, fs=s["fs"], n_samples=s["n_samples"],
-                       t0=s["t0"], region=region, density=density, n_particles=n_particles, theta=theta,
-                       focus_range=focus_range, apodization=apodization, snr_db=self._noise_db(),
-                       spreading=spreading, rng=self._rng)
+        ens = ensemble(arr, field, window=ReceiveWindow(self.c, s["fs"], s["n_samples"], s["t0"]),
+                       pulses=PulseTrain(n, prf=s["prf"]),
+                       seeding=Seeding(region, density=density, n_particles=n_particles),
+                       firing=Firing(theta=theta, focus_range=focus_range, apodization=apodization),
+                       snr_db=self._noise_db(), spreading=spreading, rng=self._rng)
         common = {"subarray": subarray, "theta": float(theta),
                   "focus_range": None if focus_range is None else float(focus_range),
                   "apodization": ens.apodization.tolist(), "delays_s": ens.delays.tolist(),
@@ -429,7 +430,7 @@ class SimulatedArrayDevice:
         >>> r.payload.shape, r.payload.dtype.name, r.metadata["echo"]
         ((7, 7, 1000), 'int16', True)
         """
-        from ultrasound.simulate import SurfaceScatterers, full_matrix
+        from ultrasound.simulate import ReceiveWindow, SurfaceScatterers, full_matrix
 
         self._check_armed()
         arr = self._subarray(subarray)
@@ -442,8 +443,8 @@ class SimulatedArrayDevice:
         t_first = self._now()
         host_first = now_ns()
         shape = (arr.n_elements, arr.n_elements, s["n_samples"])
-        rf = np.zeros(shape) if n_sc == 0 else full_matrix(arr, scatterers, amplitudes, c=self.c, fs=s["fs"],
-                                                            n_samples=s["n_samples"], t0=s["t0"])
+        window = ReceiveWindow(self.c, s["fs"], s["n_samples"], s["t0"])
+        rf = np.zeros(shape) if n_sc == 0 else full_matrix(arr, scatterers, amplitudes, window=window)
         echo = bool(np.any(rf))
         snr = self._noise_db()
         if snr is not None:

@@ -33,7 +33,7 @@ import numpy as np
 from acquisition.progress import QUIET_HELP, Progress
 from ultrasound.array import LinearArray, load_probe
 from ultrasound.imaging import BACKENDS, tfm
-from ultrasound.simulate import full_matrix
+from ultrasound.simulate import ReceiveWindow, full_matrix
 
 C = 1480.0
 FS = 40e6
@@ -54,7 +54,7 @@ def workload(name: str):
         o = np.asarray(arr.origin)
         scat = [o + [x, y, 0.0] for x, y in ((0.006, -0.003), (0.010, 0.002), (0.014, 0.0),
                                              (0.018, 0.004), (0.022, -0.005))]
-    data = full_matrix(arr, np.asarray(scat, float), c=C, fs=FS, n_samples=n_s, snr_db=40.0, rng=1)
+    data = full_matrix(arr, np.asarray(scat, float), window=ReceiveWindow(C, FS, n_s), snr_db=40.0, rng=1)
     return arr, data, grid
 
 

@@ -31,7 +31,7 @@ import numpy as np
 from acquisition.progress import QUIET_HELP, Progress
 from ultrasound.array import load_probe
 from ultrasound.medium import Medium
-from ultrasound.simulate import full_matrix, pulse_sigma_f, transmit
+from ultrasound.simulate import ReceiveWindow, full_matrix, pulse_sigma_f, transmit
 
 C = 1480.0
 FS = 40e6
@@ -93,13 +93,13 @@ def main(argv=None) -> int:
     pts64 = cloud(5, np.array([0.02, 0.0, 0.0]), [0.01, 0.008, 0.0])
     shots = np.stack([pts7 + [0.0, 1e-5 * s, 0.0] for s in range(64)])
     zero = np.zeros(sub.n_elements)
-    kw = dict(c=C, fs=FS, medium=NO_ATTENUATION)
+    w3000, w2000 = ReceiveWindow(C, FS, 3000), ReceiveWindow(C, FS, 2000)
     cases = {
-        "fmc7": (lambda: full_matrix(sub, pts7, n_samples=3000, **kw),
+        "fmc7": (lambda: full_matrix(sub, pts7, window=w3000, medium=NO_ATTENUATION),
                  lambda: numpy_fmc(sub, pts7, n_samples=3000), 49 * 5000, 1),
-        "fmc64": (lambda: full_matrix(a64, pts64, n_samples=2000, **kw),
+        "fmc64": (lambda: full_matrix(a64, pts64, window=w2000, medium=NO_ATTENUATION),
                   lambda: numpy_fmc(a64, pts64, n_samples=2000), 64 * 64 * 5, 1),
-        "uvp": (lambda: transmit(sub, zero, shots, n_samples=3000, **kw),
+        "uvp": (lambda: transmit(sub, zero, shots, window=w3000, medium=NO_ATTENUATION),
                 lambda: numpy_fmc(sub, shots[0], n_samples=3000, tx_delays=zero), 49 * 5000 * 64, 64),
     }
     results = {}

@@ -40,7 +40,7 @@ import numpy as np
 
 from acquisition.progress import QUIET_HELP, Progress
 from ultrasound.array import load_probe
-from ultrasound.simulate import ensemble
+from ultrasound.simulate import PulseTrain, ReceiveWindow, Seeding, ensemble
 from ultrasound.simulate.flow import Uniform
 from ultrasound.uvp import LineProcessor, MeasurementLine, UVPSettings, effective_rows, max_depth, process_line
 
@@ -72,8 +72,10 @@ def main(argv=None):
     # them: every gate is valid, so the timing includes the vector fit of every gate (white noise would
     # be invalid everywhere and skip most of it)
     zu = float(arr.origin[2])
-    ens = ensemble(arr, Uniform((0.05, 0.02, 0.0)), n_pulses=N_PULSES, prf=PRF, c=C, fs=FS, n_samples=n_samples,
-                   region=([0.005, -0.06, zu - 0.0015], [0.18, 0.06, zu + 0.0015]), density=1e8, rng=0, snr_db=20)
+    ens = ensemble(arr, Uniform((0.05, 0.02, 0.0)), window=ReceiveWindow(C, FS, n_samples),
+                   pulses=PulseTrain(N_PULSES, prf=PRF),
+                   seeding=Seeding(([0.005, -0.06, zu - 0.0015], [0.18, 0.06, zu + 0.0015]), density=1e8), rng=0,
+                   snr_db=20)
     rf16 = np.round(ens.rf * (20000.0 / np.abs(ens.rf).max())).astype(np.int16)
     rf32 = rf16.astype(np.float32)
     load0 = os.getloadavg()

@@ -23,7 +23,7 @@ import sys
 import numpy as np
 
 from ultrasound.array import load_probe
-from ultrasound.simulate import Uniform, ensemble
+from ultrasound.simulate import PulseTrain, ReceiveWindow, Seeding, Uniform, ensemble
 from ultrasound.uvp import LineProcessor, MeasurementLine, UVPSettings, effective_rows, process_line
 
 C, FS, PRF = 1480.0, 16e6, 2e3
@@ -36,11 +36,10 @@ FIELDS = ("positions", "f_doppler", "var_doppler", "power", "coherence", "channe
           "principal_direction", "principal", "principal_std", "centroids")
 
 
-def _ens(line_kw, *, n_pulses=32, fs=FS, n_samples=1600, rng=10, receivers=None, **kw):
-    sim = dict(prf=PRF) if "stagger" not in kw else {}
-    sim.update(kw)
-    ens = ensemble(UPPER, Uniform((0.05, 0.02, 0.0)), n_pulses=n_pulses, c=C, fs=fs, n_samples=n_samples,
-                   region=BOX, density=1e8, rng=rng, snr_db=20, receivers=receivers, **sim)
+def _ens(line_kw, *, n_pulses=32, fs=FS, n_samples=1600, rng=10, receivers=None, stagger=None):
+    pulses = PulseTrain(n_pulses, prf=PRF) if stagger is None else PulseTrain(n_pulses, stagger=stagger)
+    ens = ensemble(UPPER, Uniform((0.05, 0.02, 0.0)), window=ReceiveWindow(C, fs, n_samples), pulses=pulses,
+                   seeding=Seeding(BOX, density=1e8), rng=rng, snr_db=20, receivers=receivers)
     base = dict(first_gate=0.035, gate_spacing=2e-3, gate_length=1.5e-3, n_gates=16)
     base.update(line_kw)
     return ens, MeasurementLine(UPPER, receivers=receivers, **base)

@@ -22,7 +22,7 @@ import numpy as np
 
 from acquisition.progress import QUIET_HELP, Progress
 from ultrasound.array import LinearArray, load_probe
-from ultrasound.simulate import SolidBodyRotation, Uniform, ensemble
+from ultrasound.simulate import Firing, PulseTrain, ReceiveWindow, Seeding, SolidBodyRotation, Uniform, ensemble
 from ultrasound.simulate.flow import FlowField
 from ultrasound.uvp import MeasurementLine, UVPSettings, effective_rows, nyquist_velocity, process_line
 from ultrasound.vector import angle_spread, design_matrix
@@ -55,8 +55,9 @@ def case(progress, name, array, field, n_pulses, seeds, *, focus=0.037, apod=Non
     mag, ang, cond, lat_std, lat_err = [], [], [], [], []
     t = time.perf_counter()
     for s in progress.iter(list(seeds), f"{name}, N={n_pulses}", unit="seed"):
-        ens = ensemble(array, field, n_pulses=n_pulses, prf=PRF, c=C, fs=FS, n_samples=n_s, region=box,
-                       density=2e8, rng=s, snr_db=20, focus_range=focus, apodization=apod)
+        ens = ensemble(array, field, window=ReceiveWindow(C, FS, n_s), pulses=PulseTrain(n_pulses, prf=PRF),
+                       seeding=Seeding(box, density=2e8), firing=Firing(focus_range=focus, apodization=apod), rng=s,
+                       snr_db=20)
         res = process_line(ens.rf, line, UVPSettings(prf=PRF, c=C, fs=FS), rows=rows)
         vt, vm = field(res.positions), res.velocity
         nt, nm = np.linalg.norm(vt, axis=1), np.linalg.norm(vm, axis=1)

@@ -12,7 +12,7 @@ Run: ``.venv/bin/python examples/flow_map.py`` (about 20 s on 2 cores).
 import numpy as np
 
 from ultrasound.array import LinearArray, load_probe
-from ultrasound.simulate import SolidBodyRotation, WallSink, ensemble
+from ultrasound.simulate import Firing, PulseTrain, ReceiveWindow, Seeding, SolidBodyRotation, WallSink, ensemble
 from ultrasound.uvp import MeasurementLine, UVPSettings, flow_map, max_depth, nyquist_velocity, process_line
 
 c, fs = 1480.0, 16e6
@@ -26,9 +26,9 @@ z = upper.origin[2]
 field = SolidBodyRotation(omega=0.5 * v_ny / 0.03, center=(0.05, 0.03, z))   # along-beam 0.5 v_Ny on axis
 lines = [MeasurementLine(upper, theta=t, first_gate=0.035, gate_spacing=3e-3, gate_length=3e-3, n_gates=11)
          for t in np.deg2rad([-5.0, 0.0, 5.0])]
-rfs = [ensemble(upper, field, n_pulses=128, prf=prf, c=c, fs=fs, n_samples=1600, theta=ln.theta,
-                region=([0.015, -0.045, z - 0.0015], [0.085, 0.045, z + 0.0015]), density=2e8,
-                snr_db=20.0, rng=i).rf for i, ln in enumerate(lines)]
+rfs = [ensemble(upper, field, window=ReceiveWindow(c, fs, 1600), pulses=PulseTrain(128, prf=prf),
+                seeding=Seeding(([0.015, -0.045, z - 0.0015], [0.085, 0.045, z + 0.0015]), density=2e8),
+                firing=Firing(theta=ln.theta), snr_db=20.0, rng=i).rf for i, ln in enumerate(lines)]
 fm = flow_map(rfs, lines, UVPSettings(prf=prf, c=c, fs=fs))
 truth = np.einsum("gk,gk->g", field(fm.centroids), fm.principal_direction)   # where the volumes are
 err = np.sqrt(np.mean((fm.principal - truth) ** 2)) / np.sqrt(np.mean(truth**2))
@@ -42,8 +42,8 @@ probe = LinearArray(1, 1e-3, 4e6, element_width=5e-3, name="uvp-5mm")
 q = 14e-3 / 60.0                                                # 14 L/min in m^3/s
 sink = WallSink(q, outlet=(0.2, 0.0, 0.0), wall_normal=(-1.0, 0.0, 0.0))
 line = MeasurementLine(probe, first_gate=0.05, gate_spacing=10e-3, gate_length=1.5e-3, n_gates=11)
-ens = ensemble(probe, sink, n_pulses=512, prf=1e3, c=c, fs=fs, n_samples=3400,
-               region=([0.02, -0.025, -0.001], [0.2, 0.025, 0.001]), density=5e8, snr_db=20.0, rng=7)
+ens = ensemble(probe, sink, window=ReceiveWindow(c, fs, 3400), pulses=PulseTrain(512, prf=1e3),
+               seeding=Seeding(([0.02, -0.025, -0.001], [0.2, 0.025, 0.001]), density=5e8), snr_db=20.0, rng=7)
 res = process_line(ens.rf, line, UVPSettings(prf=1e3, c=c, fs=fs, clutter="regression", cutoff=1.0))
 print("sink, Q = 14 L/min: distance from outlet (mm), measured / true speed toward it (mm/s)")
 for d, v, t in zip(0.2 - line.ranges, res.axial, WallSink.speed(q, 0.2 - line.ranges)):

@@ -10,14 +10,14 @@ from ultrasound.imaging import tfm
 from ultrasound.medium import sound_speed_water
 from ultrasound.quality import point_spread
 from ultrasound.signal import log_compress
-from ultrasound.simulate import full_matrix
+from ultrasound.simulate import ReceiveWindow, full_matrix
 
 c = sound_speed_water(20.0)                      # m/s
 array = load_probe("rhinous-dual-8mhz").upper    # the robot sensor's X-Y plane sub-array
 fs = 64e6                                        # Hz
 target = [0.025, 0.001, array.origin[2]]         # x (range), y (lateral), z, in m
 
-fmc = full_matrix(array, [target], c=c, fs=fs, n_samples=2400, snr_db=30.0, rng=1)
+fmc = full_matrix(array, [target], window=ReceiveWindow(c, fs, 2400), snr_db=30.0, rng=1)
 
 lam = c / array.f0
 lateral = np.arange(-5e-3, 7e-3, lam / 8)

@@ -90,13 +90,13 @@ class Un0rickEmulator:
     # -- default A-scan: the project's simulator
     def _simulated_ascan(self, line: int) -> np.ndarray:
         from ultrasound.array import LinearArray
-        from ultrasound.simulate import transmit
+        from ultrasound.simulate import ReceiveWindow, transmit
 
         if not hasattr(self, "_probe"):
             self._probe = LinearArray(1, 6e-3, 3.5e6, element_width=6e-3, name="un0rick-emulated")
         scat = [[0.05, 0.0, 0.0], [0.10, 0.0, 0.0]]
-        rf = transmit(self._probe, np.zeros(1), scat, [1.0, 0.5], c=1480.0, fs=FS,
-                      n_samples=RAM_WORDS_PER_LINE)
+        rf = transmit(self._probe, np.zeros(1), scat, [1.0, 0.5],
+                      window=ReceiveWindow(1480.0, FS, RAM_WORDS_PER_LINE))
         return rf[0]
 
     def reset(self) -> None:

@@ -40,7 +40,7 @@ def point_scene(array, *, c, depth=0.025, lateral=0.001, snr_db=30.0, backend="n
     wavelengths), lateral and axial -6 dB widths (m) and the diffraction estimate lambda z / D.
     """
     from ultrasound.imaging import tfm
-    from ultrasound.simulate import full_matrix
+    from ultrasound.simulate import ReceiveWindow, full_matrix
 
     lam = array.wavelength(c)
     fs = _sampling(array)
@@ -49,7 +49,7 @@ def point_scene(array, *, c, depth=0.025, lateral=0.001, snr_db=30.0, backend="n
     r_max = np.hypot(depth + 4e-3, half_ap + abs(lateral))
     n_samples = int(np.ceil((2 * r_max / c + 2e-6) * fs))
     t = time.perf_counter()
-    fmc = full_matrix(array, truth[None, :], c=c, fs=fs, n_samples=n_samples, snr_db=snr_db, rng=seed)
+    fmc = full_matrix(array, truth[None, :], window=ReceiveWindow(c, fs, n_samples), snr_db=snr_db, rng=seed)
     t_sim = time.perf_counter() - t
     lat = np.arange(-6e-3, 6e-3 + 1e-12, lam / 8) + lateral
     dep = np.arange(depth - 3e-3, depth + 3e-3 + 1e-12, lam / 8)
@@ -90,7 +90,7 @@ def debris_scene(array, *, c, depth=0.045, snr_db=30.0, backend="numba", seed=0,
     from scipy.spatial import cKDTree
 
     from ultrasound.imaging import tfm
-    from ultrasound.simulate import SurfaceScatterers, debris_slug, full_matrix, mesh_scatterers
+    from ultrasound.simulate import ReceiveWindow, SurfaceScatterers, debris_slug, full_matrix, mesh_scatterers
 
     from ..debris.simulate import crop_faces
 
@@ -112,7 +112,7 @@ def debris_scene(array, *, c, depth=0.045, snr_db=30.0, backend="numba", seed=0,
                                 surface.reflection, surface.roughness, surface.diffuse)
     n_samples = int(np.ceil((2 * np.hypot(depth + 0.030, half_width) / c + 4e-6) * fs))
     t = time.perf_counter()
-    fmc = full_matrix(array, surface, c=c, fs=fs, n_samples=n_samples, snr_db=snr_db, rng=seed)
+    fmc = full_matrix(array, surface, window=ReceiveWindow(c, fs, n_samples), snr_db=snr_db, rng=seed)
     t_sim = time.perf_counter() - t
     lat = np.arange(-12e-3, 12e-3 + 1e-12, lam / 2)
     dep = np.arange(depth - 6e-3, depth + 14e-3 + 1e-12, lam / 4)

@@ -35,7 +35,8 @@ from acquisition.files import write_json
 from acquisition.progress import QUIET_HELP, Progress, as_progress
 from ultrasound import ParameterError
 from ultrasound.array import LinearArray, load_probe
-from ultrasound.simulate import PoiseuillePipe, SolidBodyRotation, Uniform, WallSink, ensemble
+from ultrasound.simulate import (Firing, PoiseuillePipe, PulseTrain, ReceiveWindow, Seeding, SolidBodyRotation,
+                                 Uniform, WallSink, ensemble)
 from ultrasound.uvp import MeasurementLine, UVPSettings, flow_map, nyquist_velocity
 
 from ..products.uvp import quiver_png, write_hdf5
@@ -102,8 +103,9 @@ def run_simulation(name: str, *, snr_db: float = 20.0, seed: int = 0, n_pulses: 
     prog = as_progress(progress)
     rfs = []
     for i, line in prog.iter(list(enumerate(sc["lines"])), f"simulate {name}", unit="line"):
-        ens = ensemble(sc["array"], sc["field"], n_pulses=sc["n_pulses"], prf=sc["prf"], c=C, fs=FS,
-                       n_samples=sc["n_samples"], region=sc["region"], density=sc["density"], theta=line.theta,
+        ens = ensemble(sc["array"], sc["field"], window=ReceiveWindow(C, FS, sc["n_samples"]),
+                       pulses=PulseTrain(sc["n_pulses"], prf=sc["prf"]),
+                       seeding=Seeding(sc["region"], density=sc["density"]), firing=Firing(theta=line.theta),
                        snr_db=snr_db, rng=seed + i, receivers=sc.get("receivers"))
         rfs.append(ens.rf)
     prog.log(f"UVP flow map of {len(rfs)} lines")

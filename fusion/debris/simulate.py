@@ -43,7 +43,7 @@ def simulate_view(array, vertices, faces, rotation, translation, *, c: float, la
     view : View
     """
     from ultrasound.imaging import tfm
-    from ultrasound.simulate import SurfaceScatterers, full_matrix, mesh_scatterers
+    from ultrasound.simulate import ReceiveWindow, SurfaceScatterers, full_matrix, mesh_scatterers
 
     R = finite_array("rotation", rotation, dtype=np.float64)
     t = finite_array("translation", translation, dtype=np.float64).reshape(-1)
@@ -82,11 +82,11 @@ def simulate_view(array, vertices, faces, rotation, translation, *, c: float, la
                                             s.roughness, s.diffuse)
     if surface is None:
         # nothing in view: noise only (a far point of zero amplitude keeps the simulator's path)
-        fmc = full_matrix(array, (origin + 10.0 * normal)[None, :], [0.0], c=cc, fs=fs, n_samples=n_samples)
+        fmc = full_matrix(array, (origin + 10.0 * normal)[None, :], [0.0], window=ReceiveWindow(cc, fs, n_samples))
         if snr_db is not None:
             rng = np.random.default_rng(seed)
             fmc = fmc + rng.normal(0.0, 1e-6, fmc.shape).astype(fmc.dtype)
     else:
-        fmc = full_matrix(array, surface, c=cc, fs=fs, n_samples=n_samples, snr_db=snr_db, rng=seed)
+        fmc = full_matrix(array, surface, window=ReceiveWindow(cc, fs, n_samples), snr_db=snr_db, rng=seed)
     env = tfm(fmc, array, grid, c=cc, fs=fs, envelope=True, backend=backend, coherence=bool(coherence))
     return np.asarray(env, dtype=np.float64), pixels, view

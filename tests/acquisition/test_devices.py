@@ -113,7 +113,7 @@ def simulated_un0rick():
 
 def test_un0rick_returns_the_simulated_ascan_bit_exactly(simulated_un0rick):
     from ultrasound.array import LinearArray
-    from ultrasound.simulate import transmit
+    from ultrasound.simulate import ReceiveWindow, transmit
 
     emu, drv = simulated_un0rick
     gains = np.linspace(100, 900, 32).astype(int)
@@ -122,8 +122,8 @@ def test_un0rick_returns_the_simulated_ascan_bit_exactly(simulated_un0rick):
     lines = drv.acquire(2)
     # independent truth: the simulator's A-scan, the TGC and the 10-bit offset-binary ADC
     probe = LinearArray(1, 6e-3, 3.5e6, element_width=6e-3)
-    rf = transmit(probe, np.zeros(1), [[0.05, 0, 0], [0.10, 0, 0]], [1.0, 0.5], c=1480.0, fs=64e6,
-                  n_samples=16384)[0].astype(np.float64)
+    rf = transmit(probe, np.zeros(1), [[0.05, 0, 0], [0.10, 0, 0]], [1.0, 0.5],
+                  window=ReceiveWindow(1480.0, 64e6, 16384))[0].astype(np.float64)
     t = np.arange(16384) / 64e6
     g_db = -4.5 + 48.0 * gains[np.minimum((t / 8e-6).astype(int), 31)] / 1023.0
     vpu = 0.05 / np.max(np.abs(rf))

@@ -89,7 +89,7 @@ def test_missing_scene():
 
 def test_sim_device_rf_is_the_simulator_truth(small_scene):
     from ultrasound.array import load_probe
-    from ultrasound.simulate import transmit
+    from ultrasound.simulate import ReceiveWindow, transmit
 
     scene = load_scene(small_scene)
     scene.particles = None
@@ -103,8 +103,8 @@ def test_sim_device_rf_is_the_simulator_truth(small_scene):
     probe = load_probe("rhinous-dual-4mhz")
     c = scene.c
     apod = np.r_[np.ones(7), np.zeros(7)]
-    rf = transmit(probe, np.zeros(14), scene.points, scene.amplitudes, c=c, fs=40e6, n_samples=600,
-                  t0=50e-6, apodization=apod)
+    rf = transmit(probe, np.zeros(14), scene.points, scene.amplitudes, window=ReceiveWindow(c, 40e6, 600, 50e-6),
+                  apodization=apod)
     np.testing.assert_array_equal(r0.payload, np.clip(np.rint(rf * 32767 / 2000.0), -32768, 32767))
     # the upper point's echo on upper channel 3 (centre element, under the point) at 2 r / c
     env = np.abs(r0.payload[3].astype(float))
@@ -134,7 +134,7 @@ def _region():
 def test_fire_ensemble_is_the_simulator_truth_quantised():
     """fire_ensemble of a wall sink = ultrasound.simulate.ensemble with the same seed, at the
     device's gain and full scale, on the device clock (offset, drift) and the host stamps."""
-    from ultrasound.simulate import WallSink, ensemble
+    from ultrasound.simulate import Firing, PulseTrain, ReceiveWindow, Seeding, WallSink, ensemble
     from ultrasound.steering import delay_law
 
     field = WallSink(2e-4, outlet=(0.06, 0.0, 0.0085), wall_normal=(-1.0, 0.0, 0.0), background=(0.0, 0.001, 0.0))
@@ -148,8 +148,9 @@ def test_fire_ensemble_is_the_simulator_truth_quantised():
     apod = np.hanning(9)[1:-1]
     recs = dev.fire_ensemble(field, n_pulses=10, region=_region(), n_particles=300, theta=0.1, focus_range=0.04,
                              apodization=apod, metadata={"acq": 4})
-    ens = ensemble(dev.probe.upper, field, n_pulses=10, prf=2000.0, c=dev.c, fs=20e6, n_samples=1400,
-                   region=_region(), n_particles=300, theta=0.1, focus_range=0.04, apodization=apod, snr_db=30.0,
+    ens = ensemble(dev.probe.upper, field, window=ReceiveWindow(dev.c, 20e6, 1400), pulses=PulseTrain(10, prf=2000.0),
+                   seeding=Seeding(_region(), n_particles=300),
+                   firing=Firing(theta=0.1, focus_range=0.04, apodization=apod), snr_db=30.0,
                    rng=np.random.default_rng(11))
     scale = 40.0 / 10 ** (6.0 / 20) / 32767
     assert dev.scale == pytest.approx(scale)
@@ -189,13 +190,13 @@ def test_fire_ensemble_refuses_bad_input():
 
 
 def test_capture_fmc_is_the_simulator_truth_quantised():
-    from ultrasound.simulate import full_matrix, mesh_scatterers, plane_mesh
+    from ultrasound.simulate import ReceiveWindow, full_matrix, mesh_scatterers, plane_mesh
 
     dev = SimulatedArrayDevice(None, fs=20e6, n_samples=900, t0=20e-6, snr_db=120.0, gain_db=0.0, full_scale=2000.0)
     dev.arm()
     pts = np.array([[0.035, 0.002, -0.0085], [0.040, -0.004, -0.0085]])
     r = dev.capture_fmc(pts, [1.0, 0.7], subarray="lower", metadata={"acq": 2})
-    ref = full_matrix(dev.probe.lower, pts, [1.0, 0.7], c=dev.c, fs=20e6, n_samples=900, t0=20e-6)
+    ref = full_matrix(dev.probe.lower, pts, [1.0, 0.7], window=ReceiveWindow(dev.c, 20e6, 900, 20e-6))
     np.testing.assert_array_equal(r.payload, np.clip(np.rint(ref.astype(np.float64) * 32767 / 2000), -32768, 32767))
     assert r.payload.shape == (7, 7, 900) and r.stream == "fmc" and r.seq == 0
     assert r.metadata["subarray"] == "lower" and r.metadata["acq"] == 2 and r.metadata["echo"]
@@ -210,7 +211,7 @@ def test_capture_fmc_is_the_simulator_truth_quantised():
     v, f = plane_mesh((0.03, 0.0, 0.0085), (-1.0, 0.0, 0.0), (0.01, 0.004))
     surf = mesh_scatterers(v, f, spacing=2e-4)
     rs = dev.capture_fmc(surf)
-    ref_s = full_matrix(dev.probe.upper, surf, c=dev.c, fs=20e6, n_samples=900, t0=20e-6)
+    ref_s = full_matrix(dev.probe.upper, surf, window=ReceiveWindow(dev.c, 20e6, 900, 20e-6))
     fs_units = 2000 / 10 ** 1.5
     assert rs.metadata["scale"] == pytest.approx(fs_units / 32767) and rs.metadata["clipped"] == 0
     np.testing.assert_array_equal(rs.payload, np.clip(np.rint(ref_s.astype(np.float64) / (fs_units / 32767)),

@@ -216,13 +216,13 @@ def test_first_echo_points_picks_the_first_echo_peak():
 
 def test_grating_ghost_mask_removes_the_predicted_ghost():
     from ultrasound.imaging import tfm
-    from ultrasound.simulate import full_matrix
+    from ultrasound.simulate import ReceiveWindow, full_matrix
 
     a = load_probe("rhinous-dual-4mhz").upper
     lam, fs = a.wavelength(C), 40e6
     centre = a.positions.mean(axis=0)
     src = centre + 0.040 * np.asarray(a.normal)
-    fmc = full_matrix(a, src[None], c=C, fs=fs, n_samples=int((2 * 0.05 / C + 4e-6) * fs), snr_db=40, rng=0)
+    fmc = full_matrix(a, src[None], window=ReceiveWindow(C, fs, int((2 * 0.05 / C + 4e-6) * fs)), snr_db=40, rng=0)
     grid = a.plane_grid(np.arange(-0.015, 0.015, lam / 2), np.arange(0.030, 0.050, lam / 4))
     env = tfm(fmc, a, grid, c=C, fs=fs, envelope=True)
     db = 20 * np.log10(env / env.max())

@@ -325,7 +325,7 @@ def _aim(t, target):
 def uvp_survey():
     """WallSink (14 L/min, outlet on the floor) ensembles through process_line from four poses."""
     from ultrasound.array import LinearArray
-    from ultrasound.simulate import WallSink, ensemble
+    from ultrasound.simulate import PulseTrain, ReceiveWindow, Seeding, WallSink, ensemble
     from ultrasound.uvp import MeasurementLine, UVPSettings, process_line
 
     c, fs, prf = 1480.0, 16e6, 1e3
@@ -341,8 +341,8 @@ def uvp_survey():
         line = MeasurementLine(probe, first_gate=0.04, gate_spacing=5e-3, gate_length=1.5e-3,
                                n_gates=int((dist - 0.05) / 5e-3))
         n_samples = int(2 * (line.ranges[-1] + 0.01) / c * fs) + 200
-        ens = ensemble(probe, sink, n_pulses=256, prf=prf, c=c, fs=fs, n_samples=n_samples,
-                       region=([0.02, -0.025, -0.001], [dist + 0.01, 0.025, 0.001]), density=5e8,
+        ens = ensemble(probe, sink, window=ReceiveWindow(c, fs, n_samples), pulses=PulseTrain(256, prf=prf),
+                       seeding=Seeding(([0.02, -0.025, -0.001], [dist + 0.01, 0.025, 0.001]), density=5e8),
                        rng=10 + i, snr_db=20)
         res = process_line(ens.rf, line, UVPSettings(prf=prf, c=c, fs=fs, cutoff=1.8))
         results.append((res, R, t))

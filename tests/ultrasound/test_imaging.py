@@ -15,7 +15,7 @@ from ultrasound.array import LinearArray, load_probe
 from ultrasound.errors import (DataError, GeometryError, GratingLobeError, ParameterError,
                                RhinousError, ShapeError)
 from ultrasound.imaging import coherence_factor, saft, sector_scan, tfm, to_db
-from ultrasound.simulate import debris_slug, full_matrix, mesh_scatterers
+from ultrasound.simulate import ReceiveWindow, debris_slug, full_matrix, mesh_scatterers
 
 C = 1480.0
 FS = 40e6
@@ -30,7 +30,7 @@ def warm_numba():
     for grid in (a.plane_grid([0.0], [2e-3]), big):
         tfm(d, a, grid, c=C, fs=FS)
         tfm(d, a, grid, c=C, fs=FS, envelope=True, coherence=True)
-    full_matrix(a, [[2e-3, 0.0, 0.0]], c=C, fs=FS, n_samples=200)
+    full_matrix(a, [[2e-3, 0.0, 0.0]], window=ReceiveWindow(C, FS, 200))
 
 
 def _probe(name):
@@ -77,8 +77,7 @@ def test_point_scatterer_peak_and_width(probe, depth, lateral, directivity):
     arr = _probe(probe)
     lam = C / arr.f0
     truth = _point(arr, depth, lateral)
-    data = full_matrix(arr, truth[None], c=C, fs=FS, n_samples=_n_samples(arr, truth),
-                       directivity=directivity)
+    data = full_matrix(arr, truth[None], window=ReceiveWindow(C, FS, _n_samples(arr, truth)), directivity=directivity)
     est = lam * depth / arr.aperture  # diffraction estimate of the -6 dB width
     step = lam / 20
     # grid offset from the truth by a third of a step; +-2 mm laterally, so that the
@@ -101,7 +100,7 @@ def test_two_scatterers_twice_the_width_apart_are_resolved(probe, depth, directi
     est = lam * depth / arr.aperture
     sep = 2 * est
     pts = np.stack([_point(arr, depth, -sep / 2), _point(arr, depth, sep / 2)])
-    data = full_matrix(arr, pts, c=C, fs=FS, n_samples=_n_samples(arr, pts), directivity=directivity)
+    data = full_matrix(arr, pts, window=ReceiveWindow(C, FS, _n_samples(arr, pts)), directivity=directivity)
     step = lam / 20
     lat = np.arange(-int(2 * sep / step), int(2 * sep / step) + 1) * step + step / 3
     dep = depth + np.arange(-10, 11) * step
@@ -121,7 +120,7 @@ def test_sector_scan_finds_a_steered_point():
     lam = C / arr.f0
     theta, r = np.radians(20.0), 12e-3
     truth = np.asarray(arr.origin) + r * np.array([np.cos(theta), np.sin(theta), 0.0])
-    data = full_matrix(arr, truth[None], c=C, fs=FS, n_samples=_n_samples(arr, truth))
+    data = full_matrix(arr, truth[None], window=ReceiveWindow(C, FS, _n_samples(arr, truth)))
     angles = np.radians(np.arange(0.0, 40.01, 0.25))
     ranges = r + np.arange(-40, 41) * lam / 20
     for focus in (None, r):
@@ -135,7 +134,7 @@ def test_sector_scan_finds_a_steered_point():
 def test_coherence_factor_is_one_at_a_focus_and_one_over_n_for_noise():
     arr = LinearArray(16, 0.3e-3, 5e6)
     truth = _point(arr, 10e-3, 0.5e-3)
-    data = full_matrix(arr, truth[None], c=C, fs=FS, n_samples=_n_samples(arr, truth))
+    data = full_matrix(arr, truth[None], window=ReceiveWindow(C, FS, _n_samples(arr, truth)))
     from ultrasound.signal import analytic
     z = analytic(data)
     cf = coherence_factor(z, arr, truth[None], c=C, fs=FS)
@@ -172,7 +171,7 @@ def test_f_number_aperture_counts_the_elements_in_the_cone():
 def test_envelope_is_the_magnitude_of_the_analytic_image():
     arr = LinearArray(8, 0.3e-3, 5e6)
     truth = _point(arr, 8e-3, 0.0)
-    data = full_matrix(arr, truth[None], c=C, fs=FS, n_samples=_n_samples(arr, truth))
+    data = full_matrix(arr, truth[None], window=ReceiveWindow(C, FS, _n_samples(arr, truth)))
     grid = arr.plane_grid(np.linspace(-2e-3, 2e-3, 30), np.linspace(6e-3, 10e-3, 30))
     from ultrasound.signal import analytic
     env = tfm(data, arr, grid, c=C, fs=FS, envelope=True)
@@ -190,7 +189,7 @@ def test_dual_plane_sensor_images_a_3d_point_set():
     lam = C / sensor.upper.f0
     truth = np.array([25e-3, 1.0e-3, 2.0e-3])
     from ultrasound.simulate import full_matrix as fm
-    data = fm(sensor, truth[None], c=C, fs=FS, n_samples=2400, directivity=False)
+    data = fm(sensor, truth[None], window=ReceiveWindow(C, FS, 2400), directivity=False)
     step = lam / 8
     ax = np.arange(-12, 13) * step
     grid = truth + np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), axis=-1)
@@ -234,7 +233,7 @@ def test_saft_recovers_a_flat_reflectors_line(tilt_deg):
     t = np.radians(tilt_deg)
     x0 = 20e-3
     v, f = _plate(np.asarray(arr.origin) + [x0, 0, 0], [-np.cos(t), np.sin(t), 0.0], 26e-3, 1.5e-3, 1.5e-3)
-    data = full_matrix(arr, mesh_scatterers(v, f, spacing=lam / 2), c=C, fs=FS, n_samples=1800)
+    data = full_matrix(arr, mesh_scatterers(v, f, spacing=lam / 2), window=ReceiveWindow(C, FS, 1800))
     lat = np.arange(-arr.aperture / 2, arr.aperture / 2, 0.2e-3)
     dep = np.arange(14e-3, 26e-3, lam / 8)
     img = saft(data, arr, arr.plane_grid(lat, dep), c=C, fs=FS, envelope=True)
@@ -265,7 +264,7 @@ def test_debris_surface_is_imaged_where_the_mesh_is():
     cen = v[f].mean(axis=1)
     front = f[(np.abs(cen[:, 2] - o[2]) < 0.6e-3) & (cen[:, 0] < o[0] + 0.033)]
     data = full_matrix(arr, mesh_scatterers(v, front, spacing=lam / 2, visible_from=arr.positions),
-                       c=C, fs=FS, n_samples=2200)
+                       window=ReceiveWindow(C, FS, 2200))
     truth = mesh_scatterers(v, front, spacing=lam / 8).positions
     tree = cKDTree(truth[np.abs(truth[:, 2] - o[2]) <= lam / 4])
     grid = arr.plane_grid(np.arange(-12e-3, 12e-3, 0.1e-3), np.arange(12e-3, 30e-3, lam / 8))

@@ -108,20 +108,21 @@ import sys
 import numpy as np
 from ultrasound.array import load_probe
 from ultrasound.imaging import tfm
-from ultrasound.simulate import Uniform, ensemble, full_matrix
+from ultrasound.simulate import PulseTrain, ReceiveWindow, Seeding, Uniform, ensemble, full_matrix
 from ultrasound.uvp import LineProcessor, MeasurementLine, UVPSettings, effective_rows
 C, FS = 1480.0, 16e6
 upper = load_probe("rhinous-dual-4mhz").upper
 z = upper.origin[2]
 line = MeasurementLine(upper, first_gate=0.035, gate_spacing=2e-3, gate_length=1.5e-3, n_gates=16)
-ens = ensemble(upper, Uniform((0.05, 0.02, 0.0)), n_pulses=32, prf=2e3, c=C, fs=FS, n_samples=1600,
-               region=([0.015, -0.045, z - 0.0015], [0.085, 0.045, z + 0.0015]), density=1e8, rng=10, snr_db=20)
+ens = ensemble(upper, Uniform((0.05, 0.02, 0.0)), window=ReceiveWindow(C, FS, 1600), pulses=PulseTrain(32, prf=2e3),
+               seeding=Seeding(([0.015, -0.045, z - 0.0015], [0.085, 0.045, z + 0.0015]), density=1e8), rng=10,
+               snr_db=20)
 rf16 = np.round(ens.rf * (8000.0 / np.abs(ens.rf).max())).astype(np.int16)
 proc = LineProcessor(line, UVPSettings(prf=2e3, c=C, fs=FS), n_samples=1600, n_pulses=32,
                      rows=effective_rows(line, C, return_centroids=True))
 res = proc(rf16)
 array = load_probe("linear-64-5mhz")
-fmc = full_matrix(array, [[0.020, 0.0, 0.0]], c=1480.0, fs=40e6, n_samples=1400)
+fmc = full_matrix(array, [[0.020, 0.0, 0.0]], window=ReceiveWindow(1480.0, 40e6, 1400))
 grid = array.plane_grid(np.linspace(-3e-3, 3e-3, 61), np.linspace(17e-3, 23e-3, 61))
 img = tfm(fmc, array, grid, c=1480.0, fs=40e6)
 np.savez(sys.argv[1], velocity=res.velocity, covariance=res.covariance, f_doppler=res.f_doppler,

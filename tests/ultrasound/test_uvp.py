@@ -13,7 +13,8 @@ import pytest
 
 from ultrasound import ConfigError, DataError, ParameterError, ShapeError
 from ultrasound.array import LinearArray, load_probe
-from ultrasound.simulate import PoiseuillePipe, SolidBodyRotation, Uniform, WallSink, ensemble
+from ultrasound.simulate import (Firing, PoiseuillePipe, PulseTrain, ReceiveWindow, Seeding, SolidBodyRotation, Uniform,
+                                 WallSink, ensemble)
 from ultrasound.uvp import (LineProcessor, MeasurementLine, UVPSettings, check_configuration, depth_velocity_product,
                             effective_rows, flow_map, gate_iq, max_depth, nyquist_velocity, process_line,
                             pulse_length)
@@ -90,8 +91,8 @@ def test_uniform_flow_along_beam_error_at_20db(warm):
     vny = nyquist_velocity(prf, UPPER.f0, C)
     v = 0.6 * vny * np.array([math.cos(0.5), math.sin(0.5), 0.0])
     line = upper_line()
-    ens = ensemble(UPPER, Uniform(v), n_pulses=64, prf=prf, c=C, fs=FS, n_samples=1600, region=BOX,
-                   density=2e8, rng=1, snr_db=20)
+    ens = ensemble(UPPER, Uniform(v), window=ReceiveWindow(C, FS, 1600), pulses=PulseTrain(64, prf=prf),
+                   seeding=Seeding(BOX, density=2e8), rng=1, snr_db=20)
     res = process_line(ens.rf, line, UVPSettings(prf=prf, c=C, fs=FS))
     assert res.valid.all()
     truth = v @ line.direction
@@ -106,8 +107,8 @@ def test_rotation_along_beam_error_at_20db(warm):
     y0 = 0.03
     field = SolidBodyRotation(0.5 * vny / y0, center=(0.05, y0, ZU))
     line = upper_line(gate_spacing=3e-3, gate_length=3e-3, n_gates=11)
-    ens = ensemble(UPPER, field, n_pulses=128, prf=prf, c=C, fs=FS, n_samples=1600, region=BOX, density=2e8,
-                   rng=2, snr_db=20)
+    ens = ensemble(UPPER, field, window=ReceiveWindow(C, FS, 1600), pulses=PulseTrain(128, prf=prf),
+                   seeding=Seeding(BOX, density=2e8), rng=2, snr_db=20)
     res = process_line(ens.rf, line, UVPSettings(prf=prf, c=C, fs=FS))
     truth = field(res.positions) @ line.direction           # = omega * y0 all along the line
     assert np.allclose(truth, 0.5 * vny)
@@ -121,8 +122,8 @@ def test_staggered_prt_dealiasing_to_1p8_nyquist(warm):
     v = np.array([1.8 * vny, 0.0, 0.0])
     t1, t2 = 1 / prf, 4 / (3 * prf)
     line = upper_line(gate_length=3e-3, gate_spacing=3e-3, n_gates=11)
-    ens = ensemble(UPPER, Uniform(v), n_pulses=64, stagger=(t1, t2), c=C, fs=FS, n_samples=1600, region=BOX,
-                   density=2e8, rng=3, snr_db=20)
+    ens = ensemble(UPPER, Uniform(v), window=ReceiveWindow(C, FS, 1600), pulses=PulseTrain(64, stagger=(t1, t2)),
+                   seeding=Seeding(BOX, density=2e8), rng=3, snr_db=20)
     res = process_line(ens.rf, line, UVPSettings(dealias="staggered", c=C, fs=FS), pulse_times=ens.pulse_times)
     assert res.valid.all()
     assert rms_rel(res.axial, v[0]) <= 0.02
@@ -135,8 +136,8 @@ def test_extended_autocorrelation_dealiasing_to_1p6_nyquist(warm):
     vny = nyquist_velocity(prf, UPPER.f0, C)
     v = np.array([1.6 * vny, 0.0, 0.0])
     line = upper_line(gate_length=3e-3, gate_spacing=3e-3, n_gates=11)
-    ens = ensemble(UPPER, Uniform(v), n_pulses=64, prf=prf, c=C, fs=FS, n_samples=1600, region=BOX,
-                   density=2e8, rng=4, snr_db=20)
+    ens = ensemble(UPPER, Uniform(v), window=ReceiveWindow(C, FS, 1600), pulses=PulseTrain(64, prf=prf),
+                   seeding=Seeding(BOX, density=2e8), rng=4, snr_db=20)
     plain = process_line(ens.rf, line, UVPSettings(prf=prf, c=C, fs=FS))
     assert np.all(np.abs(plain.axial - v[0]) > vny)           # aliased without dealiasing
     res = process_line(ens.rf, line, UVPSettings(prf=prf, c=C, fs=FS, dealias="eam", estimator="kasai"))
@@ -151,8 +152,9 @@ def test_poiseuille_pipe_profile(warm):
     chord = r_pipe / math.sin(alpha)
     line = MeasurementLine(UVP1, first_gate=0.06 - chord, gate_spacing=0.75e-3, gate_length=1e-3,
                            n_gates=int(2 * chord / 0.75e-3) + 1)
-    ens = ensemble(UVP1, pipe, n_pulses=512, prf=prf, c=C, fs=FS, n_samples=1700,
-                   region=([0.035, -0.025, -0.00075], [0.085, 0.025, 0.00075]), density=2e9, rng=5, snr_db=20)
+    ens = ensemble(UVP1, pipe, window=ReceiveWindow(C, FS, 1700), pulses=PulseTrain(512, prf=prf),
+                   seeding=Seeding(([0.035, -0.025, -0.00075], [0.085, 0.025, 0.00075]), density=2e9), rng=5,
+                   snr_db=20)
     res = process_line(ens.rf, line, UVPSettings(prf=prf, c=C, fs=FS))
     rho = np.abs(line.ranges - 0.06) * math.sin(alpha)
     central = rho < 0.8 * r_pipe
@@ -167,8 +169,8 @@ def test_wall_sink_14_l_per_min(warm):
     assert q == pytest.approx(2.33e-4, rel=2e-3)
     sink = WallSink(q, outlet=(0.2, 0.0, 0.0), wall_normal=(-1.0, 0.0, 0.0))
     line = MeasurementLine(UVP1, first_gate=0.05, gate_spacing=5e-3, gate_length=1.5e-3, n_gates=21)
-    ens = ensemble(UVP1, sink, n_pulses=512, prf=prf, c=C, fs=FS, n_samples=3400,
-                   region=([0.02, -0.025, -0.001], [0.2, 0.025, 0.001]), density=5e8, rng=6, snr_db=20)
+    ens = ensemble(UVP1, sink, window=ReceiveWindow(C, FS, 3400), pulses=PulseTrain(512, prf=prf),
+                   seeding=Seeding(([0.02, -0.025, -0.001], [0.2, 0.025, 0.001]), density=5e8), rng=6, snr_db=20)
     res = process_line(ens.rf, line, UVPSettings(prf=prf, c=C, fs=FS, cutoff=1.0))
     dist = 0.2 - line.ranges                                   # 50 .. 150 mm from the outlet
     truth = WallSink.speed(q, dist)                            # toward the outlet = away from the probe
@@ -180,8 +182,8 @@ def test_wall_sink_14_l_per_min(warm):
 def test_zero_flow_stays_in_the_noise_floor_and_noise_is_invalid(warm):
     prf = 2e3
     line = upper_line()
-    ens = ensemble(UPPER, Uniform((0.0, 0.0, 0.0)), n_pulses=64, prf=prf, c=C, fs=FS, n_samples=1600,
-                   region=BOX, density=2e8, rng=7, snr_db=20)
+    ens = ensemble(UPPER, Uniform((0.0, 0.0, 0.0)), window=ReceiveWindow(C, FS, 1600), pulses=PulseTrain(64, prf=prf),
+                   seeding=Seeding(BOX, density=2e8), rng=7, snr_db=20)
     res = process_line(ens.rf, line, UVPSettings(prf=prf, c=C, fs=FS, clutter="none"))
     assert res.valid.all()
     assert np.all(np.abs(res.axial) <= 4 * res.axial_std)      # the stated noise floor, 4 sigma
@@ -189,8 +191,8 @@ def test_zero_flow_stays_in_the_noise_floor_and_noise_is_invalid(warm):
     # with the wall filter on, stationary echoes are clutter: nothing is reported as flow
     filt = process_line(ens.rf, line, UVPSettings(prf=prf, c=C, fs=FS, clutter="regression", clutter_order=1))
     assert not filt.valid.any()
-    noise = ensemble(UPPER, Uniform((0.1, 0.0, 0.0)), n_pulses=64, prf=prf, c=C, fs=FS, n_samples=1600,
-                     region=BOX, density=2e8, rng=8, noise_only=True)
+    noise = ensemble(UPPER, Uniform((0.1, 0.0, 0.0)), window=ReceiveWindow(C, FS, 1600),
+                     pulses=PulseTrain(64, prf=prf), seeding=Seeding(BOX, density=2e8), rng=8, noise_only=True)
     for clutter in ("none", "regression"):
         nres = process_line(noise.rf, line, UVPSettings(prf=prf, c=C, fs=FS, clutter=clutter))
         assert not nres.valid.any()
@@ -205,8 +207,8 @@ def test_numba_and_numpy_agree(warm):
     a, _ = gate_iq(rf, line, UVPSettings(prf=prf, c=C, fs=FS, backend="numba"))
     b, _ = gate_iq(rf, line, UVPSettings(prf=prf, c=C, fs=FS, backend="numpy"))
     assert np.allclose(a, b, rtol=1e-4, atol=1e-4 * np.abs(b).max())
-    ens = ensemble(UPPER, Uniform((0.05, 0.02, 0.0)), n_pulses=32, prf=prf, c=C, fs=FS, n_samples=1600,
-                   region=BOX, density=1e8, rng=10, snr_db=20)
+    ens = ensemble(UPPER, Uniform((0.05, 0.02, 0.0)), window=ReceiveWindow(C, FS, 1600),
+                   pulses=PulseTrain(32, prf=prf), seeding=Seeding(BOX, density=1e8), rng=10, snr_db=20)
     for est in ("kasai", "loupas"):
         ra = process_line(ens.rf, line,
                           UVPSettings(prf=prf, c=C, fs=FS, backend="numba", estimator=est, clutter_order=2))
@@ -221,8 +223,8 @@ def test_fused_line_processor_equals_the_numpy_chain(warm):
     """LineProcessor (fused numba kernels, int16 or float32 RF) = process_line(backend="numpy")."""
     prf = 2e3
     line = upper_line(n_gates=16)
-    ens = ensemble(UPPER, Uniform((0.05, 0.02, 0.0)), n_pulses=32, prf=prf, c=C, fs=FS, n_samples=1600,
-                   region=BOX, density=1e8, rng=10, snr_db=20)
+    ens = ensemble(UPPER, Uniform((0.05, 0.02, 0.0)), window=ReceiveWindow(C, FS, 1600),
+                   pulses=PulseTrain(32, prf=prf), seeding=Seeding(BOX, density=1e8), rng=10, snr_db=20)
     rf16 = np.round(ens.rf * (8000.0 / np.abs(ens.rf).max())).astype(np.int16)   # as the ADC delivers it
     rows = effective_rows(line, C, return_centroids=True)
     for est, order in (("loupas", 2), ("kasai", 0)):
@@ -278,8 +280,8 @@ def test_fused_line_processor_other_sampling_lag_and_filter_order(warm):
     lag 2, an odd ensemble, a 2-vector wall filter, and a line of 70 gates (two blocks, the last one short)."""
     prf, fs = 2e3, 18e6
     line = upper_line(n_gates=70, gate_spacing=0.6e-3)
-    ens = ensemble(UPPER, Uniform((0.05, 0.02, 0.0)), n_pulses=33, prf=prf, c=C, fs=fs, n_samples=1900,
-                   region=BOX, density=1e8, rng=12, snr_db=20)
+    ens = ensemble(UPPER, Uniform((0.05, 0.02, 0.0)), window=ReceiveWindow(C, fs, 1900),
+                   pulses=PulseTrain(33, prf=prf), seeding=Seeding(BOX, density=1e8), rng=12, snr_db=20)
     proc = LineProcessor(line, UVPSettings(prf=prf, c=C, fs=fs, clutter_order=1, lag=2, geometry="point"),
                          n_samples=1900, n_pulses=33)
     plan = proc._plan
@@ -320,8 +322,8 @@ def test_measurement_volume_model_matches_the_simulator(warm):
     point = design_matrix(line.e_tx(), line.e_rx(), f0=UPPER.f0, c=C)
     meas = []
     for seed in (11, 12):
-        ens = ensemble(UPPER, Uniform(v), n_pulses=64, prf=prf, c=C, fs=FS, n_samples=1600, region=BOX,
-                       density=2e8, rng=seed)
+        ens = ensemble(UPPER, Uniform(v), window=ReceiveWindow(C, FS, 1600), pulses=PulseTrain(64, prf=prf),
+                       seeding=Seeding(BOX, density=2e8), rng=seed)
         meas.append(process_line(ens.rf, line, UVPSettings(prf=prf, c=C, fs=FS, clutter="none"), rows=rows).f_doppler)
     fd = np.mean(meas, axis=(0, 1))                           # per-channel mean over gates and seeds
     err_volume = np.abs(fd - (rows @ v).mean(0))
@@ -336,8 +338,9 @@ def test_flow_map_sweep(warm):
     prf = 2e3
     v = np.array([0.05, 0.0, 0.0])
     lines = [upper_line(theta=t, n_gates=6, gate_spacing=4e-3) for t in (-0.1, 0.0, 0.1)]
-    ens = [ensemble(UPPER, Uniform(v), n_pulses=32, prf=prf, c=C, fs=FS, n_samples=1600, region=BOX,
-                    density=1e8, rng=20 + i, theta=ln.theta, snr_db=20).rf for i, ln in enumerate(lines)]
+    ens = [ensemble(UPPER, Uniform(v), window=ReceiveWindow(C, FS, 1600), pulses=PulseTrain(32, prf=prf),
+                    seeding=Seeding(BOX, density=1e8), firing=Firing(theta=ln.theta), rng=20 + i, snr_db=20).rf
+           for i, ln in enumerate(lines)]
     fm = flow_map(ens, lines, UVPSettings(prf=prf, c=C, fs=FS))
     assert fm.positions.shape == (18, 3) and fm.covariance.shape == (18, 3, 3)
     assert np.array_equal(fm.line_index, np.repeat([0, 1, 2], 6))
@@ -353,8 +356,8 @@ def test_steered_sparse_line_measures_the_principal_component(warm):
     vny = nyquist_velocity(prf, UPPER.f0, C)
     v = 0.6 * vny * np.array([math.cos(0.5), math.sin(0.5), 0.0])
     line = upper_line(theta=0.25)
-    ens = ensemble(UPPER, Uniform(v), n_pulses=64, prf=prf, c=C, fs=FS, n_samples=1600, theta=0.25, region=BOX,
-                   density=2e8, rng=13, snr_db=20)
+    ens = ensemble(UPPER, Uniform(v), window=ReceiveWindow(C, FS, 1600), pulses=PulseTrain(64, prf=prf),
+                   seeding=Seeding(BOX, density=2e8), firing=Firing(theta=0.25), rng=13, snr_db=20)
     res = process_line(ens.rf, line, UVPSettings(prf=prf, c=C, fs=FS))
     truth = res.principal_direction @ v
     assert rms_rel(res.principal, truth) <= 0.02

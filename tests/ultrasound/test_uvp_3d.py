@@ -12,7 +12,7 @@ import pytest
 
 from ultrasound import ParameterError, ShapeError
 from ultrasound.array import DualPlaneArray, LinearArray, load_probe, receive_subarrays
-from ultrasound.simulate import Uniform, ensemble
+from ultrasound.simulate import Firing, PulseTrain, ReceiveWindow, Seeding, Uniform, ensemble
 from ultrasound.uvp import (LineProcessor, MeasurementLine, UVPSettings, effective_rows, gate_iq, nyquist_velocity,
                             process_line)
 from ultrasound.vector import angle_spread
@@ -63,14 +63,15 @@ def test_receivers_layout_and_default_is_the_transmitting_array():
     assert receive_subarrays(lo, SEED)[1] == 7
     # the simulator: noise-free, the dual-receive ensemble holds the single-array ensemble on its channels
     box = ([0.02, -0.02, ZU - 0.0015], [0.05, 0.02, ZU + 0.0015])
-    kw = dict(n_pulses=3, prf=PRF, c=C, fs=FS, n_samples=1100, region=box, density=3e7, rng=4)
+    kw = dict(window=ReceiveWindow(C, FS, 1100), pulses=PulseTrain(3, prf=PRF), seeding=Seeding(box, density=3e7),
+              rng=4)
     one = ensemble(up, Uniform(V3), **kw)
     dual = ensemble(up, Uniform(V3), receivers=SEED, **kw)
     assert dual.rf.shape == (3, 14, 1100) and np.array_equal(dual.rf[:, :7], one.rf)
     assert np.array_equal(dual.delays, one.delays) and np.array_equal(dual.apodization, one.apodization)
     assert np.abs(dual.rf[:, 7:]).max() > 0.05 * np.abs(one.rf).max()                 # the lower ones hear it
     lbox = ([0.02, -0.0015, -ZU - 0.02], [0.05, 0.0015, -ZU + 0.02])
-    kw["region"] = lbox
+    kw["seeding"] = Seeding(lbox, density=3e7)
     assert np.array_equal(ensemble(lo, Uniform(V3), receivers=SEED, **kw).rf[:, 7:], ensemble(lo, Uniform(V3), **kw).rf)
 
 
@@ -89,8 +90,8 @@ def test_bad_receivers_are_refused():
         seed_line(receivers=other_f0)
     box = ([0.02, -0.02, ZU - 0.0015], [0.05, 0.02, ZU + 0.0015])
     with pytest.raises(ParameterError, match="not a sub-array of receivers"):
-        ensemble(SEED.upper, Uniform(V3), n_pulses=3, prf=PRF, c=C, fs=FS, n_samples=1100, region=box,
-                 density=3e7, receivers=DENSE_DUAL)
+        ensemble(SEED.upper, Uniform(V3), window=ReceiveWindow(C, FS, 1100), pulses=PulseTrain(3, prf=PRF),
+                 seeding=Seeding(box, density=3e7), receivers=DENSE_DUAL)
     with pytest.raises(ShapeError, match="14"):               # a 14-channel line needs 14-channel RF
         process_line(np.zeros((8, 7, 1100)), seed_line(receivers=SEED), UVPSettings(prf=PRF, c=C, fs=FS))
 
@@ -104,8 +105,9 @@ def dense_3d():
     line3 = MeasurementLine(up, receivers=DENSE_DUAL, **kw)
     line2 = MeasurementLine(up, **kw)
     box = ([0.021, -0.008, ZU - 0.0015], [0.055, 0.008, ZU + 0.0015])
-    ens = ensemble(up, Uniform(V3), n_pulses=64, prf=PRF, c=C, fs=FS, n_samples=1250, region=box, density=2e8,
-                   rng=1, snr_db=20, focus_range=0.037, apodization=HANN32, receivers=DENSE_DUAL)
+    ens = ensemble(up, Uniform(V3), window=ReceiveWindow(C, FS, 1250), pulses=PulseTrain(64, prf=PRF),
+                   seeding=Seeding(box, density=2e8), firing=Firing(focus_range=0.037, apodization=HANN32), rng=1,
+                   snr_db=20, receivers=DENSE_DUAL)
     return line3, line2, ens
 
 
@@ -155,8 +157,9 @@ def test_seed_probe_with_both_subarrays_is_flagged_not_silently_wrong():
     for focus in (None, 0.037):
         line = seed_line(focus_range=focus, receivers=SEED)
         assert np.all(np.degrees(angle_spread(line.e_rx())) >= 10.0)
-        ens = ensemble(SEED.upper, Uniform(V3), n_pulses=64, prf=PRF, c=C, fs=FS, n_samples=1250, region=box,
-                       density=2e8, rng=1, snr_db=20, focus_range=focus, receivers=SEED)
+        ens = ensemble(SEED.upper, Uniform(V3), window=ReceiveWindow(C, FS, 1250), pulses=PulseTrain(64, prf=PRF),
+                       seeding=Seeding(box, density=2e8), firing=Firing(focus_range=focus), rng=1, snr_db=20,
+                       receivers=SEED)
         res = process_line(ens.rf, line, UVPSettings(prf=PRF, c=C, fs=FS))
         assert res.valid.all() and res.flagged.all() and np.all(res.condition >= 300)
         one = process_line(ens.rf[:, :7], seed_line(focus_range=focus), UVPSettings(prf=PRF, c=C, fs=FS))
@@ -183,8 +186,8 @@ def test_seed_probe_lower_transmit_upper_receivers_is_conditioned_but_loose():
     z = SEED.lower.origin[2]
     line = seed_line(tx=SEED.lower, first_gate=0.035, n_gates=11, receivers=SEED)
     box = ([0.025, -0.0015, z - 0.035], [0.065, 0.0015, z + 0.035])
-    ens = ensemble(SEED.lower, Uniform(v), n_pulses=64, prf=PRF, c=C, fs=FS, n_samples=1500, region=box,
-                   density=2e8, rng=10, snr_db=20, receivers=SEED)
+    ens = ensemble(SEED.lower, Uniform(v), window=ReceiveWindow(C, FS, 1500), pulses=PulseTrain(64, prf=PRF),
+                   seeding=Seeding(box, density=2e8), rng=10, snr_db=20, receivers=SEED)
     res = process_line(ens.rf, line, UVPSettings(prf=PRF, c=C, fs=FS))
     assert res.valid.all() and not res.flagged.any() and np.all((res.condition > 15) & (res.condition < 40))
     assert np.all(np.abs(res.velocity[:, 0] / v[0] - 1) <= 0.02)
@@ -202,8 +205,9 @@ def test_backends_agree_on_14_channels():
     """process_line numba = numpy and LineProcessor (int16 and float32) = numpy on a 14-channel line."""
     line = seed_line(first_gate=0.06, n_gates=16, receivers=SEED)
     box = ([0.05, -0.03, ZU - 0.0015], [0.1, 0.03, ZU + 0.0015])
-    ens = ensemble(SEED.upper, Uniform((0.05, 0.02, 0.03)), n_pulses=32, prf=PRF, c=C, fs=FS, n_samples=2100,
-                   region=box, density=1e8, rng=10, snr_db=20, receivers=SEED)
+    ens = ensemble(SEED.upper, Uniform((0.05, 0.02, 0.03)), window=ReceiveWindow(C, FS, 2100),
+                   pulses=PulseTrain(32, prf=PRF), seeding=Seeding(box, density=1e8), rng=10, snr_db=20,
+                   receivers=SEED)
     a, _ = gate_iq(ens.rf, line, UVPSettings(prf=PRF, c=C, fs=FS, backend="numba"))
     b, _ = gate_iq(ens.rf, line, UVPSettings(prf=PRF, c=C, fs=FS, backend="numpy"))
     assert a.shape[1] == 14 and np.allclose(a, b, rtol=1e-4, atol=1e-4 * np.abs(b).max())

@@ -18,7 +18,7 @@ import pytest
 from ultrasound import ParameterError
 from ultrasound.uvp import _covariance as cv
 from ultrasound.array import LinearArray, load_probe
-from ultrasound.simulate import Uniform, ensemble
+from ultrasound.simulate import Firing, PulseTrain, ReceiveWindow, Seeding, Uniform, ensemble
 from ultrasound.uvp import (MeasurementLine, UVPSettings, calibrated_covariance, effective_rows, nyquist_velocity,
                             process_line)
 
@@ -149,8 +149,9 @@ def test_consistent_errors_leave_the_model_covariance_unchanged():
 
 def test_model_option_and_velocities_unchanged():
     line = MeasurementLine(UPPER, first_gate=0.035, gate_spacing=2e-3, gate_length=1.5e-3, n_gates=8)
-    ens = ensemble(UPPER, Uniform(V), n_pulses=32, prf=PRF, c=C, fs=FS, n_samples=1300,
-                   region=([0.025, -0.03, ZU - 0.0015], [0.06, 0.03, ZU + 0.0015]), density=2e8, rng=5, snr_db=20)
+    ens = ensemble(UPPER, Uniform(V), window=ReceiveWindow(C, FS, 1300), pulses=PulseTrain(32, prf=PRF),
+                   seeding=Seeding(([0.025, -0.03, ZU - 0.0015], [0.06, 0.03, ZU + 0.0015]), density=2e8), rng=5,
+                   snr_db=20)
     rows = effective_rows(line, C, return_centroids=True)
     cal = process_line(ens.rf, line, UVPSettings(prf=PRF, c=C, fs=FS), rows=rows)
     mod = process_line(ens.rf, line, UVPSettings(prf=PRF, c=C, fs=FS, covariance="model"), rows=rows)
@@ -166,13 +167,13 @@ def test_model_option_and_velocities_unchanged():
 
 # -- Monte Carlo calibration against the simulator truth ---------------------------------------------------
 
-def _normalised_errors(line, array, seeds, region, rows, **sim):
+def _normalised_errors(line, array, seeds, region, rows, *, n_samples, firing=Firing()):
     """z = (estimate - truth) / reported std per (realization, gate) for the model and the calibrated covariance."""
     out = {"model": [], "calibrated": []}
     u = line.direction
     for seed in seeds:
-        ens = ensemble(array, Uniform(V), n_pulses=64, prf=PRF, c=C, fs=FS, region=region, density=2e8, rng=seed,
-                       snr_db=20, **sim)
+        ens = ensemble(array, Uniform(V), window=ReceiveWindow(C, FS, n_samples), pulses=PulseTrain(64, prf=PRF),
+                       seeding=Seeding(region, density=2e8), firing=firing, rng=seed, snr_db=20)
         for kind in out:
             res = process_line(ens.rf, line, UVPSettings(prf=PRF, c=C, fs=FS, covariance=kind), rows=rows)
             assert res.valid.all()
@@ -197,7 +198,8 @@ def test_dense_probe_uniform_flow_covariance_is_calibrated():
                            focus_range=0.037, apodization=HANN32)
     rows = effective_rows(line, C, return_centroids=True)
     z = _normalised_errors(line, DENSE_BURST, range(2000, 2008), ([0.021, -0.008, ZU - 0.0015],
-                           [0.055, 0.008, ZU + 0.0015]), rows, n_samples=1250, focus_range=0.037, apodization=HANN32)
+                           [0.055, 0.008, ZU + 0.0015]), rows, n_samples=1250,
+                           firing=Firing(focus_range=0.037, apodization=HANN32))
     model, cal = _rms(z["model"]), _rms(z["calibrated"])
     assert np.all(model[:2] > 2.0)                                   # the model covariance is 2-3.5 x optimistic
     assert np.all((cal[:2] >= 0.5) & (cal[:2] <= 1.4)), cal

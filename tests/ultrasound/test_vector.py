@@ -117,7 +117,8 @@ def test_angle_spread():
 import math  # noqa: E402
 
 from ultrasound.array import LinearArray  # noqa: E402
-from ultrasound.simulate import SolidBodyRotation, Uniform, ensemble  # noqa: E402
+from ultrasound.simulate import (Firing, PulseTrain, ReceiveWindow, Seeding, SolidBodyRotation, Uniform,  # noqa: E402
+                                 ensemble)
 from ultrasound.uvp import MeasurementLine, UVPSettings, effective_rows, nyquist_velocity, process_line  # noqa: E402
 
 FS, PRF = 16e6, 2e3
@@ -144,8 +145,9 @@ def dense_run(array, field, n_pulses, seed, apodization=None, model=False):
     line = MeasurementLine(array, first_gate=0.029, gate_spacing=3e-3, gate_length=3e-3, n_gates=6,
                            focus_range=0.037, apodization=apodization)
     box = ([0.021, -0.03, ZU - 0.0015], [0.055, 0.03, ZU + 0.0015])
-    ens = ensemble(array, field, n_pulses=n_pulses, prf=PRF, c=C, fs=FS, n_samples=1250, region=box, density=2e8,
-                   rng=seed, snr_db=20, focus_range=0.037, apodization=apodization)
+    ens = ensemble(array, field, window=ReceiveWindow(C, FS, 1250), pulses=PulseTrain(n_pulses, prf=PRF),
+                   seeding=Seeding(box, density=2e8), firing=Firing(focus_range=0.037, apodization=apodization),
+                   rng=seed, snr_db=20)
     rows = effective_rows(line, C, return_centroids=True)
     res = process_line(ens.rf, line, UVPSettings(prf=PRF, c=C, fs=FS), rows=rows)
     assert np.all(np.degrees(angle_spread(line.e_rx())) >= 10.0)   # where the bound applies
@@ -196,8 +198,8 @@ def test_vector_limit_of_the_seed_probe_is_pinned():
         line = MeasurementLine(SEED_UPPER, first_gate=0.03, gate_spacing=2e-3, gate_length=1.5e-3, n_gates=8,
                                focus_range=focus)
         assert np.all(np.degrees(angle_spread(line.e_rx())) >= 10.0)
-        ens = ensemble(SEED_UPPER, Uniform(v), n_pulses=64, prf=PRF, c=C, fs=FS, n_samples=1250, region=box,
-                       density=2e8, rng=1, snr_db=20, focus_range=focus)
+        ens = ensemble(SEED_UPPER, Uniform(v), window=ReceiveWindow(C, FS, 1250), pulses=PulseTrain(64, prf=PRF),
+                       seeding=Seeding(box, density=2e8), firing=Firing(focus_range=focus), rng=1, snr_db=20)
         vol = process_line(ens.rf, line, UVPSettings(prf=PRF, c=C, fs=FS))
         assert vol.valid.all() and vol.flagged.all() and np.all(vol.condition >= 300)
         pt = process_line(ens.rf, line, UVPSettings(prf=PRF, c=C, fs=FS, geometry="point"))

@@ -6,7 +6,11 @@ their position at that pulse's emission time (the echo travel time, < 1 ms, is f
 shorter than the time a particle needs to move a resolution cell, so positions are
 frozen during a shot).
 
-Particles are seeded uniformly at random in a box (``region``) at ``density`` per m**3
+The ensemble is described by small frozen, validated records: :class:`ReceiveWindow` (sound
+speed and sampling), :class:`PulseTrain` (pulse count and timing), :class:`Seeding` (the tracer
+cloud) and :class:`Firing` (the transmit law).
+
+Particles are seeded uniformly at random in a box (``Seeding.region``) at ``density`` per m**3
 and advected inside it. Leaving the box through a face brings a particle back through
 the opposite face (periodic box), so particles keep **entering and leaving the beam**
 at a steady rate; a particle swallowed by a sink (closer than ``r_min`` to the outlet)
@@ -29,11 +33,11 @@ Examples
 --------
 >>> import numpy as np
 >>> from ultrasound.array import load_probe
->>> from ultrasound.simulate import ensemble, Uniform
+>>> from ultrasound.simulate import PulseTrain, ReceiveWindow, Seeding, Uniform, ensemble
 >>> arr = load_probe("rhinous-dual-4mhz").upper
->>> ens = ensemble(arr, Uniform([0.05, 0.0, 0.0]), n_pulses=4, prf=2e3, c=1480.0, fs=16e6,
-...                n_samples=1200, region=([0.02, -0.01, 0.0075], [0.06, 0.01, 0.0095]),
-...                density=2e7, rng=1)
+>>> ens = ensemble(arr, Uniform([0.05, 0.0, 0.0]), window=ReceiveWindow(c=1480.0, fs=16e6, n_samples=1200),
+...                pulses=PulseTrain(4, prf=2e3),
+...                seeding=Seeding(([0.02, -0.01, 0.0075], [0.06, 0.01, 0.0095]), density=2e7), rng=1)
 >>> ens.rf.shape, ens.pulse_times.tolist()
 ((4, 7, 1200), [0.0, 0.0005, 0.001, 0.0015])
 """
@@ -51,10 +55,10 @@ import numpy as np
 from ..validate import finite_array, in_range, points, positive
 from ..array import LinearArray, receive_subarrays
 from ..errors import GeometryError, ParameterError, ShapeError
-from .forward import signal_level, transmit
+from .forward import ReceiveWindow, signal_level, transmit
 
 __all__ = ["FlowField", "Uniform", "SolidBodyRotation", "PoiseuillePipe", "WallSink", "RoundJet",
-           "Ensemble", "ensemble", "advect", "pulse_times"]
+           "PulseTrain", "Seeding", "Firing", "Ensemble", "ensemble", "advect", "pulse_times"]
 
 
 def _vec3(name, v) -> np.ndarray:
@@ -268,6 +272,231 @@ def pulse_times(n_pulses, *, prf=None, stagger=None) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(steps)])
 
 
+def _integer(name, value, lo, hi=None):
+    """``value`` as int, raising ParameterError unless an integer in [lo, hi]."""
+    ok = not isinstance(value, bool) and isinstance(value, (int, np.integer, float, np.floating)) \
+        and math.isfinite(value) and int(value) == value and int(value) >= lo and (hi is None or int(value) <= hi)
+    if not ok:
+        allowed = f"an integer >= {lo}" if hi is None else f"an integer in [{lo}, {hi}]"
+        raise ParameterError(f"{name} = {value!r} must be {allowed}")
+    return int(value)
+
+
+@dataclass(frozen=True)
+class PulseTrain:
+    """The pulse timing of an ensemble: ``n_pulses`` at a uniform ``prf`` or staggered.
+
+    Parameters
+    ----------
+    n_pulses : int
+        Ensemble length, >= 1.
+    prf : float, optional
+        Pulse repetition frequency, Hz (> 0), of a uniform ensemble.
+    stagger : (float, float), optional
+        Staggered intervals ``(T1, T2)``, s (> 0): T1, T2, T1, ... Give ``prf`` or ``stagger``.
+
+    Raises
+    ------
+    ParameterError
+        A bad count or interval, or neither or both of ``prf`` and ``stagger``.
+
+    Examples
+    --------
+    >>> PulseTrain(4, prf=1e3).times.tolist()
+    [0.0, 0.001, 0.002, 0.003]
+    >>> PulseTrain(4, stagger=(1e-3, 2e-3)).times.tolist()
+    [0.0, 0.001, 0.003, 0.004]
+    """
+
+    n_pulses: int
+    prf: float | None = None
+    stagger: tuple | None = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "n_pulses", _integer("n_pulses", self.n_pulses, 1))
+        if (self.prf is None) == (self.stagger is None):
+            raise ParameterError(f"give exactly one of prf (Hz) or stagger = (T1, T2) (s), got prf = {self.prf!r}, "
+                                 f"stagger = {self.stagger!r}")
+        if self.prf is not None:
+            object.__setattr__(self, "prf", positive("prf", self.prf, "Hz"))
+        else:
+            st = tuple(self.stagger) if np.ndim(self.stagger) == 1 else ()
+            if len(st) != 2:
+                raise ParameterError(f"stagger = {self.stagger!r} must be two intervals (T1, T2) in s")
+            object.__setattr__(self, "stagger", (positive("T1", st[0], "s"), positive("T2", st[1], "s")))
+
+    @property
+    def times(self) -> np.ndarray:
+        """Emission times (s), ``(n_pulses,)``, the first at 0 (:func:`pulse_times`)."""
+        return pulse_times(self.n_pulses, prf=self.prf, stagger=self.stagger)
+
+
+@dataclass(frozen=True)
+class Seeding:
+    """The tracer cloud: a box of particles, periodic for the flow.
+
+    Parameters
+    ----------
+    region : ((3,), (3,)) array_like
+        Corners ``(min, max)`` of the seeding box in the sensor frame, m; max > min on every axis.
+    density : float, optional
+        Particles per m**3 (> 0), rounded to a count over the box volume.
+    n_particles : int, optional
+        Number of particles (give this or ``density``).
+    max_particles : int
+        The largest particle count allowed (default 200 000), a guard against a density
+        given in the wrong unit.
+
+    Raises
+    ------
+    ShapeError
+        ``region`` is not two 3-vectors.
+    ParameterError
+        Unordered corners, neither or both of ``density`` and ``n_particles``, a count
+        outside ``[1, max_particles]``.
+
+    Examples
+    --------
+    >>> Seeding(([0.0, 0.0, 0.0], [0.01, 0.01, 0.01]), density=2e9).count       # a 1 cm cube
+    2000
+    >>> Seeding(([0.0, 0.0, 0.0], [0.01, 0.01, 0.01]), density=2e12)
+    Traceback (most recent call last):
+    ...
+    ultrasound.errors.ParameterError: the seeding gives 2000000 particles; allowed 1..200000 (box volume 1e-06 m^3)
+    """
+
+    region: tuple
+    density: float | None = None
+    n_particles: int | None = None
+    max_particles: int = 200_000
+
+    def __post_init__(self):
+        reg = finite_array("region", self.region, dtype=np.float64)
+        if reg.shape != (2, 3):
+            raise ShapeError(f"region must be ((xmin, ymin, zmin), (xmax, ymax, zmax)) in m, got shape "
+                             f"{reg.shape}: {self.region!r}")
+        if np.any(reg[1] <= reg[0]):
+            raise ParameterError(f"region = {self.region!r}: the max corner must exceed the min corner on every "
+                                 f"axis (x, y, z)")
+        object.__setattr__(self, "region", (tuple(reg[0].tolist()), tuple(reg[1].tolist())))
+        cap = _integer("max_particles", self.max_particles, 1)
+        object.__setattr__(self, "max_particles", cap)
+        if (self.density is None) == (self.n_particles is None):
+            raise ParameterError(f"give exactly one of density (particles/m^3) or n_particles, got density = "
+                                 f"{self.density!r}, n_particles = {self.n_particles!r}")
+        if self.density is not None:
+            object.__setattr__(self, "density", positive("density", self.density, "1/m^3"))
+            n = int(round(self.density * self.volume))
+        else:
+            n = _integer("n_particles", self.n_particles, 1)
+            object.__setattr__(self, "n_particles", n)
+        if not 1 <= n <= cap:
+            raise ParameterError(f"the seeding gives {n} particles; allowed 1..{cap} "
+                                 f"(box volume {self.volume:.3g} m^3)")
+
+    @property
+    def lo(self) -> np.ndarray:
+        """The min corner, (3,) m."""
+        return np.array(self.region[0])
+
+    @property
+    def hi(self) -> np.ndarray:
+        """The max corner, (3,) m."""
+        return np.array(self.region[1])
+
+    @property
+    def volume(self) -> float:
+        """Box volume, m**3."""
+        return float(np.prod(self.hi - self.lo))
+
+    @property
+    def count(self) -> int:
+        """The number of particles."""
+        return int(round(self.density * self.volume)) if self.n_particles is None else self.n_particles
+
+
+@dataclass(frozen=True)
+class Firing:
+    """The transmit of every pulse of an ensemble: a steered (optionally focused, apodized) law
+    of all elements, or one single element.
+
+    The same description as :class:`ultrasound.uvp.MeasurementLine` ``theta``, ``focus_range``,
+    ``apodization`` and ``transmit_element``.
+
+    Parameters
+    ----------
+    theta : float
+        Steering angle, rad, in (-pi/2, pi/2) (grating lobes allowed: the 2.5 mm pitch
+        probes are sparse). Ignored with ``element``.
+    focus_range : float, optional
+        Focus at this range (m, > 0) from the array centre along the beam.
+    apodization : (n_el,) array_like, optional
+        Transmit weights >= 0 (not all zero) of the steered law, default all 1; e.g. a Hann
+        taper, which suppresses the edge waves of a short-pulse aperture.
+    element : int, optional
+        Fire this single element (index >= 0) instead of a steered law; excludes
+        ``focus_range`` and ``apodization``.
+
+    Raises
+    ------
+    ParameterError
+        A value out of range, or ``element`` with ``focus_range`` or ``apodization``.
+
+    Examples
+    --------
+    >>> from ultrasound.array import LinearArray
+    >>> delays, apod = Firing(element=2).transmit_law(LinearArray(4, 2.5e-3, 4e6), c=1480.0)
+    >>> delays.tolist(), apod.tolist()
+    ([0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0])
+    """
+
+    theta: float = 0.0
+    focus_range: float | None = None
+    apodization: tuple | None = None
+    element: int | None = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "theta", in_range("theta", self.theta, -math.pi / 2, math.pi / 2, "rad",
+                                                   lo_open=True, hi_open=True))
+        if self.element is not None:
+            if self.focus_range is not None:
+                raise ParameterError("focus_range needs the steered (all-element) transmit; drop element")
+            if self.apodization is not None:
+                raise ParameterError("apodization applies to the steered (all-element) transmit; drop element")
+            object.__setattr__(self, "element", _integer("element", self.element, 0))
+        if self.focus_range is not None:
+            object.__setattr__(self, "focus_range", positive("focus_range", self.focus_range, "m"))
+        if self.apodization is not None:
+            ap = finite_array("apodization", self.apodization, dtype=np.float64)
+            if ap.ndim != 1 or np.any(ap < 0) or not np.any(ap > 0):
+                raise ShapeError(f"apodization must be one weight >= 0 per element, not all zero; got shape "
+                                 f"{ap.shape}")
+            object.__setattr__(self, "apodization", tuple(ap.tolist()))
+
+    def transmit_law(self, array, c) -> tuple[np.ndarray, np.ndarray]:
+        """``(delays (n_el,) s, apodization (n_el,))`` of this firing on ``array`` at sound speed ``c`` (m/s)."""
+        n = array.n_elements
+        if self.element is not None:
+            if self.element >= n:
+                raise ParameterError(f"element = {self.element!r} must be an integer in [0, {n - 1}]")
+            apod = np.zeros(n)
+            apod[self.element] = 1.0
+            return np.zeros(n), apod
+        from ..steering import delay_law
+        delays = delay_law(array, c=c, theta=self.theta, focus_range=self.focus_range, allow_grating_lobes=True)
+        if self.apodization is None:
+            return delays, np.ones(n)
+        if len(self.apodization) != n:
+            raise ShapeError(f"apodization must be {n} weights >= 0, not all zero; got {len(self.apodization)}")
+        return delays, np.array(self.apodization)
+
+
+def _expect(name, value, cls):
+    if not isinstance(value, cls):
+        raise ParameterError(f"{name} must be a {cls.__name__}, got {type(value).__name__}")
+    return value
+
+
 class Ensemble(NamedTuple):
     """A simulated pulse ensemble.
 
@@ -288,10 +517,9 @@ class Ensemble(NamedTuple):
     n_reseeded: int
 
 
-def ensemble(array, field: FlowField, *, n_pulses, c, fs, n_samples, region, density=None,
-             n_particles=None, prf=None, stagger=None, t0=0.0, theta=0.0, transmit_element=None,
-             focus_range=None, apodization=None, snr_db=None, noise_only=False, spreading=False, substeps=2, rng=None,
-             max_particles=200_000, receivers=None) -> Ensemble:
+def ensemble(array, field: FlowField, *, window: ReceiveWindow, pulses: PulseTrain, seeding: Seeding,
+             firing: Firing = Firing(), snr_db=None, noise_only=False, spreading=False, substeps=2, rng=None,
+             receivers=None) -> Ensemble:
     """Simulate an RF pulse ensemble of tracer particles moving with ``field``.
 
     Parameters
@@ -300,29 +528,14 @@ def ensemble(array, field: FlowField, *, n_pulses, c, fs, n_samples, region, den
         The transmitting (sub-)array; by default all its elements receive.
     field : FlowField
         Velocity field (m/s) in the sensor frame.
-    n_pulses : int
-        Ensemble length.
-    c, fs, n_samples, t0 : float, float, int, float
+    window : ReceiveWindow
         Speed of sound (m/s), sampling rate (Hz), samples per pulse, time of sample 0 (s).
-    region : ((3,), (3,)) array_like
-        Corners (min, max) of the seeding box, m (periodic for the particles).
-    density : float, optional
-        Particles per m**3 (give this or ``n_particles``).
-    n_particles : int, optional
-        Number of particles.
-    prf : float, optional
-        PRF in Hz (uniform pulses), or ``stagger = (T1, T2)`` in s.
-    theta : float
-        Steering angle (rad) of the transmit plane wave (``allow_grating_lobes``: the
-        2.5 mm pitch probes are sparse). Ignored with ``transmit_element``.
-    focus_range : float, optional
-        Focus the steered transmit at this range (m) from the array centre along the
-        beam (as :class:`ultrasound.uvp.MeasurementLine` ``focus_range``).
-    apodization : (n_el,) array_like, optional
-        Transmit weights of the steered law (default all 1); e.g. a Hann taper, which
-        suppresses the edge waves of a short-pulse aperture.
-    transmit_element : int, optional
-        Fire this single element instead of a steered law.
+    pulses : PulseTrain
+        Ensemble length and pulse timing (uniform PRF or staggered).
+    seeding : Seeding
+        The tracer cloud: box (periodic for the particles) and particle density or count.
+    firing : Firing
+        The transmit law of every pulse (default: all elements, broadside plane wave).
     snr_db : float, optional
         Add white noise with sigma = signal level / 10**(snr_db/20) (signal level as in
         :func:`ultrasound.simulate.signal_level`, over the whole ensemble).
@@ -354,8 +567,9 @@ def ensemble(array, field: FlowField, *, n_pulses, c, fs, n_samples, region, den
     --------
     >>> from ultrasound.array import load_probe
     >>> sensor = load_probe("rhinous-dual-4mhz")
-    >>> ens = ensemble(sensor.upper, Uniform([0.05, 0.0, 0.02]), n_pulses=4, prf=2e3, c=1480.0, fs=16e6,
-    ...                n_samples=1500, region=([0.04, -0.01, 0.0075], [0.06, 0.01, 0.0095]), density=2e7,
+    >>> ens = ensemble(sensor.upper, Uniform([0.05, 0.0, 0.02]), window=ReceiveWindow(1480.0, 16e6, 1500),
+    ...                pulses=PulseTrain(4, prf=2e3),
+    ...                seeding=Seeding(([0.04, -0.01, 0.0075], [0.06, 0.01, 0.0095]), density=2e7),
     ...                rng=1, receivers=sensor)
     >>> ens.rf.shape, ens.delays.shape
     ((4, 14, 1500), (7,))
@@ -365,19 +579,14 @@ def ensemble(array, field: FlowField, *, n_pulses, c, fs, n_samples, region, den
     subs, offset = receive_subarrays(array, receivers)
     if not isinstance(field, FlowField):
         raise ParameterError(f"field must be a FlowField (Uniform, SolidBodyRotation, ...), got {type(field).__name__}")
+    window = _expect("window", window, ReceiveWindow)
+    pulses = _expect("pulses", pulses, PulseTrain)
+    seeding = _expect("seeding", seeding, Seeding)
+    firing = _expect("firing", firing, Firing)
     gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
-    times = pulse_times(n_pulses, prf=prf, stagger=stagger)
-    reg = finite_array("region", region, dtype=np.float64)
-    if reg.shape != (2, 3) or np.any(reg[1] <= reg[0]):
-        raise ShapeError(f"region must be ((xmin, ymin, zmin), (xmax, ymax, zmax)) with max > min, got {region!r}")
-    lo, hi = reg[0], reg[1]
-    vol = float(np.prod(hi - lo))
-    if (density is None) == (n_particles is None):
-        raise ParameterError("give exactly one of density (particles/m^3) or n_particles")
-    n_p = int(round(positive("density", density, "1/m^3") * vol)) if n_particles is None else int(n_particles)
-    if not 1 <= n_p <= int(max_particles):
-        raise ParameterError(f"the seeding gives {n_p} particles; allowed 1..{int(max_particles)} "
-                             f"(box volume {vol:.3g} m^3)")
+    times = pulses.times
+    lo, hi = seeding.lo, seeding.hi
+    n_p = seeding.count
 
     def seed(k, where):
         out = np.empty((0, 3))
@@ -404,38 +613,15 @@ def ensemble(array, field: FlowField, *, n_pulses, c, fs, n_samples, region, den
             n_res += int(gone.sum())
         pos[i] = p
     amps = 0.5 + gen.random(n_p)                                # scattering strengths
-    if transmit_element is None:
-        from ..steering import delay_law
-        delays = delay_law(array, c=c, theta=theta, focus_range=focus_range, allow_grating_lobes=True)
-        if apodization is None:
-            apod = np.ones(array.n_elements)
-        else:
-            apod = finite_array("apodization", apodization, dtype=np.float64).reshape(-1)
-            if apod.shape != (array.n_elements,) or np.any(apod < 0) or not np.any(apod > 0):
-                raise ShapeError(f"apodization must be {array.n_elements} weights >= 0, not all zero; "
-                                 f"got shape {np.shape(apodization)}")
-    else:
-        if focus_range is not None:
-            raise ParameterError("focus_range needs the steered (all-element) transmit; drop transmit_element")
-        if apodization is not None:
-            raise ParameterError("apodization applies to the steered (all-element) transmit; drop transmit_element")
-        e = int(transmit_element)
-        if e != transmit_element or not 0 <= e < array.n_elements:
-            raise ParameterError(f"transmit_element = {transmit_element!r} must be an integer in "
-                                 f"[0, {array.n_elements - 1}]")
-        delays = np.zeros(array.n_elements)
-        apod = np.zeros(array.n_elements)
-        apod[e] = 1.0
+    delays, apod = firing.transmit_law(array, window.c)
     if len(subs) == 1:
-        rf = transmit(array, delays, pos, amps, c=c, fs=fs, n_samples=n_samples, t0=t0, apodization=apod,
-                      spreading=spreading)
+        rf = transmit(array, delays, pos, amps, window=window, apodization=apod, spreading=spreading)
     else:                                       # the other sub-array is silent, every element receives
         n_rx = sum(s.n_elements for s in subs)
         tch = slice(offset, offset + array.n_elements)
         d_all, a_all = np.zeros(n_rx), np.zeros(n_rx)
         d_all[tch], a_all[tch] = delays, apod
-        rf = transmit(receivers, d_all, pos, amps, c=c, fs=fs, n_samples=n_samples, t0=t0, apodization=a_all,
-                      spreading=spreading)
+        rf = transmit(receivers, d_all, pos, amps, window=window, apodization=a_all, spreading=spreading)
     sigma = 0.0
     if snr_db is not None or noise_only:
         level = signal_level(rf)

@@ -41,11 +41,12 @@ the signal level ``S`` is the RMS of the noise-free data over the samples whose 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.signal import hilbert
 
-from ..validate import finite_array, in_range, points
+from ..validate import finite_array, in_range, points, positive
 from ..array import DualPlaneArray, LinearArray
 from ..errors import DataError, GeometryError, ParameterError, ShapeError
 from ..medium import Medium, attenuation_water
@@ -53,10 +54,67 @@ from . import _kernels
 from .pulse import _n_samples, check_sampling, pulse_sigma_f
 from .scene import SurfaceScatterers
 
-__all__ = ["full_matrix", "transmit", "add_noise", "signal_level"]
+__all__ = ["ReceiveWindow", "full_matrix", "transmit", "add_noise", "signal_level"]
 
 #: Largest output the simulator will allocate (float32 values): 2**31 (8 GiB).
 MAX_OUTPUT_VALUES = 2**31
+
+
+@dataclass(frozen=True)
+class ReceiveWindow:
+    """What every simulated A-scan records: the sound speed, the sampling and the time window.
+
+    Shared by :func:`full_matrix`, :func:`transmit` and :func:`~ultrasound.simulate.ensemble`.
+    Validated once, on construction; the Nyquist condition ``fs > 2 f0`` needs the array
+    and is checked by the simulator.
+
+    Parameters
+    ----------
+    c : float
+        Speed of sound, m/s, in [100, 10000].
+    fs : float
+        Sampling rate, Hz (> 0; the simulators need > 2 f0 of the array).
+    n_samples : int
+        Samples per A-scan, in [1, 2**31 - 1].
+    t0 : float
+        Time of sample 0, s (finite): sample n is at ``t0 + n / fs`` after the firing of an
+        element with zero delay.
+
+    Raises
+    ------
+    ParameterError
+        A value outside its range.
+
+    Examples
+    --------
+    >>> ReceiveWindow(1480.0, 40e6, 2000)
+    ReceiveWindow(c=1480.0, fs=40000000.0, n_samples=2000, t0=0.0)
+    >>> ReceiveWindow(1480.0, 40e6, 0)
+    Traceback (most recent call last):
+    ...
+    ultrasound.errors.ParameterError: n_samples = 0 must be an integer in [1, 2**31 - 1]
+    """
+
+    c: float
+    fs: float
+    n_samples: int
+    t0: float = 0.0
+
+    def __post_init__(self):
+        object.__setattr__(self, "c", in_range("c", self.c, 100.0, 10000.0, "m/s"))
+        object.__setattr__(self, "fs", positive("fs", self.fs, "Hz"))
+        object.__setattr__(self, "n_samples", _n_samples(self.n_samples))
+        t0 = float(self.t0)
+        if not math.isfinite(t0):
+            raise ParameterError(f"t0 = {self.t0!r} s must be finite")
+        object.__setattr__(self, "t0", t0)
+
+
+def _window(window) -> ReceiveWindow:
+    if not isinstance(window, ReceiveWindow):
+        raise ParameterError(f"window must be a ReceiveWindow(c, fs, n_samples, t0=0.0), "
+                             f"got {type(window).__name__}")
+    return window
 
 
 def _k(a, dtype=np.float64):
@@ -90,8 +148,7 @@ class _Elements:
 
 
 def _medium(c, medium) -> tuple[float, float, float]:
-    """Validate c and the medium -> (c, alpha_coeff, alpha_power); default water at 20 degC."""
-    c = in_range("c", c, 100.0, 10000.0, "m/s")
+    """Check the medium against the (validated) c -> (c, alpha_coeff, alpha_power); default water at 20 degC."""
     if medium is None:
         return c, attenuation_water(1.0, 20.0), 2.0
     if not isinstance(medium, Medium):
@@ -142,14 +199,12 @@ def _check_distances(el: _Elements, pos: np.ndarray):
                             f"model needs scatterers at least 1e-6 m (in practice many wavelengths) away")
 
 
-def _common(array, c, fs, n_samples, t0, medium, n_sigma):
+def _common(array, window, medium, n_sigma):
     el = _Elements(array)
-    f0, fs = check_sampling(el.f0, fs)
-    n = _n_samples(n_samples)
-    t0 = float(t0)
-    if not math.isfinite(t0):
-        raise ParameterError(f"t0 = {t0!r} s must be finite")
-    c, a_coeff, a_power = _medium(c, medium)
+    w = _window(window)
+    f0, fs = check_sampling(el.f0, w.fs)
+    n, t0 = w.n_samples, w.t0
+    c, a_coeff, a_power = _medium(w.c, medium)
     ns = in_range("n_sigma", n_sigma, 1.0, 20.0)
     if a_power == 2.0:
         att_a2, att_fixed = a_coeff, 0.0
@@ -166,8 +221,8 @@ def _alloc(shape):
     return np.zeros(shape, dtype=np.float32)
 
 
-def full_matrix(array, scatterers, amplitudes=None, *, c, fs, n_samples, t0=0.0, medium=None,
-                directivity=True, spreading=True, snr_db=None, rng=None, n_sigma=4.0):
+def full_matrix(array, scatterers, amplitudes=None, *, window, medium=None, directivity=True, spreading=True,
+                snr_db=None, rng=None, n_sigma=4.0):
     """Simulate full-matrix capture (every transmit x receive pair) of point or surface scatterers.
 
     Parameters
@@ -180,16 +235,11 @@ def full_matrix(array, scatterers, amplitudes=None, *, c, fs, n_samples, t0=0.0,
         :func:`~ultrasound.simulate.mesh_scatterers` (Kirchhoff model, see module notes).
     amplitudes : (n,) array_like, optional
         Reflectivity of each point (dimensionless, default 1). Must be None for surfaces.
-    c : float
-        Speed of sound, m/s.
-    fs : float
-        Sampling rate, Hz, > 2 f0.
-    n_samples : int
-        Samples per A-scan, >= 1.
-    t0 : float
-        Time of sample 0, s.
+    window : ReceiveWindow
+        Speed of sound ``c`` (m/s), sampling rate ``fs`` (Hz, > 2 f0), samples per A-scan
+        ``n_samples`` and time of sample 0 ``t0`` (s).
     medium : Medium, optional
-        Attenuation model (its ``c`` must equal ``c``). Default: fresh water at 20 degC,
+        Attenuation model (its ``c`` must equal ``window.c``). Default: fresh water at 20 degC,
         ``alpha = 25.3e-15 f**2`` Np/m. ``Medium(c, 0.0)`` disables attenuation.
     directivity : bool
         Apply the element directivity (default True).
@@ -215,13 +265,13 @@ def full_matrix(array, scatterers, amplitudes=None, *, c, fs, n_samples, t0=0.0,
     Examples
     --------
     >>> from ultrasound.array import LinearArray
-    >>> from ultrasound.simulate import full_matrix
+    >>> from ultrasound.simulate import ReceiveWindow, full_matrix
     >>> a = LinearArray(7, 2.5e-3, 4e6)
-    >>> d = full_matrix(a, [[0.03, 0.0, 0.0]], c=1480.0, fs=40e6, n_samples=2000)
+    >>> d = full_matrix(a, [[0.03, 0.0, 0.0]], window=ReceiveWindow(c=1480.0, fs=40e6, n_samples=2000))
     >>> d.shape, d.dtype.name
     ((7, 7, 2000), 'float32')
     """
-    el, f0, fs, n, t0, c, att_a2, att_fixed, ns = _common(array, c, fs, n_samples, t0, medium, n_sigma)
+    el, f0, fs, n, t0, c, att_a2, att_fixed, ns = _common(array, window, medium, n_sigma)
     pos, amp, nrm, surface, inv2s2, diffuse = _scene(scatterers, amplitudes, batched=False)
     _check_distances(el, pos)
     out = _alloc((el.n, el.n, n))
@@ -233,8 +283,8 @@ def full_matrix(array, scatterers, amplitudes=None, *, c, fs, n_samples, t0=0.0,
     return out
 
 
-def transmit(array, delays, scatterers, amplitudes=None, *, c, fs, n_samples, t0=0.0, apodization=None,
-             medium=None, directivity=True, spreading=True, snr_db=None, rng=None, n_sigma=4.0):
+def transmit(array, delays, scatterers, amplitudes=None, *, window, apodization=None, medium=None,
+             directivity=True, spreading=True, snr_db=None, rng=None, n_sigma=4.0):
     """Simulate delay-law shots: element i fires at ``delays[i]`` with weight ``apodization[i]``, all receive.
 
     By linearity a shot is ``sum_i apodization[i] * FMC[i, j](t - delays[i])``.
@@ -250,7 +300,7 @@ def transmit(array, delays, scatterers, amplitudes=None, *, c, fs, n_samples, t0
         particles for Doppler). Surfaces are a single set.
     amplitudes : (n,) array_like, optional
         Reflectivity per point (shared by all shots), default 1.
-    c, fs, n_samples, t0, medium, directivity, spreading, snr_db, rng, n_sigma
+    window, medium, directivity, spreading, snr_db, rng, n_sigma
         As in :func:`full_matrix`.
     apodization : (n_el,) or (n_shots, n_el) array_like, optional
         Transmit weights, default 1.
@@ -266,13 +316,13 @@ def transmit(array, delays, scatterers, amplitudes=None, *, c, fs, n_samples, t0
     --------
     >>> import numpy as np
     >>> from ultrasound.array import LinearArray
-    >>> from ultrasound.simulate import transmit
+    >>> from ultrasound.simulate import ReceiveWindow, transmit
     >>> a = LinearArray(7, 2.5e-3, 4e6)
-    >>> d = transmit(a, np.zeros(7), [[0.03, 0.0, 0.0]], c=1480.0, fs=40e6, n_samples=2000)
+    >>> d = transmit(a, np.zeros(7), [[0.03, 0.0, 0.0]], window=ReceiveWindow(1480.0, 40e6, 2000))
     >>> d.shape
     (7, 2000)
     """
-    el, f0, fs, n, t0, c, att_a2, att_fixed, ns = _common(array, c, fs, n_samples, t0, medium, n_sigma)
+    el, f0, fs, n, t0, c, att_a2, att_fixed, ns = _common(array, window, medium, n_sigma)
     pos, amp, nrm, surface, inv2s2, diffuse = _scene(scatterers, amplitudes, batched=True)
     batched_scat = (not surface) and np.asarray(scatterers).ndim == 3
     dl = finite_array("delays", delays, dtype=np.float64)
