@@ -349,6 +349,52 @@ def test_flow_map_sweep(warm):
         flow_map(ens[:2], lines, UVPSettings(prf=prf, c=C, fs=FS))
 
 
+def test_flow_map_runs_the_fused_chain_where_the_settings_allow_it(warm, monkeypatch):
+    """flow_map = process_line per line (numpy reference) within the LineProcessor tolerance where the fused
+    chain runs the settings, and exactly process_line where it does not (IIR, dealiasing, backend numpy)."""
+    prf = 2e3
+    lines = [upper_line(theta=t, n_gates=6, gate_spacing=4e-3) for t in (-0.1, 0.1)]
+    ens = [ensemble(UPPER, Uniform((0.05, 0.02, 0.0)), window=ReceiveWindow(C, FS, 1600),
+                    pulses=PulseTrain(32, prf=prf), seeding=Seeding(BOX, density=1e8), firing=Firing(theta=ln.theta),
+                    rng=30 + i, snr_db=20).rf for i, ln in enumerate(lines)]
+    used, call = [], LineProcessor.__call__
+    monkeypatch.setattr(LineProcessor, "__call__", lambda self, rf: used.append(self.line) or call(self, rf))
+    for s in (UVPSettings(prf=prf, c=C, fs=FS), UVPSettings(prf=prf, c=C, fs=FS, clutter="none", estimator="kasai",
+                                                            covariance="model")):
+        assert LineProcessor.runs(s)
+        used.clear()
+        fm = flow_map(ens, lines, s)
+        assert len(used) == 2 and all(a is b for a, b in zip(used, lines))     # one fused LineProcessor per line
+        refs = [process_line(e, ln, s.replace(backend="numpy")) for e, ln in zip(ens, lines)]
+        ref = {f: np.concatenate([getattr(r, f) for r in refs]) for f in ("velocity", "covariance", "axial",
+                                                                         "principal", "valid", "flagged")}
+        assert fm.valid.all() and np.array_equal(fm.valid, ref["valid"]) and np.array_equal(fm.flagged, ref["flagged"])
+        assert np.allclose(fm.axial, ref["axial"], atol=1e-6) and np.allclose(fm.principal, ref["principal"], atol=1e-6)
+        assert_within_std(fm.velocity, ref["velocity"], ref["covariance"], 1e-3)
+        assert np.allclose(fm.covariance, ref["covariance"], rtol=1e-3, atol=1e-3 * np.abs(ref["covariance"]).max())
+    monkeypatch.undo()
+    # the other settings: process_line, nothing else (a LineProcessor would refuse them)
+    calls = []
+    monkeypatch.setattr(LineProcessor, "__init__", lambda self, *a, **k: calls.append(a))
+    for s in (UVPSettings(prf=prf, c=C, fs=FS, clutter="iir", cutoff=80.0, backend="numpy"),
+              UVPSettings(prf=prf, c=C, fs=FS, dealias="eam", backend="numpy"),
+              UVPSettings(prf=prf, c=C, fs=FS, backend="numpy")):
+        assert not LineProcessor.runs(s)
+        fm = flow_map(ens, lines, s)
+        ref = [process_line(e, ln, s) for e, ln in zip(ens, lines)]
+        assert np.array_equal(fm.velocity, np.concatenate([r.velocity for r in ref]), equal_nan=True)
+        assert np.array_equal(fm.axial_std, np.concatenate([r.axial_std for r in ref]), equal_nan=True)
+    assert not calls
+    monkeypatch.undo()
+    # the input checks of process_line hold on the fused path too: NaN anywhere, wrong channel count
+    bad = [e.copy() for e in ens]
+    bad[1][0, 0, -1] = np.nan                      # outside every gate: the fused kernel would not read it
+    with pytest.raises(DataError):
+        flow_map(bad, lines, UVPSettings(prf=prf, c=C, fs=FS))
+    with pytest.raises(ShapeError):
+        flow_map([e[:, :6] for e in ens], lines, UVPSettings(prf=prf, c=C, fs=FS))
+
+
 def test_steered_sparse_line_measures_the_principal_component(warm):
     """Steering the sparse probe by 0.25 rad does not steer its Doppler sensitivity: the best-measured
     component stays near the array normal, and that component is right within 2 %."""

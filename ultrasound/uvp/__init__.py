@@ -52,7 +52,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..errors import BackendError, ShapeError
+from ..errors import BackendError, ParameterError, ShapeError
 from ._common import LineResult, calibrated_covariance, check_rf, check_settings, demodulation, make_job
 from ._line import (MeasurementLine, check_configuration, depth_velocity_product, max_depth, max_prf,
                     nyquist_velocity, pulse_length)
@@ -181,14 +181,38 @@ class FlowMap(NamedTuple):
 def flow_map(ensembles, lines, settings: UVPSettings) -> FlowMap:
     """Process one RF ensemble per measurement line and stack the gates into a :class:`FlowMap`.
 
-    ``ensembles`` is a sequence of RF arrays (n_pulses, n_rx, n_samples), one per line
-    in ``lines``, each run through :func:`process_line` with ``settings``.
+    Parameters
+    ----------
+    ensembles : sequence of (n_pulses, n_rx, n_samples) array_like
+        One RF ensemble per line (time last; each checked as by :func:`process_line`: shape
+        and finite samples).
+    lines : sequence of MeasurementLine
+    settings : UVPSettings
+        Where the fused chain runs them (:meth:`LineProcessor.runs`: ``backend="numba"``,
+        regression or no wall filter, no dealiasing), each ensemble goes through a
+        :class:`LineProcessor` of its line, whose results equal :func:`process_line` to
+        float32 rounding (the seed probe's ill-conditioned lateral velocity within 1e-3 of
+        its stated std; docs/install.md); otherwise (``"iir"``, dealiasing, ``backend="numpy"``)
+        through :func:`process_line`.
+
+    Returns
+    -------
+    FlowMap
     """
+    s = check_settings(settings)
     ens = list(ensembles)
     lns = list(lines)
     if len(ens) != len(lns) or not lns:
         raise ShapeError(f"need one ensemble per line, got {len(ens)} ensembles for {len(lns)} lines")
-    res = [process_line(e, ln, settings) for e, ln in zip(ens, lns)]
+    if LineProcessor.runs(s):
+        res = []
+        for e, ln in zip(ens, lns):
+            if not isinstance(ln, MeasurementLine):
+                raise ParameterError(f"line must be a MeasurementLine, got {type(ln).__name__}")
+            x = check_rf(e, ln)
+            res.append(LineProcessor(ln, s, n_samples=x.shape[2], n_pulses=x.shape[0])(x))
+    else:
+        res = [process_line(e, ln, s) for e, ln in zip(ens, lns)]
     cat = {name: np.concatenate([getattr(r, name) for r in res])
            for name in FlowMap._fields if name not in ("line_index", "theta")}
     return FlowMap(line_index=np.concatenate([np.full(ln.n_gates, i) for i, ln in enumerate(lns)]),

@@ -12,6 +12,8 @@ from ._settings import UVPSettings
 
 #: Gates per task of the fused kernel.
 BLOCK_GATES = 64
+#: The wall filters the fused kernel runs (no dealiasing either; :func:`~ultrasound.uvp.process_line` runs the rest).
+FUSED_CLUTTERS = ("regression", "none")
 
 
 class LineProcessor:
@@ -68,7 +70,7 @@ class LineProcessor:
         if not isinstance(line, MeasurementLine):
             raise ParameterError(f"line must be a MeasurementLine, got {type(line).__name__}")
         s = check_settings(settings)
-        if s.clutter not in ("regression", "none"):
+        if s.clutter not in FUSED_CLUTTERS:
             raise ParameterError(f"clutter = {s.clutter!r}; LineProcessor runs 'regression' or 'none' "
                                  f"(use process_line for 'iir')")
         if s.dealias is not None:
@@ -100,6 +102,20 @@ class LineProcessor:
         self._plan = self._demodulation_plan(start, length, f0, q)
         self._model = self._fit_model(start.shape[2], f0)
         self._work = None
+
+    @staticmethod
+    def runs(settings: UVPSettings) -> bool:
+        """Whether ``settings`` run on the fused kernel: ``backend="numba"``, ``clutter`` "regression"
+        or "none", no ``dealias`` (with ``backend="numpy"`` a LineProcessor runs the numpy reference).
+
+        Examples
+        --------
+        >>> s = UVPSettings(prf=2e3, c=1480.0, fs=16e6)
+        >>> LineProcessor.runs(s), LineProcessor.runs(s.replace(clutter="iir", cutoff=40.0))
+        (True, False)
+        """
+        s = check_settings(settings)
+        return s.backend == "numba" and s.clutter in FUSED_CLUTTERS and s.dealias is None
 
     def _demodulation_plan(self, start, length, f0, q):
         from ._fused import Plan
