@@ -322,7 +322,7 @@ def leak_figure(grid=None, data=None, fit=None, *, truth=None, tank=None, lattic
         step = max(1, math.ceil(data.n / MAX_ARROWS))
         comp = data.values[:, None] * data.directions
         xy, uv, col = data.positions[::step, :2], comp[::step, :2], np.abs(data.values[::step]) * 1e3
-        what = f"measured components ({data.n}" + (f", every {step}th drawn)" if step > 1 else ")")
+        what = f"measured components ({data.n}" + (f", 1 in {step} drawn)" if step > 1 else ")")
         clabel = "measured component |v| (mm/s)"
     elif grid is not None:
         xy, uv = _grid_arrows(grid)
@@ -418,14 +418,43 @@ def leak_figure(grid=None, data=None, fit=None, *, truth=None, tank=None, lattic
             bg += f"; truth x {t_bg[0] * 1e3:+.2f}, y {t_bg[1] * 1e3:+.2f}"
         lines += [head, bg]
     fig.suptitle("\n".join(textwrap.fill(s, 130) for s in lines), fontsize=9)
-    fig.legend(handles=handles, loc="outside lower center", ncol=2 if n_zoom else 2, fontsize=7, frameon=False)
+    fig.legend(handles=handles, loc="outside lower center", ncol=2, fontsize=7, frameon=False)
     return fig
 
 
 def save_leak_png(path, grid=None, data=None, fit=None, *, truth=None, tank=None, lattice=None, path_xy=None,
                   stations=None, title="Leak map (top view)", bounds=None) -> Path:
-    """Write the top view of the leak map (:func:`leak_figure`, same parameters) as a PNG at
-    ``path``, atomically, and return ``path``."""
+    """Write the top view of the leak map (:func:`leak_figure`) as a PNG, atomically.
+
+    Parameters
+    ----------
+    path : path-like
+        PNG file.
+    grid : fusion.leak.FlowGrid, optional
+        Drawn (as arrows) only without ``data``.
+    data : fusion.leak.LeakData, optional
+        The measured components (world frame, m and m/s).
+    fit : fusion.leak.SinkFit, optional
+        0-3 outlets, background, model.
+    truth : dict or array_like, optional
+        ``{"outlets": (n, 3) m, "q": (n,) m**3/s, "background": (3,) m/s}`` or outlet positions.
+    tank : (2, 2) array_like, optional
+        ``[[x_min, y_min], [x_max, y_max]]``, m.
+    lattice : dict, optional
+        ``dict(pitch=(px, py), origin=(ox, oy), opening=(ax, ay))``, m.
+    path_xy : (m, 2) array_like, optional
+        Robot base track (estimated), m.
+    stations : (k, 2) array_like, optional
+        Sensor x-y per station in the order visited, m.
+    title : str
+    bounds : ((x_min, x_max), (y_min, y_max)), optional
+        Overview limits, m.
+
+    Returns
+    -------
+    Path
+        ``path``.
+    """
     fig = leak_figure(grid, data, fit, truth=truth, tank=tank, lattice=lattice, path_xy=path_xy,
                       stations=stations, title=title, bounds=bounds)
     return save_png(fig, path)
@@ -442,8 +471,8 @@ def _ellipsoid(pv, centre, axes, dirs, n_sigma=2.0, min_axis=5e-4):
 
 
 def _thin(data, n_max):
-    step = max(1, math.ceil(data.n / n_max))
-    return slice(None, None, step), step
+    """Every k-th row of ``data``, at most ``n_max`` of them."""
+    return slice(None, None, max(1, math.ceil(data.n / n_max)))
 
 
 def save_leak_3d_png(path, data, fit, *, truth=None, tank=None, floor_z=None, path_xy=None, stations=None) -> str:
@@ -492,7 +521,7 @@ def save_leak_3d_png(path, data, fit, *, truth=None, tank=None, floor_z=None, pa
     path = Path(path)
     if data is None or data.n == 0:
         raise DataError("no components to draw in the 3-D leak view")
-    t_xyz, t_q, _ = _truth(truth)
+    t_xyz = _truth(truth)[0]
     tank = _tank(tank)
     path_xy = None if path_xy is None else _xy("path_xy", path_xy, n_min=2)
     stations = None if stations is None else _xy("stations", stations)
@@ -507,7 +536,7 @@ def save_leak_3d_png(path, data, fit, *, truth=None, tank=None, floor_z=None, pa
     z_top = max(0.0, float(data.positions[:, 2].max()) + 0.01)        # the grating (z = 0) or above the gates
     if not math.isfinite(floor_z) or floor_z >= z_top:
         raise ParameterError(f"floor_z = {floor_z!r} m must lie below the gates and the grating (z = {z_top:g} m)")
-    sel, step = _thin(data, 2500)
+    sel = _thin(data, 2500)
     pos = data.positions[sel]
     vec = (data.values[:, None] * data.directions)[sel]
     speed = np.abs(data.values[sel]) * 1e3

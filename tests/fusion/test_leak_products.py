@@ -84,7 +84,8 @@ def test_top_view_shows_every_layer_and_each_outlet(survey, n, tmp_path):
         assert len(zooms) == n
         # each close-up's dashed ellipse is the outlet's 2-sigma x-y ellipse (Mahalanobis 2 on it)
         for k, (z, o) in enumerate(zip(zooms, fits[n].outlets)):
-            dashed = [ln for ln in z.get_lines() if ln.get_linestyle() == "--" and ln.get_color() == P.OUTLET_COLOURS[k]]
+            dashed = [ln for ln in z.get_lines()
+                      if ln.get_linestyle() == "--" and ln.get_color() == P.OUTLET_COLOURS[k]]
             assert len(dashed) == 1
             d = dashed[0].get_xydata() / 1e3 - o.position[:2]
             m = np.sqrt(np.einsum("ij,jk,ik->i", d, np.linalg.inv(o.cov[:2, :2]), d))
