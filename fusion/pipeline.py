@@ -523,7 +523,7 @@ def process_run(run, out, *, frames=DEFAULT_FRAMES, backend: str = "numba", prog
         ``run.h5`` or its run directory (a ``truth.npz`` beside it enables the error figures).
     out : path
         Output folder: ``products.h5`` (leak map and debris map), ``leak_map.png``,
-        ``leak_gates.vtp``, ``leak_grid.vtp``, ``debris_volume.vti``, ``debris_surface.vtp``,
+        ``leak_map_3d.png``, ``leak_gates.vtp``, ``leak_grid.vtp``, ``leak_outlets.vtp``, ``debris_volume.vti``, ``debris_surface.vtp``,
         ``debris_surface.png``.
     frames : str
         Frame-chain TOML (:func:`fusion.frames.load_frame_chain`).
@@ -575,7 +575,6 @@ def process_run(run, out, *, frames=DEFAULT_FRAMES, backend: str = "numba", prog
         fmc_poses = sensor_poses(al, [f.t_ns for f in fmc])
     h5 = out / "products.h5"
     h5_groups = []          # writers of the groups of products.h5: one new file at the end
-    truth_outlet = None if truth is None or truth["outlets"].shape[0] != 1 else truth["outlets"][0]
     if uvp:
         with sw("leak_fit"):
             lk = leak_map(uvp, uvp_poses, chain, progress=prog)
@@ -597,7 +596,9 @@ def process_run(run, out, *, frames=DEFAULT_FRAMES, backend: str = "numba", prog
                 if ex.fit is not None:
                     summary["leak_exact_poses"] = _fit_summary(ex.fit, truth, ex.count)
             with sw("leak_products"):
-                _write_leak(out, h5_groups, lk, truth_outlet)
+                track = al.base.values[:, :2] if al.base is not None else None
+                summary["leak"]["renderer"] = _write_leak(out, h5_groups, lk, truth, _site(rec.metadata), track,
+                                                          _stations_xy(chain, uvp, uvp_poses))
     if fmc:
         with sw("debris"):
             tr = views = None
@@ -667,15 +668,52 @@ def _debris_summary(db):
     return s
 
 
-def _write_leak(out, h5_groups, lk, truth_outlet):
-    """The leak map's PNG and VTK files in ``out``; its HDF5 group's writer onto ``h5_groups``."""
-    from .products.leak import save_leak_png, write_gates_vtp, write_grid_vtp, write_leak_hdf5
-    fit = lk.fit if lk.fit is not None and lk.fit.outlets else None
-    save_leak_png(out / "leak_map.png", lk.grid, lk.data, fit, truth=truth_outlet,
-                  title="Leak map (top view): UVP components, outlet estimate with 1- and 2-sigma ellipses")
+def _site(meta):
+    """What the recording says about the site: the tank footprint ``[[x0, y0], [x1, y1]]`` (m), its
+    floor z and the grating lattice (from a simulated survey's metadata; None where unknown)."""
+    sv = (meta.get("metadata") or {}).get("survey")
+    if not sv:
+        return None, None, None
+    (sx, sy), (cx, cy) = sv["tank_size"], sv["tank_centre"]
+    tank = [[cx - sx / 2, cy - sy / 2], [cx + sx / 2, cy + sy / 2]]
+    lattice = None
+    plan = sv.get("plan")
+    if plan:
+        from robots.winch import load_winch_config
+        _, _, lat = load_winch_config()
+        lattice = dict(pitch=tuple(plan["lattice_pitch"]), origin=tuple(plan["lattice_origin"]),
+                       opening=(lat.opening_x, lat.opening_y))
+    return tank, float(sv["floor_z"]), lattice
+
+
+def _stations_xy(chain, uvp, poses):
+    """The sensor's world x-y at each station, in the order visited (mean over its acquisitions)."""
+    by = {}
+    for u, ps in zip(uvp, poses):
+        if isinstance(ps, Refusal):
+            continue
+        origin, _ = chain.sensor_pose(ps.pose, ps.depth, ps.angle)
+        by.setdefault(int(u.station), []).append(np.asarray(origin)[:2])
+    return np.array([np.mean(by[k], axis=0) for k in sorted(by)]).reshape(-1, 2)
+
+
+def _write_leak(out, h5_groups, lk, truth, site, track_xy, stations_xy):
+    """The leak map's PNGs (top view, 3-D) and VTK files in ``out``; its HDF5 group's writer onto
+    ``h5_groups``; returns the 3-D view's renderer."""
+    from .products.leak import (save_leak_3d_png, save_leak_png, write_gates_vtp, write_grid_vtp, write_leak_hdf5,
+                                write_outlets_vtp)
+    tr = None if truth is None else {"outlets": truth["outlets"], "q": truth["outlet_q"],
+                                     "background": truth["background"]}
+    tank, floor_z, lattice = site
+    save_leak_png(out / "leak_map.png", lk.grid, lk.data, lk.fit, truth=tr, tank=tank, lattice=lattice,
+                  path_xy=track_xy, stations=stations_xy)
+    renderer = save_leak_3d_png(out / "leak_map_3d.png", lk.data, lk.fit, truth=tr, tank=tank, floor_z=floor_z,
+                                path_xy=track_xy, stations=stations_xy)
     write_gates_vtp(out / "leak_gates.vtp", lk.data)
     write_grid_vtp(out / "leak_grid.vtp", lk.grid)
-    h5_groups.append(lambda f: write_leak_hdf5(f, lk.data, lk.grid, fit, truth=truth_outlet))
+    write_outlets_vtp(out / "leak_outlets.vtp", lk.fit, truth=tr)
+    h5_groups.append(lambda f: write_leak_hdf5(f, lk.data, lk.grid, lk.fit, truth=tr))
+    return renderer
 
 
 def _jsonable(x):
