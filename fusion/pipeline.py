@@ -305,6 +305,19 @@ def _shared_pose_errors(chain, lines, *, rank_tol=1e-8):
     return shared_errors(np.concatenate(cols), np.concatenate(loads), r + n_dep + n_a)
 
 
+#: Prior standard deviation (m/s) of each component of the background current in the leak map:
+#: ten times the pump's return current of the thesis's tank (1 mm/s) and twice the largest the
+#: coverage benchmark draws. Components no beam sees stay at 0 with this sigma and are reported
+#: unconstrained; with 0.1 m/s the vertical-only beams of the quick survey let U_x run to -0.2 m/s
+#: through the beams' small tilts and pull the outlet onto the search box's boundary.
+BACKGROUND_SIGMA = 0.01
+#: Relative uncertainty of the point-sink model for a UVP gate (``fusion.leak.FitOptions.model_error``):
+#: on the simulated surveys the sparse probe's gates read 1.0-1.6 times the sink's component where
+#: the flow converges (gates seen across a strong horizontal flow read most), structured per
+#: line, which no noise term covers (docs/leak_map.md).
+MODEL_ERROR = 0.15
+
+
 def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.01, progress=None,
              pose_errors="shared", max_outlets=3):
     """World-frame components of every placed UVP line, the outlet fit and the gridded field.
@@ -341,7 +354,7 @@ def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.
         ``no_flow`` (placed lines without a single valid gate); when no line has a valid gate,
         ``fit`` is None: no outlet.
     """
-    from .leak import concat, count_outlets, from_line_result, grid_flow
+    from .leak import FitOptions, concat, count_outlets, from_line_result, grid_flow
 
     if pose_errors not in ("shared", "per_acquisition"):
         raise ParameterError(f"pose_errors = {pose_errors!r}; choose 'shared' or 'per_acquisition'")
@@ -366,7 +379,8 @@ def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.
     data = concat(datas)
     shared = _shared_pose_errors(chain, lines) if pose_errors == "shared" else None
     prog.log(f"leak map: counting and fitting outlets (0 to {max_outlets}) to {len(datas)} lines")
-    count = count_outlets(data, max_outlets=max_outlets, model=model, level=level, shared=shared)
+    count = count_outlets(data, max_outlets=max_outlets, model=model, level=level, shared=shared,
+                          background_sigma=BACKGROUND_SIGMA, options=FitOptions(model_error=MODEL_ERROR))
     grid = grid_flow(data, 0.02, top_view=True)
     return LeakMap(data, count.fit, grid, refused, no_flow, count)
 

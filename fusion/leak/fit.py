@@ -121,6 +121,12 @@ class FitOptions:
         apart), keeping the lowest robust cost (1..20). One start is enough when the gates
         surround the outlet; gates to one side of it (a survey that has not found it yet) leave
         local minima on the search box's boundary.
+    model_error : float
+        Relative uncertainty of the sink model itself, in [0, 1]: each row's variance gains
+        ``(model_error * sink component)**2`` at the current fit (re-evaluated with the
+        effective-variance whitening). 0 (default): the model is exact. For UVP gates of the
+        sparse seed probe the measured components read 1.0-1.6 times the point sink's in a
+        converging flow (``docs/leak_map.md``); the leak map uses :data:`fusion.pipeline.MODEL_ERROR`.
     solver : {"lm", "scipy"}
         The built-in Levenberg-Marquardt (IRLS weights, small normal equations) or
         ``scipy.optimize.least_squares`` (trf) on the same residuals, loss and bounds; they
@@ -139,6 +145,7 @@ class FitOptions:
     max_passes: int = 4
     solver: str = "lm"
     n_starts: int = 4
+    model_error: float = 0.0
 
     def __post_init__(self):
         _robust_weight(np.zeros(1), self.loss)
@@ -146,6 +153,7 @@ class FitOptions:
         _count("n_grid", self.n_grid, 0, 50)
         _count("max_passes", self.max_passes, 0, 100)
         _count("n_starts", self.n_starts, 1, 20)
+        object.__setattr__(self, "model_error", in_range("model_error", self.model_error, 0.0, 1.0))
         if self.solver not in ("lm", "scipy"):
             raise ParameterError(f"solver = {self.solver!r}; choose 'lm' or 'scipy'")
 
@@ -269,6 +277,8 @@ class _Problem:
     background and the position errors.
     """
 
+    model_error = 0.0          # relative uncertainty of the sinks' share of a row (FitOptions.model_error)
+
     def __init__(self, data, k, wall, background, r_core, background_sigma=None, shared=None):
         self.d = data
         self.k = k
@@ -375,7 +385,14 @@ class _Problem:
         # gradient with distances floored at twice the position spread (first order fails closer)
         _, g_x, _ = self.parts(th, r_floor=2.0 * self.excess_r)
         b = np.einsum("ij,ijk->ik", self._sum(g_x, self.d.n), self.excess_sqrt)
-        self.w = 1.0 / np.sqrt(self.d.variances + np.einsum("ij,ij->i", b, b))
+        var = self.d.variances + np.einsum("ij,ij->i", b, b)
+        if self.model_error:
+            # the sinks' share of each row (not the background's) is uncertain by this fraction
+            m, _, _ = self.parts(th)
+            u = th[self.i_u: self.n_main]
+            sink = m - (self.d.directions @ u if u.size else 0.0)
+            var = var + (self.model_error * sink) ** 2
+        self.w = 1.0 / np.sqrt(var)
 
     def resid(self, th):
         m, _, _ = self.parts(th)
@@ -574,10 +591,11 @@ def _setup(data, model, wall, background, background_sigma, level, r_core, searc
         if shared.columns.shape[0] != data.n:
             raise ShapeError(f"shared has {shared.columns.shape[0]} rows, data has {data.n}")
     prob = _Problem(data, k, wall, bool(background), r_core, background_sigma, shared)
+    prob.model_error = float(options.model_error)
     if search is None:
         lo, hi = data.positions.min(axis=0), data.positions.max(axis=0)
-        span = np.maximum(hi - lo, 0.02)
-        lo, hi = lo - 0.5 * span, hi + 0.5 * span
+        pad = np.maximum(0.5 * (hi - lo), SEARCH_PAD)
+        lo, hi = lo - pad, hi + pad
     else:
         box = finite_array("search", search, dtype=np.float64)
         if box.shape != (2, 3) or np.any(box[1] <= box[0]):
@@ -891,7 +909,7 @@ def fit_sink(data: LeakData, *, n_outlets=1, model="point", wall=None, backgroun
         Start points, m (skips the flow-line intersection and the grid).
     search : ((3,), (3,)) array_like, optional
         Box for the start grid and the bounds of the outlets, m (default: the gates' box
-        grown by half its size). An outlet found on its boundary means the outlet is
+        grown by half its size, at least SEARCH_PAD = 50 mm on each side). An outlet found on its boundary means the outlet is
         outside it (``at_bound``).
     shared : SharedErrors, optional
         The rows' shared position errors as loadings on independent standard-normal sources
@@ -977,6 +995,10 @@ class OutletCount(NamedTuple):
     min_separation: float
 
 
+#: Least margin (m) of the default search box beyond the gates' box on every side: gates of
+#: sensors 100 mm above a floor span only 70 mm in height, and half of that put the floor's
+#: outlet on the box's boundary (then read as "outside the box").
+SEARCH_PAD = 0.05
 #: Test-level divisor for every outlet after the first in :func:`count_outlets`.
 LOOK_ELSEWHERE = 10.0
 
