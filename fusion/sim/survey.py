@@ -666,44 +666,54 @@ class _Survey:
         opening farthest from every station visited. Reads the plan, the tank, the rig and the
         live data only.
         """
-        from ..plan import farthest_opening, lattice_openings, next_station
+        from ..plan import lattice_openings
         p = self.cfg.plan
         ops = lattice_openings(self.cfg.tank_bounds, margin=p.margin, pitch=p.lattice_pitch, origin=p.lattice_origin)
         self.plan_notes = []
         while True:
-            fit, data = self._live_fit()
-            major = float(fit.axes[0]) if fit is not None and fit.detected else math.inf
-            if major <= p.target_sigma:
-                self.plan_notes.append(f"stopped after {len(self.stations)} stations: the outlet's 1-sigma major axis "
-                                       f"{major * 1e3:.1f} mm is below the target {p.target_sigma * 1e3:.1f} mm")
+            st = self.choose_next(ops)
+            if st is None:
                 return
-            if len(self.stations) >= p.max_stations:
-                self.plan_notes.append(f"stopped at max_stations = {p.max_stations}: the outlet's 1-sigma major axis "
-                                       + (f"is {major * 1e3:.1f} mm" if math.isfinite(major) else "is undefined "
-                                          "(no outlet detected)") + f" (target {p.target_sigma * 1e3:.1f} mm)")
-                return
-            visited = np.array([s.exit for s in self.stations]).reshape(-1, 2)
-            free = np.flatnonzero(np.min(np.linalg.norm(ops[:, None, :] - visited[None], axis=2), axis=1) > 1e-6)
-            if free.size == 0:
-                self.plan_notes.append("stopped: every lattice opening in reach has been visited")
-                return
-            if fit is None or not fit.q > 0 or not np.all(np.isfinite(fit.outlet_cov)):
-                j, dist = farthest_opening(ops[free], visited)
-                reason = (f"adaptive: no flow toward an outlet yet; the opening farthest from every station visited "
-                          f"({dist * 1e3:.0f} mm)")
-            else:                    # plan on the best estimate so far, detected or not yet
-                std = np.sqrt(data.variances)
-                var, v_det = float(np.median(std) ** 2), 5.0 * float(np.median(std))
-                tpl = self._templates()
-                infos = [self._information(ops[i], fit, tpl, var, v_det) for i in free]
-                j, s_pred = next_station(free, infos, fit.outlet_cov)
-                now = (f"the outlet's 1-sigma major axis is {major * 1e3:.1f} mm" if math.isfinite(major) else
-                       f"an outlet not yet significant near ({fit.outlet[0]:.3f}, {fit.outlet[1]:.3f}) m, 1-sigma "
-                       f"major axis {float(fit.axes[0]) * 1e3:.0f} mm")
-                reason = f"adaptive: {now}; {s_pred * 1e3:.1f} mm predicted after this station"
-            st = Station(tuple(round(float(v), 9) for v in ops[free[j]]), p.depths, p.yaws, flow=True, reason=reason)
             self.stations.append(st)
             self.visit(len(self.stations) - 1, st, mesh)
+
+    def choose_next(self, ops):
+        """The adaptive plan's next station among the lattice openings ``ops`` (n, 2), or None to
+        stop (the reason goes to ``plan_notes``). Reads the plan, the tank, the rig and the live
+        data only (a test checks that it never touches the scenario's outlets or current)."""
+        from ..plan import farthest_opening, next_station
+        p = self.cfg.plan
+        fit, data = self._live_fit()
+        major = float(fit.axes[0]) if fit is not None and fit.detected else math.inf
+        if major <= p.target_sigma:
+            self.plan_notes.append(f"stopped after {len(self.stations)} stations: the outlet's 1-sigma major axis "
+                                   f"{major * 1e3:.1f} mm is below the target {p.target_sigma * 1e3:.1f} mm")
+            return None
+        if len(self.stations) >= p.max_stations:
+            self.plan_notes.append(f"stopped at max_stations = {p.max_stations}: the outlet's 1-sigma major axis "
+                                   + (f"is {major * 1e3:.1f} mm" if math.isfinite(major) else "is undefined "
+                                      "(no outlet detected)") + f" (target {p.target_sigma * 1e3:.1f} mm)")
+            return None
+        visited = np.array([s.exit for s in self.stations]).reshape(-1, 2)
+        free = np.flatnonzero(np.min(np.linalg.norm(ops[:, None, :] - visited[None], axis=2), axis=1) > 1e-6)
+        if free.size == 0:
+            self.plan_notes.append("stopped: every lattice opening in reach has been visited")
+            return None
+        if fit is None or not fit.q > 0 or not np.all(np.isfinite(fit.outlet_cov)):
+            j, dist = farthest_opening(ops[free], visited)
+            reason = (f"adaptive: no flow toward an outlet yet; the opening farthest from every station visited "
+                      f"({dist * 1e3:.0f} mm)")
+        else:                    # plan on the best estimate so far, detected or not yet
+            std = np.sqrt(data.variances)
+            var, v_det = float(np.median(std) ** 2), 5.0 * float(np.median(std))
+            tpl = self._templates()
+            infos = [self._information(ops[i], fit, tpl, var, v_det) for i in free]
+            j, s_pred = next_station(free, infos, fit.outlet_cov)
+            now = (f"the outlet's 1-sigma major axis is {major * 1e3:.1f} mm" if math.isfinite(major) else
+                   f"an outlet not yet significant near ({fit.outlet[0]:.3f}, {fit.outlet[1]:.3f}) m, 1-sigma "
+                   f"major axis {float(fit.axes[0]) * 1e3:.0f} mm")
+            reason = f"adaptive: {now}; {s_pred * 1e3:.1f} mm predicted after this station"
+        return Station(tuple(round(float(v), 9) for v in ops[free[j]]), p.depths, p.yaws, flow=True, reason=reason)
 
     def write_pose_streams(self):
         from acquisition import Record

@@ -145,3 +145,60 @@ flow = true
     assert np.linalg.norm(exit_xy - [0.40, 0.21]) < 0.01
     assert abs(base[2]) < 0.02
     assert res.stations[0].exit == (0.40, 0.21)
+
+
+class _NoTruth:
+    """The scenario as the planner may see it: reading an outlet, the current or the debris fails."""
+
+    FORBIDDEN = {"outlets", "outlet_positions", "outlet_q", "q", "background", "debris_size", "debris_centre",
+                 "debris_yaw", "debris_seed", "debris_roughness", "seed"}
+
+    def __init__(self, cfg):
+        object.__setattr__(self, "_cfg", cfg)
+
+    def __getattr__(self, name):
+        if name in self.FORBIDDEN:
+            raise AssertionError(f"the planner read the scenario's truth ({name})")
+        return getattr(self._cfg, name)
+
+
+def _adaptive(tmp_path, outlet, name):
+    text = HEAD.replace("position = [0.60, 0.0]", f"position = [{outlet[0]}, {outlet[1]}]")
+    return scenario.load_survey(_write(tmp_path, text + """
+[plan]
+mode = "adaptive"
+spacing = 0.6
+yaws = [0.0]
+max_stations = 8
+target_sigma = 0.002
+""", name))
+
+
+def test_adaptive_plan_reads_only_the_live_data(tmp_path, monkeypatch):
+    """The coarse pass is the same for two scenarios that differ only in the outlet; each next
+    station is chosen with the scenario's truth out of reach; the stations say why they were chosen."""
+    chosen = []
+    orig = survey._Survey.choose_next
+
+    def guarded(self, ops):
+        cfg = self.cfg
+        self.cfg = _NoTruth(cfg)
+        try:
+            st = orig(self, ops)
+        finally:
+            self.cfg = cfg
+        chosen.append(st)
+        return st
+
+    monkeypatch.setattr(survey._Survey, "choose_next", guarded)
+    a = survey.run_survey(_adaptive(tmp_path, (0.35, 0.15), "a.toml"), tmp_path / "a")
+    b_cfg = _adaptive(tmp_path, (0.85, -0.2), "b.toml")
+    assert survey.planned_stations(b_cfg) == list(a.stations[:6])        # the coarse pass
+    assert len(a.stations) <= 8 and a.plan_notes and a.plan_notes[0].startswith("stopped")
+    assert len(chosen) == len(a.stations) - 6 + 1                        # one call per step and one to stop
+    assert all(s.reason.startswith("coarse pass") for s in a.stations[:6])
+    assert all(s.reason.startswith("adaptive:") for s in a.stations[6:])
+    # the recording's truth lists the stations in the order visited with their reasons
+    import json
+    t = json.loads((tmp_path / "a" / "truth.json").read_text())
+    assert [s["reason"] for s in t["stations"]] == [s.reason for s in a.stations]
