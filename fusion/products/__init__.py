@@ -7,7 +7,8 @@ hdf5    :func:`~fusion.products.hdf5.dataset` (the one "dataset with units" help
 vtk     pyvista set off screen, :func:`~fusion.products.vtk.save_mesh` (atomic ``.vtp``/``.vti``)
 png     the one matplotlib set-up (Agg) and :func:`~fusion.products.png.save_png` used by every
         figure; :func:`~fusion.products.png.save_bmode_png`
-leak    leak-map products: top-view PNG, gates / grid ``.vtp``, the ``/leak_map`` HDF5 group
+leak    leak-map products: top-view and 3-D PNGs, gates / grid / outlets ``.vtp``, the ``/leak_map``
+        HDF5 group
 debris  debris-map products: ``.vti``, ``.vtp``, the ``/debris`` HDF5 group, the 3-D render
 uvp     the ``rhinous uvp`` flow map: HDF5 and quiver PNG
 
