@@ -58,11 +58,12 @@ from ._line import (MeasurementLine, check_configuration, depth_velocity_product
                     nyquist_velocity, pulse_length)
 from ._processor import LineProcessor
 from ._rows import effective_rows
+from ._expected import expected_principal
 from ._settings import BACKENDS, UVPSettings
 
 __all__ = ["nyquist_velocity", "max_depth", "max_prf", "depth_velocity_product", "pulse_length",
            "MeasurementLine", "check_configuration", "gate_iq", "LineResult", "process_line",
-           "FlowMap", "flow_map", "effective_rows", "LineProcessor", "calibrated_covariance", "UVPSettings",
+           "FlowMap", "flow_map", "effective_rows", "expected_principal", "LineProcessor", "calibrated_covariance", "UVPSettings",
            "BACKENDS"]
 
 
