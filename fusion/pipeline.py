@@ -132,6 +132,7 @@ def uvp_ensemble(rf, meta, probe, processors, *, fs, prf, c, t0=0.0, backend="nu
     :class:`ultrasound.uvp.LineProcessor` per distinct line and ensemble shape). The settings are
     the pipeline's: regression wall filter at 0.45 PRF / n_pulses, no dealiasing. Used by
     :func:`process_uvp` and by a survey that maps the flow while it goes (the adaptive plan).
+    Returns ``(line, result, settings)``.
     """
     from ultrasound.uvp import LineProcessor, MeasurementLine, UVPSettings
     ln = meta["line"]
@@ -144,7 +145,7 @@ def uvp_ensemble(rf, meta, probe, processors, *, fs, prf, c, t0=0.0, backend="nu
         settings = UVPSettings(prf=prf, c=c, fs=fs, t0=t0, cutoff=max(1.0, 0.45 * prf / n_p), backend=backend)
         processors[key] = LineProcessor(line, settings, n_samples=rf.shape[2], n_pulses=n_p)
     proc = processors[key]
-    return proc.line, proc(rf)
+    return proc.line, proc(rf), proc.settings
 
 
 def process_uvp(rec: Recording, al: Alignment, *, backend: str = "numba", progress=None) -> list:
@@ -188,10 +189,10 @@ def process_uvp(rec: Recording, al: Alignment, *, backend: str = "numba", progre
             continue
         rf = sd.payload(slice(idx[0], idx[-1] + 1)).astype(np.float32)
         rf *= np.array([m["scale"] for m in meta], np.float32)[:, None, None]
-        line, res = uvp_ensemble(rf, m0, probe, processors, fs=fs, prf=prf, c=c, t0=t0, backend=backend)
+        line, res, settings = uvp_ensemble(rf, m0, probe, processors, fs=fs, prf=prf, c=c, t0=t0, backend=backend)
         t_mid = al.clock.to_host_ns(td[len(td) // 2]) if al.clock is not None else sd.t_host_ns[idx[len(idx) // 2]]
         out.append(UVPLine(acq=acq, t_ns=int(t_mid), line=line, result=res, subarray=m0["subarray"],
-                           station=m0.get("station", -1)))
+                           station=m0.get("station", -1), settings=settings, n_pulses=int(rf.shape[0])))
     return out
 
 
@@ -316,10 +317,12 @@ BACKGROUND_SIGMA = 0.01
 #: the flow converges (gates seen across a strong horizontal flow read most), structured per
 #: line, which no noise term covers (docs/leak_map.md).
 MODEL_ERROR = 0.15
+#: Refits of the leak map with the UVP chain's measurement model evaluated at the previous fit.
+CHAIN_PASSES = 2
 
 
 def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.01, progress=None,
-             pose_errors="shared", max_outlets=3):
+             pose_errors="shared", max_outlets=3, measurement="chain"):
     """World-frame components of every placed UVP line, the outlet fit and the gridded field.
 
     Parameters
@@ -346,6 +349,12 @@ def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.
     max_outlets : int
         The most outlets :func:`fusion.leak.count_outlets` looks for (0 to 3; its rule decides
         how many the data support).
+    measurement : {"chain", "point"}
+        What a gate is taken to read. ``"point"``: the field at its centroid along its principal
+        direction. ``"chain"`` (default): that plus what the UVP chain adds in the fitted field
+        (:func:`ultrasound.uvp.expected_principal`: the measurement volume through the wall
+        filter, which reads the slow flows of a leak up to 2 x high across a wide beam), refit
+        :data:`CHAIN_PASSES` times (``LeakMap.correction``).
 
     Returns
     -------
@@ -379,10 +388,63 @@ def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.
     data = concat(datas)
     shared = _shared_pose_errors(chain, lines) if pose_errors == "shared" else None
     prog.log(f"leak map: counting and fitting outlets (0 to {max_outlets}) to {len(datas)} lines")
-    count = count_outlets(data, max_outlets=max_outlets, model=model, level=level, shared=shared,
-                          background_sigma=BACKGROUND_SIGMA, options=FitOptions(model_error=MODEL_ERROR))
+
+    def count_on(d):
+        return count_outlets(d, max_outlets=max_outlets, model=model, level=level, shared=shared,
+                             background_sigma=BACKGROUND_SIGMA, options=FitOptions(model_error=MODEL_ERROR))
+
+    count = count_on(data)
+    correction = np.zeros(data.n)
+    if measurement == "chain":
+        flowing = [(it, ps) for it, ps in placed if it.acq not in set(no_flow)]
+        for _ in range(CHAIN_PASSES):
+            if not count.fit.outlets:
+                break
+            prog.log("leak map: what the UVP chain reads in the fitted field (measurement model), refit")
+            correction = _chain_correction(flowing, data, count.fit, chain)
+            count = count_on(data._replace(values=data.values - correction))
+    elif measurement != "point":
+        raise ParameterError(f"measurement = {measurement!r}; choose 'chain' or 'point'")
     grid = grid_flow(data, 0.02, top_view=True)
-    return LeakMap(data, count.fit, grid, refused, no_flow, count)
+    return LeakMap(data, count.fit, grid, refused, no_flow, count, correction)
+
+
+def _chain_correction(flowing, data, fit, chain):
+    """Per component row: what the UVP chain reads in ``fit``'s field
+    (:func:`ultrasound.uvp.expected_principal`: the gate's measurement volume through the wall
+    filter) minus the point model the fit uses (the field at the gate's centroid along its
+    principal direction), m/s. Lines processed without their settings get no correction."""
+    from ultrasound.uvp import expected_principal
+
+    from .leak import sink_velocity
+
+    bg = np.asarray(fit.background, dtype=np.float64)
+
+    def v_world(p):
+        v = np.broadcast_to(bg, np.shape(p)).copy()
+        for o in fit.outlets:
+            v += sink_velocity(p, o.position, o.q, model=fit.model)
+        return v
+
+    out = np.zeros(data.n)
+    for it, ps in flowing:
+        rows = np.flatnonzero(data.group == it.acq)
+        if rows.size == 0 or it.settings is None or not it.n_pulses:
+            continue
+        origin, R = chain.sensor_pose(ps.pose, ps.depth, ps.angle)
+        R, origin = np.asarray(R), np.asarray(origin)
+
+        def v_sensor(p, R=R, origin=origin):
+            return v_world(np.asarray(p) @ R.T + origin) @ R
+
+        res = it.result
+        g = np.flatnonzero(np.asarray(res.valid, bool) & (np.asarray(res.principal_std) > 0))   # as from_line_result
+        if g.size != rows.size:
+            continue
+        expected, _ = expected_principal(it.line, v_sensor, it.settings, n_pulses=it.n_pulses)
+        point = np.einsum("ij,ij->i", res.principal_direction[g], v_sensor(res.centroids[g]))
+        out[rows] = expected[g] - point
+    return out
 
 
 #: Isosurface level of the debris map as a fraction of the robust maximum: -10 dB. The sparse

@@ -46,7 +46,9 @@ class UVPLine:
     """One UVP ensemble processed in the sensor frame.
 
     ``t_ns``: host time of the ensemble's middle pulse (from the pulser clock); ``line``: the
-    :class:`ultrasound.uvp.MeasurementLine`; ``result``: its :class:`ultrasound.uvp.LineResult`.
+    :class:`ultrasound.uvp.MeasurementLine`; ``result``: its :class:`ultrasound.uvp.LineResult`;
+    ``settings`` and ``n_pulses``: the :class:`ultrasound.uvp.UVPSettings` and ensemble length it
+    was processed with (the leak map models what the chain reads with them).
     """
 
     acq: int
@@ -55,6 +57,8 @@ class UVPLine:
     result: Any
     subarray: str
     station: int = -1
+    settings: Any = None
+    n_pulses: int = 0
 
 
 @dataclass(frozen=True)
@@ -83,7 +87,9 @@ class LeakMap:
     (:class:`fusion.leak.FlowGrid`): None when no placed line had a valid gate (no outlet to
     find). ``refused``: the lines that could not be placed; ``no_flow``: the acquisitions placed
     without a single valid gate. ``count``: the :class:`fusion.leak.OutletCount` behind ``fit``
-    (the models tried and why the count stopped).
+    (the models tried and why the count stopped). ``correction`` (n,) m/s: what the UVP chain
+    reads beyond the point model in the fitted field, subtracted from ``data.values`` for the fit
+    (zeros with ``measurement="point"``).
     """
 
     data: Any
@@ -92,6 +98,7 @@ class LeakMap:
     refused: list = field(default_factory=list)
     no_flow: list = field(default_factory=list)
     count: Any = None
+    correction: Any = None
 
 
 @dataclass(frozen=True)

@@ -1022,7 +1022,11 @@ def count_outlets(data: LeakData, *, max_outlets=3, level=0.01, min_separation=0
         largest side, and not on the search box's boundary);
     (c) no two of its outlets are closer than ``min_separation``.
 
-    Otherwise the count is ``k``. Every outlet after the first is tested at ``level /
+    Otherwise ``k + 1`` is rejected. When (a) passes but (b) fails (the flow is significantly
+    better explained, but some outlet is not yet significant or localised by itself: one outlet
+    fitted between two real ones, its uncertainty inflated by the misfit), ``k + 2`` is tried
+    against ``k`` (``df`` twice the new outlet's parameters); the count stops at the first model
+    that fails (a) or (c). Every outlet after the first is tested at ``level /
     LOOK_ELSEWHERE`` (:data:`LOOK_ELSEWHERE` = 10) in (a) and (b): its position is searched over
     the whole box while the others already explain the strong flow, and what is left is where a
     model error shows (on the simulated survey's UVP, gates seen across a strong horizontal flow
@@ -1078,7 +1082,6 @@ def count_outlets(data: LeakData, *, max_outlets=3, level=0.01, min_separation=0
     min_separation = positive("min_separation", min_separation, "m")
     s = _setup(data, model, wall, background, background_sigma, level, r_core, search, shared, options)
     box = float(np.max(s.hi - s.lo))
-    df = s.prob.n_pos + 1
     fits, steps = [], []
     gen = _fits(s, max_outlets, zero=True)
     prev_raw = next(gen)
@@ -1092,6 +1095,7 @@ def count_outlets(data: LeakData, *, max_outlets=3, level=0.01, min_separation=0
             break
         fit = _result(s, raw)
         fits.append(fit)
+        df = (k1 - chosen) * (s.prob.n_pos + 1)
         cost_small = _cost_with(s, prev_raw, raw.prob.w)
         cost_large = _cost(raw.prob.resid(raw.th), s.opt.loss, s.opt.f_scale)
         dev = max(2.0 * (cost_small - cost_large) / fit.scale**2, 0.0)
@@ -1120,7 +1124,9 @@ def count_outlets(data: LeakData, *, max_outlets=3, level=0.01, min_separation=0
         steps.append(CountStep(k1, float(dev), int(df), p_lr, p_w, ax, atb, float(dmin), ok, why))
         if not ok:
             reason = why
-            break
+            if not p_lr < lv or not dmin >= min_separation:
+                break                 # no better fit with more outlets, or one outlet fitted twice
+            continue                  # significant but not yet resolved: k + 2 may resolve it
         chosen, prev_raw = k1, raw
         reason = why if k1 < max_outlets else f"{why}; max_outlets = {max_outlets} reached"
     return OutletCount(chosen, fits[chosen], tuple(fits), tuple(steps), reason, s.level, min_separation)

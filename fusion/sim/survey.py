@@ -604,7 +604,8 @@ class _Survey:
         rf = np.stack([r.payload for r in recs]).astype(np.float32)
         rf *= np.array([r.metadata["scale"] for r in recs], np.float32)[:, None, None]
         a = self.cfg.acquisition
-        line, res = uvp_ensemble(rf, m0, self.probe, self._processors, fs=a["fs"], prf=a["prf"], c=self.c, t0=0.0)
+        line, res, settings = uvp_ensemble(rf, m0, self.probe, self._processors, fs=a["fs"], prf=a["prf"], c=self.c,
+                                           t0=0.0)
         base = self.base_sim.base
         w, rot = self.winch_sim.winch, self.winch_sim.rotation
         t_ns = self.host_ns(self.clock.now())
@@ -612,7 +613,7 @@ class _Survey:
                       depth=float(w.depth()), depth_var=LIVE_DEPTH_STD**2, angle=float(rot.angle_unwrapped()),
                       angle_var=LIVE_ANGLE_STD**2)
         self.live.append((UVPLine(acq=acq, t_ns=t_ns, line=line, result=res, subarray=m0["subarray"],
-                                  station=station_index), ps))
+                                  station=station_index, settings=settings, n_pulses=int(rf.shape[0])), ps))
 
     def _live_fit(self):
         """The leak map of the live lines (:func:`fusion.pipeline.leak_map`); None without a flow."""

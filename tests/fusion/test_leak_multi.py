@@ -172,8 +172,8 @@ def test_no_outlet_is_reported_as_no_outlet(chunk):
         false += c.n_outlets > 0
         if c.n_outlets == 0:
             assert not c.fit.detected and c.fit.q == 0.0 and c.fit.outlets == ()
-            assert c.fit is c.fits[0] and len(c.steps) == 1 and not c.steps[0].accepted
-            assert "1 outlets rejected" in c.reason
+            assert c.fit is c.fits[0] and not any(st.accepted for st in c.steps)
+            assert "1 outlets rejected" in c.steps[0].reason
     assert false <= 2                                # 96 % per chunk, so >= 95 % over the 200
 
 
