@@ -1,7 +1,20 @@
-"""Coverage of the leak map's stated outlet covariance on the full demo survey, over seeds.
+"""Coverage of the leak map's stated uncertainty: random scenarios, or the demo survey over seeds.
 
-Two kinds of repetition (``--mode``):
+Three kinds of repetition (``--mode``):
 
+``scenarios``
+    Random scenarios that nobody planned for (issue 13): per scenario ``i`` (seed
+    ``--base-seed + i``) an outlet uniform on the tank floor at least 60 mm from the walls
+    (``--outlets 1``; ``0``: none, for the false-detection rate; ``2``: two outlets 200 mm apart
+    in a random direction), a background current of 0-5 mm/s in a random horizontal direction,
+    the demo's pose and clock errors, a new survey seed, and stations planned by ``--plan``
+    (``grid`` at ``--spacing``, or ``adaptive``) from the tank and the lattice only. Each is
+    surveyed and processed end to end (:func:`fusion.cli.survey.run_scenario`, ``--jobs``
+    processes). Reports the outlet count, the median and 95th-percentile outlet error, the share
+    of true outlets inside the 2-sigma top-view ellipse against the binomial 95 % interval
+    around 86.5 %, the same for Q and for the constrained background components (nominal 95.4 %
+    within 2 sigma), and, for the adaptive plan, the stations used and the final 1-sigma major
+    axis.
 ``full``
     The full demo survey (``fusion/configs/demo/survey.toml``) with only its flow (UVP)
     stations, played with ``[survey] seed`` = each of ``--seeds``: new speckle, noise,
@@ -22,7 +35,8 @@ marginal; nominal mean 2, 86.5 % inside 2 sigma) and in 3-D (nominal mean 3, 73.
 error, the stated sigmas, ``chi2 / dof`` and the background current. Writes JSON
 (``--out``, default ``benchmarks/results/leak_coverage_<mode>.json``).
 
-Run: ``python benchmarks/leak_coverage.py --mode full --seeds 0-7``
+Run: ``python benchmarks/leak_coverage.py --mode scenarios --n 50 --jobs 2`` or
+``python benchmarks/leak_coverage.py --mode full --seeds 0-7``
 """
 
 from __future__ import annotations
@@ -117,7 +131,8 @@ def _fit(item, poses, chain, method):
     t0 = time.perf_counter()
     lk = P.leak_map(item["uvp"], poses, chain, pose_errors=method)
     f = lk.fit
-    s = P._fit_summary(f, item["outlet"])
+    s = P._fit_summary(f, {"outlets": np.asarray(item["outlet"])[None], "outlet_q": [item["q"]],
+                           "background": item["background"]})
     return {"d2_xy": s["mahalanobis_xy"] ** 2, "d2_3d": s["mahalanobis_3d"] ** 2, "error_mm": s["error_mm"],
             "error_xyz_mm": s["error_xyz_mm"], "sigma_xyz_mm": s["sigma_xyz_mm"], "scale": float(f.scale),
             "chi2_per_dof": s["chi2_per_dof"], "n_outliers": int(f.n_outliers), "n_rows": int(f.n_rows),
@@ -142,9 +157,139 @@ def _stats(rows):
     return out
 
 
+# ------------------------------------------------------------------------------ random scenarios
+BINOMIAL = 0.95
+
+
+def _scenario(i, args):
+    """Scenario ``i``: the quick demo's tank, rig, errors and acquisition with random outlets,
+    current and seed, and a plan instead of stations."""
+    from fusion.sim.scenario import OutletSpec, PlanSpec, load_survey
+    rng = np.random.default_rng(args.base_seed + i)
+    cfg = load_survey(args.base)
+    lo, hi = cfg.tank_bounds
+    m = 0.06
+    q = 14e-3 / 60
+    if args.outlets == 0:
+        outs = ()
+    elif args.outlets == 1:
+        outs = (OutletSpec(tuple(rng.uniform(lo + m, hi - m)), q),)
+    else:
+        while True:
+            a = rng.uniform(lo + m, hi - m)
+            phi = rng.uniform(0, 2 * math.pi)
+            b = a + 0.2 * np.array([math.cos(phi), math.sin(phi)])
+            if np.all(b >= lo + m) and np.all(b <= hi - m):
+                break
+        outs = (OutletSpec(tuple(a), q), OutletSpec(tuple(b), q))
+    u, phi = rng.uniform(0.0, 5e-3), rng.uniform(0, 2 * math.pi)
+    cfg.outlets = outs
+    cfg.background = (u * math.cos(phi), u * math.sin(phi), 0.0)
+    cfg.seed = int(rng.integers(0, 2**31 - 1))
+    cfg.name = f"random-{args.outlets}-outlet-{args.base_seed + i}"
+    yaws = tuple(math.radians(y) for y in args.yaws)
+    cfg.stations = []
+    cfg.plan = PlanSpec(mode=args.plan, spacing=args.spacing, depths=(round(-cfg.floor_z - 0.10, 6),), yaws=yaws,
+                        target_sigma=args.target_sigma, max_stations=args.max_stations)
+    return cfg
+
+
+def _one_scenario(job):
+    i, args = job
+    from fusion.cli.survey import run_scenario
+    cfg = _scenario(i, args)
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="leakscen") as tmp:
+        s = run_scenario(cfg, Path(tmp), progress=None)
+    lk = s["leak"]
+    return {"i": i, "name": cfg.name, "truth": lk.get("truth"), "n_found": int(lk.get("n_outlets", 0))
+            if lk.get("detected") else 0, "outlets": lk.get("outlets", []), "missed": lk.get("missed_truth", []),
+            "false": lk.get("false_outlets", []), "background_m_s": lk.get("background_m_s"),
+            "background_std_m_s": lk.get("background_std_m_s"),
+            "background_constrained": lk.get("background_constrained"),
+            "background_error_sigma": lk.get("background_error_sigma"), "count_reason": lk.get("count_reason"),
+            "n_stations": len(s["plan"]["stations"]), "plan_notes": s["plan"]["notes"], "wall_s": time.perf_counter() - t0}
+
+
+def _interval(n, p):
+    from scipy import stats
+    lo, hi = stats.binom.ppf([(1 - BINOMIAL) / 2, (1 + BINOMIAL) / 2], n, p)
+    return [float(lo / n), float(hi / n)]
+
+
+def _scenario_stats(rows, n_true):
+    out = {"n_scenarios": len(rows), "true_outlets_per_scenario": n_true,
+           "count_correct": float(np.mean([r["n_found"] == n_true for r in rows]))}
+    if n_true == 0:
+        out["false_detection_rate"] = float(np.mean([r["n_found"] > 0 for r in rows]))
+        return out
+    matched = [o for r in rows for o in r["outlets"] if "truth_index" in o]
+    n_t = n_true * len(rows)
+    out["found_share"] = len(matched) / n_t
+    out["all_found_share"] = float(np.mean([not r["missed"] for r in rows]))
+    if matched:
+        err = np.array([o["error_mm"] for o in matched])
+        inside = np.array([o["within_2_sigma"] for o in matched])
+        out["error_median_mm"] = float(np.median(err))
+        out["error_p95_mm"] = float(np.percentile(err, 95))
+        out["inside_2_sigma_xy"] = float(inside.mean())
+        out["inside_2_sigma_xy_interval"] = _interval(len(matched), 0.8647)
+        qe = np.array([o["q_error_l_min"] for o in matched])
+        qs = np.array([o["q_std_l_min"] for o in matched])
+        q_true = np.array([r["truth"]["outlets"][o["truth_index"]]["q_l_min"] for r in rows for o in r["outlets"]
+                           if "truth_index" in o])
+        out["q_relative_error_median"] = float(np.median(np.abs(qe) / q_true))
+        out["q_inside_2_sigma"] = float(np.mean(np.abs(qe) <= 2 * qs))
+        out["q_inside_2_sigma_interval"] = _interval(len(qe), 0.9545)
+    zb = [z for r in rows for z, ok in zip(r["background_error_sigma"] or [], r["background_constrained"] or [])
+          if ok and z is not None]
+    out["background_constrained_components"] = len(zb)
+    out["background_unconstrained_components"] = sum(not ok for r in rows for ok in (r["background_constrained"] or []))
+    if zb:
+        out["background_inside_2_sigma"] = float(np.mean(np.array(zb) <= 2.0))
+        out["background_inside_2_sigma_interval"] = _interval(len(zb), 0.9545)
+    out["stations_median"] = float(np.median([r["n_stations"] for r in rows]))
+    return out
+
+
+def run_scenarios(args) -> dict:
+    import multiprocessing as mp
+    jobs = [(i, args) for i in range(args.n)]
+    t0 = time.perf_counter()
+    rows = []
+    if args.jobs > 1:
+        with mp.get_context("spawn").Pool(args.jobs) as pool:
+            for r in pool.imap_unordered(_one_scenario, jobs):
+                rows.append(r)
+                print(f"  {r['name']}: found {r['n_found']}, errors "
+                      f"{[round(o.get('error_mm', float('nan')), 1) for o in r['outlets']]} mm, "
+                      f"{r['n_stations']} stations, {r['wall_s']:.0f} s", flush=True)
+    else:
+        for j in jobs:
+            r = _one_scenario(j)
+            rows.append(r)
+            print(f"  {r['name']}: found {r['n_found']}, {r['wall_s']:.0f} s", flush=True)
+    rows.sort(key=lambda r: r["i"])
+    return {"benchmark": "leak_coverage", "mode": "scenarios", "plan": args.plan, "spacing_m": args.spacing,
+            "yaws_deg": list(args.yaws), "base": args.base, "outlets": args.outlets, "base_seed": args.base_seed,
+            "machine": {"python": platform.python_version(), "cpus": os.cpu_count(), "jobs": args.jobs,
+                        "load_avg": list(os.getloadavg())},
+            "total_s": time.perf_counter() - t0, "summary": _scenario_stats(rows, args.outlets), "runs": rows}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--mode", choices=("full", "vo"), default="full")
+    ap.add_argument("--mode", choices=("scenarios", "full", "vo"), default="scenarios")
+    ap.add_argument("--n", type=int, default=50, help="scenarios (mode scenarios)")
+    ap.add_argument("--outlets", type=int, choices=(0, 1, 2), default=1)
+    ap.add_argument("--plan", choices=("grid", "adaptive"), default="grid")
+    ap.add_argument("--spacing", type=float, default=0.25, help="grid / coarse-pass spacing, m")
+    ap.add_argument("--yaws", type=float, nargs="+", default=[0.0, 180.0], help="station yaws, deg")
+    ap.add_argument("--target-sigma", type=float, default=0.005)
+    ap.add_argument("--max-stations", type=int, default=12)
+    ap.add_argument("--base", default="survey-quick", help="scenario whose tank, rig, errors and acquisition are used")
+    ap.add_argument("--base-seed", type=int, default=100)
+    ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--seeds", default="0-7", help="e.g. 0-7 or 1,4,9")
     ap.add_argument("--run", help="recorded run directory (mode vo)")
     ap.add_argument("--methods", default="shared,per_acquisition",
@@ -152,6 +297,15 @@ def main() -> int:
     ap.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "rhinous_leak_coverage"))
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
+    if args.mode == "scenarios":
+        res = run_scenarios(args)
+        print(json.dumps(res["summary"], indent=1))
+        out = (Path(args.out) if args.out else Path(__file__).resolve().parent / "results" /
+               f"leak_coverage_scenarios_{args.plan}_{args.outlets}.json")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(res, indent=1) + "\n")
+        print(f"wrote {out}")
+        return 0
     from fusion import pipeline as P
     from fusion.frames import load_frame_chain
 
