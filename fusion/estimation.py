@@ -64,8 +64,19 @@ def increment_covariances(poses, covariances, *, floor: float = 1e-12) -> np.nda
 
     For dead-reckoned streams (odometry, VO) ``P_k = F_k P_{k-1} F_k^T + Q_k`` with
     ``F_k = [[1, 0, -dy], [0, 1, dx], [0, 0, 1]]`` (world-frame step dx, dy); this recovers
-    ``Q_k`` and rotates it into the body frame of pose k-1. Negative eigenvalues (rounding, a
-    stream whose covariance was not propagated this way) are clipped to ``floor``.
+    ``Q_k`` and rotates it into the body frame of pose k-1.
+
+    A stream whose covariance was not propagated this way gives an indefinite difference: the
+    simulated VO states its scale error as the share ``s**2 D D^T`` of the displacement ``D``
+    from the start, which shrinks when the robot drives back and rotates when it drives off
+    ``D``'s direction (along x after driving across: the step difference is dominated by
+    ``s**2 D_y dx`` off the diagonal). Each eigenvalue is therefore replaced by its magnitude
+    (at least ``floor``), not clipped: ``|Q_k| >= Q_k``, so the stream dead-reckoned from its
+    increments is never more certain than it states (``P^_k >= P_k`` at every step, by
+    induction). Clipping a negative eigenvalue to ``floor`` declared that direction exact;
+    combined with the odometry's exact lateral step (no side slip) the fused base then stated
+    0.2 mm along x where it was 1.4-4 mm off (5-15 sigma) after 2-D drives. Positive
+    semi-definite differences (dead-reckoned streams) are returned unchanged.
 
     Example
     -------
@@ -95,7 +106,7 @@ def increment_covariances(poses, covariances, *, floor: float = 1e-12) -> np.nda
     q = b @ q @ np.transpose(b, (0, 2, 1))
     q = 0.5 * (q + np.transpose(q, (0, 2, 1)))
     w, v = np.linalg.eigh(q)
-    return (v * np.maximum(w, floor)[:, None, :]) @ np.transpose(v, (0, 2, 1))
+    return (v * np.maximum(np.abs(w), floor)[:, None, :]) @ np.transpose(v, (0, 2, 1))
 
 
 @dataclass
