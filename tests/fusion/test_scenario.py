@@ -147,6 +147,42 @@ flow = true
     assert res.stations[0].exit == (0.40, 0.21)
 
 
+def test_fused_base_pose_covers_its_error_after_2d_drives(tmp_path):
+    """Four off-axis stations (turn on the spot, drive across, turn back, drive along x; seeded):
+    at every acquisition the fused base pose (VO + wheel odometry, as the pipeline aligns them)
+    is within 3 stated sigma of the true pose on each axis, and its (x, y, theta) Mahalanobis
+    distance is inside chi2(3) at 99.9 %. Checked against the plant's true pose. When the
+    increment covariances clipped the VO's indefinite step differences (its scale share
+    s^2 D D^T after a drive across) the first acquisition stated 0.3 mm along x and erred by
+    4.6 sigma (Mahalanobis^2 34.5)."""
+    from scipy import stats
+
+    from fusion.alignment import align, sensor_poses
+    from fusion.pipeline import read_recording
+
+    text = HEAD + "".join(f"\n[[station]]\nexit = [{x:.2f}, {y:.2f}]\ndepths = [0.50]\nyaws = [0.0]\nflow = true\n"
+                          for x, y in [(0.40, 0.21), (0.70, 0.21), (0.70, -0.20), (0.45, -0.20)])
+    res = survey.run_survey(scenario.load_survey(_write(tmp_path, text)), tmp_path / "run")
+    with read_recording(res.run_file) as rec:
+        al = align(rec)
+        sd = rec["uvp_rf"]
+        acq = np.array([m["acq"] for m in sd.metadata])
+        order = np.unique(acq)
+        # each ensemble's middle pulse through the pulser clock fit, as fusion.pipeline places it
+        t_ns = [al.clock.to_host_ns(sd.t_device[np.flatnonzero(acq == a)][int(np.sum(acq == a)) // 2]) for a in order]
+    with np.load(res.truth_file) as z:
+        true = dict(zip(z["acq_index"].tolist(), z["acq_base"]))
+    est = sensor_poses(al, t_ns)
+    assert len(est) == 4
+    bound = stats.chi2.ppf(0.999, 3)
+    for a, e in zip(order, est):
+        d = np.asarray(e.pose) - true[int(a)]
+        z_axes = d / np.sqrt(np.diag(e.pose_cov))
+        m2 = float(d @ np.linalg.solve(e.pose_cov, d))
+        assert np.all(np.abs(z_axes) <= 3.0) and m2 <= bound, (int(a), d, z_axes, m2)
+        assert np.all(np.abs(d[:2]) < 0.01)                           # and the error stays small
+
+
 class _NoTruth:
     """The scenario as the planner may see it: reading an outlet, the current or the debris fails."""
 
