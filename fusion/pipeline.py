@@ -312,10 +312,12 @@ def _shared_pose_errors(chain, lines, *, rank_tol=1e-8):
 #: unconstrained; with 0.1 m/s the vertical-only beams of the quick survey let U_x run to -0.2 m/s
 #: through the beams' small tilts and pull the outlet onto the search box's boundary.
 BACKGROUND_SIGMA = 0.01
-#: Relative uncertainty of the point-sink model for a UVP gate (``fusion.leak.FitOptions.model_error``):
-#: on the simulated surveys the sparse probe's gates read 1.0-1.6 times the sink's component where
-#: the flow converges (gates seen across a strong horizontal flow read most), structured per
-#: line, which no noise term covers (docs/leak_map.md).
+#: Relative uncertainty of the sink model for a UVP gate (``fusion.leak.FitOptions.model_error``),
+#: left after the chain's measurement model (``measurement="chain"``). Full demo (64 pulses),
+#: exact poses: 0 finds a spurious second outlet (top-view Mahalanobis 6.1, chi2/dof 1.8); 0.05:
+#: 0.21 mm, Mahalanobis 0.85 top view / 1.23 in 3-D; 0.15: 0.14 mm, 0.36 / 0.52, chi2/dof 0.04
+#: (conservative there). The quick survey's steered lines need 0.15: with 0.05 an off-centre
+#: survey finds a spurious second outlet and its U_z is 12.8 sigma off (docs/leak_map.md).
 MODEL_ERROR = 0.15
 #: Refits of the leak map with the UVP chain's measurement model evaluated at the previous fit.
 CHAIN_PASSES = 2

@@ -124,9 +124,9 @@ class FitOptions:
     model_error : float
         Relative uncertainty of the sink model itself, in [0, 1]: each row's variance gains
         ``(model_error * sink component)**2`` at the current fit (re-evaluated with the
-        effective-variance whitening). 0 (default): the model is exact. For UVP gates of the
-        sparse seed probe the measured components read 1.0-1.6 times the point sink's in a
-        converging flow (``docs/leak_map.md``); the leak map uses :data:`fusion.pipeline.MODEL_ERROR`.
+        effective-variance whitening). 0 (default): the model is exact. The leak map uses
+        :data:`fusion.pipeline.MODEL_ERROR` for what is left after the UVP chain's measurement
+        model (``docs/leak_map.md``).
     solver : {"lm", "scipy"}
         The built-in Levenberg-Marquardt (IRLS weights, small normal equations) or
         ``scipy.optimize.least_squares`` (trf) on the same residuals, loss and bounds; they

@@ -91,9 +91,10 @@ def test_two_outlets_200_mm_apart_are_both_found_with_the_exact_poses(two_outlet
         assert abs(o["q_l_min"] - 14.0) <= max(4 * o["q_std_l_min"], 0.15 * 14.0)
 
 
-@pytest.mark.xfail(strict=True, reason="the estimated base pose after the cross-tank drives is 1.4-4 mm off in x "
-                   "with a stated sigma of 0.2-0.3 mm (fusion.alignment base fusion; docs/leak_map.md): the "
-                   "near-outlet gates then disagree at chi2/dof 23 and the count finds nothing")
+@pytest.mark.xfail(strict=True, reason="with the estimated poses (1.5-3.6 mm, now stated honestly) the near-outlet "
+                   "gates of this survey disagree at chi2/dof 2.8: the second outlet's Wald p (0.005) misses the "
+                   "look-elsewhere level (0.001); with that level at 0.01 both are counted but 24 and 80 mm off "
+                   "(docs/leak_map.md, '2-D drives')")
 def test_two_outlets_200_mm_apart_are_both_found_with_the_estimated_poses(two_outlets):
     lk = two_outlets["leak"]
     assert lk["n_outlets"] == 2, lk.get("count_reason")
