@@ -11,12 +11,11 @@ acceptance checks (:func:`checks`; exit code 1 if one fails). ``--quick`` runs t
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 from acquisition.progress import QUIET_HELP, Progress
 
-from .survey import BOUNDS, GROSS_MAHALANOBIS_XY, checks, print_summary
+from .survey import BOUNDS, GROSS_MAHALANOBIS_XY, checks, print_summary, report
 
 __all__ = ["run_demo", "run", "register", "checks", "print_summary", "BOUNDS", "GROSS_MAHALANOBIS_XY"]
 
@@ -42,12 +41,7 @@ def run(args) -> int:
     print(f"rhinous demo{' --quick' if args.quick else ''}: simulated tank survey -> recording -> "
           "UVP + TFM -> leak and debris maps")
     s = run_demo(Path(args.out), quick=args.quick, backend=args.backend, progress=Progress(quiet=args.quiet))
-    print_summary(s, Path(args.out))
-    if not s["all_checks_pass"]:
-        failed = [k for k, c in s["checks"].items() if not c["pass"]]
-        print(f"rhinous demo: {len(failed)} acceptance check(s) failed: {', '.join(failed)}", file=sys.stderr)
-        return 1
-    return 0
+    return report(s, Path(args.out), "demo")
 
 
 def register(subparsers) -> None:

@@ -154,16 +154,21 @@ def _station_summary(k, st) -> dict:
             "reason": st.reason}
 
 
+def report(s: dict, out: Path, command: str) -> int:
+    """Print the summary; the exit code: 1 (naming the failed checks on stderr) if a check failed."""
+    print_summary(s, out)
+    if not s["all_checks_pass"]:
+        failed = [k for k, c in s["checks"].items() if not c["pass"]]
+        print(f"rhinous {command}: {len(failed)} acceptance check(s) failed: {', '.join(failed)}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def run(args) -> int:
     """``rhinous survey``: survey, processing, summary; exit 1 if a check fails."""
     print(f"rhinous survey {args.scenario}: simulated survey -> recording -> UVP + TFM -> leak and debris maps")
     s = run_scenario(args.scenario, Path(args.out), backend=args.backend, progress=Progress(quiet=args.quiet))
-    print_summary(s, Path(args.out))
-    if not s["all_checks_pass"]:
-        failed = [k for k, c in s["checks"].items() if not c["pass"]]
-        print(f"rhinous survey: {len(failed)} acceptance check(s) failed: {', '.join(failed)}", file=sys.stderr)
-        return 1
-    return 0
+    return report(s, Path(args.out), "survey")
 
 
 def register(subparsers) -> None:

@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 
-from acquisition.files import atomic_path
 from fusion.debris.surface import image_data
 from fusion.debris.volume import DebrisVolume
 from ultrasound.errors import DataError
@@ -15,7 +14,7 @@ from ultrasound.validate import points
 
 from .hdf5 import dataset, h5_target
 from .png import pyplot, save_png
-from .vtk import pyvista, save_mesh
+from .vtk import pyvista, save_mesh, screenshot
 
 __all__ = ["write_products", "write_map_hdf5", "write_surface_files", "write_vti", "write_vtp", "write_hdf5", "render_png"]
 
@@ -169,12 +168,7 @@ def render_png(path, surface, *, tank_bounds=None, truth=None, sensors=None, tit
         pl.add_text(title, font_size=11, color="black")
         pl.subplot(0, 1)
         pl.add_text("close-up (brown: isosurface, grey: truth)", font_size=9, color="black")
-        try:
-            with atomic_path(path) as tmp:
-                pl.screenshot(str(tmp))
-        finally:
-            pl.close()
-        return "pyvista"
+        return screenshot(pl, path)
     except Exception as exc:  # noqa: BLE001 - any VTK/OpenGL failure falls back to matplotlib
         reason = type(exc).__name__
     pts = np.asarray(surface.points)

@@ -9,7 +9,6 @@ from pathlib import Path
 
 import numpy as np
 
-from acquisition.files import atomic_path
 from fusion.leak import ellipse_2d, sink_velocity
 from ultrasound.errors import DataError, ParameterError, ShapeError
 from ultrasound.validate import finite_array, points
@@ -17,7 +16,7 @@ from ultrasound.validate import finite_array, points
 from .hdf5 import dataset as _ds
 from .hdf5 import h5_target
 from .png import DPI, pyplot, save_png
-from .vtk import pyvista, save_mesh
+from .vtk import pyvista, save_mesh, screenshot
 
 __all__ = ["leak_figure", "save_leak_png", "save_leak_3d_png", "write_gates_vtp", "write_grid_vtp",
            "write_outlets_vtp", "write_leak_hdf5", "fitted_velocity"]
@@ -622,12 +621,7 @@ def save_leak_3d_png(path, data, fit, *, truth=None, tank=None, floor_z=None, pa
                            fmt="%.3f", n_zlabels=2)
             pl.add_text(f"outlet {k + 1}: 2-sigma ellipsoid, {_q_text(o.q, o.q_std)}", font_size=9,
                         color=OUTLET_COLOURS[k % 3])
-        try:
-            with atomic_path(path) as tmp:
-                pl.screenshot(str(tmp))
-        finally:
-            pl.close()
-        return "pyvista"
+        return screenshot(pl, path)
     except Exception as exc:  # noqa: BLE001 - any VTK/OpenGL failure falls back to matplotlib
         reason = type(exc).__name__
     fig = pyplot().figure(figsize=(9, 7), dpi=DPI)

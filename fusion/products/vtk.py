@@ -32,3 +32,14 @@ def save_mesh(mesh, path, suffix: str | None = None) -> Path:
     with atomic_path(path) as tmp:
         mesh.save(str(tmp))
     return path
+
+
+def screenshot(plotter, path) -> str:
+    """Render an off-screen ``pyvista.Plotter`` to the PNG ``path`` (written atomically) and close
+    it; returns ``"pyvista"``, the renderer name the figures report."""
+    try:
+        with atomic_path(path) as tmp:
+            plotter.screenshot(str(tmp))
+    finally:
+        plotter.close()
+    return "pyvista"
