@@ -330,7 +330,8 @@ class _Survey:
         self.insonified = []
         self.n_uvp = self.n_fmc = 0
         self.clipped_records = 0
-        self.t_sim = {"robots": 0.0, "uvp": 0.0, "fmc": 0.0}
+        from ..stages import Stopwatch
+        self.sw = Stopwatch()           # "uvp", "fmc", "live_map" and the whole "survey", s
 
     # -- windows
     def _gate_max(self, depth):
@@ -472,19 +473,19 @@ class _Survey:
         self.device.configure(**self.uvp_settings)
         for theta in a["thetas"]:
             t_start = self.clock.now()
-            t0 = time.perf_counter()
             acq = len(self.acqs)
             line = {"first_gate": a["first_gate"], "gate_spacing": a["gate_spacing"],
                     "gate_length": a["gate_length"], "n_gates": n_gates}
-            recs = self.device.fire_ensemble(field, subarray=sub_name, n_pulses=a["n_pulses"], region=region,
-                                             density=a["density"], theta=theta, stream="uvp_rf",
-                                             metadata={"acq": acq, "station": station_index, "line": line})
-            self.t_sim["uvp"] += time.perf_counter() - t0
+            with self.sw("uvp"):
+                recs = self.device.fire_ensemble(field, subarray=sub_name, n_pulses=a["n_pulses"], region=region,
+                                                 density=a["density"], theta=theta, stream="uvp_rf",
+                                                 metadata={"acq": acq, "station": station_index, "line": line})
             for r in recs:
                 self._check_clipped(r)
                 self.rec.append(r)
             if self.live is not None:
-                self._map_live(acq, station_index, recs)
+                with self.sw("live_map"):
+                    self._map_live(acq, station_index, recs)
             self.acqs.append({"kind": "uvp", "acq": acq, "station": station_index, "subarray": sub_name,
                               "theta": theta, "t_start": t_start, "base": base.tolist(), "cable": cable,
                               "yaw": yaw, "n_gates": n_gates})
@@ -505,7 +506,7 @@ class _Survey:
         cent = v[faces].mean(axis=1)
         near = (np.abs((cent - o) @ el) < a["fmc_slab"] + 4e-3) & (np.abs((cent - o) @ ax) < a["fmc_half_width"] + 4e-3)
         t_start = self.clock.now()
-        t0 = time.perf_counter()
+        t0 = time.perf_counter()          # the capture's simulation, into the "fmc" stage below
         if np.any(near):
             lam = sub.wavelength(self.c)
             surf = mesh_scatterers(v, faces[near], spacing=lam / 2, visible_from=sub.positions)
@@ -521,7 +522,7 @@ class _Survey:
                                       stream="fmc", metadata={"acq": acq, "station": station_index})
         if surf is not None and len(surf):
             self.insonified.append(np.column_stack([surf.positions @ R.T + t, np.full(len(surf), acq)]))
-        self.t_sim["fmc"] += time.perf_counter() - t0
+        self.sw.times["fmc"] = self.sw.times.get("fmc", 0.0) + time.perf_counter() - t0
         self._check_clipped(rec)
         self.rec.append(rec)
         self.acqs.append({"kind": "fmc", "acq": acq, "station": station_index, "subarray": sub_name,
@@ -541,8 +542,17 @@ class _Survey:
 
     # -- the survey
     def run(self):
+        with self.sw("survey"):
+            self._run()
+        t = self.sw.times
+        self.times = {"robots": t["survey"] - sum(t.get(k, 0.0) for k in ("uvp", "fmc", "live_map")),
+                      "uvp": t.get("uvp", 0.0), "fmc": t.get("fmc", 0.0)}
+        if "live_map" in t:
+            self.times["live_map"] = t["live_map"]
+        self.write_pose_streams()
+
+    def _run(self):
         cfg = self.cfg
-        t0 = time.perf_counter()
         self.base_sim.base.enable()
         self.winch_sim.winch.enable()
         self.winch_sim.rotation.enable()
@@ -561,8 +571,6 @@ class _Survey:
             if p.mode == "adaptive":
                 self.adapt(mesh)
         self.clock.sleep(0.5)
-        self.t_sim["robots"] += time.perf_counter() - t0
-        self.write_pose_streams()
 
     def _n_acq(self, st):
         return len(st.depths) * len(st.yaws) * ((len(self.cfg.acquisition["thetas"]) if st.flow else 0) + len(st.fmc))
@@ -582,13 +590,11 @@ class _Survey:
             for yaw in st.yaws:
                 rot.rotate_to(yaw)
                 self.clock.sleep(0.3)          # let the sensor settle
-                t1 = time.perf_counter()
                 if st.flow:
                     self.acquire_uvp(k, "upper")
                 for sub in st.fmc:
                     self.acquire_fmc(k, sub, mesh)
                 self.clock.sleep(0.3)          # still while the data are read out
-                self.t_sim["robots"] -= time.perf_counter() - t1
         # back up through the lattice before the robot moves on
         rot.rotate_to(plan_yaw(rot.angle(), (0.0, 0.0), self.lattice))
         w.lower_to(0.0)
@@ -801,6 +807,6 @@ def run_survey(cfg, run_dir, *, progress=None) -> SurveyResult:
         "background_m_s": list(cfg.background), "acquisitions": acq,
         "device_clock": {"offset_s": cfg.errors["device_clock_offset"], "drift": cfg.errors["device_clock_drift"]},
         "units": "m, s, rad; poses (x, y, theta) in the world (grating) frame"}, indent=1)
-    sv.t_sim["truth"] = time.perf_counter() - t0
-    return SurveyResult(run_dir, report.out, truth_file, sv.n_uvp, sv.n_fmc, report.records, dict(sv.t_sim),
+    times = {**getattr(sv, "times", {}), "truth": time.perf_counter() - t0}
+    return SurveyResult(run_dir, report.out, truth_file, sv.n_uvp, sv.n_fmc, report.records, times,
                         sv.clipped_records, tuple(sv.stations), tuple(sv.plan_notes))
