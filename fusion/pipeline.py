@@ -1,10 +1,10 @@
 """Processing of a survey recording: read the run file, align the streams, UVP + TFM, fusion products.
 
-(About 630 lines: it holds the stages of ``rhinous process`` in the order they run, each a
+(About 810 lines: it holds the stages of ``rhinous process`` in the order they run, each a
 function of the typed records of :mod:`fusion.stages`; alignment lives in
 :mod:`fusion.alignment` (re-exported here) and the products are written by
-:mod:`fusion.products`. The world-frame placement of the leak and debris stages may move to
-their packages when the leak and debris issues rewrite them.)
+:mod:`fusion.products`. The leak stage's placement, measurement model and summary (about 250
+lines) are the next to move, into ``fusion/leak/``, when the debris issue rewrites its stage.)
 
 Stages, each a function of arrays and records (the run file is read once, by
 :func:`read_recording`):

@@ -44,8 +44,9 @@ Modules
 -------
 model   the components (:class:`LeakData`, :func:`leak_data`, :func:`from_line_result`,
         :func:`concat`), the shared pose errors (:func:`shared_errors`) and :func:`sink_velocity`
-fit     :func:`fit_sink`, :class:`SinkFit`, :class:`Outlet`, :class:`FitOptions`, :func:`count_outlets`,
-        :class:`OutletCount`, :class:`CountStep`, :func:`flow_line_intersection`, :func:`ellipse_2d`
+fit     :func:`fit_sink`, :class:`SinkFit`, :class:`Outlet`, :class:`FitOptions`,
+        :func:`flow_line_intersection`, :func:`ellipse_2d`
+count   :func:`count_outlets` (how many outlets), :class:`OutletCount`, :class:`CountStep`
 grid    :func:`grid_flow`, :class:`FlowGrid`
 
 The product writers (PNG, VTK, HDF5) live in :mod:`fusion.products.leak`, which imports this
@@ -67,8 +68,8 @@ Examples
 
 from __future__ import annotations
 
-from .fit import (MAX_OUTLETS, CountStep, FitOptions, Outlet, OutletCount, SinkFit, count_outlets, ellipse_2d,
-                  fit_sink, flow_line_intersection)
+from .count import CountStep, OutletCount, count_outlets
+from .fit import MAX_OUTLETS, FitOptions, Outlet, SinkFit, ellipse_2d, fit_sink, flow_line_intersection
 from .grid import FlowGrid, grid_flow
 from .model import MODELS  # noqa: F401 - fusion.leak.MODELS as before
 from .model import LeakData, SharedErrors, concat, from_line_result, leak_data, shared_errors, sink_velocity

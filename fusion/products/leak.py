@@ -1,5 +1,9 @@
 """Leak-map products: the top-view figure (PNG), the 3-D view (PNG), VTK files (.vtp) and the
-``/leak_map`` HDF5 group."""
+``/leak_map`` HDF5 group.
+
+(About 860 lines: two figures of several panels each, with their fallbacks, and three writers of
+one product; the figures could be split from the writers.)
+"""
 
 from __future__ import annotations
 

@@ -1,7 +1,8 @@
 """The simulated tank survey behind ``rhinous demo``: scene, robot drive, winch, acquisition, recording.
 
-(Over 600 lines: the survey configuration, its checks and the simulated drive belong
-together; not split in the products change, which only moved its truth-file writers.)
+(About 810 lines: the simulated rig, its 2-D drive, the acquisitions and the adaptive plan's
+on-line leak map share the survey's state; the scenario file moved to ``scenario.py``. The live
+mapping (about 120 lines) could become its own module when the debris issue adds its planner.)
 
 :func:`run_survey` plays a survey configured in TOML (``fusion/configs/demo/survey.toml``;
 :func:`load_survey`) on the project's simulated robots and writes a real recording with
