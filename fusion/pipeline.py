@@ -319,6 +319,8 @@ BACKGROUND_SIGMA = 0.01
 #: (conservative there). The quick survey's steered lines need 0.15: with 0.05 an off-centre
 #: survey finds a spurious second outlet and its U_z is 12.8 sigma off (docs/leak_map.md).
 MODEL_ERROR = 0.15
+#: A found outlet farther than this (m) from a true one is not that outlet (summary matching).
+MATCH_RADIUS = 0.1
 #: Refits of the leak map with the UVP chain's measurement model evaluated at the previous fit.
 CHAIN_PASSES = 2
 
@@ -369,11 +371,13 @@ def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.
 
     if pose_errors not in ("shared", "per_acquisition"):
         raise ParameterError(f"pose_errors = {pose_errors!r}; choose 'shared' or 'per_acquisition'")
+    if measurement not in ("chain", "point"):
+        raise ParameterError(f"measurement = {measurement!r}; choose 'chain' or 'point'")
     placed, refused = _place(chain, uvp, poses)
     if not placed:
         raise DataError("no UVP acquisition could be placed in the world: "
                         + "; ".join(f"{r.acq}: {r.reason}" for r in refused[:3]))
-    datas, lines, no_flow = [], [], []
+    datas, lines, frames, no_flow = [], [], [], []
     prog = as_progress(progress)
     for it, ps in prog.iter(placed, "leak map: lines to the world frame", unit="line"):
         res = it.result
@@ -382,6 +386,7 @@ def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.
         try:
             datas.append(from_line_result(res, R, origin, position_cov=cov, group=it.acq, component=component))
             lines.append((datas[-1], ps, it.t_ns))
+            frames.append((it, np.asarray(origin), np.asarray(R)))
         except DataError:
             no_flow.append(it.acq)               # every gate invalid: noise, no measurable flow
     if not datas:
@@ -397,56 +402,41 @@ def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.
 
     count = count_on(data)
     correction = np.zeros(data.n)
-    if measurement == "chain":
-        flowing = [(it, ps) for it, ps in placed if it.acq not in set(no_flow)]
-        for _ in range(CHAIN_PASSES):
-            if not count.fit.outlets:
-                break
-            prog.log("leak map: what the UVP chain reads in the fitted field (measurement model), refit")
-            correction = _chain_correction(flowing, data, count.fit, chain)
-            count = count_on(data._replace(values=data.values - correction))
-    elif measurement != "point":
-        raise ParameterError(f"measurement = {measurement!r}; choose 'chain' or 'point'")
+    for _ in range(CHAIN_PASSES if measurement == "chain" else 0):
+        if not count.fit.outlets:
+            break
+        prog.log("leak map: what the UVP chain reads in the fitted field (measurement model), refit")
+        correction = np.concatenate([_chain_correction(d, f, count.fit) for d, f in zip(datas, frames)])
+        count = count_on(data._replace(values=data.values - correction))
     grid = grid_flow(data, 0.02, top_view=True)
     return LeakMap(data, count.fit, grid, refused, no_flow, count, correction)
 
 
-def _chain_correction(flowing, data, fit, chain):
-    """Per component row: what the UVP chain reads in ``fit``'s field
+def _chain_correction(data, frame, fit):
+    """Per component row of one line's ``data``: what the UVP chain reads in ``fit``'s field
     (:func:`ultrasound.uvp.expected_principal`: the gate's measurement volume through the wall
     filter) minus the point model the fit uses (the field at the gate's centroid along its
-    principal direction), m/s. Lines processed without their settings get no correction."""
+    principal direction), m/s. ``frame`` is ``(UVPLine, origin, R)`` of the line's sensor pose;
+    a line processed without its settings gets no correction."""
     from ultrasound.uvp import expected_principal
 
     from .leak import sink_velocity
 
+    it, origin, R = frame
+    if it.settings is None or not it.n_pulses:
+        return np.zeros(data.n)
     bg = np.asarray(fit.background, dtype=np.float64)
 
-    def v_world(p):
-        v = np.broadcast_to(bg, np.shape(p)).copy()
+    def v_sensor(p):
+        w = np.asarray(p) @ R.T + origin
+        v = np.broadcast_to(bg, w.shape).copy()
         for o in fit.outlets:
-            v += sink_velocity(p, o.position, o.q, model=fit.model)
-        return v
+            v += sink_velocity(w, o.position, o.q, model=fit.model)
+        return v @ R
 
-    out = np.zeros(data.n)
-    for it, ps in flowing:
-        rows = np.flatnonzero(data.group == it.acq)
-        if rows.size == 0 or it.settings is None or not it.n_pulses:
-            continue
-        origin, R = chain.sensor_pose(ps.pose, ps.depth, ps.angle)
-        R, origin = np.asarray(R), np.asarray(origin)
-
-        def v_sensor(p, R=R, origin=origin):
-            return v_world(np.asarray(p) @ R.T + origin) @ R
-
-        res = it.result
-        g = np.flatnonzero(np.asarray(res.valid, bool) & (np.asarray(res.principal_std) > 0))   # as from_line_result
-        if g.size != rows.size:
-            continue
-        expected, _ = expected_principal(it.line, v_sensor, it.settings, n_pulses=it.n_pulses)
-        point = np.einsum("ij,ij->i", res.principal_direction[g], v_sensor(res.centroids[g]))
-        out[rows] = expected[g] - point
-    return out
+    expected, _ = expected_principal(it.line, v_sensor, it.settings, n_pulses=it.n_pulses)
+    g, res = data.gate, it.result
+    return expected[g] - np.einsum("ij,ij->i", res.principal_direction[g], v_sensor(res.centroids[g]))
 
 
 #: Isosurface level of the debris map as a fraction of the robust maximum: -10 dB. The sparse
@@ -535,7 +525,8 @@ def _against_truth(o, x, q=None) -> dict:
 
 def _fit_summary(fit, truth=None, count=None):
     """The leak summary: every outlet found (q descending) and, with a truth (``outlets`` (n, 3),
-    ``outlet_q`` (n,), ``background``), each matched to a true outlet (least total distance).
+    ``outlet_q`` (n,), ``background``), each matched to a true outlet (least total distance; a pair
+    farther apart than :data:`MATCH_RADIUS` is no match: a false outlet and a missed one).
     The flat keys (``outlet_m``, ``error_mm``, ...) repeat the strongest outlet's figures."""
     outs = list(fit.outlets)
     bstd = fit.background_std if fit.background_std is not None else np.full(3, np.nan)
@@ -567,6 +558,8 @@ def _fit_summary(fit, truth=None, count=None):
             D = np.linalg.norm(np.array([o.position for o in outs])[:, None, :] - xs[None], axis=2)
             rows, cols = linear_sum_assignment(D)
             for i, j in zip(rows, cols):
+                if D[i, j] > MATCH_RADIUS:
+                    continue               # not that outlet: a false one, and the true one missed
                 s["outlets"][i].update({"truth_index": int(j), **_against_truth(outs[i], xs[j], qs[j])})
                 missed.remove(int(j))
         s["missed_truth"] = missed

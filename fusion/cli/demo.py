@@ -27,13 +27,10 @@ def run_demo(out, *, quick: bool = False, backend: str = "numba", progress=None)
     :class:`acquisition.progress.Progress` (bars on a terminal, else one line per stage), a
     ``callback(message)`` for the lines, or None (silent).
     """
-    from acquisition.files import write_json
-
+    from ..sim import load_survey
     from .survey import run_scenario
-    s = run_scenario("survey-quick" if quick else "survey", out, backend=backend, progress=progress)
-    s = {"demo": s.pop("scenario"), "quick": bool(quick), **s}
-    write_json(Path(out) / "summary.json", s)
-    return s
+    cfg = load_survey("survey-quick" if quick else "survey")
+    return run_scenario(cfg, out, backend=backend, progress=progress, head={"demo": cfg.name, "quick": bool(quick)})
 
 
 def run(args) -> int:

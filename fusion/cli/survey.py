@@ -110,10 +110,11 @@ def print_summary(s: dict, out: Path) -> None:
     print(f"  wrote {out / 'summary.json'} and the products in {out}")
 
 
-def run_scenario(scenario, out, *, backend: str = "numba", progress=None) -> dict:
+def run_scenario(scenario, out, *, backend: str = "numba", progress=None, head=None) -> dict:
     """Simulate ``scenario`` (a name or path for :func:`fusion.sim.load_survey`, or a loaded
     :class:`~fusion.sim.SurveyConfig`) into ``out/run``, process it into ``out``; returns the
-    summary (also written to ``out/summary.json``).
+    summary (also written to ``out/summary.json``), whose first keys are ``head`` (default
+    ``{"scenario": name}``).
     """
     from ..pipeline import process_run
     from ..sim import SurveyConfig, load_survey, run_survey
@@ -136,7 +137,7 @@ def run_scenario(scenario, out, *, backend: str = "numba", progress=None) -> dic
              f"in {t_survey:.1f} s")
     progress("[process] " + str(sv.run_file))
     summ = process_run(sv.run_file, out, backend=backend, progress=prog)
-    summary = {"scenario": cfg.name, "survey_config": cfg.source, "run": str(sv.run_file),
+    summary = {**(head if head is not None else {"scenario": cfg.name}), "survey_config": cfg.source, "run": str(sv.run_file),
                "plan": {"mode": cfg.plan.mode, "stations": [_station_summary(k, st) for k, st in enumerate(sv.stations)],
                         "notes": list(sv.plan_notes)},
                **summ}

@@ -670,18 +670,21 @@ def _first_starts(s):
     out = [(cands[i], labels[i]) for i in _distinct(cands, chi, int(s.opt.n_starts), 0.99 * _grid_step(s))]
     if int(s.opt.n_starts) > 1:
         # the sink is fastest next to the outlet: the gate with the strongest component (in its
-        # standard deviations), moved onto the search box's face nearest the floor side of it
-        snr = np.abs(s.data.values) / np.sqrt(s.data.variances)
-        g = s.data.positions[int(np.argmax(snr))]
+        # standard deviations), moved onto the search box's face on the downstream side of it
+        i = int(np.argmax(np.abs(s.data.values) / np.sqrt(s.data.variances)))
         p = s.prob
-        x = np.clip(g, s.lo, s.hi)
+        x = np.clip(s.data.positions[i], s.lo, s.hi)
         if s.wall is not None:
             x = p.o + p.T @ (p.T.T @ (x - p.o))
         else:
-            v = s.data.values[int(np.argmax(snr))] * s.data.directions[int(np.argmax(snr))]
+            v = s.data.values[i] * s.data.directions[i]
             k = int(np.argmax(np.abs(v)))
             x[k] = s.lo[k] if v[k] < 0 else s.hi[k]     # downstream along the flow's main axis
-        out[-1] = (x, "strongest gate")
+        start = (x, "strongest gate")
+        if len(out) < int(s.opt.n_starts):
+            out.append(start)              # never in place of the leading start
+        else:
+            out[-1] = start
     return out
 
 

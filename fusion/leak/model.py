@@ -29,7 +29,8 @@ class LeakData(NamedTuple):
     positions (n, 3) m; directions (n, 3) unit; values (n,) m/s (``V . direction``);
     variances (n,) (m/s)**2; position_cov (n, 3, 3) m**2; group (n,) int (rows with
     the same non-negative label share one position error; -1: independent);
-    gate (n,) int, the input gate each row came from; from_vector (n,) bool.
+    gate (n,) int, the input gate each row came from (the line's gate index from
+    :func:`from_line_result`; :func:`concat` offsets it per part); from_vector (n,) bool.
     """
 
     positions: np.ndarray
@@ -287,8 +288,9 @@ def from_line_result(result, rotation, translation, *, position_cov=None, group=
     if use_vectors:
         kw = dict(vectors=result.velocity[keep] @ R.T,
                   vector_cov=np.einsum("ij,gjk,lk->gil", R, result.covariance[keep], R))
-    return leak_data(pos[keep] @ R.T + t, dirs[keep] @ R.T, vals[keep], np.asarray(std)[keep] ** 2,
-                     position_cov=pc, group=np.full(int(keep.sum()), int(group)), **kw)
+    d = leak_data(pos[keep] @ R.T + t, dirs[keep] @ R.T, vals[keep], np.asarray(std)[keep] ** 2,
+                  position_cov=pc, group=np.full(int(keep.sum()), int(group)), **kw)
+    return d._replace(gate=np.flatnonzero(keep)[d.gate])      # the line's own gate index
 
 
 def _model_k(model):

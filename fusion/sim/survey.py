@@ -125,7 +125,7 @@ def debris_mesh(cfg: SurveyConfig) -> tuple[np.ndarray, np.ndarray]:
     return v, f
 
 
-def flow_field(cfg: SurveyConfig, R=np.eye(3), t=np.zeros(3)):
+def flow_field(cfg: SurveyConfig, R=None, t=None):
     """The scenario's flow field in the frame ``p_world = R @ p + t`` (default: the world frame).
 
     Its outlets (:class:`ultrasound.simulate.WallSink` for one, :class:`~ultrasound.simulate.WallSinks`
@@ -133,7 +133,8 @@ def flow_field(cfg: SurveyConfig, R=np.eye(3), t=np.zeros(3)):
     uniform background current.
     """
     from ultrasound.simulate import WallSink, WallSinks
-    R, t = np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64)
+    R = np.eye(3) if R is None else np.asarray(R, dtype=np.float64)
+    t = np.zeros(3) if t is None else np.asarray(t, dtype=np.float64)
     wall = tuple(R.T @ np.array([0.0, 0.0, 1.0]))
     bg = tuple(R.T @ np.asarray(cfg.background))
     xs = cfg.outlet_positions
@@ -507,23 +508,21 @@ class _Survey:
         cent = v[faces].mean(axis=1)
         near = (np.abs((cent - o) @ el) < a["fmc_slab"] + 4e-3) & (np.abs((cent - o) @ ax) < a["fmc_half_width"] + 4e-3)
         t_start = self.clock.now()
-        t0 = time.perf_counter()          # the capture's simulation, into the "fmc" stage below
-        if np.any(near):
-            lam = sub.wavelength(self.c)
-            surf = mesh_scatterers(v, faces[near], spacing=lam / 2, visible_from=sub.positions)
-            p = surf.positions
-            keep = (np.abs((p - o) @ el) < a["fmc_slab"]) & (np.abs((p - o) @ ax) < a["fmc_half_width"])
-            surf = SurfaceScatterers(p[keep], surf.normals[keep], surf.areas[keep], surf.reflection,
-                                     surf.roughness, surf.diffuse)
-        else:
-            surf = None
+        surf = None
         acq = len(self.acqs)
-        self.device.configure(**self.fmc_settings)
-        rec = self.device.capture_fmc(surf if surf is not None and len(surf) else None, subarray=sub_name,
-                                      stream="fmc", metadata={"acq": acq, "station": station_index})
-        if surf is not None and len(surf):
-            self.insonified.append(np.column_stack([surf.positions @ R.T + t, np.full(len(surf), acq)]))
-        self.sw.times["fmc"] = self.sw.times.get("fmc", 0.0) + time.perf_counter() - t0
+        with self.sw("fmc"):
+            if np.any(near):
+                lam = sub.wavelength(self.c)
+                surf = mesh_scatterers(v, faces[near], spacing=lam / 2, visible_from=sub.positions)
+                p = surf.positions
+                keep = (np.abs((p - o) @ el) < a["fmc_slab"]) & (np.abs((p - o) @ ax) < a["fmc_half_width"])
+                surf = SurfaceScatterers(p[keep], surf.normals[keep], surf.areas[keep], surf.reflection,
+                                         surf.roughness, surf.diffuse)
+            self.device.configure(**self.fmc_settings)
+            rec = self.device.capture_fmc(surf if surf is not None and len(surf) else None, subarray=sub_name,
+                                          stream="fmc", metadata={"acq": acq, "station": station_index})
+            if surf is not None and len(surf):
+                self.insonified.append(np.column_stack([surf.positions @ R.T + t, np.full(len(surf), acq)]))
         self._check_clipped(rec)
         self.rec.append(rec)
         self.acqs.append({"kind": "fmc", "acq": acq, "station": station_index, "subarray": sub_name,
@@ -808,6 +807,6 @@ def run_survey(cfg, run_dir, *, progress=None) -> SurveyResult:
         "background_m_s": list(cfg.background), "acquisitions": acq,
         "device_clock": {"offset_s": cfg.errors["device_clock_offset"], "drift": cfg.errors["device_clock_drift"]},
         "units": "m, s, rad; poses (x, y, theta) in the world (grating) frame"}, indent=1)
-    times = {**getattr(sv, "times", {}), "truth": time.perf_counter() - t0}
+    times = {**sv.times, "truth": time.perf_counter() - t0}
     return SurveyResult(run_dir, report.out, truth_file, sv.n_uvp, sv.n_fmc, report.records, times,
                         sv.clipped_records, tuple(sv.stations), tuple(sv.plan_notes))
