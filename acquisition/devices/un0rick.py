@@ -1,28 +1,35 @@
 """un0rick open-hardware pulser-receiver: SPI register protocol and driver (host side).
 
-Protocol (``acquisition-anchors.md`` section 1.1, from kelu124/python-usb-un0rick
-[verified]): an FTDI FT2232H, SPI master on channel B (mode 0, MSB first, SCK <= 8 MHz),
-GPIO on channel A (ADBUS7 active-low FPGA configuration reset; BDBUS7 active-high logic
-reset). A transaction is a 3-byte control word, then big-endian 16-bit words:
+Protocol (``acquisition-anchors.md`` section 1.1; checked against the maker's FPGA
+sources kelu124/un0rick ``usb/verilog`` and library kelu124/python-usb-un0rick ``un0usb``,
+``device-check.md`` section 1): an FTDI FT2232H, SPI master on channel B (mode 0, MSB
+first, SCK <= 8 MHz). Two GPIO lines: ADBUS7 (channel A, active low) holds the FPGA in
+configuration reset (:meth:`Un0rick.reload`); BDBUS7 (channel B, active high) resets the
+FPGA logic (:meth:`Un0rick.reset`). A transaction is a 3-byte control word, then
+big-endian 16-bit words:
 
 * bit 23: 1 = write, 0 = read; bit 22: 1 = incrementing burst, 0 = fixed address;
 * bits 21..8: number of words minus 1 (1..16384 words); bits 7..0: register address.
 
-Acquisition: write TGC gains (DACGAIN, 32 steps of 8 us) and NBLINES (lines - 1), write
-ACQSTART = 1, poll ACQDONE, write RAMRADDRRST, read each line as one fixed-address burst
-of 16384 RAMDATA words; a sample is the low 10 bits, offset binary (512 = 0 V), 64 Msps.
+Acquisition: write TGC gains (DACGAIN, 32 segments of 512 samples) and NBLINES
+(lines - 1), write ACQSTART (any write starts it), poll ACQDONE, write RAMRADDRRST, read
+each line as one fixed-address burst of 16384 RAMDATA words. A RAM word is
+``{0, PMOD inputs[2:0], line % 4 [1:0], adc[9:0]}`` (acq.v); the sample is the low
+10 bits, offset binary, volts = (code - 512) / 512; the ADC runs at :data:`FS` =
+63.75 MHz and the pulse timing registers count periods of :data:`TIMING_CLOCK_HZ` =
+127.5 MHz (sys_pll.v).
 
 The driver talks to any object with pyftdi's ``SpiPort.exchange(out, readlen)``
 signature (so ``pyftdi.spi.SpiController().get_port(cs=0, freq=8e6, mode=0)`` works as
 is); :class:`acquisition.devices.un0rick_emulator.Un0rickEmulator` is such an object.
-Register widths not given in the sources (PONW, POFFW, INTERW, NBLINES above 5 bits) are
-marked below as assumptions. :class:`Un0rick` is an :class:`acquisition.device.Device`.
+:class:`Un0rick` is an :class:`acquisition.device.Device`.
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -31,43 +38,78 @@ from ultrasound.errors import ParameterError, ShapeError
 from ..errors import ProtocolError, TransportTimeout
 from ..records import Record, now_ns
 
-__all__ = ["REGISTERS", "BY_ADDRESS", "ADDR", "RAM_WORDS_PER_LINE", "MAX_LINES", "FS", "TGC_STEP_S",
-           "N_TGC", "TIMING_CLOCK_HZ", "encode_control", "encode_transaction", "decode_transaction",
-           "Transaction", "Un0rick", "codes_to_volts"]
+__all__ = ["REGISTERS", "BY_ADDRESS", "ADDR", "Register", "RAM_WORDS_PER_LINE", "RAM_WORDS", "MAX_LINES", "FS",
+           "TGC_STEP_S", "N_TGC", "TIMING_CLOCK_HZ", "encode_control", "encode_transaction",
+           "decode_transaction", "Transaction", "Un0rick", "codes_to_volts", "volts_to_codes",
+           "decode_ram_words", "encode_ram_words", "ram_test_pattern", "default_tgc",
+           "un0rick_stream_description", "SETTINGS_REGISTERS"]
 
-FS = 64e6                    #: sampling rate, Hz
-RAM_WORDS_PER_LINE = 16384   #: samples per line (256 us at 64 Msps)
+FS = 63.75e6                 #: ADC sampling rate, Hz (sys_pll.v: "64 MHz - 63.75 MHz actually")
+RAM_WORDS_PER_LINE = 16384   #: samples per line (257 us at 63.75 Msps)
 MAX_LINES = 32
-TGC_STEP_S = 8e-6            #: one DACGAIN value per 8 us segment
+RAM_WORDS = MAX_LINES * RAM_WORDS_PER_LINE   #: words of the external RAM (19-bit address)
 N_TGC = 32
-#: timing register clock, Hz (register comments say 127.5 MHz, the guide 1/128 us; recorded in metadata)
-TIMING_CLOCK_HZ = 128e6
+#: one DACGAIN value per segment of 16384 / 32 = 512 samples (8.03 us at 63.75 Msps)
+TGC_STEP_S = RAM_WORDS_PER_LINE / N_TGC / FS
+#: pulse-timing register clock, Hz (sys_pll.v: "128 MHz - 127.5 MHz actually")
+TIMING_CLOCK_HZ = 127.5e6
+#: reload: ADBUS7 held low (s), then the FPGA's configuration time (s) (un0usb fpga_ctrl.py)
+RELOAD_HOLD_S, RELOAD_BOOT_S = 0.01, 0.5
+#: logic reset: BDBUS7 held high (s)
+RESET_HOLD_S = 0.01
 
-# name: (address, number of registers, bits, access)  access: "rw", "r", "w", "fifo"
+
+class Register(NamedTuple):
+    """One entry of the register file (kelu124/un0rick usb/verilog/util/csr_map/csr_map.yaml).
+
+    ``access``: ``"rw"``, ``"r"`` (csr_map ``ro``), ``"w"`` (``wo``: a pulse on any write,
+    reads return 0) or ``"fifo"`` (RAMDATA: fixed-address reads, the RAM address
+    increments after every word). ``reset``: the firmware's value after a reset, per word.
+    """
+
+    address: int
+    length: int
+    bits: int
+    access: str
+    reset: int
+
+
 REGISTERS = {
-    "INITDEL": (0x00, 1, 8, "rw"),
-    "PONW": (0x01, 1, 8, "rw"),         # width: assumption (8 bit)
-    "POFFW": (0x02, 1, 16, "rw"),       # width: assumption (16 bit)
-    "INTERW": (0x03, 1, 8, "rw"),       # width: assumption (8 bit)
-    "DRMODE": (0x04, 1, 1, "rw"),
-    "DACOUT": (0x07, 1, 10, "rw"),
-    "DACGAIN": (0x20, N_TGC, 10, "rw"),
-    "ACQSTART": (0x50, 1, 1, "w"),
-    "ACQDONE": (0x51, 1, 1, "r"),
-    "NBLINES": (0x52, 1, 5, "rw"),      # lines - 1, up to 32 lines
-    "ACQBUSY": (0x53, 1, 1, "r"),
-    "LED1": (0x63, 1, 1, "rw"), "LED2": (0x64, 1, 1, "rw"), "LED3": (0x65, 1, 1, "rw"),
-    "RAMDATA": (0xA0, 1, 16, "fifo"),
-    "RAMRADDRRST": (0xA1, 1, 1, "w"),
-    "AUTHOR": (0xF0, 1, 16, "r"),
-    "VERSION": (0xF1, 1, 16, "r"),
+    "INITDEL": Register(0x00, 1, 8, "rw", 0x07),      # delay before the pulse, timing-clock periods
+    "PONW": Register(0x01, 1, 8, "rw", 0x10),         # pulse-on width
+    "POFFW": Register(0x02, 1, 8, "rw", 0x80),        # damping width (top.v PULSER_LEN_W = 8)
+    "INTERW": Register(0x03, 1, 8, "rw", 0x07),       # gap between pulse and damping
+    "DRMODE": Register(0x04, 1, 1, "rw", 0),          # double rate: INITDEL + 1 on even lines
+    "DACOUT": Register(0x07, 1, 10, "rw", 0x100),     # idle TGC level
+    "DACGAIN": Register(0x20, N_TGC, 10, "rw", 0x200),
+    "ACQSTART": Register(0x50, 1, 1, "w", 0),
+    "ACQDONE": Register(0x51, 1, 1, "r", 0),
+    "NBLINES": Register(0x52, 1, 8, "rw", 0),         # lines - 1; acq.v uses bits 4:0 only
+    "ACQBUSY": Register(0x53, 1, 1, "r", 0),
+    "LED1": Register(0x63, 1, 1, "rw", 0), "LED2": Register(0x64, 1, 1, "rw", 0),
+    "LED3": Register(0x65, 1, 1, "rw", 0),
+    "TOPTURN1": Register(0x66, 1, 1, "r", 0), "TOPTURN2": Register(0x67, 1, 1, "r", 0),
+    "TOPTURN3": Register(0x68, 1, 1, "r", 0),
+    "JUMPER1": Register(0x69, 1, 1, "r", 0), "JUMPER2": Register(0x6A, 1, 1, "r", 0),
+    "JUMPER3": Register(0x6B, 1, 1, "r", 0),
+    "OUT1ICE": Register(0x6C, 1, 1, "rw", 1), "OUT2ICE": Register(0x6D, 1, 1, "rw", 0),
+    "OUT3ICE": Register(0x6E, 1, 1, "rw", 1),
+    "HVMUXEN": Register(0x6F, 1, 1, "rw", 0),
+    "HVMUXSW": Register(0x70, 1, 16, "rw", 0),
+    "RAMDATA": Register(0xA0, 1, 16, "fifo", 0),
+    "RAMRADDRRST": Register(0xA1, 1, 1, "w", 0),
+    "RAMFINC": Register(0xA4, 1, 1, "w", 0),          # fill the RAM with an incrementing pattern
+    "RAMFDEC": Register(0xA5, 1, 1, "w", 0),          # ... with a decrementing pattern
+    "RAMFDONE": Register(0xA6, 1, 1, "r", 0),
+    "AUTHOR": Register(0xF0, 1, 8, "r", 0x01),
+    "VERSION": Register(0xF1, 1, 8, "r", 0x01),
 }
 #: address -> (register name, bits, access), one entry per register word
 BY_ADDRESS = {}
-for _name, (_a, _n, _bits, _acc) in REGISTERS.items():
-    for _k in range(_n):
-        BY_ADDRESS[_a + _k] = (_name, _bits, _acc)
-ADDR = {name: spec[0] for name, spec in REGISTERS.items()}
+for _name, _r in REGISTERS.items():
+    for _k in range(_r.length):
+        BY_ADDRESS[_r.address + _k] = (_name, _r.bits, _r.access)
+ADDR = {name: spec.address for name, spec in REGISTERS.items()}
 
 
 def encode_control(write: bool, burst: bool, n_words: int, address: int) -> bytes:
@@ -109,6 +151,7 @@ def decode_transaction(out: bytes, readlen: int = 0) -> Transaction:
     Raises :class:`ProtocolError` on a short control word, a data length that does not
     match the control word, an unknown register, a write to a read-only register, a
     value wider than the register, or a burst running over registers of another kind.
+    Reading a write-only (pulse) register is allowed: the firmware answers 0 (csr.v).
     """
     out = bytes(out)
     if len(out) < 3:
@@ -151,14 +194,156 @@ def decode_transaction(out: bytes, readlen: int = 0) -> Transaction:
                 raise ProtocolError(f"register {name} (0x{a:02x}) is read-only")
             if w >> bits:
                 raise ProtocolError(f"value {w} does not fit {name} (0x{a:02x}, {bits} bit)")
-    elif spec[2] == "w":
-        raise ProtocolError(f"register {spec[0]} (0x{addr:02x}) is write-only")
     return Transaction(write, burst, addr, n, words)
 
 
+
 def codes_to_volts(codes) -> np.ndarray:
-    """ADC codes (low 10 bits, offset binary) to volts (+-1 V full scale)."""
-    return (np.asarray(codes, dtype=np.float64) - 512.0) / 511.0
+    """ADC codes to volts at the ADC input.
+
+    Parameters
+    ----------
+    codes : array_like of int
+        10-bit offset-binary codes (0..1023, 512 = 0 V); only the low 10 bits are used,
+        as the maker's library does (un0usb fpga_ctrl.py ``(2/1024) * ((w & 1023) - 512)``).
+
+    Returns
+    -------
+    volts : ndarray of float64
+        ``(code - 512) / 512``, V (-1 V .. +0.998 V).
+
+    Example
+    -------
+    >>> codes_to_volts([0, 512, 1023]).tolist()
+    [-1.0, 0.0, 0.998046875]
+    """
+    return ((np.asarray(codes).astype(np.int64) & 0x3FF) - 512.0) / 512.0
+
+
+def volts_to_codes(volts) -> np.ndarray:
+    """Volts at the ADC input to 10-bit codes, the inverse of :func:`codes_to_volts`.
+
+    Parameters
+    ----------
+    volts : array_like of float
+        Input voltage, V; the ADC saturates outside -1 V .. +0.998 V (codes clipped to
+        0..1023, as a real converter does).
+
+    Returns
+    -------
+    codes : ndarray of uint16
+        ``clip(round(512 + 512 v), 0, 1023)``.
+
+    Example
+    -------
+    >>> volts_to_codes([-1.0, 0.0, 0.5, 2.0]).tolist()
+    [0, 512, 768, 1023]
+    """
+    v = np.asarray(volts, dtype=np.float64)
+    if not np.all(np.isfinite(v)):
+        raise ParameterError("volts must be finite (got NaN or inf)")
+    return np.clip(np.rint(512.0 + 512.0 * v), 0, 1023).astype(np.uint16)
+
+
+def encode_ram_words(codes, line: int, pmod: int = 0) -> np.ndarray:
+    """RAM words as the FPGA stores them: ``{0, pmod[2:0], line % 4 [1:0], adc[9:0]}`` (acq.v).
+
+    Parameters
+    ----------
+    codes : array_like of int
+        ADC codes 0..1023 of one line.
+    line : int
+        Line index in the acquisition (0..31).
+    pmod : int or array_like of int
+        PMOD input bits 0..7 sampled with each word.
+
+    Returns
+    -------
+    words : ndarray of uint16
+    """
+    c = np.asarray(codes).astype(np.int64)
+    if c.size and (c.min() < 0 or c.max() > 1023):
+        raise ParameterError(f"ADC codes span [{c.min()}, {c.max()}], outside [0, 1023]")
+    if not 0 <= int(line) < MAX_LINES:
+        raise ParameterError(f"line = {line} is outside [0, {MAX_LINES - 1}]")
+    pm = np.asarray(pmod).astype(np.int64)
+    if pm.size and (pm.min() < 0 or pm.max() > 7):
+        raise ParameterError(f"pmod = {pm.min()}..{pm.max()} is outside [0, 7]")
+    return ((pm << 12) | ((int(line) % 4) << 10) | c).astype(np.uint16)
+
+
+def decode_ram_words(words, line: int, *, strict: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Split RAM words into ADC codes and PMOD input bits, checking the layout.
+
+    Parameters
+    ----------
+    words : array_like of uint16
+        RAMDATA words of one line.
+    line : int
+        Line index in the acquisition; bits 11:10 of every word must equal ``line % 4``.
+    strict : bool
+        Check bit 15 (always 0) and the line bits (a free integrity check of the read
+        pointer: a word of another line, or a shifted read, shows up here).
+
+    Returns
+    -------
+    codes : ndarray of uint16
+        The 10-bit ADC codes (bits 9:0).
+    pmod : ndarray of uint8
+        The PMOD inputs (bits 14:12) at each sample.
+
+    Example
+    -------
+    >>> codes, pmod = decode_ram_words([0x0600, 0x35ff], 1)
+    >>> codes.tolist(), pmod.tolist()
+    ([512, 511], [0, 3])
+    """
+    w = np.asarray(words).astype(np.uint16)
+    if strict:
+        high = np.count_nonzero(w >> 15)
+        wrong = np.count_nonzero(((w >> 10) & 0x3) != int(line) % 4)
+        if high or wrong:
+            raise ProtocolError(f"line {line}: {high} RAM words have bit 15 set and {wrong} carry a line "
+                                f"number other than {int(line) % 4} (line % 4) in bits 11:10")
+    return (w & 0x3FF).astype(np.uint16), ((w >> 12) & 0x7).astype(np.uint8)
+
+
+def ram_test_pattern(kind: str) -> np.ndarray:
+    """What the RAM holds after the firmware's fill (ram_filler.v, checked by test_ram.py).
+
+    Parameters
+    ----------
+    kind : {"inc", "dec"}
+        RAMFINC fills word ``k`` with ``k mod 65536``; RAMFDEC with ``65535 - (k mod 65536)``.
+
+    Returns
+    -------
+    words : (32, 16384) ndarray of uint16
+        The words of the 32 lines, in read order.
+    """
+    k = np.arange(RAM_WORDS, dtype=np.int64) & 0xFFFF
+    if kind == "inc":
+        w = k
+    elif kind == "dec":
+        w = 0xFFFF - k
+    else:
+        raise ParameterError(f"kind = {kind!r} must be 'inc' or 'dec'")
+    return w.astype(np.uint16).reshape(MAX_LINES, RAM_WORDS_PER_LINE)
+
+
+def default_tgc() -> np.ndarray:
+    """The maker's default TGC curve (un0usb fpga_ctrl.py): ``int(100 + 900 x^3 / 32^3)``, x = 0..31.
+
+    A cubic rise from DAC code 100 to 918 over the 32 segments of a line; both real
+    captures in ``shared/reference/data/un0rick`` were taken with it.
+
+    Returns
+    -------
+    gains : (32,) ndarray of int64
+        DACGAIN codes (0..1023).
+    """
+    x = np.arange(N_TGC)
+    return (100 + (1000 - 100) * x * x * x // (32 * 32 * 32)).astype(np.int64)
 
 
 class Un0rick:
@@ -169,11 +354,15 @@ class Un0rick:
     spi : object
         Has ``exchange(out, readlen) -> bytes`` (pyftdi SpiPort, or
         :class:`~acquisition.devices.un0rick_emulator.Un0rickEmulator`).
-    gpio : object, optional
-        Has ``write(value)`` for the reset line (pyftdi GpioAsyncController on channel A).
+    config_gpio : object, optional
+        Has ``write(value)``: the channel-A GPIO port whose bit 7 is ADBUS7, the active-low
+        FPGA configuration reset (:meth:`reload`).
+    logic_gpio : object, optional
+        Has ``write(value)``: the channel-B GPIO port whose bit 7 is BDBUS7, the active-high
+        FPGA logic reset (:meth:`reset`); with pyftdi, ``SpiController.get_gpio()``.
     strict : bool
-        Reject RAM words with any of the upper 6 bits set (the emulator never sets
-        them; whether the real FPGA does is unverified).
+        Check every RAM word's layout (:func:`decode_ram_words`: bit 15 zero, bits 11:10
+        equal to the line number modulo 4).
     stream : str
         Stream name of the records :meth:`read` returns.
     n_lines : int
@@ -182,6 +371,10 @@ class Un0rick:
         The transducer (probe name or path), the speed of sound (m/s) and the transmit
         centre frequency (Hz), stated in :meth:`describe`'s RF stream attributes; the
         board itself knows none of them (None: not stated).
+    sleep, clock : callable, optional
+        ``sleep(seconds)`` and a monotonic ``clock() -> seconds`` for the reset holds and
+        the polling timeouts (default :func:`time.sleep`, :func:`time.monotonic`; tests
+        pass a simulated clock).
 
     Example
     -------
@@ -195,15 +388,20 @@ class Un0rick:
     ('un0rick', True)
     """
 
-    def __init__(self, spi, gpio=None, *, strict: bool = True, stream: str = "un0rick", n_lines: int = 1,
-                 probe: str | None = None, c: float | None = None, f0: float | None = None):
+    def __init__(self, spi, *, config_gpio=None, logic_gpio=None, strict: bool = True, stream: str = "un0rick",
+                 n_lines: int = 1, probe: str | None = None, c: float | None = None, f0: float | None = None,
+                 sleep=time.sleep, clock=time.monotonic):
         self.spi = spi
-        self.gpio = gpio
+        self.config_gpio = config_gpio
+        self.logic_gpio = logic_gpio
         self.strict = strict
         self.stream = stream
         self.n_lines = self._check_lines(n_lines)
         self.probe, self.c, self.f0 = probe, c, f0
+        self._sleep, self._clock = sleep, clock
         self._seq = 0
+        #: PMOD input bits (14:12 of each RAM word) of the last :meth:`acquire`, (n_lines, 16384) uint8
+        self.pmod = None
 
     @staticmethod
     def _check_lines(n_lines) -> int:
@@ -213,9 +411,11 @@ class Un0rick:
 
     # -- registers
     def read_register(self, name_or_addr, n: int = 1) -> list[int]:
-        """Read ``n`` consecutive registers."""
+        """Read ``n`` consecutive registers (a write-only register reads 0), or ``n`` words
+        of the RAMDATA FIFO (a fixed-address burst)."""
         addr = ADDR[name_or_addr] if isinstance(name_or_addr, str) else int(name_or_addr)
-        ctrl = encode_control(False, n > 1, n, addr)
+        fifo = BY_ADDRESS.get(addr, ("", 0, ""))[2] == "fifo"
+        ctrl = encode_control(False, n > 1 and not fifo, n, addr)
         raw = self.spi.exchange(ctrl, 2 * n)
         if len(raw) != 2 * n:
             raise ProtocolError(f"read of {n} words at 0x{addr:02x} returned {len(raw)} bytes")
@@ -236,17 +436,23 @@ class Un0rick:
 
     # -- settings
     def identity(self) -> dict:
+        """``{"author": AUTHOR, "version": VERSION}`` (8-bit registers; a real board reads 1 and 1)."""
         return {"author": self.read_register("AUTHOR")[0], "version": self.read_register("VERSION")[0]}
 
     def set_timings(self, *, initdel: int = 0, ponw: int = 16, interw: int = 0, poffw: int = 100) -> None:
-        """Pulse timings in timing-clock periods (see ``TIMING_CLOCK_HZ``); PONW ~16 suits 4 MHz."""
+        """Pulse timings in periods of ``TIMING_CLOCK_HZ`` (7.84 ns), each 0..255.
+
+        ``initdel``: delay before the pulse; ``ponw``: pulse-on width (~16 suits 4 MHz);
+        ``interw``: gap between pulse and damping; ``poffw``: damping width.
+        """
         self.write_register("INITDEL", initdel)
         self.write_register("PONW", ponw)
         self.write_register("INTERW", interw)
         self.write_register("POFFW", poffw)
 
     def set_tgc(self, gains) -> None:
-        """32 DACGAIN values (0..1023), one per 8 us segment."""
+        """32 DACGAIN values (0..1023), one per segment of 512 samples (8.03 us);
+        :func:`default_tgc` is the maker's curve."""
         g = np.asarray(gains)
         if g.shape != (N_TGC,):
             raise ShapeError(f"gains must have shape ({N_TGC},), got {g.shape}")
@@ -255,25 +461,39 @@ class Un0rick:
     def set_double_rate(self, on: bool) -> None:
         self.write_register("DRMODE", int(bool(on)))
 
-    def reset(self) -> None:
-        """Pulse the FPGA reset line low then high (needs ``gpio``)."""
-        if self.gpio is None:
-            raise ParameterError("reset() needs the GPIO port (channel A) given as gpio=")
-        self.gpio.write(0x00)
-        self.gpio.write(0x80)
+    def _gpio(self, name: str):
+        port = getattr(self, name)
+        if port is None:
+            raise ParameterError(f"{name} = None: give the GPIO port as {name}= to the driver")
+        return port
 
-    # -- acquisition
-    def acquire(self, n_lines: int = 1, *, timeout: float = 1.0) -> np.ndarray:
-        """Acquire ``n_lines`` lines; returns raw 10-bit codes, shape (n_lines, 16384) uint16."""
-        if not 1 <= int(n_lines) <= MAX_LINES:
-            raise ParameterError(f"n_lines = {n_lines} is outside [1, {MAX_LINES}]")
-        self.write_register("NBLINES", int(n_lines) - 1)
-        self.write_register("ACQSTART", 1)
-        deadline = time.monotonic() + timeout
-        while not self.read_register("ACQDONE")[0]:
-            if time.monotonic() > deadline:
-                raise TransportTimeout(f"un0rick acquisition not done after {timeout} s")
-            time.sleep(0.0005)
+    def reset(self) -> None:
+        """Reset the FPGA logic: BDBUS7 high for 10 ms, then low (un0usb ``reset()``).
+
+        The registers return to their reset values; the FPGA stays configured.
+        """
+        port = self._gpio("logic_gpio")
+        port.write(0x80)
+        self._sleep(RESET_HOLD_S)
+        port.write(0x00)
+
+    def reload(self) -> None:
+        """Reload the FPGA configuration: ADBUS7 low for 10 ms, high, then wait 0.5 s for the
+        FPGA to boot from its flash (un0usb ``reload()``)."""
+        port = self._gpio("config_gpio")
+        port.write(0x00)
+        self._sleep(RELOAD_HOLD_S)
+        port.write(0x80)
+        self._sleep(RELOAD_BOOT_S)
+
+    def _poll(self, name: str, timeout: float, what: str) -> None:
+        deadline = self._clock() + timeout
+        while not self.read_register(name)[0]:
+            if self._clock() > deadline:
+                raise TransportTimeout(f"un0rick {what} not done after {timeout} s")
+            self._sleep(0.0005)
+
+    def _read_words(self, n_lines: int) -> np.ndarray:
         self.write_register("RAMRADDRRST", 1)
         out = np.empty((n_lines, RAM_WORDS_PER_LINE), np.uint16)
         for k in range(n_lines):
@@ -282,11 +502,54 @@ class Un0rick:
             if len(raw) != 2 * RAM_WORDS_PER_LINE:
                 raise ProtocolError(f"line {k}: RAMDATA returned {len(raw)} bytes, expected "
                                     f"{2 * RAM_WORDS_PER_LINE}")
-            words = np.frombuffer(raw, ">u2")
-            if self.strict and np.any(words >> 10):
-                bad = int(np.count_nonzero(words >> 10))
-                raise ProtocolError(f"line {k}: {bad} RAM words have bits above the 10-bit sample set")
-            out[k] = words & 0x3FF
+            out[k] = np.frombuffer(raw, ">u2")
+        return out
+
+    def ram_self_test(self, *, timeout: float = 1.0) -> dict:
+        """The board's RAM self-test (the maker's test_ram.py): fill the RAM with the
+        incrementing pattern (RAMFINC), read all 32 lines back, then the same with the
+        decrementing pattern (RAMFDEC).
+
+        Parameters
+        ----------
+        timeout : float
+            Seconds to wait for RAMFDONE after each fill.
+
+        Returns
+        -------
+        dict
+            ``{"inc": n_bad_words, "dec": n_bad_words, "first_bad": {kind: RAM address}}``;
+            0 bad words in both means the RAM and its read path work. The RAM no longer
+            holds the last acquisition afterwards.
+        """
+        res, first = {}, {}
+        for kind, reg in (("inc", "RAMFINC"), ("dec", "RAMFDEC")):
+            self.write_register(reg, 1)
+            self._poll("RAMFDONE", timeout, f"RAM fill ({reg})")
+            got = self._read_words(MAX_LINES)
+            bad = np.flatnonzero(got.ravel() != ram_test_pattern(kind).ravel())
+            res[kind] = int(bad.size)
+            if bad.size:
+                first[kind] = int(bad[0])
+        res["first_bad"] = first
+        return res
+
+    # -- acquisition
+    def acquire(self, n_lines: int = 1, *, timeout: float = 1.0) -> np.ndarray:
+        """Acquire ``n_lines`` lines; returns the 10-bit ADC codes, shape (n_lines, 16384) uint16.
+
+        The PMOD input bits of the same words are kept in :attr:`pmod`.
+        """
+        n_lines = self._check_lines(n_lines)
+        self.write_register("NBLINES", n_lines - 1)
+        self.write_register("ACQSTART", 1)
+        self._poll("ACQDONE", timeout, "acquisition")
+        words = self._read_words(n_lines)
+        out = np.empty((n_lines, RAM_WORDS_PER_LINE), np.uint16)
+        pmod = np.empty((n_lines, RAM_WORDS_PER_LINE), np.uint8)
+        for k in range(n_lines):
+            out[k], pmod[k] = decode_ram_words(words[k], k, strict=self.strict)
+        self.pmod = pmod
         return out
 
     # -- the Device contract (acquisition.device.Device)
@@ -296,15 +559,8 @@ class Un0rick:
         The lines of one record are successive acquisitions on the board's one channel:
         ``n_channels`` of the RF schema counts them (payload ``(n_lines, 16384)``).
         """
-        from ..rfstream import RFStreamInfo
-        info = RFStreamInfo(fs_hz=FS, n_channels=self.n_lines, n_samples=RAM_WORDS_PER_LINE, dtype="uint16",
-                            t0_s=0.0, c_m_s=self.c, f0_hz=self.f0, probe=self.probe, stream=self.stream,
-                            channel_order="successive acquisitions (lines) of the single channel",
-                            counts_full_scale=1023, device="un0rick")
-        return {"dtype": "uint16", "shape": (self.n_lines, RAM_WORDS_PER_LINE),
-                "units": "counts (10-bit offset binary, 512 = 0 V)",
-                "description": "un0rick A-scan lines, raw ADC codes",
-                "attrs": {**info.to_attrs(), "timing_clock_hz": TIMING_CLOCK_HZ}}
+        return un0rick_stream_description(self.n_lines, stream=self.stream, probe=self.probe, c=self.c,
+                                          f0=self.f0)
 
     def read(self, timeout: float = 1.0, *, n_lines: int | None = None) -> Record:
         """Acquire and wrap the lines in a Record (stream ``self.stream``, metadata: settings).
@@ -314,8 +570,7 @@ class Un0rick:
         n = self.n_lines if n_lines is None else self._check_lines(n_lines)
         t = now_ns()
         lines = self.acquire(n, timeout=timeout)
-        regs = {name: self.read_register(name, REGISTERS[name][1])
-                for name in ("INITDEL", "PONW", "POFFW", "INTERW", "DRMODE", "DACOUT", "DACGAIN")}
+        regs = {name: self.read_register(name, REGISTERS[name].length) for name in SETTINGS_REGISTERS}
         meta = {"fs_hz": FS, "timing_clock_hz": TIMING_CLOCK_HZ, "registers": regs, **self.identity()}
         rec = Record(self.stream, self._seq, t, None, lines, meta)
         self._seq += 1
@@ -324,7 +579,29 @@ class Un0rick:
     def close(self) -> None:
         """Release the SPI and GPIO ports where they can be closed (pyftdi ports are closed by
         their controller, so nothing is done for them)."""
-        for port in (self.spi, self.gpio):
+        for port in (self.spi, self.config_gpio, self.logic_gpio):
             close = getattr(port, "close", None)
             if callable(close):
                 close()
+
+
+#: The registers a record's metadata states (the acquisition settings).
+SETTINGS_REGISTERS = ("INITDEL", "PONW", "POFFW", "INTERW", "DRMODE", "DACOUT", "DACGAIN")
+
+
+def un0rick_stream_description(n_lines: int, *, stream: str = "un0rick", probe: str | None = None,
+                               c: float | None = None, f0: float | None = None) -> dict:
+    """``Recorder.add_stream`` keywords of an un0rick stream of ``n_lines`` lines per record.
+
+    Used by :meth:`Un0rick.describe` and by the capture import
+    (:mod:`acquisition.devices.un0rick_import`), so live and imported runs read alike.
+    """
+    from ..rfstream import RFStreamInfo
+    info = RFStreamInfo(fs_hz=FS, n_channels=n_lines, n_samples=RAM_WORDS_PER_LINE, dtype="uint16",
+                        t0_s=0.0, c_m_s=c, f0_hz=f0, probe=probe, stream=stream,
+                        channel_order="successive acquisitions (lines) of the single channel",
+                        counts_full_scale=1023, device="un0rick")
+    return {"dtype": "uint16", "shape": (n_lines, RAM_WORDS_PER_LINE),
+            "units": "counts (10-bit offset binary, 512 = 0 V, volts = (code - 512) / 512)",
+            "description": "un0rick A-scan lines, raw ADC codes",
+            "attrs": {**info.to_attrs(), "timing_clock_hz": TIMING_CLOCK_HZ}}

@@ -107,7 +107,7 @@ def test_lidar_unplug_is_a_clear_error():
 @pytest.fixture(scope="module")
 def simulated_un0rick():
     emu = un0rick_emulator.Un0rickEmulator()
-    drv = un0rick.Un0rick(emu, emu.gpio)
+    drv = un0rick.Un0rick(emu, config_gpio=emu.config_gpio, logic_gpio=emu.logic_gpio, sleep=lambda s: None)
     return emu, drv
 
 
@@ -123,20 +123,20 @@ def test_un0rick_returns_the_simulated_ascan_bit_exactly(simulated_un0rick):
     # independent truth: the simulator's A-scan, the TGC and the 10-bit offset-binary ADC
     probe = LinearArray(1, 6e-3, 3.5e6, element_width=6e-3)
     rf = transmit(probe, np.zeros(1), [[0.05, 0, 0], [0.10, 0, 0]], [1.0, 0.5],
-                  window=ReceiveWindow(1480.0, 64e6, 16384))[0].astype(np.float64)
-    t = np.arange(16384) / 64e6
-    g_db = -4.5 + 48.0 * gains[np.minimum((t / 8e-6).astype(int), 31)] / 1023.0
+                  window=ReceiveWindow(1480.0, 63.75e6, 16384))[0].astype(np.float64)
+    g_db = -4.5 + 48.0 * gains[np.arange(16384) // 512] / 1023.0      # acq.v: 32 segments of 512 samples
     vpu = 0.05 / np.max(np.abs(rf))
-    expect = np.clip(np.rint(512 + 511 * rf * vpu * 10 ** (g_db / 20)), 0, 1023).astype(np.uint16)
+    expect = np.clip(np.rint(512 + 512 * rf * vpu * 10 ** (g_db / 20)), 0, 1023).astype(np.uint16)
     np.testing.assert_array_equal(lines[0], expect)
     np.testing.assert_array_equal(lines[1], expect)
     # the echo of the 5 cm reflector arrives at 2 * 0.05 / 1480 s
     env = np.abs(un0rick.codes_to_volts(lines[0]))
-    k = np.argmax(env[: int(0.08 * 2 / 1480 * 64e6)])
-    assert k / 64e6 == pytest.approx(2 * 0.05 / 1480, abs=1e-6)
+    k = np.argmax(env[: int(0.08 * 2 / 1480 * 63.75e6)])
+    assert k / 63.75e6 == pytest.approx(2 * 0.05 / 1480, abs=1e-6)
+    assert np.all(drv.pmod == 0)
     rec = drv.read(n_lines=1)
     assert rec.payload.shape == (1, 16384) and rec.metadata["registers"]["PONW"] == [16]
-    assert rec.metadata["registers"]["DACGAIN"] == gains.tolist() and rec.metadata["author"] == emu.AUTHOR
+    assert rec.metadata["registers"]["DACGAIN"] == gains.tolist() and rec.metadata["author"] == 1
 
 
 def test_un0rick_driver_checks(simulated_un0rick):
@@ -153,7 +153,8 @@ def test_un0rick_driver_checks(simulated_un0rick):
         emu.exchange(un0rick.encode_control(True, False, 1, 0xF0) + b"\x00\x01")
     drv.write_register("LED1", 1)
     drv.reset()
-    assert emu.regs[0x63] == 0                  # the FPGA reset cleared the registers
+    assert emu.regs[0x63] == 0                  # the logic reset cleared the registers
+    assert emu.logic_gpio.edges == 1 and not emu.logic_gpio.asserted and emu.config_gpio.edges == 0
     slow = un0rick_emulator.Un0rickEmulator(lambda i: np.zeros(16384), busy_polls=10**9)
     with pytest.raises(TransportTimeout, match="not done"):
         un0rick.Un0rick(slow).acquire(1, timeout=0.05)
@@ -161,7 +162,7 @@ def test_un0rick_driver_checks(simulated_un0rick):
     orig = lying.exchange
     lying.exchange = lambda out, readlen=0: (bytes(b | 0x80 if i % 2 == 0 else b for i, b in
                                                    enumerate(orig(out, readlen))) if readlen > 64 else orig(out, readlen))
-    with pytest.raises(ProtocolError, match="bits above"):
+    with pytest.raises(ProtocolError, match="bit 15 set"):
         un0rick.Un0rick(lying).acquire(1)
 
 
@@ -198,7 +199,7 @@ def _device_cases():
 
     def un0rick_dev():
         emu = un0rick_emulator.Un0rickEmulator(lambda i: np.sin(np.arange(16384) * 0.3 + i))
-        return un0rick.Un0rick(emu, emu.gpio, n_lines=2), lambda: None
+        return un0rick.Un0rick(emu, n_lines=2), lambda: None
 
     def lidar_dev():
         host, dev = virtual_pair("contract-utm30lx")

@@ -117,7 +117,7 @@ def test_scip_multi_error_in_one_line_is_the_known_limit():
 def spi_cases():
     tr = un0rick.Transaction
     cases = [tr(True, False, 0x00, 1, (7,)), tr(True, False, 0x01, 1, (16,)),
-             tr(True, False, 0x02, 1, (1000,)), tr(True, False, 0x07, 1, (1023,)),
+             tr(True, False, 0x02, 1, (200,)), tr(True, False, 0x07, 1, (1023,)),
              tr(True, True, 0x20, 32, tuple(range(0, 1024, 32))), tr(True, False, 0x50, 1, (1,)),
              tr(True, False, 0x52, 1, (31,)), tr(False, False, 0x51, 1), tr(False, False, 0xF0, 1),
              tr(False, True, 0x20, 32), tr(False, False, 0xA0, 16384), tr(True, False, 0xA1, 1, (1,))]
@@ -127,7 +127,7 @@ def spi_cases():
 def spi_rules_hold(tr: un0rick.Transaction) -> bool:
     """Independent check of an accepted transaction against the register table."""
     spans = {}
-    for name, (a, n, bits, acc) in un0rick.REGISTERS.items():
+    for name, (a, n, bits, acc, _reset) in un0rick.REGISTERS.items():
         for k in range(n):
             spans[a + k] = (bits, acc)
     addrs = [tr.address + i for i in range(tr.n_words)] if tr.burst else [tr.address]
@@ -136,7 +136,7 @@ def spi_rules_hold(tr: un0rick.Transaction) -> bool:
     if tr.write:
         targets = addrs if tr.burst else addrs * tr.n_words
         return all(spans[a][1] in ("rw", "w") and w < 1 << spans[a][0] for a, w in zip(targets, tr.words))
-    return all(spans[a][1] in ("rw", "r", "fifo") for a in addrs) and \
+    return all(spans[a][1] in ("rw", "r", "w", "fifo") for a in addrs) and \
         (tr.n_words == 1 or tr.burst or spans[tr.address][1] == "fifo")
 
 
