@@ -18,6 +18,11 @@ Mapping (UFF uses z as the axial direction):
 * the exact delay laws (s), the coordinate mapping and the run metadata are in the
   ``info`` string as JSON.
 
+A single-element un0rick stream (``device`` ``"un0rick"``: live, or imported with
+``rhinous import un0rick``) is written as one element at the origin, one plane wave
+along +z and one frame per line (successive acquisitions), ADC codes as float32; the
+speed of sound must be stated in the stream (``--c`` of the import).
+
 UFF's writer does not roll back on error, so the file is written to a temporary name
 (:func:`acquisition.files.atomic_path`) and renamed when complete.
 """
@@ -94,6 +99,8 @@ def export_uff(run_path: os.PathLike, out: os.PathLike | None = None, *, stream:
             raise FormatError(f"{p} has no stream {stream!r}; streams: {run.streams}")
         view = run[stream]
         attrs = view.attrs
+        if attrs.get("device") == "un0rick":
+            return _export_single_element(pyuff, p, out, run, view, stream)
         rf = view.rf_info("prf_hz", "c_m_s", "probe")
         c, probe_name = rf.c_m_s, rf.probe
         try:
@@ -150,3 +157,39 @@ def export_uff(run_path: os.PathLike, out: os.PathLike | None = None, *, stream:
     with atomic_path(out) as tmp:
         ch.write(str(tmp), "channel_data", ignore_missing_compulsory_fields=True)
     return {"out": str(out), "waves": n_waves, "frames": n_frames, "dropped_records": n_rec - n_frames * n_waves}
+
+
+def _export_single_element(pyuff, p: Path, out: Path, run, view, stream: str) -> dict:
+    """The un0rick case of :func:`export_uff`: (t, 1 channel, 1 wave, lines x records)."""
+    try:
+        rf = view.rf_info("c_m_s")
+    except FormatError as exc:
+        raise FormatError(f"{exc} (UFF needs the speed of sound: import with --c M_S)") from None
+    data = view.read("data").astype(np.float32)                  # (records, lines, samples)
+    n_rec, n_lines, n_s = data.shape
+    cube = data.reshape(n_rec * n_lines, n_s).T[:, None, None, :]
+    origin = pyuff.Point(distance=0.0, azimuth=0.0, elevation=0.0)
+    probe = pyuff.Probe(geometry=np.zeros((7, 1)), origin=origin)
+    apo = pyuff.Apodization(probe=probe, window=pyuff.Window.none, apodization_vector=np.ones(1),
+                            focus=None, sequence=[], f_number=np.array([1.0, 1.0]),
+                            MLA=np.array(1), MLA_overlap=np.array(0), tilt=np.array([0.0, 0.0]),
+                            minimum_aperture=np.array([1e-3, 1e-3]), maximum_aperture=np.array([10.0, 10.0]))
+    wave = pyuff.Wave(wavefront=pyuff.Wavefront.plane, source=pyuff.Point(distance=np.inf, azimuth=0.0,
+                                                                          elevation=0.0),
+                      origin=origin, apodization=apo, probe=probe, event=1, delay=0.0, sound_speed=rf.c_m_s)
+    info = {"coordinates": "one element at the origin facing +z; element size unknown (geometry 0)",
+            "frames": f"{n_rec} record(s) x {n_lines} line(s), successive acquisitions",
+            "units": f"ADC counts (offset binary, full scale {rf.counts_full_scale}, 512 = 0 V)",
+            "run": run.metadata, "source_file": str(p), "stream": stream}
+    extra = {} if rf.f0_hz is None else {"pulse": pyuff.Pulse(center_frequency=float(rf.f0_hz),
+                                                              fractional_bandwidth=0.0, phase=0.0,
+                                                              waveform=np.zeros(0))}
+    if rf.prf_hz is not None:
+        extra["PRF"] = rf.prf_hz
+    ch = pyuff.ChannelData(sampling_frequency=rf.fs_hz, initial_time=rf.t0_s, sound_speed=rf.c_m_s,
+                           modulation_frequency=0.0, sequence=[wave], probe=probe, data=cube,
+                           N_active_elements=1, name=f"rhinous {stream}", info=json.dumps(info),
+                           author="rhinous", version="rhinous UFF export 1", **extra)
+    with atomic_path(out) as tmp:
+        ch.write(str(tmp), "channel_data", ignore_missing_compulsory_fields=True)
+    return {"out": str(out), "waves": 1, "frames": n_rec * n_lines, "dropped_records": 0}
