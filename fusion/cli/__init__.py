@@ -30,6 +30,7 @@ COMMAND_MODULES = [
     "fusion.cli.acquire",
     "fusion.cli.inspect",
     "fusion.cli.recover",
+    "fusion.cli.import_run",
     "fusion.cli.export_uff",
     "fusion.cli.vo",
     "fusion.cli.dataset",
