@@ -14,6 +14,13 @@ specification C-42-03320B):
 * UTM-30LX: 1081 steps of 0.25 deg (ARES 1440), front step 540, 40 Hz.
 * The parameter lines of PP carry ``KEY:VALUE;`` + sum; the sum covers ``KEY:VALUE``
   (without ``;``) [secondary: as in the hokuyolx driver].
+* status codes depend on the command (:data:`STATUS_MEANING`, :func:`status_meaning`):
+  GD/MD parameter errors 01..07 (spec p.11, p.13), BM 01/02, TM 01..04; 0D/0E undefined
+  command, 0G tag longer than 16 letters, 0H invalid letters, 0L abnormal state, 0M
+  unstable scanner for any command. ``laser_on()`` accepts BM ``02`` (laser already on)
+  as urg_library does; :meth:`UTM30LX.read_scan` skips a transient ``0M`` block and counts it;
+* a clustered value is placed at the **first** step of its cluster (:func:`cluster_steps`),
+  the convention of urg_library and hokuyolx; the sensor reports the cluster's minimum range.
 
 The parser is strict (every sum, the 64-character line layout, the expected echo and
 the expected value count); with the 6-bit sum and the 0x30..0x6F alphabet this rejects
@@ -39,19 +46,80 @@ from ..transport import Transport
 
 __all__ = ["encode", "decode", "encode_values", "decode_values", "checksum", "format_reply",
            "parse_reply", "ScipReply", "parse_scan", "TimestampUnwrapper", "UTM30LX_PARAMS",
-           "STATUS_MEANING", "TIMESTAMP_WRAP_MS", "UTM30LX", "LidarScan", "step_angles"]
+           "STATUS_MEANING", "COMMON_STATUS", "status_meaning", "TIMESTAMP_WRAP_MS", "UTM30LX", "LidarScan", "step_angles", "cluster_steps"]
 
 LF = b"\n"
 #: ``PP`` reply of a UTM-30LX (values from the anchors' table).
 UTM30LX_PARAMS = {"MODL": "UTM-30LX", "DMIN": 23, "DMAX": 60000, "ARES": 1440, "AMIN": 0,
                   "AMAX": 1080, "AFRT": 540, "SCAN": 2400}
 _INT_KEYS = ("DMIN", "DMAX", "ARES", "AMIN", "AMAX", "AFRT", "SCAN")
-STATUS_MEANING = {b"00": "OK", b"99": "scan data follows", b"01": "parameter error (start step)",
-                  b"02": "parameter error (end step)", b"03": "parameter error (cluster count)",
-                  b"04": "parameter error (end < start)", b"05": "parameter error (scan interval)",
-                  b"06": "parameter error (number of scans)", b"0L": "command not defined",
-                  b"10": "laser is off"}
+#: Status codes every command may return: the "invalid commands" table of the SCIP 2.0
+#: specification (C-42-03320B p.23) for 0D, 0E, 0G and 0H; hokuyolx (statuses.py) for 0L and
+#: 0M, which the quoted spec pages do not list. A real URG-04LX-UG01 answers the unknown
+#: command ``SCIP2.0`` with ``0E``.
+COMMON_STATUS = {
+    b"00": "OK",
+    b"0D": "undefined command 1",
+    b"0E": "undefined command 2 (the command is not defined)",
+    b"0G": "string character in command exceeds 16 letters",
+    b"0H": "string character has invalid letters",
+    b"0L": "sensor is in an abnormal state",
+    b"0M": "unstable scanner condition",
+}
+#: GD/GS parameter errors (spec p.13) and MD/MS ones (spec p.11, which adds 06 and 07).
+_STEP_STATUS = {
+    b"01": "starting step has non-numeric value",
+    b"02": "end step has non-numeric value",
+    b"03": "cluster count has non-numeric value",
+    b"04": "end step is out of range",
+    b"05": "end step is smaller than starting step",
+}
+_GD_STATUS = {**_STEP_STATUS, b"10": "laser is off"}
+_MD_STATUS = {**_STEP_STATUS, b"06": "scan interval has non-numeric value",
+              b"07": "number of scan has non-numeric value", b"99": "scan data follows"}
+#: Command-specific status meanings (two-letter command -> status -> meaning); the same code
+#: means different things for different commands (``01`` is a bad starting step for GD, a
+#: laser malfunction for BM, an invalid control code for TM). Look codes up with
+#: :func:`status_meaning`, which falls back to :data:`COMMON_STATUS`.
+STATUS_MEANING = {
+    b"GD": _GD_STATUS, b"GS": _GD_STATUS,
+    b"MD": _MD_STATUS, b"MS": _MD_STATUS,
+    # spec p.14; urg_library urg_laser_on expects {0, 2}; hokuyolx activation_statuses
+    b"BM": {b"01": "unable to control due to laser malfunction", b"02": "laser is already on"},
+    # spec p.15; hokuyolx tsync_statuses
+    b"TM": {b"01": "invalid control code", b"02": "adjust mode is already on (TM0 repeated)",
+            b"03": "adjust mode is already off (TM2 repeated)",
+            b"04": "adjust mode is off when requested for time (TM1 outside TM0 ... TM2)"},
+}
 TIMESTAMP_WRAP_MS = 1 << 24
+
+
+def status_meaning(command: bytes, status: bytes) -> str:
+    """Meaning of the 2-character ``status`` a SCIP ``command`` returned.
+
+    Parameters
+    ----------
+    command : bytes
+        The request or its echo; only the first two letters (the command name) count.
+    status : bytes
+        The two status characters (without the sum).
+
+    Returns
+    -------
+    str
+        The command's own meaning of the code (:data:`STATUS_MEANING`), else the meaning
+        every command shares (:data:`COMMON_STATUS`), else ``"undocumented status"``.
+
+    Example
+    -------
+    >>> status_meaning(b"BM", b"02"), status_meaning(b"GD0000108001", b"04")
+    ('laser is already on', 'end step is out of range')
+    >>> status_meaning(b"SCIP2.0", b"0E")
+    'undefined command 2 (the command is not defined)'
+    """
+    name, code = bytes(command[:2]), bytes(status)
+    meaning = STATUS_MEANING.get(name, {}).get(code) or COMMON_STATUS.get(code)
+    return meaning or f"undocumented status {code.decode('ascii', 'replace')} for {name.decode('ascii', 'replace')}"
 
 
 def checksum(line: bytes) -> int:
@@ -195,8 +263,8 @@ def parse_reply(block: bytes, expect_echo: bytes | None = None, *, text: bool = 
 def parse_scan(reply: ScipReply, n_chars: int, n_values: int) -> tuple[int, np.ndarray]:
     """Timestamp (ms, 24 bit) and ``n_values`` decoded values of a GD/GS/MD/MS scan reply."""
     if reply.status not in (b"00", b"99"):
-        raise ProtocolError(f"scan reply status {reply.status!r}: "
-                            f"{STATUS_MEANING.get(reply.status, 'error')}")
+        raise ProtocolError(f"scan reply status {reply.status.decode()}: "
+                            f"{status_meaning(reply.echo, reply.status)}")
     if len(reply.lines) < 1 or len(reply.lines[0]) != 4:
         raise ProtocolError("scan reply has no 4-character timestamp line")
     body = reply.lines[1:]
@@ -231,15 +299,46 @@ class TimestampUnwrapper:
         return ts + self._offset
 
 
-def step_angles(first: int, last: int, cluster: int = 1, params: dict = UTM30LX_PARAMS) -> np.ndarray:
-    """Beam angles in rad of the values of a scan request: 2 pi (step - AFRT) / ARES.
+def cluster_steps(first: int, last: int, cluster: int = 1) -> np.ndarray:
+    """The step each value of a ``first`` .. ``last`` request with ``cluster`` is reported at.
 
-    A cluster of ``cluster`` steps is reported at its mean step.
+    Convention: the **first** step of each cluster (``first``, ``first + cluster``, ...; the
+    last cluster may be shorter). This is what urg_library (``urg_utils.c``: ``step =
+    index * skip_step - front_index + first_index``) and hokuyolx
+    (``angles[start:end + 1:grouping]``) use. The sensor itself reports the minimum range of
+    the cluster's steps (spec: "step having minimum measurement value ... in the cluster will
+    be the output data") without saying which step that was, so the true direction of a
+    value lies anywhere in ``[step, step + cluster - 1]``: up to ``(cluster - 1)`` steps
+    (``(cluster - 1) * 360 / ARES`` deg) after the reported one.
+
+    Example
+    -------
+    >>> cluster_steps(100, 107, 3).tolist()
+    [100, 103, 106]
     """
-    steps = np.arange(first, last + 1, dtype=np.float64)
-    n = len(steps) // cluster + (1 if len(steps) % cluster else 0)
-    centres = np.array([steps[i * cluster:(i + 1) * cluster].mean() for i in range(n)])
-    return 2 * math.pi * (centres - params["AFRT"]) / params["ARES"]
+    return np.arange(first, last + 1, max(int(cluster), 1), dtype=np.int64)
+
+
+def step_angles(first: int, last: int, cluster: int = 1, params: dict = UTM30LX_PARAMS) -> np.ndarray:
+    """Beam angles in rad of the values of a scan request: ``2 pi (step - AFRT) / ARES``.
+
+    Parameters
+    ----------
+    first, last : int
+        Starting and end step of the request (inclusive).
+    cluster : int
+        Cluster count; each value is placed at the **first** step of its cluster
+        (:func:`cluster_steps`, the convention of urg_library and hokuyolx).
+    params : dict
+        ``PP`` parameters (``AFRT`` front step, ``ARES`` steps per revolution).
+
+    Returns
+    -------
+    numpy.ndarray
+        One angle per value, rad, 0 at the front step, positive counter-clockwise.
+    """
+    steps = cluster_steps(first, last, cluster).astype(np.float64)
+    return 2 * math.pi * (steps - params["AFRT"]) / params["ARES"]
 
 
 # --------------------------------------------------------------------------- driver
@@ -278,17 +377,21 @@ class UTM30LX:
         self.unwrap = TimestampUnwrapper()
         self.params = dict(UTM30LX_PARAMS)
         self._cont = None
+        #: streamed blocks with status 0M (unstable scanner) that :meth:`read_scan` skipped
+        self.unstable_scans = 0
 
     def _request(self, cmd: bytes, *, text: bool = False) -> ScipReply:
         self.t.write(cmd + LF)
         block = self.t.read_until(b"\n\n", self.timeout)
         return parse_reply(block, expect_echo=cmd, text=text)
 
-    def _ok(self, cmd: bytes) -> None:
+    def _ok(self, cmd: bytes, accept: tuple[bytes, ...] = (b"00",)) -> bytes:
+        """Send ``cmd``; return its status if in ``accept``, else raise ProtocolError."""
         r = self._request(cmd)
-        if r.status != b"00":
+        if r.status not in accept:
             raise ProtocolError(f"{cmd.decode()} failed with status {r.status.decode()}: "
-                                f"{STATUS_MEANING.get(r.status, 'error')}")
+                                f"{status_meaning(cmd, r.status)}")
+        return r.status
 
     def parameters(self) -> dict:
         """``PP``: sensor parameters (ints for the numeric keys)."""
@@ -310,8 +413,21 @@ class UTM30LX:
         self.params = out
         return out
 
-    def laser_on(self) -> None:
-        self._ok(b"BM")
+    def laser_on(self) -> bool:
+        """``BM``: switch the laser on.
+
+        Returns
+        -------
+        bool
+            True if this call switched it on (status 00), False if it was already on
+            (status 02, "laser is already on"; accepted, as urg_library and hokuyolx do).
+
+        Raises
+        ------
+        ProtocolError
+            Any other status, e.g. 01 "unable to control due to laser malfunction".
+        """
+        return self._ok(b"BM", accept=(b"00", b"02")) == b"00"
 
     def stop(self) -> None:
         """``QT``: stop streaming and switch the laser off."""
@@ -377,19 +493,56 @@ class UTM30LX:
         self._cont = [cmd[:13], scans, first, last, cluster]
 
     def read_scan(self) -> LidarScan:
-        """Next streamed scan (after :meth:`start_continuous`)."""
+        """Next streamed scan (after :meth:`start_continuous`).
+
+        A block with status ``0M`` ("unstable scanner condition") in place of a scan is
+        skipped and counted in :attr:`unstable_scans`; the stream goes on (as in
+        hokuyolx). The sources do not say whether the sensor counts such a slot against
+        the requested number of scans, so after ``k`` skipped blocks the next scan's
+        remaining-scan count may be up to ``k`` lower than expected.
+
+        Returns
+        -------
+        LidarScan
+            Ranges in m, angles in rad, the unwrapped device timestamp in ms.
+
+        Raises
+        ------
+        ProtocolError
+            A bad block, an unexpected echo or any status other than 99 and 0M.
+        TransportTimeout
+            No scan within :attr:`timeout` s (skipped 0M blocks included).
+        """
         if self._cont is None:
             raise ProtocolError("read_scan() needs start_continuous() first")
         fixed, scans, first, last, cluster = self._cont
         remaining = max(scans - 1, 0) if scans else 0
-        expect = fixed + b"%02d" % remaining
-        block = self.t.read_until(b"\n\n", self.timeout)
-        reply = parse_reply(block, expect_echo=expect)
+        deadline = time.monotonic() + self.timeout
+        skipped = 0
+        while True:
+            block = self.t.read_until(b"\n\n", max(deadline - time.monotonic(), 1e-3))
+            reply = parse_reply(block)
+            echo = reply.echo
+            count = echo[len(fixed):]
+            if not echo.startswith(fixed) or len(count) != 2 or not count.isdigit():
+                raise ProtocolError(f"SCIP echo {echo[:40]!r} does not match the stream "
+                                    f"{fixed + b'%02d' % remaining!r}")
+            if reply.status == b"0M":
+                skipped += 1
+                self.unstable_scans += 1
+                continue
+            break
+        got = int(count)
+        if scans and not remaining - skipped <= got <= remaining or not scans and got != 0:
+            raise ProtocolError(f"SCIP echo {echo!r} announces {got} remaining scans, expected "
+                                f"{remaining}" + (f" (or down to {remaining - skipped} after {skipped} "
+                                                  f"unstable-scanner blocks)" if skipped else ""))
         if reply.status != b"99":
-            raise ProtocolError(f"streamed scan has status {reply.status!r}, expected b'99'")
+            raise ProtocolError(f"streamed scan has status {reply.status.decode()}, expected 99: "
+                                f"{status_meaning(echo, reply.status)}")
         if scans:
-            self._cont[1] -= 1
-            if self._cont[1] == 0:
+            self._cont[1] = got
+            if got == 0:
                 self._cont = None
         return self._make_scan(reply, first, last, cluster, 3)
 
