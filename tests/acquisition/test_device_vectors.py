@@ -10,14 +10,16 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from acquisition.devices import scip, scip_emulator
+from acquisition.devices import scip, scip_emulator, ultratek, ultratek_emulator
 from acquisition.errors import ProtocolError
 from acquisition.transport import virtual_pair
+from ultrasound.errors import ParameterError
 
 VECTORS = Path(__file__).parent / "vectors"
 
@@ -280,3 +282,115 @@ def test_cluster_values_sit_at_the_first_step_and_hold_the_cluster_minimum():
     host, dev = host_with_reply(emu.feed(b"GD0100020003\n"))
     s = scip.UTM30LX(host, timeout=2.0).scan(100, 200, 3)
     assert s.raw.tolist() == truth and np.allclose(s.angles, ang)
+
+
+# ------------------------------------------------------------------------------ Ultratek CompactPulser
+ULTRATEK = json.loads((VECTORS / "ultratek_vectors.json").read_text())
+
+
+def test_ultratek_serial_settings_match_the_source():
+    assert "9600 baud, 8 data bits, no parity, 1 stop bit, no xonxoff" in ULTRATEK["serial"]
+    assert ultratek.SERIAL_SETTINGS == {"baudrate": 9600, "bytesize": 8, "parity": "N", "stopbits": 1}
+
+
+@pytest.mark.parametrize("command", ULTRATEK["commands_sent_by_source"])
+def test_every_command_the_source_sends_is_accepted(command):
+    frame = command.encode("ascii") + b"\r"                 # the source: command + '\r', ascii
+    letter, value = ultratek.parse_command(frame)
+    assert (letter, str(value)) == (command[0], command[1:])
+    assert ultratek.encode_command(letter, value) == frame
+    emu = ultratek_emulator.CompactPulserEmulator()
+    assert emu.feed(frame) == b"" and emu.state[letter] == value and emu.accepted == 1 and emu.rejected == 0
+
+
+def _answer_regex(form: str) -> re.Pattern:
+    """The vector's answer form (``G=<int>\\r``, ``h<n>=<float>MHz\\r``) as a regular expression."""
+    text = form.split(" (")[0].replace("\\r", "\r")
+    pattern = re.escape(text).replace(re.escape("<int>"), "-?[0-9]+").replace(re.escape("<float>"), r"[0-9]+(\.[0-9]+)?")
+    return re.compile(pattern.replace(re.escape("<n>"), "[0-9]") + r"\Z")
+
+
+@pytest.mark.parametrize("item", ULTRATEK["queries_and_answers"], ids=lambda q: q["send"])
+@pytest.mark.parametrize("padding", [0, 3])
+def test_every_query_is_answered_in_the_form_of_the_vector(item, padding):
+    emu = ultratek_emulator.CompactPulserEmulator(padding=padding)
+    emu.feed(b"G200\rV300\rH2\rL3\r")
+    form = _answer_regex(item["answer_form"])
+    sends = [item["send"].replace("<n>", str(n)) for n in (range(4) if item["send"][0] == "h" else range(8))] \
+        if "<n>" in item["send"] else [item["send"]]
+    for send in sends:
+        answer = emu.feed(send.encode("ascii") + b"\r")
+        if item["send"] == "l<n>?" and send == "l7?":
+            assert answer == b"l7=All" + b"\xff" * padding + b"\r"    # "7 = All": assumed text answer
+            continue
+        stripped = answer[:-1].rstrip(b"\xff").decode("ascii")         # the source: [..:-1].rstrip(b'\xff')
+        assert answer.endswith(b"\r") and form.match(stripped + "\r"), (send, answer)
+        if send[0] in "GVHL":
+            assert ultratek.parse_answer(answer, send[0]) == (send[0], {"G": 200, "V": 300, "H": 2, "L": 3}[send[0]])
+        else:
+            kind, index = send[0].upper(), int(send[1])
+            table = ULTRATEK["filter_tables_in_source"][kind]
+            assert ultratek.parse_filter_answer(answer) == (kind, index, float(table[str(index)].split()[0]) * 1e6)
+    assert emu.rejected == 0
+
+
+@pytest.mark.parametrize("letter", ["V", "G", "H", "L"])
+def test_ranges_match_the_source_and_outside_values_name_value_and_range(letter):
+    lo, hi = ULTRATEK["ranges_in_source"][letter]
+    assert ultratek.COMMANDS[letter][2:] == (lo, hi)
+    for v in (lo, hi):
+        assert ultratek.parse_command(ultratek.encode_command(letter, v)) == (letter, v)
+    for v in (lo - 1, hi + 1):
+        with pytest.raises(ParameterError, match=rf"{letter}{v} is outside \[{lo}, {hi}\]"):
+            ultratek.encode_command(letter, v)
+        with pytest.raises(ProtocolError, match="outside"):
+            ultratek.parse_command(f"{letter}{v}\r".encode())
+
+
+def test_p_range_and_prf_match_the_source():
+    assert "PRF = 10*n Hz" in ULTRATEK["ranges_in_source"]["P"] and "5000 Hz" in ULTRATEK["ranges_in_source"]["P"]
+    assert ultratek.COMMANDS["P"][2:] == (0, 500)
+    with pytest.raises(ParameterError, match=r"P501 is outside \[0, 500\]"):
+        ultratek.encode_command("P", 501)
+    host, dev = virtual_pair("prf")
+    p = ultratek.CompactPulser(host)
+    p.start(100)
+    assert p.prf == 1000.0 and dev.read(16, 1.0) == b"P100\r"      # P100 as the source's pulserOn
+    p.stop()
+    assert p.prf == 0.0 and dev.read(16, 1.0) == b"P0\r"
+    with pytest.raises(ParameterError, match="outside"):
+        p.start(600)
+
+
+def test_w_is_floor_of_500_over_f_mhz_as_the_source():
+    assert ULTRATEK["ranges_in_source"]["W"].startswith("floor(500 / f_MHz)")
+    for f_mhz in (0.25, 1.0, 2.25, 3.5, 4.0, 5.0, 7.5, 10.0, 15.0, 50.0):
+        assert ultratek.half_period_ns(f_mhz * 1e6) == math.floor(500 / f_mhz)
+    assert ultratek.half_period_ns(3.5e6) == 142 and "W142" in ULTRATEK["commands_sent_by_source"]
+    host, dev = virtual_pair("w")
+    ultratek.CompactPulser(host).configure(frequency=3.5e6)
+    assert dev.read(16, 1.0) == b"W142\r"
+    with pytest.raises(ParameterError, match=r"frequency = 60000000.0 Hz is outside \[0.25e6, 50e6\] Hz"):
+        ultratek.half_period_ns(60e6)
+
+
+@pytest.mark.parametrize("kind, table", [("H", ultratek.HIGHPASS), ("L", ultratek.LOWPASS)])
+def test_filter_tables_match_the_source(kind, table):
+    src = ULTRATEK["filter_tables_in_source"][kind]
+    assert sorted(table) == sorted(int(k) for k in src)
+    for k, text in src.items():
+        hz = table[int(k)]
+        assert (text == "All" and hz is None) or (text.endswith(" MHz") and hz == float(text[:-4]) * 1e6)
+
+
+def test_answers_with_padding_or_for_another_letter():
+    assert ultratek.parse_answer(b"H=0\xff\xff\xff\r", "H") == ("H", 0)
+    assert ultratek.parse_answer(b"G=-120\r") == ("G", -120)
+    for bad, msg in ((b"H=0\r", "is for H, the query was L"), (b"L=9\r", r"L=9 is outside \[0, 7\]"),
+                     (b"H0\r", "not a"), (b"L=00\r", "not a"), (b"L=4", "not a")):
+        with pytest.raises(ProtocolError, match=msg):
+            ultratek.parse_answer(bad, "L")
+    with pytest.raises(ParameterError, match="query 'W'"):
+        ultratek.encode_query("W")                        # the sources never read W back
+    emu = ultratek_emulator.CompactPulserEmulator()
+    assert emu.feed(b"W?\rh4?\rl8?\r") == b"" and emu.rejected == 3

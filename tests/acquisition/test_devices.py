@@ -167,16 +167,22 @@ def test_un0rick_driver_checks(simulated_un0rick):
 
 def test_ultratek_round_trip_over_virtual_link():
     host, dev = virtual_pair("compactpulser")
-    emu = ultratek_emulator.CompactPulserEmulator()
+    emu = ultratek_emulator.CompactPulserEmulator(padding=2)
     halt = serve_in_thread(emu, dev)
-    with ultratek.CompactPulser(host) as p:
-        p.configure(voltage=300, frequency=4e6, damping=3, mode=0, trigger=0, lowpass=7)
+    with ultratek.CompactPulser(host, timeout=10.0) as p:
+        p.configure(voltage=300, frequency=4e6, damping=3, mode=0, trigger=0, lowpass=7, highpass=1,
+                    gain=-40, confirm=True)
         p.start()
-        with pytest.raises(ParameterError, match=r"outside \[0, 300\] V"):
+        with pytest.raises(ParameterError, match=r"pulse voltage V400 is outside \[40, 300\] V"):
             p.configure(voltage=400)
-        assert wait_for(lambda: emu.accepted == 7)
-        assert emu.state == {"V": 300, "W": 125, "P": 500, "D": 3, "M": 0, "T": 0, "L": 7}
-        assert emu.pulsing
+        assert wait_for(lambda: emu.accepted == 9)
+        assert emu.state == {"V": 300, "W": 125, "P": 500, "D": 3, "M": 0, "T": 0, "L": 7, "H": 1, "G": -40}
+        assert emu.pulsing and p.prf == 5000.0
+        assert {k: p.query(k) for k in "GVHL"} == {"G": -40, "V": 300, "H": 1, "L": 7}
+        assert p.filter_cutoff("H", 1) == 0.8e6 and p.filter_cutoff("L", 7) is None
+        emu.state["V"] = 250                      # the device no longer holds what was sent
+        with pytest.raises(ProtocolError, match="sent V300, the device reports V=250"):
+            p.confirm()
     assert wait_for(lambda: not emu.pulsing) and emu.rejected == 0       # close() stopped the pulser
     halt()
 
@@ -248,7 +254,7 @@ def test_every_device_implements_the_device_contract(tmp_path, name):
 
 
 def test_the_pulser_only_device_is_not_a_record_device():
-    """The CompactPulser sends nothing back, so it is not a Device (nothing to pump)."""
+    """The CompactPulser answers queries but yields no records, so it is not a Device (nothing to pump)."""
     from acquisition import Device
     host, dev = virtual_pair()
     p = ultratek.CompactPulser(host)

@@ -168,7 +168,8 @@ def test_un0rick_spi_parser_fuzz():
 def test_ultratek_parser_fuzz():
     rng = np.random.default_rng(9600)
     cases = [ultratek.encode_command(k, v) for k, v in
-             (("V", 300), ("V", 50), ("W", 125), ("P", 500), ("P", 0), ("D", 3), ("M", 1), ("T", 0), ("L", 9))]
+             (("V", 300), ("V", 50), ("W", 125), ("P", 500), ("P", 0), ("D", 3), ("M", 1), ("T", 0), ("L", 7),
+              ("H", 3), ("G", -120), ("G", 840))]
     emu = ultratek_emulator.CompactPulserEmulator()
     accepted = 0
     for _ in range(N_PER_PARSER):
@@ -184,9 +185,9 @@ def test_ultratek_parser_fuzz():
         assert lo <= value <= hi
     assert accepted < N_PER_PARSER // 2
     # the stream parser resynchronises after garbage and applies only valid frames
-    emu.feed(b"\x00garbage\rV3000\rV0300\rW125\r" + bytes(range(256)) + b"\rD5\r")
-    assert emu.state["W"] == 125 and emu.state["D"] == 5 and emu.state["V"] == 0
-    assert emu.accepted == 2 and emu.rejected >= 3
+    assert emu.feed(b"\x00garbage\rV3000\rV0300\rG-0\rV?\rW125\r" + bytes(range(256)) + b"\rD5\r") == b"V=40\r"
+    assert emu.state["W"] == 125 and emu.state["D"] == 5 and emu.state["V"] == 40 and emu.state["G"] == 0
+    assert emu.accepted == 2 and emu.queries == 1 and emu.rejected >= 4
 
 
 @pytest.mark.parametrize("blob", [b"", b"\n\n", b"GD\n\n", b"GD0000002001\n00P\n\n", b"\xff" * 300])
