@@ -25,8 +25,8 @@ SimulatedArrayDevice  the embedded 14-channel phased-array pulser-receiver (RF f
 SimulatedEncoder      a simulated winch encoder counter (both in ``acquisition.simdevice``)
 UTM30LX, ScipEmulator Hokuyo UTM-30LX over SCIP 2.0 (``acquisition.devices.scip`` / ``scip_emulator``)
 Un0rick, Un0rickEmulator  un0rick pulser-receiver over FTDI SPI (``acquisition.devices.un0rick`` / ``un0rick_emulator``)
-CompactPulser, CompactPulserEmulator  Ultratek CompactPulser ASCII commands (``acquisition.devices.ultratek`` /
-                      ``ultratek_emulator``); a pulser only, so not a ``Device``
+CompactPulser, CompactPulserEmulator  Ultratek CompactPulser ASCII commands and queries (``acquisition.devices.ultratek`` /
+                      ``ultratek_emulator``); sets a pulser-receiver, yields no records, so not a ``Device``
 load_scene            scene TOML files (``acquisition/scenes``) for the simulated device
 
 RF streams

@@ -14,8 +14,9 @@ module         host side                                device side (``<name>_em
 =============  =======================================  ===========================================
 
 Every driver that yields records implements :class:`acquisition.device.Device`
-(``stream``, ``describe()``, ``read(timeout)``, ``close()``); the CompactPulser is a pulser
-only (it sends no data back), so it has no ``read``. The simulated array device and the
+(``stream``, ``describe()``, ``read(timeout)``, ``close()``); the CompactPulser sets a
+pulser-receiver whose RF goes to a separate digitiser (it answers setting queries but sends
+no data), so it has no ``read``. The simulated array device and the
 simulated encoder (:mod:`acquisition.simdevice`) simulate the measurement itself rather
 than a wire protocol, so they are devices without an emulator module.
 """
