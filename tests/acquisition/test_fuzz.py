@@ -190,6 +190,25 @@ def test_ultratek_parser_fuzz():
     assert emu.accepted == 2 and emu.queries == 1 and emu.rejected >= 4
 
 
+def test_ultratek_answer_parser_fuzz():
+    """Corrupted query answers: never a crash; an accepted one is canonical once 0xFF padding is removed."""
+    rng = np.random.default_rng(9601)
+    cases = [ultratek.format_answer(k, v, pad) for k, v, pad in
+             (("G", 200, 0), ("G", -120, 2), ("V", 300, 0), ("H", 0, 3), ("L", 7, 1))]
+    accepted = 0
+    for _ in range(N_PER_PARSER // 4):
+        bad = mutate(rng, cases[int(rng.integers(len(cases)))], KINDS[int(rng.integers(len(KINDS)))])
+        try:
+            letter, value = ultratek.parse_answer(bad)
+        except ProtocolError:
+            continue
+        accepted += 1
+        assert bad.replace(b"\xff", b"") == ultratek.format_answer(letter, value)
+        lo, hi = ultratek.COMMANDS[letter][2:]
+        assert lo <= value <= hi
+    assert 0 < accepted < N_PER_PARSER // 8
+
+
 @pytest.mark.parametrize("blob", [b"", b"\n\n", b"GD\n\n", b"GD0000002001\n00P\n\n", b"\xff" * 300])
 def test_scip_degenerate_frames_are_rejected(blob):
     with pytest.raises(ProtocolError):
