@@ -5,22 +5,17 @@ changbatterygroup/ultrasonicTesting and samsterd/ultrasonicTesting, ``ultratekPu
 as compared in ``/work/shared/reference/device-check.md`` section 2):
 
 * 9600 baud 8N1, no flow control (pyserial's defaults, which those projects use);
-* a command is one letter and a decimal number ended by CR (``V300\\r``):
+* a command is one letter and a decimal number ended by CR (``V300\\r``); the ranges come
+  from the open code unless marked assumed:
 
-  ======  ======================================  ===============  ==========================
-  letter  setting                                 range            source
-  ======  ======================================  ===============  ==========================
-  ``V``   pulse voltage, V                        40 .. 300        ``setVoltage``
-  ``W``   pulse width, ns (half a period)         0 .. 2000        range assumed (0.25-50 MHz)
-  ``P``   repetition, PRF = 10 P Hz; ``P0`` stops 0 .. 500         "max PRF is 5000 Hz"
-  ``D``   damping index                           0 .. 15          range assumed
-  ``M``   mode                                    0 .. 3           range assumed
-  ``T``   trigger source (``T0`` internal)        0 .. 3           range assumed
-  ``L``   low-pass filter index (:data:`LOWPASS`) 0 .. 7           ``setPassband``
-  ``H``   high-pass filter index (:data:`HIGHPASS`) 0 .. 3         ``setPassband``
-  ``G``   receiver gain setting (unit not stated  -120 .. 840      ``setGain``
-          by the sources)
-  ======  ======================================  ===============  ==========================
+  - ``V`` pulse voltage, V, 40 .. 300 (``setVoltage``);
+  - ``W`` pulse width, ns (half a period), 0 .. 2000 (assumed: 0.25 .. 50 MHz);
+  - ``P`` repetition, PRF = 10 P Hz, 0 .. 500 ("max PRF is 5000 Hz"); ``P0`` stops;
+  - ``D`` damping index 0 .. 15, ``M`` mode 0 .. 3, ``T`` trigger source 0 .. 3 (``T0``
+    internal) (ranges assumed);
+  - ``L`` low-pass filter index 0 .. 7 (:data:`LOWPASS`), ``H`` high-pass filter index
+    0 .. 3 (:data:`HIGHPASS`) (``setPassband``);
+  - ``G`` receiver gain setting, -120 .. 840 (``setGain``; the sources give no unit).
 
 * a query is a letter and ``?`` (``G?\\r``); the device answers ``G=<n>\\r``, sometimes with
   0xFF padding before the CR, which :func:`parse_answer` strips. The sources query ``G``,
