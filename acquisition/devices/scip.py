@@ -46,7 +46,8 @@ from ..transport import Transport
 
 __all__ = ["encode", "decode", "encode_values", "decode_values", "checksum", "format_reply",
            "parse_reply", "ScipReply", "parse_scan", "TimestampUnwrapper", "UTM30LX_PARAMS",
-           "STATUS_MEANING", "COMMON_STATUS", "status_meaning", "TIMESTAMP_WRAP_MS", "UTM30LX", "LidarScan", "step_angles", "cluster_steps"]
+           "STATUS_MEANING", "COMMON_STATUS", "status_meaning", "TIMESTAMP_WRAP_MS", "UTM30LX",
+           "LidarScan", "step_angles", "cluster_steps"]
 
 LF = b"\n"
 #: ``PP`` reply of a UTM-30LX (values from the anchors' table).
@@ -119,7 +120,8 @@ def status_meaning(command: bytes, status: bytes) -> str:
     """
     name, code = bytes(command[:2]), bytes(status)
     meaning = STATUS_MEANING.get(name, {}).get(code) or COMMON_STATUS.get(code)
-    return meaning or f"undocumented status {code.decode('ascii', 'replace')} for {name.decode('ascii', 'replace')}"
+    return meaning or (f"undocumented status {code.decode('ascii', 'replace')} "
+                       f"for {name.decode('ascii', 'replace')}")
 
 
 def checksum(line: bytes) -> int:
@@ -566,10 +568,11 @@ class UTM30LX:
             self.start_continuous()
         if timeout is not None:
             self.timeout = float(timeout)
+        first, last, cluster = self._cont[2:5]
         scan = self.read_scan()
         self._rseq = getattr(self, "_rseq", -1) + 1
         return Record(self.stream, self._rseq, now_ns(), scan.timestamp_ms / 1000.0, scan.raw,
-                      {"first_step": 0, "last_step": 1080})
+                      {"first_step": first, "last_step": last, "cluster": cluster})
 
     def close(self) -> None:
         self.t.close()

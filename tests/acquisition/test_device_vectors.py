@@ -264,6 +264,18 @@ def test_emulator_stream_with_unstable_blocks():
     assert drv.unstable_scans == 2 and np.all(np.diff(stamps) == 25) and drv._cont is None
 
 
+def test_streamed_records_state_the_requested_steps():
+    t = [0.0]
+    emu = scip_emulator.ScipEmulator(clock=lambda: t[0])
+    host, dev = virtual_pair("md-record")
+    dev.write(emu.feed(b"MD0100020003001\n"))
+    drv = scip.UTM30LX(host, timeout=2.0)
+    drv.start_continuous(100, 200, 3, 0, 1)
+    dev.write(emu.tick())
+    r = drv.read(timeout=2.0)
+    assert r.payload.shape == (34,) and r.metadata == {"first_step": 100, "last_step": 200, "cluster": 3}
+
+
 # ------------------------------------------------------------------------------ SCIP cluster convention
 def test_cluster_values_sit_at_the_first_step_and_hold_the_cluster_minimum():
     assert scip.cluster_steps(100, 200, 3).tolist() == list(range(100, 201, 3))       # 34 values
@@ -306,7 +318,8 @@ def test_every_command_the_source_sends_is_accepted(command):
 def _answer_regex(form: str) -> re.Pattern:
     """The vector's answer form (``G=<int>\\r``, ``h<n>=<float>MHz\\r``) as a regular expression."""
     text = form.split(" (")[0].replace("\\r", "\r")
-    pattern = re.escape(text).replace(re.escape("<int>"), "-?[0-9]+").replace(re.escape("<float>"), r"[0-9]+(\.[0-9]+)?")
+    pattern = re.escape(text).replace(re.escape("<int>"), "-?[0-9]+")
+    pattern = pattern.replace(re.escape("<float>"), r"[0-9]+(\.[0-9]+)?")
     return re.compile(pattern.replace(re.escape("<n>"), "[0-9]") + r"\Z")
 
 
