@@ -168,7 +168,8 @@ def test_un0rick_spi_parser_fuzz():
 def test_ultratek_parser_fuzz():
     rng = np.random.default_rng(9600)
     cases = [ultratek.encode_command(k, v) for k, v in
-             (("V", 300), ("V", 50), ("W", 125), ("P", 500), ("P", 0), ("D", 3), ("M", 1), ("T", 0), ("L", 9))]
+             (("V", 300), ("V", 50), ("W", 125), ("P", 500), ("P", 0), ("D", 3), ("M", 1), ("T", 0), ("L", 7),
+              ("H", 3), ("G", -120), ("G", 840))]
     emu = ultratek_emulator.CompactPulserEmulator()
     accepted = 0
     for _ in range(N_PER_PARSER):
@@ -184,9 +185,28 @@ def test_ultratek_parser_fuzz():
         assert lo <= value <= hi
     assert accepted < N_PER_PARSER // 2
     # the stream parser resynchronises after garbage and applies only valid frames
-    emu.feed(b"\x00garbage\rV3000\rV0300\rW125\r" + bytes(range(256)) + b"\rD5\r")
-    assert emu.state["W"] == 125 and emu.state["D"] == 5 and emu.state["V"] == 0
-    assert emu.accepted == 2 and emu.rejected >= 3
+    assert emu.feed(b"\x00garbage\rV3000\rV0300\rG-0\rV?\rW125\r" + bytes(range(256)) + b"\rD5\r") == b"V=40\r"
+    assert emu.state["W"] == 125 and emu.state["D"] == 5 and emu.state["V"] == 40 and emu.state["G"] == 0
+    assert emu.accepted == 2 and emu.queries == 1 and emu.rejected >= 4
+
+
+def test_ultratek_answer_parser_fuzz():
+    """Corrupted query answers: never a crash; an accepted one is canonical once 0xFF padding is removed."""
+    rng = np.random.default_rng(9601)
+    cases = [ultratek.format_answer(k, v, pad) for k, v, pad in
+             (("G", 200, 0), ("G", -120, 2), ("V", 300, 0), ("H", 0, 3), ("L", 7, 1))]
+    accepted = 0
+    for _ in range(N_PER_PARSER // 4):
+        bad = mutate(rng, cases[int(rng.integers(len(cases)))], KINDS[int(rng.integers(len(KINDS)))])
+        try:
+            letter, value = ultratek.parse_answer(bad)
+        except ProtocolError:
+            continue
+        accepted += 1
+        assert bad.replace(b"\xff", b"") == ultratek.format_answer(letter, value)
+        lo, hi = ultratek.COMMANDS[letter][2:]
+        assert lo <= value <= hi
+    assert 0 < accepted < N_PER_PARSER // 8
 
 
 @pytest.mark.parametrize("blob", [b"", b"\n\n", b"GD\n\n", b"GD0000002001\n00P\n\n", b"\xff" * 300])
