@@ -1,4 +1,5 @@
-"""MAXON SERIAL V2 (EPOS2 over USB), host side: framing, CRC, byte stuffing and the link.
+"""MAXON SERIAL V2 (EPOS2 over USB / RS232), host side: framing, CRC, byte stuffing, the
+command sets and the link.
 
 Frame on the wire::
 
@@ -10,6 +11,35 @@ words, each MSB first: word 0 = ``Len << 8 | OpCode``, then the data words, then
 word in the CRC place (the manual's "augmented" formulation). A frame is valid when the
 same computation with the received CRC in that place gives 0. Every 0x90 byte after the
 DLE STX header (CRC included) is doubled on the wire.
+
+The framing is shared by the EPOS2 and the EPOS4; the commands inside the frames are not.
+Two :class:`CommandSet` records hold them:
+
+==========================  ====================  ====================
+command                     :data:`EPOS2`         :data:`EPOS4`
+==========================  ====================  ====================
+ReadObject                  0x10                  0x60
+WriteObject                 0x11                  0x68
+InitiateSegmentedRead       0x12                  0x81
+SegmentRead                 0x14                  0x62
+InitiateSegmentedWrite      0x13                  0x69
+SegmentWrite                0x15                  0x6A
+SendNMTService              0x0E                  (not listed here)
+address of an object        index, sub, node-ID   node-ID, index, sub
+                            (``"<HBB"``)          (``"<BHB"``)
+==========================  ====================  ====================
+
+EPOS2 (the default everywhere): uos/epos2_motor_controller ``Epos2.cpp`` (a working EPOS2
+USB driver: ``req_frame[0] = 0x0210``, ``req_frame[2] = (node_id << 8) | subindex``) and the
+EPOS Communication Guide §6.3 ("ReadObject OpCode 0x10 ... WORD Index, (Low) BYTE SubIndex,
+(High) BYTE NodeId"). The EPOS2 guide itself was not available; the EPOS(v1) guide and the
+working driver agree. EPOS4: EPOS4 Communication Guide §2.2.9 (its worked example
+``90 02 60 02 01 B0 30 00 2E 62``). Only ReadObject and WriteObject (expedited, at most
+4 data bytes) are implemented: every object the driver uses fits, and the segmented and
+NMT payloads are not in the material checked here, so their opcodes are named only.
+
+The answer frame (OpCode 0x00: DWORD error code, then the data for a read) is the same in
+both sets.
 
 The codec is pure (bytes in, bytes out); :class:`SerialV2Link` (a
 :class:`robots.epos2.link.Link`) does the request/answer exchange on a byte transport.
@@ -31,8 +61,8 @@ from ultrasound.errors import ParameterError
 from ..errors import SdoAbort
 from .link import abort_message
 
-__all__ = ["SerialV2Link", "DLE", "STX", "OP_READ_OBJECT", "OP_WRITE_OBJECT", "OP_RESPONSE", "MAX_WORDS",
-           "Frame", "crc_ccitt_words", "frame_crc", "encode_frame", "decode_frame",
+__all__ = ["SerialV2Link", "DLE", "STX", "OP_RESPONSE", "MAX_WORDS", "CommandSet", "EPOS2", "EPOS4",
+           "COMMAND_SETS", "command_set", "ILLEGAL_COMMAND", "Frame", "crc_ccitt_words", "frame_crc", "encode_frame", "decode_frame",
            "FrameDecoder", "read_object_request", "write_object_request",
            "parse_read_object_request", "parse_write_object_request",
            "read_object_response", "write_object_response",
@@ -40,14 +70,100 @@ __all__ = ["SerialV2Link", "DLE", "STX", "OP_READ_OBJECT", "OP_WRITE_OBJECT", "O
 
 DLE = 0x90
 STX = 0x02
-#: ReadObject (expedited, up to 4 data bytes).
-OP_READ_OBJECT = 0x60
-#: WriteObject (expedited, up to 4 data bytes).
-OP_WRITE_OBJECT = 0x68
-#: OpCode of every answer frame.
+#: OpCode of every answer frame (both command sets).
 OP_RESPONSE = 0x00
 #: Largest data length, in 16-bit words, the protocol allows.
 MAX_WORDS = 143
+#: maxon error code "command illegal" (EPOS Communication Guide §6.4 lists 0x0F00FFBF).
+ILLEGAL_COMMAND = 0x0F00FFBF
+
+
+@dataclass(frozen=True)
+class CommandSet:
+    """The OpCodes and the object-address layout of one maxon command set.
+
+    Attributes
+    ----------
+    name : str
+        ``"epos2"`` or ``"epos4"``.
+    read_object, write_object : int
+        OpCodes of the expedited ReadObject / WriteObject requests.
+    initiate_segmented_read, segment_read, initiate_segmented_write, segment_write : int
+        OpCodes of the segmented transfers (named, not implemented).
+    nmt_service : int or None
+        OpCode of SendNMTService; None where the material checked here does not list one.
+    address_format : str
+        :mod:`struct` format of the 4-byte object address; ``"<HBB"`` is index, subindex,
+        node-ID (EPOS2), ``"<BHB"`` node-ID, index, subindex (EPOS4).
+    """
+
+    name: str
+    read_object: int
+    write_object: int
+    initiate_segmented_read: int
+    segment_read: int
+    initiate_segmented_write: int
+    segment_write: int
+    nmt_service: int | None
+    address_format: str
+
+    def pack_address(self, node_id: int, index: int, subindex: int) -> bytes:
+        """The 4 address bytes of object ``index:subindex`` on node ``node_id`` (range-checked).
+
+        Example
+        -------
+        >>> EPOS2.pack_address(1, 0x6064, 0).hex(" "), EPOS4.pack_address(1, 0x6064, 0).hex(" ")
+        ('64 60 00 01', '01 64 60 00')
+        """
+        _check_address(node_id, index, subindex)
+        if self.address_format == "<HBB":
+            return struct.pack("<HBB", int(index), int(subindex), int(node_id))
+        return struct.pack("<BHB", int(node_id), int(index), int(subindex))
+
+    def unpack_address(self, data: bytes) -> tuple[int, int, int]:
+        """``(node_id, index, subindex)`` from the first 4 bytes of ``data``."""
+        if self.address_format == "<HBB":
+            index, sub, node = struct.unpack("<HBB", bytes(data[:4]))
+        else:
+            node, index, sub = struct.unpack("<BHB", bytes(data[:4]))
+        return node, index, sub
+
+    @property
+    def opcodes(self) -> dict[str, int]:
+        """Command name -> OpCode, for the commands this set has."""
+        names = ("read_object", "write_object", "initiate_segmented_read", "segment_read",
+                 "initiate_segmented_write", "segment_write", "nmt_service")
+        return {n: getattr(self, n) for n in names if getattr(self, n) is not None}
+
+
+#: The EPOS (v1) / EPOS2 command set (uos/epos2_motor_controller Epos2.cpp; EPOS Communication Guide §6.3).
+EPOS2 = CommandSet("epos2", read_object=0x10, write_object=0x11, initiate_segmented_read=0x12,
+                   segment_read=0x14, initiate_segmented_write=0x13, segment_write=0x15,
+                   nmt_service=0x0E, address_format="<HBB")
+#: The EPOS4 command set (EPOS4 Communication Guide §2.2.9).
+EPOS4 = CommandSet("epos4", read_object=0x60, write_object=0x68, initiate_segmented_read=0x81,
+                   segment_read=0x62, initiate_segmented_write=0x69, segment_write=0x6A,
+                   nmt_service=None, address_format="<BHB")
+#: The command sets by name.
+COMMAND_SETS = {"epos2": EPOS2, "epos4": EPOS4}
+
+
+def command_set(which="epos2") -> CommandSet:
+    """The :class:`CommandSet` named ``which`` (``"epos2"`` or ``"epos4"``), or ``which`` itself.
+
+    Raises :class:`~ultrasound.errors.ParameterError` naming the allowed names otherwise.
+
+    Example
+    -------
+    >>> command_set("epos4").read_object == 0x60, command_set(EPOS2) is EPOS2
+    (True, True)
+    """
+    if isinstance(which, CommandSet):
+        return which
+    cs = COMMAND_SETS.get(which) if isinstance(which, str) else None
+    if cs is None:
+        raise ParameterError(f"command_set = {which!r} must be one of {sorted(COMMAND_SETS)}")
+    return cs
 
 
 @dataclass(frozen=True)
@@ -279,6 +395,10 @@ class FrameDecoder:
 
 # --- ReadObject / WriteObject payloads ---------------------------------------------------
 
+def _cs(which) -> CommandSet:
+    return command_set(which)
+
+
 def _check_address(node_id: int, index: int, subindex: int):
     if not 0 <= int(node_id) <= 127:
         raise ParameterError(f"node_id = {node_id!r} must be in [0, 127] (0 = the USB-connected unit)")
@@ -288,39 +408,65 @@ def _check_address(node_id: int, index: int, subindex: int):
         raise ParameterError(f"subindex = {subindex!r} must be in [0, 255]")
 
 
-def read_object_request(node_id: int, index: int, subindex: int) -> bytes:
-    """Wire bytes of a ReadObject (0x60) request.
+def read_object_request(node_id: int, index: int, subindex: int, command_set="epos2") -> bytes:
+    """Wire bytes of a ReadObject request.
+
+    Parameters
+    ----------
+    node_id : int
+        0 = the unit on the cable, 1..127 = a node behind it on CAN.
+    index, subindex : int
+        Object address, 0..0xFFFF and 0..255.
+    command_set : {"epos2", "epos4"} or CommandSet
+        EPOS2: OpCode 0x10, index, subindex, node-ID; EPOS4: 0x60, node-ID, index, subindex.
 
     Example
     -------
-    >>> read_object_request(1, 0x30B0, 0).hex(" ")
+    >>> read_object_request(0, 0x6041, 0).hex(" ")
+    '90 02 10 02 41 60 00 00 55 fc'
+    >>> read_object_request(1, 0x30B0, 0, "epos4").hex(" ")
     '90 02 60 02 01 b0 30 00 2e 62'
     """
-    _check_address(node_id, index, subindex)
-    return encode_frame(OP_READ_OBJECT, struct.pack("<BHB", node_id, index, subindex))
+    cs = _cs(command_set)
+    return encode_frame(cs.read_object, cs.pack_address(node_id, index, subindex))
 
 
-def write_object_request(node_id: int, index: int, subindex: int, value: bytes) -> bytes:
-    """Wire bytes of a WriteObject (0x68) request; ``value`` is 1..4 bytes, zero-padded to 4."""
-    _check_address(node_id, index, subindex)
+def write_object_request(node_id: int, index: int, subindex: int, value: bytes, command_set="epos2") -> bytes:
+    """Wire bytes of a WriteObject request; ``value`` is 1..4 bytes, zero-padded to 4.
+
+    Example
+    -------
+    >>> write_object_request(0, 0x6040, 0, b"\\x0f\\x00").hex(" ")
+    '90 02 11 04 40 60 00 00 0f 00 00 00 8d 69'
+    """
+    cs = _cs(command_set)
+    address = cs.pack_address(node_id, index, subindex)
     value = bytes(value)
     if not 1 <= len(value) <= 4:
         raise ParameterError(f"WriteObject value length = {len(value)} bytes must be in [1, 4]")
-    return encode_frame(OP_WRITE_OBJECT, struct.pack("<BHB", node_id, index, subindex) + value.ljust(4, b"\0"))
+    return encode_frame(cs.write_object, address + value.ljust(4, b"\0"))
 
 
-def parse_read_object_request(frame: Frame) -> tuple[int, int, int]:
-    """``(node_id, index, subindex)`` of a ReadObject frame."""
-    if frame.opcode != OP_READ_OBJECT or len(frame.data) != 4:
-        raise ProtocolError(f"not a ReadObject request: opcode 0x{frame.opcode:02x}, {len(frame.data)} bytes")
-    return struct.unpack("<BHB", frame.data)
+def parse_read_object_request(frame: Frame, command_set="epos2") -> tuple[int, int, int]:
+    """``(node_id, index, subindex)`` of a ReadObject frame of ``command_set``.
+
+    Raises :class:`ProtocolError` if the frame is not one (wrong OpCode for the set, or not
+    4 data bytes).
+    """
+    cs = _cs(command_set)
+    if frame.opcode != cs.read_object or len(frame.data) != 4:
+        raise ProtocolError(f"not a {cs.name} ReadObject request (opcode 0x{cs.read_object:02x}, 4 bytes): "
+                            f"opcode 0x{frame.opcode:02x}, {len(frame.data)} bytes")
+    return cs.unpack_address(frame.data)
 
 
-def parse_write_object_request(frame: Frame) -> tuple[int, int, int, bytes]:
-    """``(node_id, index, subindex, value4)`` of a WriteObject frame."""
-    if frame.opcode != OP_WRITE_OBJECT or len(frame.data) != 8:
-        raise ProtocolError(f"not a WriteObject request: opcode 0x{frame.opcode:02x}, {len(frame.data)} bytes")
-    node, index, sub = struct.unpack("<BHB", frame.data[:4])
+def parse_write_object_request(frame: Frame, command_set="epos2") -> tuple[int, int, int, bytes]:
+    """``(node_id, index, subindex, value4)`` of a WriteObject frame of ``command_set``."""
+    cs = _cs(command_set)
+    if frame.opcode != cs.write_object or len(frame.data) != 8:
+        raise ProtocolError(f"not a {cs.name} WriteObject request (opcode 0x{cs.write_object:02x}, 8 bytes): "
+                            f"opcode 0x{frame.opcode:02x}, {len(frame.data)} bytes")
+    node, index, sub = cs.unpack_address(frame.data)
     return node, index, sub, frame.data[4:]
 
 
@@ -341,7 +487,23 @@ def write_object_response(error_code: int) -> bytes:
 
 
 def parse_read_object_response(frame: Frame) -> tuple[int, bytes]:
-    """``(error_code, value4)`` of a ReadObject answer."""
+    """``(error_code, value4)`` of a ReadObject answer (the same layout in both command sets).
+
+    The answer is the error code and 4 data bytes. An answer carrying only a non-zero error
+    code (what :class:`~robots.epos2.serial_v2_emulator.SerialGateway` sends to a command it
+    does not know) is accepted too and gives ``value4 = b""``; anything else raises
+    :class:`ProtocolError`.
+
+    Example
+    -------
+    >>> f = decode_frame(bytes.fromhex("90 02 00 04 00 00 00 00 37 05 00 00 45 51"))
+    >>> err, value = parse_read_object_response(f); err, hex(int.from_bytes(value, "little"))
+    (0, '0x537')
+    """
+    if frame.opcode == OP_RESPONSE and len(frame.data) == 4:
+        err = struct.unpack("<I", frame.data)[0]
+        if err:
+            return err, b""
     if frame.opcode != OP_RESPONSE or len(frame.data) != 8:
         raise ProtocolError(f"not a ReadObject answer: opcode 0x{frame.opcode:02x}, {len(frame.data)} bytes (8 expected)")
     return struct.unpack("<I", frame.data[:4])[0], frame.data[4:]
@@ -364,6 +526,10 @@ class SerialV2Link:
         The host end (USB serial port, pseudo-terminal slave, virtual pair).
     timeout : float
         Limit for one whole request/answer exchange, s (the thesis used 500 ms).
+    command_set : {"epos2", "epos4"} or CommandSet
+        The controller's command set (:data:`EPOS2` by default; :data:`EPOS4` for an EPOS4).
+        A controller that does not know the OpCodes answers "command illegal"
+        (0x0F00FFBF), raised as :class:`~robots.errors.SdoAbort` naming the set.
 
     Example
     -------
@@ -377,9 +543,10 @@ class SerialV2Link:
     >>> gw.stop(); host.close()
     """
 
-    def __init__(self, transport, timeout: float = 0.5):
+    def __init__(self, transport, timeout: float = 0.5, command_set="epos2"):
         self.transport = transport
         self.timeout = positive("timeout", timeout, "s")
+        self.command_set = _cs(command_set)
         self._lock = threading.Lock()
         self.exchanges = 0
 
@@ -407,18 +574,24 @@ class SerialV2Link:
                     self.exchanges += 1
                     return frames[0]
 
+    def _refused(self, what: str, node_id: int, err: int) -> SdoAbort:
+        hint = ""
+        if err == ILLEGAL_COMMAND:
+            hint = f" (does the controller speak the {self.command_set.name} command set?)"
+        return SdoAbort(f"node {node_id}: {what} refused: {abort_message(err)}{hint}", err)
+
     def read_raw(self, node_id: int, index: int, sub: int) -> bytes:
-        f = self._exchange(read_object_request(node_id, index, sub))
+        f = self._exchange(read_object_request(node_id, index, sub, self.command_set))
         err, value = parse_read_object_response(f)
         if err:
-            raise SdoAbort(f"node {node_id}: read 0x{index:04X}:{sub} refused: {abort_message(err)}", err)
+            raise self._refused(f"read 0x{index:04X}:{sub}", node_id, err)
         return value
 
     def write_raw(self, node_id: int, index: int, sub: int, data: bytes) -> None:
-        f = self._exchange(write_object_request(node_id, index, sub, data))
+        f = self._exchange(write_object_request(node_id, index, sub, data, self.command_set))
         err = parse_write_object_response(f)
         if err:
-            raise SdoAbort(f"node {node_id}: write 0x{index:04X}:{sub} refused: {abort_message(err)}", err)
+            raise self._refused(f"write 0x{index:04X}:{sub}", node_id, err)
 
     def close(self) -> None:
         self.transport.close()

@@ -253,3 +253,44 @@ def test_the_driver_refuses_what_is_not_a_link(rig):
     assert isinstance(link, Link)
     with pytest.raises(ParameterError, match="not a robots.epos2.link.Link"):
         Epos2(link.transport, 0, clock=clk)
+
+
+@pytest.mark.parametrize("cs", ["epos2", "epos4"])
+def test_driver_runs_on_either_command_set(cs):
+    """A link and a gateway of the same command set work together, byte frames of that set."""
+    from robots.epos2 import serial_v2 as sv2
+    clk = SimClock()
+    emu = Epos2Emulator(clk)
+    clk.register(emu)
+    host, dev = virtual_pair()
+    gw = SerialGateway(dev, [emu], command_set=cs).start()
+    try:
+        d = Epos2(SerialV2Link(host, timeout=2.0, command_set=cs), 0, clock=clk)
+        d.set_mode(Mode.PROFILE_POSITION)
+        assert d.enable() == Cia402State.OPERATION_ENABLED
+        assert abs(d.move_to(2500, wait=True).position - 2500) <= 20
+        assert gw.illegal == 0 and gw.requests > 10
+    finally:
+        gw.stop()
+        host.close()
+    assert gw.command_set is sv2.command_set(cs)
+
+
+@pytest.mark.parametrize("host_cs, device_cs", [("epos4", "epos2"), ("epos2", "epos4")])
+def test_mismatched_command_set_is_refused_with_illegal_command(host_cs, device_cs):
+    clk = SimClock()
+    emu = Epos2Emulator(clk)
+    host, dev = virtual_pair()
+    gw = SerialGateway(dev, [emu], command_set=device_cs).start()
+    try:
+        link = SerialV2Link(host, timeout=2.0, command_set=host_cs)
+        with pytest.raises(SdoAbort, match=f"0x0F00FFBF.*{host_cs} command set") as info:
+            link.read_raw(0, 0x6041, 0)
+        assert info.value.abort_code == 0x0F00FFBF
+        with pytest.raises(SdoAbort, match="command illegal"):
+            link.write_raw(0, 0x6040, 0, b"\x06\x00")
+        assert gw.illegal == 2
+        assert emu.values[od.CONTROLWORD_IDX] == 0      # the write did not reach the node
+    finally:
+        gw.stop()
+        host.close()

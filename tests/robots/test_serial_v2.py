@@ -14,13 +14,17 @@ REPLY = bytes.fromhex("90 02 00 04 00 00 00 00 01 90 90 00 00 9A 5C")
 
 
 def test_manual_worked_example_request():
-    assert sv2.read_object_request(1, 0x30B0, 0) == REQ
+    # the EPOS4 guide's example: an EPOS4 frame, so the EPOS4 command set is named
+    assert sv2.read_object_request(1, 0x30B0, 0, command_set="epos4") == REQ
     # the manual's word-wise formulation with a zero word in the CRC place
     assert sv2.crc_ccitt_words([0x0260, 0xB001, 0x0030, 0x0000]) == 0x622E
     # the check over the frame with the received CRC in place gives 0
     assert sv2.crc_ccitt_words([0x0260, 0xB001, 0x0030, 0x622E]) == 0
     f = sv2.decode_frame(REQ)
-    assert sv2.parse_read_object_request(f) == (1, 0x30B0, 0)
+    assert sv2.parse_read_object_request(f, "epos4") == (1, 0x30B0, 0)
+    # the same bytes are no EPOS2 request (0x60 is not an EPOS2 OpCode)
+    with pytest.raises(ProtocolError, match="epos2 ReadObject"):
+        sv2.parse_read_object_request(f)
 
 
 def test_manual_worked_example_reply_with_stuffed_0x90():
@@ -72,9 +76,12 @@ def test_round_trip_random_frames_and_split_stream():
     assert got == frames
 
 
-def test_write_object_round_trip():
-    wire = sv2.write_object_request(3, 0x607A, 0, struct.pack("<i", -123456))
-    node, index, sub, value = sv2.parse_write_object_request(sv2.decode_frame(wire))
+@pytest.mark.parametrize("cs", ["epos2", "epos4"])
+def test_write_object_round_trip(cs):
+    wire = sv2.write_object_request(3, 0x607A, 0, struct.pack("<i", -123456), command_set=cs)
+    frame = sv2.decode_frame(wire)
+    assert frame.opcode == {"epos2": 0x11, "epos4": 0x68}[cs]
+    node, index, sub, value = sv2.parse_write_object_request(frame, cs)
     assert (node, index, sub) == (3, 0x607A, 0)
     assert struct.unpack("<i", value)[0] == -123456
     assert sv2.parse_write_object_response(sv2.decode_frame(sv2.write_object_response(0x06090011))) == 0x06090011
@@ -89,6 +96,10 @@ def test_bad_arguments_raise_parameter_errors():
         sv2.encode_frame(0x60, bytes(2 * 144))
     with pytest.raises(ParameterError, match=r"\[1, 4\]"):
         sv2.write_object_request(0, 0x6040, 0, b"")
+    with pytest.raises(ParameterError, match=r"command_set = 'epos3' must be one of \['epos2', 'epos4'\]"):
+        sv2.read_object_request(0, 0x6041, 0, command_set="epos3")
+    with pytest.raises(ParameterError, match="command_set"):
+        sv2.SerialV2Link(None, command_set=4)
     with pytest.raises(ProtocolError, match="CRC"):
         sv2.decode_frame(REQ[:-1] + b"\x63")
     with pytest.raises(ProtocolError):
@@ -159,3 +170,29 @@ def test_random_garbage_no_crash_and_only_crc_valid_frames_out():
         for fr in dec.feed(chunk):
             assert sv2.decode_frame(sv2.encode_frame(fr.opcode, fr.data)) == fr
     assert dec.pending <= 2 + 2 * sv2.MAX_WORDS + 2 + 1
+
+
+def test_command_sets_opcodes_and_address_layout():
+    """EPOS2: 0x10/0x11, index-sub-node; EPOS4: 0x60/0x68, node-index-sub (module table)."""
+    assert sv2.EPOS2.opcodes == {"read_object": 0x10, "write_object": 0x11, "initiate_segmented_read": 0x12,
+                                 "segment_read": 0x14, "initiate_segmented_write": 0x13, "segment_write": 0x15,
+                                 "nmt_service": 0x0E}
+    assert sv2.EPOS4.opcodes == {"read_object": 0x60, "write_object": 0x68, "initiate_segmented_read": 0x81,
+                                 "segment_read": 0x62, "initiate_segmented_write": 0x69, "segment_write": 0x6A}
+    assert sv2.EPOS2.pack_address(5, 0x1234, 0x56) == bytes([0x34, 0x12, 0x56, 0x05])
+    assert sv2.EPOS4.pack_address(5, 0x1234, 0x56) == bytes([0x05, 0x34, 0x12, 0x56])
+    for cs in (sv2.EPOS2, sv2.EPOS4):
+        assert cs.unpack_address(cs.pack_address(127, 0xFFFF, 255)) == (127, 0xFFFF, 255)
+        with pytest.raises(ParameterError, match=r"node_id = 128 must be in \[0, 127\]"):
+            cs.pack_address(128, 0x6041, 0)
+    # the default everywhere is the EPOS2 set
+    assert sv2.read_object_request(0, 0x6041, 0) == sv2.read_object_request(0, 0x6041, 0, sv2.EPOS2)
+    assert sv2.SerialV2Link(None).command_set is sv2.EPOS2
+
+
+def test_error_only_answer_to_a_read_is_an_error_not_a_value():
+    err, value = sv2.parse_read_object_response(sv2.decode_frame(sv2.write_object_response(sv2.ILLEGAL_COMMAND)))
+    assert (err, value) == (0x0F00FFBF, b"")
+    # an error-free answer without data is malformed for a read
+    with pytest.raises(ProtocolError, match="8 expected"):
+        sv2.parse_read_object_response(sv2.decode_frame(sv2.write_object_response(0)))
