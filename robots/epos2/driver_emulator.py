@@ -13,6 +13,21 @@ lazily up to the clock's time on every access and in :meth:`Epos2Emulator.advanc
 
 A passive encoder (the winch's roller) is an emulator with ``encoder_source``: position
 actual is then read from that callable instead of the motor.
+
+The statusword follows a real EPOS2 (BURC-Agrobot/epos2-emulator startup_sequence.txt, after
+the EPOS2 Firmware Specification table 3-4): 0x0140 switch on disabled, 0x0121 ready to
+switch on, 0x0123 switched on, 0x0537 operation enabled with the target reached. So:
+
+- bit 8 (maxon: "offset current measured") is always set (the emulator has no current
+  offset to measure); a maxon-aware host (uos/epos2_motor_controller ``getState``) reads a
+  clear bit 8 as the "start" state;
+- bit 4 (voltage enabled) is set only while the power stage is on (operation enabled,
+  quick stop active), and bit 5 (quick stop) is not set in *switch on disabled*;
+- the operation-mode bits 10, 12 and 13 (target reached, set-point acknowledge / speed,
+  following error) are reported only while the power stage is on (0x0121 and 0x0123 have
+  bit 10 clear, 0x0537 has it set);
+- bit 9 (maxon: "remote", NMT state operational) stays clear: no NMT start is emulated and
+  a booted node is pre-operational.
 """
 
 from __future__ import annotations
@@ -281,17 +296,15 @@ class Epos2Emulator:
 
     # --- status ----------------------------------------------------------------------------
     def _statusword(self) -> int:
+        """The statusword as a real EPOS2 shows it (see the module notes)."""
         mask, value = od.STATUSWORD_PATTERNS[self.state]
-        sw = value
-        if self.state in (_S.READY_TO_SWITCH_ON, _S.SWITCHED_ON, _S.OPERATION_ENABLED, _S.QUICK_STOP_ACTIVE):
-            sw |= 0x10                     # voltage enabled
-        if self.state in (_S.SWITCH_ON_DISABLED, _S.FAULT):
-            sw |= 0x20 if self.state == _S.SWITCH_ON_DISABLED else 0
-        sw |= 0x200                        # remote
+        sw = value | 0x100                 # offset current measured (maxon bit 8), set from boot
+        if self._drive_powered():
+            sw |= 0x10                     # voltage enabled: the power stage is on
         mode = self.values[od.MODES_DISPLAY]
         powered = self.state == _S.OPERATION_ENABLED
-        if self.state == _S.FAULT:
-            return sw
+        if not self._drive_powered():
+            return sw                      # the mode bits (10, 12, 13) only while the power stage is on
         if mode == Mode.PROFILE_POSITION:
             tgt = self._ppm_target
             if tgt is None or (self.v_dem == 0.0 and

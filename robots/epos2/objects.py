@@ -2,6 +2,30 @@
 
 Units are the controller's own: positions in quadrature counts (qc), velocities in rpm
 of the motor shaft, accelerations in rpm/s. Drivers convert to SI at their edge.
+
+Checked against outside material (device-check §4.2): every index, data type and access
+of the subset agrees with the maxon EPOS 70/10 EDS (brtiberio/EPOS_Canopen
+``maxon-70_10.eds``), and 0x1000 = 0x00020192 and 0x1018:1 = 0x000000FB agree with it and
+with a real EPOS2. That EDS and its Firmware Specification (2010) are of the EPOS (v1);
+the EPOS2 ones were not available. Where the v1 EDS default differs from the default kept
+here, the v1 value is not taken over, because the EPOS2's is not known:
+
+=======  ==============================  ==================  ====================
+object   name                            default here        EPOS (v1) EDS
+=======  ==============================  ==================  ====================
+0x6060   modes of operation              0                   1
+0x6061   modes of operation display      0                   1
+0x6065   max following error             20000 qc            2000 qc
+0x6067   position window                 20 qc               4294967295 (off)
+0x6068   position window time            20 ms               0 ms
+0x607F   max profile velocity            10000 rpm           25000 rpm
+0x6085   quick stop deceleration         50000 rpm/s         10000 rpm/s
+0x6098   homing method                   35                  7
+0x6502   supported drive modes           0x00070065          0x003F0025
+0x606D   velocity window                 20 rpm              (not in the v1 EDS)
+=======  ==============================  ==================  ====================
+
+0x6081 / 0x6083 / 0x6084 (1000 rpm, 10000 rpm/s, 10000 rpm/s) equal the v1 defaults.
 """
 
 from __future__ import annotations

@@ -53,7 +53,7 @@ class SerialGateway:
     >>> from robots.epos2.driver_emulator import Epos2Emulator
     >>> gw = SerialGateway(None, [Epos2Emulator(SimClock())])
     >>> gw.handle(bytes.fromhex("90 02 10 02 41 60 00 00 55 fc")).hex(" ")    # EPOS2 statusword read
-    '90 02 00 04 00 00 00 00 60 02 00 00 36 db'
+    '90 02 00 04 00 00 00 00 40 01 00 00 2c c6'
     >>> gw.handle(sv2.read_object_request(0, 0x6041, 0, "epos4")).hex(" ")    # EPOS4 OpCode 0x60
     '90 02 00 02 bf ff 00 0f 13 02'
     """

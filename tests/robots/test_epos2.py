@@ -294,3 +294,20 @@ def test_mismatched_command_set_is_refused_with_illegal_command(host_cs, device_
     finally:
         gw.stop()
         host.close()
+
+
+def test_emulator_statuswords_are_those_of_a_real_epos2(rig):
+    """0x0140 / 0x0121 / 0x0123 / 0x0537 (BURC-Agrobot/epos2-emulator startup_sequence.txt): bit 8
+    (offset current measured) set, bit 4 only with the power stage on, no remote bit 9."""
+    clk, emus, link = rig
+    d = Epos2(link, 1, clock=clk)
+    d.set_mode(Mode.PROFILE_POSITION)
+    assert d.statusword() == 0x0140
+    d.write(od.CONTROLWORD_IDX, 0x0006)
+    assert d.statusword() == 0x0121
+    d.write(od.CONTROLWORD_IDX, 0x0007)
+    assert d.statusword() == 0x0123
+    d.write(od.CONTROLWORD_IDX, 0x000F)
+    assert d.statusword() == 0x0537
+    emus[0].inject_fault(0x3210)
+    assert d.statusword() & 0x14F == 0x108           # fault, offset current still measured
