@@ -254,7 +254,7 @@ def encode_frame(opcode: int, data: bytes) -> bytes:
     Parameters
     ----------
     opcode : int
-        OpCode byte (e.g. :data:`OP_READ_OBJECT`).
+        OpCode byte (e.g. ``EPOS2.read_object``, 0x10).
     data : bytes
         Payload, an even number of bytes (at most ``2 * MAX_WORDS``).
 
@@ -455,7 +455,7 @@ def parse_read_object_request(frame: Frame, command_set="epos2") -> tuple[int, i
     """
     cs = _cs(command_set)
     if frame.opcode != cs.read_object or len(frame.data) != 4:
-        raise ProtocolError(f"not a {cs.name} ReadObject request (opcode 0x{cs.read_object:02x}, 4 bytes): "
+        raise ProtocolError(f"not an {cs.name} ReadObject request (opcode 0x{cs.read_object:02x}, 4 bytes): "
                             f"opcode 0x{frame.opcode:02x}, {len(frame.data)} bytes")
     return cs.unpack_address(frame.data)
 
@@ -464,7 +464,7 @@ def parse_write_object_request(frame: Frame, command_set="epos2") -> tuple[int, 
     """``(node_id, index, subindex, value4)`` of a WriteObject frame of ``command_set``."""
     cs = _cs(command_set)
     if frame.opcode != cs.write_object or len(frame.data) != 8:
-        raise ProtocolError(f"not a {cs.name} WriteObject request (opcode 0x{cs.write_object:02x}, 8 bytes): "
+        raise ProtocolError(f"not an {cs.name} WriteObject request (opcode 0x{cs.write_object:02x}, 8 bytes): "
                             f"opcode 0x{frame.opcode:02x}, {len(frame.data)} bytes")
     node, index, sub = cs.unpack_address(frame.data)
     return node, index, sub, frame.data[4:]

@@ -23,7 +23,7 @@ def test_manual_worked_example_request():
     f = sv2.decode_frame(REQ)
     assert sv2.parse_read_object_request(f, "epos4") == (1, 0x30B0, 0)
     # the same bytes are no EPOS2 request (0x60 is not an EPOS2 OpCode)
-    with pytest.raises(ProtocolError, match="epos2 ReadObject"):
+    with pytest.raises(ProtocolError, match="not an epos2 ReadObject"):
         sv2.parse_read_object_request(f)
 
 
