@@ -11,10 +11,11 @@ from __future__ import annotations
 
 import threading
 
+from ultrasound.errors import ParameterError
 from ultrasound.validate import positive
 
 from . import objects as od
-from .canopen_link import TPDO1_MAP, build_object_dictionary, canopen_module
+from .canopen_link import TPDO_MAPS, PdoMapping, build_object_dictionary, canopen_module
 from .driver_emulator import SdoAbortCode
 
 __all__ = ["CanopenEmulatorNode"]
@@ -65,21 +66,29 @@ class CanopenEmulatorNode:
         self._stop = threading.Event()
         self.network = network
 
-    def start_tpdo(self, period: float = 0.01) -> None:
-        """Transmit TPDO1 (:data:`TPDO1_MAP`, COB-ID 0x180 + node) every ``period`` s of host time."""
+    def start_tpdo(self, period: float = 0.01, pdos=TPDO_MAPS) -> None:
+        """Transmit the PDOs ``pdos`` (each a :class:`PdoMapping`) every ``period`` s of host time.
+
+        The frames are built with ``can.Message(..., check=True)``, so python-can itself
+        refuses one that a CAN bus could not carry.
+        """
         import can
         period = positive("period", period, "s")
-        cob = 0x180 + self.emulator.node_id
-        sizes = [od.OBJECTS[k].size for k in TPDO1_MAP]
+        pdos = tuple(pdos)
+        for p in pdos:
+            if not isinstance(p, PdoMapping):
+                raise ParameterError(f"pdos: {p!r} is not a PdoMapping (e.g. TPDO1, TPDO2)")
+        node = self.emulator.node_id
 
         def run():
             while not self._stop.wait(period):
-                raw = b"".join(od.encode_value(od.OBJECTS[k], self.emulator.read(*k)) for k in TPDO1_MAP)
-                assert len(raw) == sum(sizes)
-                try:
-                    self.network.bus.send(can.Message(arbitration_id=cob, data=raw, is_extended_id=False))
-                except can.CanError:
-                    return
+                for p in pdos:
+                    raw = p.encode([self.emulator.read(*k) for k in p.objects])
+                    msg = can.Message(arbitration_id=p.cob_id(node), data=raw, is_extended_id=False, check=True)
+                    try:
+                        self.network.bus.send(msg)
+                    except can.CanError:
+                        return
         self._tpdo_thread = threading.Thread(target=run, name="epos2-tpdo", daemon=True)
         self._tpdo_thread.start()
 

@@ -10,7 +10,8 @@ pytest.importorskip("canopen")
 from acquisition.errors import TransportTimeout  # noqa: E402
 from acquisition.transport import virtual_pair  # noqa: E402
 from robots.clock import SimClock  # noqa: E402
-from robots.epos2.canopen_link import CanopenLink, PdoStream, virtual_network  # noqa: E402
+from robots.epos2.canopen_link import (CanopenLink, PdoMapping, PdoStream, TPDO1, TPDO2,  # noqa: E402
+                                       TPDO_MAPS, virtual_network)
 from robots.epos2.canopen_link_emulator import CanopenEmulatorNode  # noqa: E402
 from robots.epos2.driver import Epos2  # noqa: E402
 from robots.epos2.driver_emulator import Epos2Emulator  # noqa: E402
@@ -18,6 +19,7 @@ from robots.epos2.serial_v2 import SerialV2Link  # noqa: E402
 from robots.epos2.serial_v2_emulator import SerialGateway  # noqa: E402
 from robots.epos2.objects import Cia402State, Mode  # noqa: E402
 from robots.errors import DriveFault, SdoAbort  # noqa: E402
+from ultrasound.errors import ParameterError  # noqa: E402
 
 _channels = itertools.count()
 
@@ -86,7 +88,7 @@ def test_missing_node_times_out():
     hostnet.disconnect()
 
 
-def test_tpdo_stream_carries_state_position_velocity():
+def test_tpdo_streams_carry_state_position_and_velocity():
     ch = f"rob{next(_channels)}"
     clk = SimClock()
     emu = Epos2Emulator(clk, node_id=7)
@@ -95,22 +97,75 @@ def test_tpdo_stream_carries_state_position_velocity():
     srv = CanopenEmulatorNode(devnet, emu)
     try:
         d = Epos2(CanopenLink(hostnet), 7, clock=clk)
-        stream = PdoStream(hostnet, 7, clock=clk)
+        s1 = PdoStream(hostnet, 7, clock=clk)
+        s2 = PdoStream(hostnet, 7, TPDO2, clock=clk)
+        assert (s1.cob_id, s2.cob_id) == (0x187, 0x287)
         d.set_mode(Mode.PROFILE_POSITION)
         d.enable()
         d.move_to(9000, wait=True)
         clk.sleep(0.1)
         srv.start_tpdo(0.002)
         deadline = time.monotonic() + 2.0
-        while len(stream.samples) < 5 and time.monotonic() < deadline:
+        while min(len(s1.samples), len(s2.samples)) < 5 and time.monotonic() < deadline:
             time.sleep(0.005)
-        assert len(stream.samples) >= 5
-        t, sw, pos, vel = stream.samples[-1]
-        assert sw & 0x6F == 0x27 and abs(pos - 9000) <= 1 and abs(vel) <= 1
+        assert len(s1.samples) >= 5 and len(s2.samples) >= 5
+        t, sw, pos = s1.samples[-1]
+        assert sw & 0x6F == 0x27 and abs(pos - 9000) <= 1
+        t, vel = s2.samples[-1]
+        assert abs(vel) <= 1
+        assert s1.bad_frames == 0 and s2.bad_frames == 0
     finally:
         srv.stop()
         hostnet.disconnect()
         devnet.disconnect()
+
+
+def test_pdo_mappings_fit_a_can_frame():
+    import can
+    assert (TPDO1.bits, TPDO2.bits) == (48, 32)
+    assert TPDO1.entries == (0x60410010, 0x60640020) and TPDO2.entries == (0x606C0020,)
+    # the old single TPDO1 (statusword + position + velocity) is refused, naming the bits
+    with pytest.raises(ParameterError, match=r"0x6041:0 \(16\) \+ 0x6064:0 \(32\) \+ 0x606C:0 \(32\) = 80 bits"
+                                             r".*at most 64 bits"):
+        PdoMapping("TPDO1", 0x180, ((0x6041, 0), (0x6064, 0), (0x606C, 0)))
+    # python-can, the independent check: 10 data bytes are no CAN frame, 6 and 4 are
+    with pytest.raises(ValueError, match="DLC was 10 but it should be <= 8"):
+        can.Message(arbitration_id=0x181, data=bytes(10), is_extended_id=False, check=True)
+    for p in TPDO_MAPS:
+        can.Message(arbitration_id=p.cob_id(1), data=p.encode([0] * len(p.objects)), is_extended_id=False,
+                    check=True)
+    with pytest.raises(ParameterError, match="cob_base = 0x200"):
+        PdoMapping("RPDO1", 0x200, ((0x6040, 0),))
+    with pytest.raises(ParameterError, match="not in the EPOS2 dictionary"):
+        PdoMapping("TPDO3", 0x380, ((0x2000, 0),))
+    with pytest.raises(ParameterError, match=r"node_id = 0 must be in \[1, 127\]"):
+        TPDO1.cob_id(0)
+
+
+def test_pdo_stream_counts_frames_it_cannot_parse():
+    import can
+    ch = f"rob{next(_channels)}"
+    hostnet = virtual_network(ch)
+    bus = can.Bus(interface="virtual", channel=ch, receive_own_messages=False)
+    try:
+        stream = PdoStream(hostnet, 3)
+        bus.send(can.Message(arbitration_id=0x183, data=bytes.fromhex("37 05 10 27 00 00"), is_extended_id=False))
+        bus.send(can.Message(arbitration_id=0x183, data=bytes.fromhex("37 05"), is_extended_id=False))
+        bus.send(can.Message(arbitration_id=0x183, data=bytes(8), is_extended_id=False))
+        bus.send(can.Message(arbitration_id=0x283, data=bytes(4), is_extended_id=False))   # TPDO2: not this stream
+        deadline = time.monotonic() + 2.0
+        while stream.bad_frames + len(stream.samples) < 3 and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert [s[1:] for s in stream.samples] == [(0x0537, 10000)]
+        assert stream.bad_frames == 2
+        assert "8 bytes" in stream.last_bad and "mapping is 6 bytes" in stream.last_bad
+        stream.close()
+        bus.send(can.Message(arbitration_id=0x183, data=bytes(2), is_extended_id=False))
+        time.sleep(0.1)
+        assert stream.bad_frames == 2
+    finally:
+        bus.shutdown()
+        hostnet.disconnect()
 
 
 def test_both_links_implement_the_link_contract(drive):
