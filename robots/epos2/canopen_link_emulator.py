@@ -3,8 +3,14 @@
 :class:`CanopenEmulatorNode` serves an :class:`~robots.epos2.driver_emulator.Epos2Emulator`
 as a ``canopen.LocalNode`` on any python-can bus (e.g. the ``virtual`` one of
 :func:`robots.epos2.canopen_link.virtual_network`), with the object dictionary of
-:func:`robots.epos2.canopen_link.build_object_dictionary`; it can stream TPDO1
-(:data:`robots.epos2.canopen_link.TPDO1_MAP`) for :class:`~robots.epos2.canopen_link.PdoStream`.
+:func:`robots.epos2.canopen_link.build_object_dictionary`; it can stream the transmit PDOs
+(:data:`robots.epos2.canopen_link.TPDO_MAPS`: TPDO1 statusword + position, TPDO2 velocity)
+for :class:`~robots.epos2.canopen_link.PdoStream`.
+
+The SDO frames it answers agree byte for byte with those of a real EPOS2 (read statusword,
+write controlword and modes of operation, read device type, the abort 0x06020000 for an
+object that does not exist; BURC-Agrobot/epos2-emulator, checked in
+``tests/robots/test_epos_vectors.py``).
 """
 
 from __future__ import annotations
