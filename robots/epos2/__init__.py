@@ -11,8 +11,10 @@ module                 host side                                            devi
 =====================  ===================================================  ==========================================
 ``driver``             :class:`Epos2` (CiA 402 control over a link)         :class:`Epos2Emulator` (dictionary, state
                                                                             machine, profile generator, motor)
-``serial_v2``          MAXON SERIAL V2 codec, :class:`SerialV2Link`         :class:`SerialGateway` (nodes on a transport)
-``canopen_link``       :class:`CanopenLink` (SDO), :class:`PdoStream`       :class:`CanopenEmulatorNode` (CANopen slave)
+``serial_v2``          MAXON SERIAL V2 codec, EPOS2 (default) and EPOS4     :class:`SerialGateway` (nodes on a transport,
+                       command sets, :class:`SerialV2Link`                  one command set)
+``canopen_link``       :class:`CanopenLink` (SDO), :class:`PdoStream`,      :class:`CanopenEmulatorNode` (CANopen slave)
+                       TPDO1 / TPDO2 mappings (64 bits at most)
 =====================  ===================================================  ==========================================
 
 ``link`` holds the link contract (:class:`robots.epos2.link.Link`, a Protocol: ``read_raw``,

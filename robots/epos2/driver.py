@@ -3,7 +3,7 @@
 :class:`Epos2` talks through a link, a :class:`robots.epos2.link.Link` (raw object values
 in and out, :class:`~robots.errors.SdoAbort` when the controller refuses):
 :class:`robots.epos2.serial_v2.SerialV2Link` (ReadObject / WriteObject frames on an
-:mod:`acquisition.transport` transport) or :class:`robots.epos2.canopen_link.CanopenLink`
+:mod:`acquisition.transport` transport; EPOS2 command set by default, EPOS4 on request) or :class:`robots.epos2.canopen_link.CanopenLink`
 (SDO). It builds the device control on top: the CiA 402 state is always read back from
 the statusword, never assumed, and every blocking call has a timeout. The device side is
 :class:`robots.epos2.driver_emulator.Epos2Emulator`.

@@ -9,7 +9,7 @@ text from :func:`abort_message`); no answer in time as
 :class:`acquisition.errors.ProtocolError`. ``close()`` releases the link.
 
 Implemented by :class:`robots.epos2.serial_v2.SerialV2Link` (MAXON SERIAL V2 ReadObject /
-WriteObject on a byte transport) and :class:`robots.epos2.canopen_link.CanopenLink`
+WriteObject on a byte transport, EPOS2 or EPOS4 command set) and :class:`robots.epos2.canopen_link.CanopenLink`
 (expedited SDO on a ``canopen.Network``); ``Epos2`` runs unchanged on either.
 
 Example
@@ -52,12 +52,6 @@ def abort_message(code: int) -> str:
     """Human text of a CiA 301 / maxon abort code."""
     return f"0x{code:08X} ({_ABORT_TEXT.get(code, 'unknown abort code')})"
 
-
-
-
-def abort_message(code: int) -> str:
-    """Human text of a CiA 301 / maxon abort code."""
-    return f"0x{code:08X} ({_ABORT_TEXT.get(code, 'unknown abort code')})"
 
 
 @runtime_checkable
