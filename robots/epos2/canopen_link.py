@@ -273,7 +273,8 @@ class PdoStream:
     Attributes
     ----------
     samples : list of tuple
-        ``(host time s, value, ...)``, one per parsed frame, values in mapping order.
+        ``(host time s, value, ...)``, one per parsed frame, values in mapping order and in
+        the controller's units (statusword; position qc; velocity rpm).
     bad_frames : int
         Frames on the PDO's COB-ID that could not be parsed (length not that of the mapping);
         :attr:`last_bad` says why for the latest. They are counted, never silently dropped.

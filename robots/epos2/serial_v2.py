@@ -62,7 +62,8 @@ from ..errors import SdoAbort
 from .link import abort_message
 
 __all__ = ["SerialV2Link", "DLE", "STX", "OP_RESPONSE", "MAX_WORDS", "CommandSet", "EPOS2", "EPOS4",
-           "COMMAND_SETS", "command_set", "ILLEGAL_COMMAND", "Frame", "crc_ccitt_words", "frame_crc", "encode_frame", "decode_frame",
+           "COMMAND_SETS", "command_set", "ILLEGAL_COMMAND", "Frame", "crc_ccitt_words", "frame_crc",
+           "encode_frame", "decode_frame",
            "FrameDecoder", "read_object_request", "write_object_request",
            "parse_read_object_request", "parse_write_object_request",
            "read_object_response", "write_object_response",
@@ -106,6 +107,14 @@ class CommandSet:
     segment_write: int
     nmt_service: int | None
     address_format: str
+
+    def __post_init__(self):
+        if self.address_format not in ("<HBB", "<BHB"):
+            raise ParameterError(f"address_format = {self.address_format!r} must be '<HBB' (index, subindex, "
+                                 "node-ID) or '<BHB' (node-ID, index, subindex)")
+        for name, op in self.opcodes.items():
+            if not 0 <= int(op) <= 0xFF:
+                raise ParameterError(f"{self.name} {name} = {op!r} must be an OpCode in [0, 255]")
 
     def pack_address(self, node_id: int, index: int, subindex: int) -> bytes:
         """The 4 address bytes of object ``index:subindex`` on node ``node_id`` (range-checked).

@@ -185,6 +185,10 @@ def test_command_sets_opcodes_and_address_layout():
         assert cs.unpack_address(cs.pack_address(127, 0xFFFF, 255)) == (127, 0xFFFF, 255)
         with pytest.raises(ParameterError, match=r"node_id = 128 must be in \[0, 127\]"):
             cs.pack_address(128, 0x6041, 0)
+    with pytest.raises(ParameterError, match="address_format = '<HHB'"):
+        sv2.CommandSet("x", 1, 2, 3, 4, 5, 6, None, "<HHB")
+    with pytest.raises(ParameterError, match=r"read_object = 256 must be an OpCode in \[0, 255\]"):
+        sv2.CommandSet("x", 256, 2, 3, 4, 5, 6, None, "<HBB")
     # the default everywhere is the EPOS2 set
     assert sv2.read_object_request(0, 0x6041, 0) == sv2.read_object_request(0, 0x6041, 0, sv2.EPOS2)
     assert sv2.SerialV2Link(None).command_set is sv2.EPOS2
