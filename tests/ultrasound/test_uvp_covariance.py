@@ -79,6 +79,9 @@ def _reference(vel, cov, rkm, rk, f_mean, var, valid_ch, rows, kf, f0, usable, h
         if d:
             lam, vec = np.linalg.eigh(np.mean(d, axis=0) - k_b)
             k_b = k_b + (vec * np.maximum(lam, 0.0)) @ vec.T
+        if len(b) + len(d) < 3:                                      # rank-deficient: floor at the model
+            lam, vec = np.linalg.eigh(k_b - np.eye(3))
+            k_b = np.eye(3) + (vec * np.maximum(lam, 0.0)) @ vec.T
         r, _ = _sqrt_pinv_sqrt(cov[g])
         out[g] = r @ k_b @ r
     return out
@@ -145,6 +148,27 @@ def test_consistent_errors_leave_the_model_covariance_unchanged():
     assert np.array_equal(out, cov)
     with pytest.raises(ParameterError):
         calibrated_covariance(vel, cov, usable, np.zeros((G, 3, 3)), np.ones((G, 3)), np.ones((G, 3), bool), half=-1)
+
+
+def test_a_gate_with_too_few_replicas_is_never_below_the_model_covariance():
+    """A gate whose neighbours within the pooling window are unusable pools one split replica:
+    a rank-1 correction that would state zero variance across it (seen on a noise-level survey
+    line: principal std 0.02 mm/s beside 0.4 mm/s). It is floored at the model covariance, and
+    follows the replica where that says more."""
+    rng = np.random.default_rng(11)
+    vel, cov, rkm, rk, f_mean, var, valid_ch, rows = _random_line(rng, planar=False)
+    G = len(vel)
+    usable = np.zeros(G, bool)
+    usable[[0, 4, 8]] = True                                         # isolated gates (half = 2)
+    kf, f0 = PRF / (2 * math.pi), 4e6
+    got = calibrated_covariance(vel, cov, usable, rows, var, valid_ch, (rkm, rk, f_mean, kf, f0, True))
+    want = _reference(vel, cov, rkm, rk, f_mean, var, valid_ch, rows, kf, f0, usable, 2)
+    assert np.allclose(got, want, rtol=1e-9, atol=1e-12 * np.abs(want).max())
+    for g in np.flatnonzero(usable):
+        _, ri = _sqrt_pinv_sqrt(cov[g])
+        k = ri @ got[g] @ ri
+        assert np.linalg.eigvalsh(k).min() > 1.0 - 1e-9                # never below the model covariance
+        assert np.linalg.eigvalsh(k).max() > 1.0 + 1e-6 or np.allclose(k, np.eye(3))
 
 
 def test_model_option_and_velocities_unchanged():

@@ -24,7 +24,10 @@ Each is pooled over ``+-half`` gates relative to the stated covariance (whitened
 ``Sigma^-1/2``), giving 3 x 3 correction matrices ``K_split`` and ``K_diff``; the reported
 covariance is ``Sigma^1/2 K Sigma^1/2`` with ``K = K_split + pos(K_diff - K_split)``, the
 smallest correction that covers both (``pos`` keeps the positive eigenvalues): each is a
-lower bound under its own assumption. The point estimate is not changed.
+lower bound under its own assumption. A gate that pools fewer than :data:`MIN_REPLICAS` = 3
+replicas (one beside invalid gates) has a rank-deficient ``K`` that would state zero variance
+along the directions no replica saw; there ``K = I + pos(K - I)``: never below the stated
+covariance. The point estimate is not changed.
 
 Everything here is compiled with ``njit(cache=True)`` on scalars and small arrays, with no
 ``numpy.linalg`` (a 3 x 3 Jacobi eigen-solver instead), so the fused real-time kernel
@@ -44,6 +47,10 @@ import numba as nb
 import numpy as np
 
 from ..jit import njit
+
+#: Replicas (split halves + second differences) a gate's pooled correction needs to be full rank;
+#: with fewer, the correction is floored at the stated covariance (:func:`calibrate_finish`).
+MIN_REPLICAS = 3
 
 __all__ = ["split_gate_covariance", "calibrate_line", "calibrate_prepare", "prepare_gate", "prepare_difference",
            "calibrate_finish", "line_work", "gate_stds", "line_stds", "eig_sym3"]
@@ -337,6 +344,22 @@ def calibrate_finish(g, cov, have_split, usable, half, out, root, k_split, k_dif
                     if lam[k] > 0:
                         s += vec[r, k] * lam[k] * vec[c, k]
                 kb[r, c] += s
+    if nb_ + nd_ < MIN_REPLICAS:
+        # fewer replicas than dimensions (a gate beside invalid ones): K has rank nb_ + nd_ < 3 and
+        # would state zero variance along the directions no replica saw (a principal std of
+        # 0.02 mm/s beside 0.4 mm/s on the same noise-level line). Floor it at the stated
+        # covariance there: K = I + pos(K - I).
+        for r in range(3):
+            for c in range(3):
+                m[r, c] = kb[r, c] - (1.0 if r == c else 0.0)
+        eig_sym3(m, lam, vec, sd)
+        for r in range(3):
+            for c in range(3):
+                s = 1.0 if r == c else 0.0
+                for k in range(3):
+                    if lam[k] > 0:
+                        s += vec[r, k] * lam[k] * vec[c, k]
+                kb[r, c] = s
     _whiten(root[g], kb, out[g])
 
 
