@@ -19,7 +19,10 @@ A user who sets numba's own ``NUMBA_CACHE_DIR`` (or ``NUMBA_CACHE_LOCATOR_CLASSE
 numba's behaviour: that setting wins. Inside the folder, each source folder has its own
 sub-folder named after its absolute path (numba's scheme), so an editable checkout and an
 installed copy never share entries, and numba's index (source hash and numba version)
-recompiles whatever is stale. Deleting the folder is always safe (:func:`clear_cache`,
+recompiles whatever is stale. The source hash is of the kernel's file *and* of every source it
+may call (its package and those below it in the import order, :func:`_layer_stamp`): numba's
+own hash sees the kernel's file only, so an edited callee in another file (the fused UVP
+kernel's covariance calibration) would otherwise keep its old machine code. Deleting the folder is always safe (:func:`clear_cache`,
 ``rhinous info --clear-cache``): the next run compiles again (tens of seconds).
 
 Kernels are deterministic whether they were compiled in this process or loaded from the
@@ -108,6 +111,31 @@ def _ours(py_file: str) -> bool:
     return len(rel.parts) > 1 and rel.parts[0] in PACKAGES
 
 
+_stamps: dict = {}
+
+
+def _layer_stamp(py_file: str) -> bytes:
+    """SHA-256 of the sources (path, mtime, size) of ``py_file``'s package and of every package
+    below it in the import order (``ultrasound`` <- ``acquisition`` <- ``robots`` <- ``fusion``):
+    everything a kernel in that file may call. Re-read when any of those files changes."""
+    import hashlib
+    top = Path(py_file).resolve().relative_to(_ROOT).parts[0]
+    files = []
+    for pkg in PACKAGES[:PACKAGES.index(top) + 1]:
+        for f in sorted((_ROOT / pkg).rglob("*.py")):
+            st = f.stat()
+            files.append((f.relative_to(_ROOT).as_posix(), st.st_mtime_ns, st.st_size))
+    key = tuple(files)
+    if key not in _stamps:
+        h = hashlib.sha256()
+        for rel, _, _ in files:
+            h.update(rel.encode())
+            h.update((_ROOT / rel).read_bytes())
+        _stamps.clear()
+        _stamps[key] = h.digest()
+    return _stamps[key]
+
+
 def _locator_class():
     from numba.core import caching
     base = getattr(caching, "UserProvidedCacheLocator", None) or caching._UserProvidedCacheLocator
@@ -119,6 +147,14 @@ def _locator_class():
             self._py_file = py_file
             self._lineno = py_func.__code__.co_firstlineno
             self._cache_path = str(cache_dir() / self.get_suitable_cache_subpath(py_file))
+
+        def get_source_stamp(self):
+            # numba's own stamp covers the kernel's file only: a kernel that calls a kernel of
+            # another file (the fused UVP kernel calls _covariance's) would keep running the
+            # callee's old machine code after an edit of that file (numba issue 6845). The
+            # stamp of every source the kernel may call (its package and the ones below it in
+            # the import order) closes that hole.
+            return (super().get_source_stamp(), _layer_stamp(self._py_file))
 
         @classmethod
         def from_function(cls, py_func, py_file):

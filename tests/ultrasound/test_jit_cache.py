@@ -161,3 +161,24 @@ def test_results_do_not_depend_on_cache_state_or_threads(tmp_path):
         assert np.all(d[std > 0] <= 1e-3 * std[std > 0]) and np.all(d[std == 0] == 0.0), name
         assert np.allclose(got["covariance"], ref["covariance"], rtol=1e-4,
                            atol=1e-4 * np.abs(ref["covariance"]).max()), name
+
+
+def test_a_kernels_stamp_covers_the_sources_it_may_call(tmp_path, monkeypatch):
+    """numba's own stamp is the kernel's file alone: an edited callee in another file would keep its
+    old machine code (the fused UVP kernel calls the covariance calibration of another module).
+    rhinous's stamp covers the kernel's package and those below it in the import order."""
+    for pkg in jit.PACKAGES:
+        (tmp_path / pkg / "sub").mkdir(parents=True)
+        (tmp_path / pkg / "__init__.py").write_text("")
+        (tmp_path / pkg / "sub" / "k.py").write_text("x = 1\n")
+    monkeypatch.setattr(jit, "_ROOT", tmp_path)
+    kernel = str(tmp_path / "acquisition" / "sub" / "k.py")
+    before = jit._layer_stamp(kernel)
+    assert jit._layer_stamp(kernel) == before
+    (tmp_path / "fusion" / "sub" / "k.py").write_text("x = 2\n")          # above: cannot be called
+    assert jit._layer_stamp(kernel) == before
+    (tmp_path / "ultrasound" / "sub" / "k.py").write_text("x = 22\n")     # below: may be called
+    assert jit._layer_stamp(kernel) != before
+    edited = jit._layer_stamp(kernel)
+    (tmp_path / "acquisition" / "sub" / "new.py").write_text("y = 1\n")   # a new file of its own package
+    assert jit._layer_stamp(kernel) != edited
