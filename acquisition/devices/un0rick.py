@@ -42,7 +42,7 @@ __all__ = ["REGISTERS", "BY_ADDRESS", "ADDR", "Register", "RAM_WORDS_PER_LINE", 
            "TGC_STEP_S", "N_TGC", "TIMING_CLOCK_HZ", "encode_control", "encode_transaction",
            "decode_transaction", "Transaction", "Un0rick", "codes_to_volts", "volts_to_codes",
            "decode_ram_words", "encode_ram_words", "ram_test_pattern", "default_tgc",
-           "un0rick_stream_description", "SETTINGS_REGISTERS"]
+           "un0rick_stream_description", "SETTINGS_REGISTERS", "open_un0rick", "MAX_SCK_HZ"]
 
 FS = 63.75e6                 #: ADC sampling rate, Hz (sys_pll.v: "64 MHz - 63.75 MHz actually")
 RAM_WORDS_PER_LINE = 16384   #: samples per line (257 us at 63.75 Msps)
@@ -57,6 +57,8 @@ TIMING_CLOCK_HZ = 127.5e6
 RELOAD_HOLD_S, RELOAD_BOOT_S = 0.01, 0.5
 #: logic reset: BDBUS7 held high (s)
 RESET_HOLD_S = 0.01
+#: fastest SPI clock the FPGA takes (spi2csr.v: SCK at least 8 times below the 64 MHz system clock)
+MAX_SCK_HZ = 8e6
 
 
 class Register(NamedTuple):
@@ -605,3 +607,76 @@ def un0rick_stream_description(n_lines: int, *, stream: str = "un0rick", probe: 
             "units": "counts (10-bit offset binary, 512 = 0 V, volts = (code - 512) / 512)",
             "description": "un0rick A-scan lines, raw ADC codes",
             "attrs": {**info.to_attrs(), "timing_clock_hz": TIMING_CLOCK_HZ}}
+
+
+def open_un0rick(url: str = "ftdi://ftdi:2232h/2", backend=None, *, freq: float = MAX_SCK_HZ,
+                 **driver_kwargs) -> Un0rick:
+    """Open a real un0rick through pyftdi: SPI on channel B, the two reset lines, the driver.
+
+    As the maker's library does (un0usb ``ftdi_dev.py``): channel B (interface 2) is an
+    MPSSE SPI master (``SpiController``, /CS 0, mode 0, ``freq``) whose BDBUS7 is an
+    output held low (the logic reset, :meth:`Un0rick.reset`); channel A (interface 1) is
+    an async bit-bang port (``GpioAsyncController``, 1 MHz) with ADBUS7 an output held
+    high (the configuration reset, :meth:`Un0rick.reload`).
+
+    Parameters
+    ----------
+    url : str
+        pyftdi URL of channel B, ``ftdi://ftdi:2232h[:serial|:index|:bus:addr]/2`` (or the
+        same ending in ``/``, as un0usb takes it); channel A is the same device's ``/1``.
+    backend : usb.backend.IBackend, optional
+        pyusb backend to enumerate through (None: pyftdi finds the system's libusb);
+        tests pass :class:`acquisition.devices.ftdi_emulator.FtdiBackend`.
+    freq : float
+        SPI clock, Hz, in (0, 8 MHz] (the FPGA's limit; pyftdi picks the nearest divisor
+        at or below the 30 MHz base clock).
+    **driver_kwargs
+        Passed to :class:`Un0rick` (``n_lines``, ``stream``, ``probe``, ``c``, ``f0``, ``strict``).
+
+    Returns
+    -------
+    Un0rick
+        Its ``spi`` is an :class:`~acquisition.devices.ftdi.FtdiSpi`, its GPIO ports
+        :class:`~acquisition.devices.ftdi.FtdiGpio`; :meth:`Un0rick.close` releases the USB
+        interfaces. A USB failure while it runs raises
+        :class:`~acquisition.errors.DeviceUnplugged` (errno 19) or
+        :class:`~acquisition.errors.TransportError`.
+
+    Raises
+    ------
+    ParameterError
+        ``url`` not an ``ftdi://`` URL ending in ``/2`` or ``/``, or ``freq`` out of range.
+    TransportError
+        No such device, or pyftdi could not configure it.
+    """
+    from ..errors import TransportError
+    from . import ftdi
+
+    if not isinstance(url, str) or not url.startswith("ftdi://") or not (url.endswith("/2") or url.endswith("/")):
+        raise ParameterError(f"url = {url!r} must be a pyftdi URL of channel B of the FT2232H, "
+                             "ftdi://ftdi:2232h[:serial]/2 (or ending in '/')")
+    if not 0 < float(freq) <= MAX_SCK_HZ:
+        raise ParameterError(f"freq = {freq} Hz is outside (0, {MAX_SCK_HZ:.0f}] Hz")
+    base = url[:url.rindex("/") + 1]
+    from pyftdi.gpio import GpioAsyncController
+    from pyftdi.spi import SpiController
+
+    spi_ctrl, gpio_a = SpiController(cs_count=1), GpioAsyncController()
+    try:
+        with ftdi.usb_backend(backend):
+            spi_ctrl.configure(base + "2")
+            port = spi_ctrl.get_port(cs=0, freq=float(freq), mode=0)
+            gpio_b = spi_ctrl.get_gpio()
+            gpio_b.set_direction(0x80, 0x80)
+            gpio_b.write(0x00)
+            gpio_a.configure(base + "1", direction=0x80, frequency=1e6, initial=0x80)
+    except (*ftdi.USB_ERRORS(), OSError, ValueError) as exc:
+        for c in (gpio_a, spi_ctrl):
+            try:
+                c.close()
+            except (*ftdi.USB_ERRORS(), OSError):
+                pass
+        raise TransportError(f"cannot open the un0rick at {url!r}: {type(exc).__name__}: {exc}") from None
+    return Un0rick(ftdi.FtdiSpi(port, spi_ctrl, base + "2"),
+                   config_gpio=ftdi.FtdiGpio(gpio_a, base + "1 (ADBUS7)", owner=True),
+                   logic_gpio=ftdi.FtdiGpio(gpio_b, base + "2 (BDBUS7)", owner=False), **driver_kwargs)
