@@ -11,7 +11,14 @@ module         host side                                device side (``<name>_em
 ``un0rick``    :class:`Un0rick`, SPI register codec     :class:`Un0rickEmulator` (fake SPI port)
 ``ultratek``   :class:`CompactPulser`, ASCII commands   :class:`CompactPulserEmulator`
 ``scip``       :class:`UTM30LX`, SCIP 2.0 codec         :class:`ScipEmulator`
+``ftdi``       pyftdi URLs and backend selection,       :class:`FtdiBackend` (FTDI chips emulated at
+               :class:`FtdiSpi` / :class:`FtdiGpio`     the USB level: a pyusb backend; MPSSE, UART,
+               adapters, :func:`open_usb_serial`        bit-bang; :func:`un0rick_chip`)
 =============  =======================================  ===========================================
+
+:func:`acquisition.devices.un0rick.open_un0rick` opens a real un0rick from a pyftdi URL
+(``ftdi://ftdi:2232h/2``); pyftdi and pyusb are imported only then (``ftdi`` and
+``ftdi_emulator`` are not imported by this package).
 
 Every driver that yields records implements :class:`acquisition.device.Device`
 (``stream``, ``describe()``, ``read(timeout)``, ``close()``); the CompactPulser sets a

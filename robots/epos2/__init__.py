@@ -15,6 +15,8 @@ module                 host side                                            devi
                        command sets, :class:`SerialV2Link`                  one command set)
 ``canopen_link``       :class:`CanopenLink` (SDO), :class:`PdoStream`,      :class:`CanopenEmulatorNode` (CANopen slave)
                        TPDO1 / TPDO2 mappings (64 bits at most)
+``usb``                :func:`open_epos2_usb` (a :class:`SerialV2Link` on  :func:`epos2_usb_chip` (an emulated FTDI
+                       the USB port through pyftdi)                         UART chip in front of a gateway)
 =====================  ===================================================  ==========================================
 
 ``link`` holds the link contract (:class:`robots.epos2.link.Link`, a Protocol: ``read_raw``,

@@ -285,3 +285,25 @@ def test_unknown_vendor_request_stalls_and_bulk_in_carries_status_bytes():
     assert bytes(dev.ctrl_transfer(0xC0, 0x05, 0, 1, 2)) == b"\x01\x60"      # modem status
     assert bytes(dev.read(0x81, 512)) == b"\x01\x60"                        # nothing pending
     usb.util.dispose_resources(dev)
+
+
+def test_pyftdi_and_pyusb_are_imported_only_when_a_device_is_opened():
+    """Importing the packages and the driver modules loads neither; ultrasound never imports them."""
+    import ast
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = ("import sys, acquisition, robots, acquisition.devices.un0rick, acquisition.devices.ftdi, "
+            "robots.epos2.usb\n"
+            "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('pyftdi', 'usb'))\n"
+            "print(bad)")
+    root = Path(__file__).resolve().parents[2]
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=root,
+                       env={"PYTHONPATH": str(root), "PATH": "/usr/bin:/bin"})
+    assert r.returncode == 0 and r.stdout.strip() == "[]", r.stderr + r.stdout
+    for f in sorted((root / "ultrasound").rglob("*.py")):
+        for node in ast.walk(ast.parse(f.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                     [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            assert not any(n.split(".")[0] in ("pyftdi", "usb") for n in names), f"{f} imports {names}"
