@@ -28,13 +28,14 @@ only when a device is opened.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import threading
 
 from ..errors import DeviceUnplugged, TransportError
 
 __all__ = ["usb_backend", "get_backend", "transport_error", "FtdiSpi", "FtdiGpio", "open_usb_serial",
-           "USB_ERRORS"]
+           "usb_error_types"]
 
 _selected = None
 _select_lock = threading.Lock()
@@ -85,16 +86,16 @@ def usb_backend(backend):
             UsbTools.flush_cache()
 
 
-def _usb_error_types():
+def usb_error_types() -> tuple:
+    """The exception types the USB stack raises: pyftdi ``FtdiError`` (an ``OSError``; its
+    ``SpiIOError`` too), pyusb ``USBError``, pyftdi ``UsbToolsError`` (bad or unmatched URL).
+
+    A function, so that pyftdi and pyusb are imported only when a device is used.
+    """
     from pyftdi.ftdi import FtdiError
     from pyftdi.usbtools import UsbToolsError
     from usb.core import USBError
     return FtdiError, USBError, UsbToolsError
-
-
-#: callable returning the exception types the USB stack raises (pyftdi FtdiError, pyusb
-#: USBError, pyftdi UsbToolsError); a function so that pyftdi is imported lazily
-USB_ERRORS = _usb_error_types
 
 
 def transport_error(exc: BaseException, what: str) -> TransportError:
@@ -135,7 +136,7 @@ class FtdiSpi:
         """
         try:
             data = self.port.exchange(bytes(out), int(readlen))
-        except USB_ERRORS() as exc:
+        except usb_error_types() as exc:
             raise transport_error(exc, f"SPI exchange on {self.name}") from None
         self.exchanges += 1
         return bytes(data)
@@ -161,13 +162,14 @@ class FtdiGpio:
 
     def __init__(self, port, name: str, *, owner: bool):
         self.port, self.name, self.owner = port, name, owner
-        self.writes = []
+        #: the last values written (at most 64), for diagnostics
+        self.writes = collections.deque(maxlen=64)
 
     def write(self, value: int) -> None:
         """Drive the output pins to ``value`` (a bit field of the port's pins)."""
         try:
             self.port.write(int(value))
-        except USB_ERRORS() as exc:
+        except usb_error_types() as exc:
             raise transport_error(exc, f"GPIO write on {self.name}") from None
         self.writes.append(int(value))
 
@@ -179,7 +181,7 @@ class FtdiGpio:
 def _quiet_close(ctrl) -> None:
     try:
         ctrl.close()
-    except USB_ERRORS():        # the device is gone: pyusb already let go of it
+    except usb_error_types():        # the device is gone: pyusb already let go of it
         pass
 
 

@@ -229,8 +229,8 @@ class MpsseEngine:
     """The MPSSE command processor of one port (AN_108), with an SPI slave on its pins.
 
     Pins (low byte): bit 0 TCK/SCK, bit 1 TDI/MOSI, bit 2 TDO/MISO, bit 3 /CS of the
-    slave; the other pins are GPIO (``on_pins(value, direction)`` is called with the
-    low byte whenever SET_BITS_LOW runs). Inputs read 1 (the chip's internal pull-ups)
+    slave (the port's ``spi``); the other pins are GPIO (the port's ``on_pins(value,
+    direction)`` is called with the low byte whenever SET_BITS_LOW runs). Inputs read 1 (the chip's internal pull-ups)
     unless the slave drives them.
 
     Emulated commands: 0x10/0x11 (clock bytes out, MSB first, +ve/-ve edge), 0x20/0x24
@@ -245,11 +245,19 @@ class MpsseEngine:
 
     SCK, MOSI, MISO, CS = 0x01, 0x02, 0x04, 0x08
 
-    def __init__(self, port: "FtdiPort", slave: SpiSlave | None = None, on_pins=None):
+    def __init__(self, port: "FtdiPort"):
         self.port = port
-        self.slave = slave
-        self.on_pins = on_pins
         self.reset()
+
+    @property
+    def slave(self) -> SpiSlave | None:
+        """The SPI slave on the pins (the port's ``spi``)."""
+        return self.port.spi
+
+    @property
+    def on_pins(self):
+        """The board's pin callback (the port's ``on_pins``)."""
+        return self.port.on_pins
 
     def reset(self) -> None:
         """State on entering MPSSE mode: all pins inputs, TCK divisor 0xFFFF, /5 on."""
@@ -402,7 +410,7 @@ class FtdiPort:
     _ready: bytearray = field(default_factory=bytearray)
 
     def __post_init__(self):
-        self.mpsse = MpsseEngine(self, self.spi, self.on_pins)
+        self.mpsse = MpsseEngine(self)
 
     # -- the IN FIFO
     def to_host(self, data: bytes) -> None:
@@ -586,11 +594,13 @@ class FtdiChip:
             return len(data)
         port = self.ports[0] if (req == 0x03 and not self.h_series) else self._port(index)
         if req == 0x00:
-            if value == 0:
+            # 0 resets the port (both buffers); 1 drops data the host sent that the chip has not
+            # sent on yet, 2 drops data waiting for the host (libftdi 1.5 ftdi_tcoflush /
+            # ftdi_tciflush: the older names "purge RX / TX", which pyftdi keeps, are swapped).
+            # Bytes from the host are handled as they arrive here, so 1 finds nothing to drop.
+            if value in (0, 2):
                 port.purge_in()
-            elif value == 1:
-                port.purge_in()
-            elif value != 2:
+            elif value != 1:
                 raise _usb_error("Pipe error", _EPIPE)
         elif req == 0x01:
             mask = value >> 8
@@ -686,8 +696,6 @@ def un0rick_chip(emu, *, serial: str | None = None) -> FtdiChip:
     a.on_pins = line(emu.config_gpio)
     b.on_pins = line(emu.logic_gpio)
     b.spi = Un0rickSpiSlave(emu)
-    for p in (a, b):
-        p.mpsse = MpsseEngine(p, p.spi, p.on_pins)
     return chip
 
 

@@ -670,11 +670,11 @@ def open_un0rick(url: str = "ftdi://ftdi:2232h/2", backend=None, *, freq: float 
             gpio_b.set_direction(0x80, 0x80)
             gpio_b.write(0x00)
             gpio_a.configure(base + "1", direction=0x80, frequency=1e6, initial=0x80)
-    except (*ftdi.USB_ERRORS(), OSError, ValueError) as exc:
+    except (*ftdi.usb_error_types(), OSError, ValueError) as exc:
         for c in (gpio_a, spi_ctrl):
             try:
                 c.close()
-            except (*ftdi.USB_ERRORS(), OSError):
+            except (*ftdi.usb_error_types(), OSError):
                 pass
         raise TransportError(f"cannot open the un0rick at {url!r}: {type(exc).__name__}: {exc}") from None
     return Un0rick(ftdi.FtdiSpi(port, spi_ctrl, base + "2"),

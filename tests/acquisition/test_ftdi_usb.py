@@ -144,12 +144,12 @@ def test_reset_and_reload_lines_toggle_as_the_driver_asks():
         assert emu.config_gpio.value & 0x80 and not emu.logic_gpio.value & 0x80
         dev.write_register("PONW", 99)
         dev.reset()                                  # BDBUS7 high 10 ms, then low
-        assert dev.logic_gpio.writes == [0x80, 0x00] and emu.logic_gpio.edges == 1
+        assert list(dev.logic_gpio.writes) == [0x80, 0x00] and emu.logic_gpio.edges == 1
         assert b.mpsse.low & 0x80 == 0 and b.mpsse.low_dir & 0x80
         assert dev.read_register("PONW") == [0x10]   # registers back to their reset values
         dev.write_register("PONW", 99)
         dev.reload()                                 # ADBUS7 low 10 ms, high, 0.5 s boot
-        assert dev.config_gpio.writes == [0x00, 0x80] and emu.config_gpio.edges == 1
+        assert list(dev.config_gpio.writes) == [0x00, 0x80] and emu.config_gpio.edges == 1
         assert a.pins & 0x80 and dev.read_register("PONW") == [0x10]
         assert clk.sleeps == [un0rick.RESET_HOLD_S, un0rick.RELOAD_HOLD_S, un0rick.RELOAD_BOOT_S]
     finally:
