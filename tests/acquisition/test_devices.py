@@ -207,6 +207,20 @@ def _device_cases():
         emu = un0rick_emulator.Un0rickEmulator(lambda i: np.sin(np.arange(16384) * 0.3 + i))
         return un0rick.Un0rick(emu, n_lines=2), lambda: None
 
+    def un0rick_usb_dev():
+        """The same driver opened from a pyftdi URL over the FT2232H emulated at the USB level."""
+        from pyftdi.usbtools import UsbTools
+
+        from acquisition.devices.ftdi_emulator import FtdiBackend, un0rick_chip
+        emu = un0rick_emulator.Un0rickEmulator(lambda i: np.sin(np.arange(16384) * 0.3 + i))
+        dev = un0rick.open_un0rick("ftdi://ftdi:2232h/2", backend=FtdiBackend([un0rick_chip(emu)]), n_lines=2)
+
+        def cleanup():
+            dev.close()
+            UsbTools.release_all_devices()
+            UsbTools.flush_cache()
+        return dev, cleanup
+
     def lidar_dev():
         host, dev = virtual_pair("contract-utm30lx")
         halt = serve_in_thread(scip_emulator.ScipEmulator(), dev)
@@ -220,7 +234,7 @@ def _device_cases():
     def encoder_dev():
         return SimulatedEncoder(speed=0.01, metres_per_count=1e-4, rate=100.0), lambda: None
 
-    return {"un0rick": un0rick_dev, "utm30lx": lidar_dev, "simulated-array": sim_dev, "encoder": encoder_dev}
+    return {"un0rick": un0rick_dev, "un0rick-usb": un0rick_usb_dev, "utm30lx": lidar_dev, "simulated-array": sim_dev, "encoder": encoder_dev}
 
 
 @pytest.mark.parametrize("name", list(_device_cases()))
