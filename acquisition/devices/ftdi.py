@@ -35,7 +35,7 @@ import threading
 from ..errors import DeviceUnplugged, TransportError
 
 __all__ = ["usb_backend", "get_backend", "transport_error", "FtdiSpi", "FtdiGpio", "open_usb_serial",
-           "usb_error_types"]
+           "usb_error_types", "list_urls", "register_products"]
 
 _selected = None
 _select_lock = threading.Lock()
@@ -214,8 +214,54 @@ def open_usb_serial(url: str, baudrate: int, *, backend=None, products=(), **kwa
 
     from ..transport import SerialTransport
 
-    for vid, pid, name in products:
-        if pid not in Ftdi.PRODUCT_IDS.get(vid, {}).values():
-            Ftdi.add_custom_product(vid, pid, name)
+    register_products(products)
     with usb_backend(backend):
         return SerialTransport(url, baudrate=baudrate, **kwargs)
+
+
+def register_products(products) -> None:
+    """Teach pyftdi products it does not know: ``(vid, pid, name)`` triples (idempotent).
+
+    Raises :class:`~ultrasound.errors.ParameterError` for an ID outside [0, 0xffff].
+    """
+    from pyftdi.ftdi import Ftdi
+
+    from ultrasound.errors import ParameterError
+
+    for vid, pid, name in products:
+        if not (0 <= int(vid) <= 0xFFFF and 0 <= int(pid) <= 0xFFFF):
+            raise ParameterError(f"vid = {vid}, pid = {pid} must be USB IDs in [0, 0xffff]")
+        if int(pid) not in Ftdi.PRODUCT_IDS.get(int(vid), {}).values():
+            Ftdi.add_custom_product(int(vid), int(pid), str(name))
+
+
+def list_urls(backend=None, products=()) -> list[tuple[str, str]]:
+    """The pyftdi URLs of the FTDI ports on the bus, one per port, as ``pyftdi ftdi_urls`` lists them.
+
+    Parameters
+    ----------
+    backend : usb.backend.IBackend, optional
+        See :func:`usb_backend` (None: the system's libusb).
+    products : sequence of (vid, pid, name)
+        Extra products to look for (:func:`register_products`), e.g. the EPOS2's.
+
+    Returns
+    -------
+    list of (url, description)
+        e.g. ``("ftdi://ftdi:2232:1/2", "(Dual RS232-HS)")``, sorted by URL.
+
+    Raises
+    ------
+    TransportError
+        No USB backend (libusb missing) or the enumeration failed.
+    """
+    from pyftdi.ftdi import Ftdi
+    from pyftdi.usbtools import UsbTools
+
+    register_products(products)
+    try:
+        with usb_backend(backend):
+            found = Ftdi.list_devices()
+            return sorted(UsbTools.build_dev_strings("ftdi", Ftdi.VENDOR_IDS, Ftdi.PRODUCT_IDS, found))
+    except (*usb_error_types(), OSError, ValueError) as exc:
+        raise TransportError(f"cannot list the USB devices: {type(exc).__name__}: {exc}") from None

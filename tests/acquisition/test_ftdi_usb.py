@@ -307,3 +307,24 @@ def test_pyftdi_and_pyusb_are_imported_only_when_a_device_is_opened():
             names = ([a.name for a in node.names] if isinstance(node, ast.Import) else
                      [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
             assert not any(n.split(".")[0] in ("pyftdi", "usb") for n in names), f"{f} imports {names}"
+
+
+def test_listed_urls_open_the_board_they_name():
+    """list_urls gives pyftdi's URLs (serial, else bus:address); each channel-B URL opens its own board."""
+    from acquisition.devices.ftdi_emulator import ft232r
+    emus = [un0rick_emulator.Un0rickEmulator(lambda i: np.zeros(N)) for _ in range(2)]
+    for k, e in enumerate(emus):
+        e.regs[un0rick.ADDR["PONW"]] = 40 + k
+    be = FtdiBackend([un0rick_chip(emus[0]), un0rick_chip(emus[1], serial="UN0B"),
+                      ft232r(pid=0xA8B0, product="EPOS2")])
+    urls = ftdi.list_urls(be, products=((0x0403, 0xA8B0, "epos2"),))
+    bus = f"{be.bus:x}"
+    assert urls == [(f"ftdi://ftdi:2232:{bus}:1/1", "(Dual RS232-HS)"), (f"ftdi://ftdi:2232:{bus}:1/2", "(Dual RS232-HS)"),
+                    ("ftdi://ftdi:2232:UN0B/1", "(Dual RS232-HS)"), ("ftdi://ftdi:2232:UN0B/2", "(Dual RS232-HS)"),
+                    (f"ftdi://ftdi:epos2:{bus}:3/1", "(EPOS2)")]
+    for url, ponw in ((urls[1][0], 40), (urls[3][0], 41)):
+        dev = un0rick.open_un0rick(url, backend=be)
+        try:
+            assert dev.read_register("PONW") == [ponw]
+        finally:
+            dev.close()
