@@ -43,6 +43,7 @@ reset). The EPOS2's chip is wired in :mod:`robots.epos2.usb_emulator`.
 
 from __future__ import annotations
 
+import abc
 import itertools
 import threading
 import time
@@ -116,28 +117,33 @@ def decode_baud_divisor(value: int, index: int, *, h_series: bool) -> float:
     return 8.0 * ref / div8
 
 
-class SpiSlave:
+class SpiSlave(abc.ABC):
     """What an SPI slave behind :class:`MpsseEngine` implements (all bytes MSB first).
 
-    ``select()`` when /CS falls, ``clock_out(data)`` for bytes the master writes,
-    ``clock_in(n) -> bytes`` for bytes the master reads, ``deselect()`` when /CS rises.
-    ``max_sck_hz``: the fastest clock the slave takes; ``mode``: its SPI mode.
+    ``select()`` when /CS falls, ``clock_out(data, sck_hz)`` for bytes the master writes,
+    ``clock_in(n, sck_hz) -> bytes`` for bytes the master reads, ``deselect()`` when /CS
+    rises; ``sck_hz`` is the clock rate the engine runs at. ``max_sck_hz``: the fastest
+    clock the slave takes; ``mode``: its SPI mode.
     """
 
     max_sck_hz = float("inf")
     mode = 0
 
+    @abc.abstractmethod
     def select(self) -> None:
-        raise NotImplementedError
+        """/CS fell."""
 
+    @abc.abstractmethod
     def clock_out(self, data: bytes, sck_hz: float) -> None:
-        raise NotImplementedError
+        """The master clocked ``data`` out on MOSI."""
 
+    @abc.abstractmethod
     def clock_in(self, n: int, sck_hz: float) -> bytes:
-        raise NotImplementedError
+        """The master clocks ``n`` bytes in: what the slave drives on MISO."""
 
+    @abc.abstractmethod
     def deselect(self) -> None:
-        raise NotImplementedError
+        """/CS rose."""
 
 
 class Un0rickSpiSlave(SpiSlave):
