@@ -1,5 +1,12 @@
-"""``rhinous acquire --device sim --scene SCENE --out RUN_DIR``: record a device into a run directory
-(journal + ``run.h5``) with live rates; Ctrl-C stops cleanly."""
+"""``rhinous acquire --device DEVICE (--url PORT | --emulate) --out RUN_DIR``: record a device into a
+run directory (journal + ``run.h5``) with live rates; Ctrl-C stops cleanly.
+
+Devices (:data:`fusion.cli._devices.DEVICES`): ``sim`` (the simulated array, ``--scene``),
+``un0rick`` (A-scan lines), ``compactpulser`` (settings snapshots), ``hokuyo`` (scans),
+``epos2`` (position / velocity / statusword samples). Every one goes through the same
+:func:`acquisition.pump`, journal and HDF5 run file; ``--emulate`` swaps the port for the
+device's emulator and changes nothing else.
+"""
 
 from __future__ import annotations
 
@@ -23,12 +30,70 @@ def _rates(state) -> str:
 
 def run(args) -> int:
     """``rhinous acquire``: pump the device into the recorder until --records / --duration / Ctrl-C."""
-    from acquisition.scene import load_scene
-    from acquisition.simdevice import SimulatedArrayDevice, SimulatedEncoder
+    from ._devices import open_source
 
     if args.records is None and args.duration is None:
         raise ParameterError("give --records N or --duration S")
-    scene = load_scene(args.scene)
+    if args.records is not None and args.records < 1:
+        raise ParameterError(f"--records {args.records} must be >= 1")
+    if args.duration is not None and not 0 < args.duration < float("inf"):
+        raise ParameterError(f"--duration {args.duration} s must be finite and > 0")
+    policy = ReconnectPolicy(args.on_unplug)
+    source = open_source(args)
+    if source is None:
+        return _run_sim(args, policy)
+    try:
+        rec = Recorder(args.out, fsync_every=args.fsync_every, fsync_interval=args.fsync_interval,
+                       metadata={"command": "acquire", "device": args.device,
+                                 "url": "emulated" if args.emulate else args.url, **source.metadata})
+    except BaseException:
+        source.open().close()
+        raise
+    stop = threading.Event()
+    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    started = []
+
+    def open_device():
+        started.append(True)
+        return source.open()
+
+    try:
+        rec.add_stream(source.stream, **source.desc)
+        state = {"t0": time.monotonic(), "last": 0.0, "rec": rec}
+        progress = Progress(quiet=args.quiet)
+        name = "acquire" + ("" if args.records is not None else f" for {args.duration:g} s")
+        with progress.stage(name, total=args.records, unit=source.unit) as bar:
+            stats = pump(open_device, rec, source.stream, n_records=args.records, duration=args.duration,
+                         policy=policy, stop=stop, on_record=_on_record(bar, progress, state))
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        if not started:              # failed before pump opened it: release the device held for describe
+            source.open().close()
+        report = rec.close()
+    print(report.summary())
+    print(f"acquired {stats.records} {source.unit}s of {source.stream} from {args.device}"
+          f"{' (emulated)' if args.emulate else ''}{' (interrupted)' if stop.is_set() else ''}"
+          + (f", {stats.reconnects} reconnect(s)" if stats.reconnects else ""))
+    return 0
+
+
+def _on_record(bar, progress, state):
+    def on_record(r):
+        bar.update()
+        now = time.monotonic()
+        if progress.bars and now - state["last"] >= 0.5:
+            bar.note(_rates(state))
+            state["last"] = now
+    return on_record
+
+
+def _run_sim(args, policy) -> int:
+    """``--device sim``: the simulated array (and the scene's winch encoder)."""
+    from acquisition.scene import load_scene
+    from acquisition.simdevice import SimulatedArrayDevice, SimulatedEncoder
+
+    scene = load_scene(args.scene or "demo-tank")
     overrides = {k: getattr(args, k) for k in ("prf", "fs", "n_samples", "gain_db")}
     dev = SimulatedArrayDevice(scene, realtime=args.realtime, **overrides)
     desc = dev.describe()
@@ -65,7 +130,7 @@ def run(args) -> int:
                     state["last"] = now
 
             stats = pump(open_device, rec, "rf", n_records=args.records, duration=args.duration,
-                         policy=ReconnectPolicy("error"), stop=stop, on_record=on_record)
+                         policy=policy, stop=stop, on_record=on_record)
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -91,21 +156,59 @@ class _NoClose:
 
 def register(subparsers) -> None:
     """Add ``rhinous acquire`` to the command line."""
-    p = subparsers.add_parser("acquire", help="record from a device (the simulated array) into a run directory")
-    p.add_argument("--device", choices=["sim"], default="sim", help="device to acquire from (sim: simulated "
-                   "14-channel phased-array pulser-receiver)")
-    p.add_argument("--scene", default="demo-tank", help="scene TOML file or shipped scene name (default demo-tank)")
+    from ._devices import DEVICES
+
+    devices = "; ".join(f"{k}: {v[0]}" for k, v in DEVICES.items())
+    p = subparsers.add_parser(
+        "acquire", help="record from a device (real, emulated or simulated) into a run directory",
+        description="Record one device into a run directory (journal + run.h5, recoverable with "
+                    "`rhinous recover`). Real devices: --url PORT (a serial port or pyserial URL: /dev/ttyUSB0, "
+                    "COM3, loop://, socket://host:port; ftdi://... for un0rick and EPOS2 USB). --emulate runs "
+                    "the same driver against the device's emulator instead of a port.",
+        epilog="examples: rhinous acquire --device hokuyo --url /dev/ttyACM0 --duration 60 --out runs/lidar1 | "
+               "rhinous acquire --device un0rick --emulate --lines 4 --records 10 --out runs/a1 | "
+               "rhinous acquire --device compactpulser --url /dev/ttyUSB0 --voltage 200 --frequency 5e6 "
+               "--prf 1000 --records 10 --out runs/p1")
+    p.add_argument("--device", default="sim", metavar="DEVICE",
+                   help=f"device to acquire from (default sim): {devices}")
+    p.add_argument("--url", help="port of a real device: serial port or pyserial URL, or ftdi:// URL")
+    p.add_argument("--emulate", action="store_true", help="run the device's driver against its emulator")
     p.add_argument("--out", required=True, type=Path, help="run directory to create")
-    p.add_argument("--records", type=int, help="stop after N pulses")
+    p.add_argument("--records", type=int, help="stop after N records (pulses, A-scan records, scans, "
+                   "snapshots, samples)")
     p.add_argument("--duration", type=float, help="stop after S seconds")
-    p.add_argument("--realtime", action="store_true", help="pace pulses to the PRF")
-    p.add_argument("--prf", type=float, help="override the scene's PRF, Hz")
-    p.add_argument("--fs", type=float, help="override the sampling rate, Hz")
-    p.add_argument("--n-samples", dest="n_samples", type=int, help="override samples per channel")
-    p.add_argument("--gain-db", dest="gain_db", type=float, help="override the receive gain, dB")
-    p.add_argument("--fsync-every", type=int, default=DEFAULT_FSYNC_EVERY,
+    p.add_argument("--on-unplug", dest="on_unplug", default="error", metavar="POLICY",
+                   help="error (default): stop with the gap journalled; reconnect: re-open the device "
+                   "with back-off")
+    g = p.add_argument_group("sim options")
+    g.add_argument("--scene", help="scene TOML file or shipped scene name (default demo-tank)")
+    g.add_argument("--realtime", action="store_true", help="pace pulses to the PRF")
+    g.add_argument("--prf", type=float, help="sim: override the scene's PRF, Hz; compactpulser: pulse "
+                   "repetition, Hz (10 .. 5000 in steps of 10; starts pulsing)")
+    g.add_argument("--fs", type=float, help="override the sampling rate, Hz")
+    g.add_argument("--n-samples", dest="n_samples", type=int, help="override samples per channel")
+    g.add_argument("--gain-db", dest="gain_db", type=float, help="override the receive gain, dB")
+    g = p.add_argument_group("un0rick options")
+    g.add_argument("--lines", type=int, help="A-scan lines per record, 1 .. 32 (default 1)")
+    g.add_argument("--tgc", type=int, help="constant TGC DAC code 0 .. 1023 (default: the maker's curve)")
+    g = p.add_argument_group("compactpulser options (each is sent, then read back where the device answers)")
+    g.add_argument("--voltage", type=int, help="pulse voltage, V (40 .. 300)")
+    g.add_argument("--pulse-width", dest="pulse_width", type=int, help="pulse width, ns (0 .. 2000)")
+    g.add_argument("--frequency", type=float, help="centre frequency, Hz: sets the width floor(500 / f_MHz) ns")
+    g.add_argument("--damping", type=int, help="damping index (0 .. 15)")
+    g.add_argument("--lowpass", type=int, help="low-pass filter index (0 .. 7)")
+    g.add_argument("--highpass", type=int, help="high-pass filter index (0 .. 3)")
+    g.add_argument("--receiver-gain", dest="receiver_gain", type=int, help="receiver gain setting (-120 .. 840)")
+    g = p.add_argument_group("compactpulser / epos2 / serial options")
+    g.add_argument("--period", type=float, help="time between records, s (compactpulser settings snapshot, "
+                   "default 1; epos2 sample, default 0.01)")
+    g.add_argument("--node", type=int, help="epos2 node ID (0 = the unit on the cable, default; 1 .. 127 CAN)")
+    g.add_argument("--baudrate", type=int, help="serial line rate, bit/s (default: compactpulser 9600, "
+                   "hokuyo and epos2 115200)")
+    g = p.add_argument_group("recording")
+    g.add_argument("--fsync-every", type=int, default=DEFAULT_FSYNC_EVERY,
                    help=f"fsync after this many records (default {DEFAULT_FSYNC_EVERY})")
-    p.add_argument("--fsync-interval", type=float, default=DEFAULT_FSYNC_INTERVAL,
+    g.add_argument("--fsync-interval", type=float, default=DEFAULT_FSYNC_INTERVAL,
                    help=f"... or after this many seconds (default {DEFAULT_FSYNC_INTERVAL})")
-    p.add_argument("--quiet", action="store_true", help=QUIET_HELP)
+    g.add_argument("--quiet", action="store_true", help=QUIET_HELP)
     p.set_defaults(func=run)
