@@ -28,6 +28,7 @@ COMMAND_MODULES = [
     "fusion.cli.info",
     "fusion.cli.image",
     "fusion.cli.acquire",
+    "fusion.cli.devices",
     "fusion.cli.inspect",
     "fusion.cli.recover",
     "fusion.cli.import_run",

@@ -228,3 +228,53 @@ def test_recover_a_killed_emulated_device_run(tmp_path, capsys):
     assert n >= 10 and info["streams"]["lidar"]["seq_last"] == n - 1
     with open_run(run / "run.h5") as f:
         np.testing.assert_array_equal(f["lidar"].read("data", n - 1), scip_emulator.ScipEmulator().ranges_mm(0, 1080))
+
+
+# ------------------------------------------------------------------ rhinous devices
+class _Port:
+    def __init__(self, device, vid, pid, sn, description):
+        self.device, self.vid, self.pid, self.serial_number, self.description = device, vid, pid, sn, description
+
+
+def test_devices_lists_ports_and_ftdi_devices_with_their_likely_device(capsys, monkeypatch):
+    from pyftdi.ftdi import Ftdi
+    from pyftdi.usbtools import UsbDeviceDescriptor
+    from serial.tools import list_ports
+
+    monkeypatch.setattr(list_ports, "comports", lambda: [
+        _Port("/dev/ttyUSB0", 0x067B, 0x2303, None, "USB-Serial Controller"),
+        _Port("/dev/ttyACM0", 0x15D1, 0x0000, "H1102", "URG-Series USB Driver")])
+    found = [(UsbDeviceDescriptor(0x0403, 0xA8B0, 1, 4, "EPOS2-77", None, "EPOS2"), 1),
+             (UsbDeviceDescriptor(0x0403, 0x6010, 1, 5, "FT5ABC", None, "Dual RS232-HS"), 2)]
+    monkeypatch.setattr(Ftdi, "list_devices", staticmethod(lambda url=None: found))
+    assert main(["devices"]) == 0
+    out = capsys.readouterr().out
+    assert "serial ports: 2" in out and "FTDI devices: 2" in out
+    assert ("/dev/ttyACM0  15D1:0000  sn H1102  URG-Series USB Driver  -> Hokuyo URG laser range finder "
+            "(USB CDC): rhinous acquire --device hokuyo --url /dev/ttyACM0") in out
+    assert "/dev/ttyUSB0  067B:2303  sn -  USB-Serial Controller\n" in out
+    assert "--device epos2 --url ftdi://0x0403:0xa8b0:EPOS2-77/1" in out
+    assert "un0rick candidate (SPI on channel B): rhinous acquire --device un0rick --url ftdi://0x0403:0x6010:FT5ABC/2" in out
+    assert main(["devices", "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert [d["device"] for d in info["serial_ports"]] == ["hokuyo", None]
+    assert [d["device"] for d in info["ftdi_devices"]] == ["epos2", "un0rick"] and info["ftdi_unavailable"] is None
+
+
+def test_devices_without_pyftdi_or_a_usb_backend_says_so_in_one_line(capsys, monkeypatch):
+    from pyftdi.ftdi import Ftdi
+    from serial.tools import list_ports
+
+    monkeypatch.setattr(list_ports, "comports", lambda: [])
+
+    def no_backend(url=None):
+        raise ValueError("No backend available")
+    monkeypatch.setattr(Ftdi, "list_devices", staticmethod(no_backend))
+    assert main(["devices"]) == 0
+    out = capsys.readouterr().out
+    assert "serial ports: none found" in out
+    assert "FTDI devices: not listed: USB devices cannot be listed (ValueError: No backend available); " \
+           "install a libusb back end" in out
+    monkeypatch.setitem(sys.modules, "pyftdi.ftdi", None)      # import pyftdi.ftdi raises ImportError
+    assert main(["devices"]) == 0
+    assert "FTDI devices: not listed: pyftdi is not installed (pip install pyftdi pyusb)" in capsys.readouterr().out

@@ -80,4 +80,4 @@ def test_one_module_per_command_one_handler_style():
                               for c in a.choices.values()]
         handlers = {x.get_default("func") for x in actions} - {None}
         assert handlers == {mod.run}, (name, handlers)
-    assert len(seen) == len(COMMAND_MODULES) == 17
+    assert len(seen) == len(COMMAND_MODULES) == 18
