@@ -190,14 +190,43 @@ def _serve(emulator):
     return serve_in_thread(emulator)
 
 
+class _StopOnClose:
+    """A UTM-30LX that is told to stop streaming (``QT``, laser off) before its port closes.
+
+    :meth:`UTM30LX.close` only closes the port, which leaves a real sensor streaming scans
+    into the next session's replies; on a link that is already gone the ``QT`` is skipped.
+    """
+
+    def __init__(self, lidar):
+        self.lidar = lidar
+        self.stream = lidar.stream
+        self.params = lidar.params
+
+    def describe(self) -> dict:
+        return self.lidar.describe()
+
+    def read(self, timeout: float):
+        return self.lidar.read(timeout)
+
+    def close(self) -> None:
+        from acquisition.errors import ProtocolError, TransportError
+        try:
+            self.lidar.stop()
+        except (TransportError, ProtocolError):
+            pass
+        finally:
+            self.lidar.close()
+
+
 def _hokuyo(args) -> Source:
     from acquisition.devices import scip, scip_emulator
 
     def opener():
         lidar = scip.UTM30LX(_port(args, lambda: _serve(scip_emulator.ScipEmulator()), **_baud(args, 115200)))
         try:
+            lidar.stop()             # QT first: a sensor left streaming by an earlier session stops
             lidar.parameters()
-            return lidar
+            return _StopOnClose(lidar)
         except BaseException:
             lidar.close()
             raise

@@ -77,13 +77,20 @@ def test_each_device_emulated_gives_a_run_file_inspect_reads(tmp_path, capsys, d
 
 
 def test_hokuyo_over_a_real_serial_port(tmp_path, capsys):
-    """--url PORT: the driver opens a pseudo-terminal with pyserial, the emulator serves the master."""
+    """--url PORT: the driver opens a pseudo-terminal with pyserial, the emulator serves the master.
+
+    The sensor was left streaming by an earlier session: acquire stops it first (QT) and
+    leaves it stopped, laser off."""
     master, path = pty_pair("utm30lx")
     stop = threading.Event()
-    th = threading.Thread(target=scip_emulator.ScipEmulator().serve, args=(master, stop), daemon=True)
+    emu = scip_emulator.ScipEmulator()
+    assert emu.feed(b"MD0000108001000\n").startswith(b"MD0000108001000\n00")
+    th = threading.Thread(target=emu.serve, args=(master, stop), daemon=True)
     th.start()
+    time.sleep(0.1)                                  # scans of the old stream are waiting on the port
     try:
         assert acquire(tmp_path, "--device", "hokuyo", "--url", path, "--records", "3") == 0
+        assert emu._stream is None and not emu.laser
     finally:
         stop.set()
         th.join(5)
