@@ -27,6 +27,9 @@ UTM30LX, ScipEmulator Hokuyo UTM-30LX over SCIP 2.0 (``acquisition.devices.scip`
 Un0rick, Un0rickEmulator  un0rick pulser-receiver over FTDI SPI (``acquisition.devices.un0rick`` / ``un0rick_emulator``)
 CompactPulser, CompactPulserEmulator  Ultratek CompactPulser ASCII commands and queries (``acquisition.devices.ultratek`` /
                       ``ultratek_emulator``); sets a pulser-receiver, yields no records, so not a ``Device``
+PulserSettingsDevice  the CompactPulser's confirmed settings as snapshot records (``acquisition.pulser_settings``)
+open_serial_port, emulated_port  a real port (any pyserial URL) or an emulator behind the same
+                      interface (``acquisition.ports``), so drivers run unchanged on either
 load_scene            scene TOML files (``acquisition/scenes``) for the simulated device
 
 RF streams
