@@ -89,7 +89,8 @@ def open_ftdi(device: str, url: str):
 
 def _check_options(args) -> None:
     allowed = set(DEVICES[args.device][1])
-    given = [d for d in OPTION_FLAGS if getattr(args, d, None) not in (None, False) and d not in allowed]
+    given = [d for d in OPTION_FLAGS if d not in allowed and getattr(args, d, None) is not None
+             and getattr(args, d) is not False]          # 0 and 0.0 are given values; False is an unset flag
     if given:
         own = ", ".join(OPTION_FLAGS[d] for d in DEVICES[args.device][1]) or "none"
         raise ParameterError(f"{', '.join(OPTION_FLAGS[d] for d in given)} does not apply to --device "

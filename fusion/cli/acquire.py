@@ -10,6 +10,7 @@ device's emulator and changes nothing else.
 
 from __future__ import annotations
 
+import argparse
 import signal
 import threading
 import time
@@ -161,14 +162,19 @@ def register(subparsers) -> None:
     devices = "; ".join(f"{k}: {v[0]}" for k, v in DEVICES.items())
     p = subparsers.add_parser(
         "acquire", help="record from a device (real, emulated or simulated) into a run directory",
-        description="Record one device into a run directory (journal + run.h5, recoverable with "
-                    "`rhinous recover`). Real devices: --url PORT (a serial port or pyserial URL: /dev/ttyUSB0, "
-                    "COM3, loop://, socket://host:port; ftdi://... for un0rick and EPOS2 USB). --emulate runs "
-                    "the same driver against the device's emulator instead of a port.",
-        epilog="examples: rhinous acquire --device hokuyo --url /dev/ttyACM0 --duration 60 --out runs/lidar1 | "
-               "rhinous acquire --device un0rick --emulate --lines 4 --records 10 --out runs/a1 | "
-               "rhinous acquire --device compactpulser --url /dev/ttyUSB0 --voltage 200 --frequency 5e6 "
-               "--prf 1000 --records 10 --out runs/p1")
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Record one device into a run directory (journal + run.h5, recoverable with\n"
+                    "`rhinous recover`). Real devices take --url PORT: a serial port or pyserial URL\n"
+                    "(/dev/ttyUSB0, COM3, loop://, socket://host:port), or an ftdi:// URL for un0rick and\n"
+                    "EPOS2 USB. --emulate runs the same driver against the device's emulator instead.\n"
+                    "`rhinous devices` lists the ports present.",
+        epilog="examples:\n"
+               "  rhinous acquire --device hokuyo --url /dev/ttyACM0 --duration 60 --out runs/lidar1\n"
+               "  rhinous acquire --device un0rick --url ftdi://ftdi:2232h/2 --lines 4 --records 100 --out runs/a1\n"
+               "  rhinous acquire --device compactpulser --url /dev/ttyUSB0 --voltage 200 --frequency 5e6 \\\n"
+               "          --prf 1000 --period 1 --duration 600 --out runs/p1\n"
+               "  rhinous acquire --device epos2 --emulate --records 100 --out runs/drive-emulated\n"
+               "  rhinous acquire --device sim --scene demo-tank --records 1000 --out runs/sim1")
     p.add_argument("--device", default="sim", metavar="DEVICE",
                    help=f"device to acquire from (default sim): {devices}")
     p.add_argument("--url", help="port of a real device: serial port or pyserial URL, or ftdi:// URL")

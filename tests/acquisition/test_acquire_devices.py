@@ -131,6 +131,7 @@ def test_ftdi_urls_go_through_the_factory(tmp_path, capsys, monkeypatch):
     (["--device", "un0rick", "--url", "/dev/ttyUSB0"], "--device un0rick takes an ftdi:// URL"),
     (["--device", "hokuyo", "--emulate", "--voltage", "200"],
      r"--voltage does not apply to --device hokuyo \(its options: --baudrate"),
+    (["--device", "hokuyo", "--emulate", "--node", "0"], "--node does not apply to --device hokuyo"),
     (["--device", "sim", "--emulate"], "--device sim is simulated: it takes no --url and no --emulate"),
     (["--device", "epos2", "--emulate", "--scene", "demo-tank"], "--scene does not apply to --device epos2"),
     (["--device", "compactpulser", "--emulate", "--prf", "15"], "--prf 15 Hz must be a multiple of 10 Hz"),
@@ -285,3 +286,12 @@ def test_devices_without_pyftdi_or_a_usb_backend_says_so_in_one_line(capsys, mon
     monkeypatch.setitem(sys.modules, "pyftdi.ftdi", None)      # import pyftdi.ftdi raises ImportError
     assert main(["devices"]) == 0
     assert "FTDI devices: not listed: pyftdi is not installed (pip install pyftdi pyusb)" in capsys.readouterr().out
+
+
+def test_acquire_help_names_every_device_and_the_port_forms(capsys):
+    with pytest.raises(SystemExit):
+        main(["acquire", "--help"])
+    text = capsys.readouterr().out
+    for word in ("sim:", "un0rick:", "compactpulser:", "hokuyo:", "epos2:", "--url", "--emulate", "loop://",
+                 "socket://host:port", "ftdi://", "rhinous devices"):
+        assert word in text, word
