@@ -78,7 +78,12 @@ class DriveSampler:
                           "period_s": self.period}}
 
     def read(self, timeout: float = 1.0) -> Record:
-        """One sample (see the class notes); waits for the period first."""
+        """One sample (see the class notes); waits for the period first.
+
+        ``timeout`` is the contract's argument; each of the three object reads is bounded by
+        the link's own exchange timeout (``SerialV2Link(timeout=0.5)`` by default), which
+        raises :class:`~acquisition.errors.TransportTimeout` when the drive does not answer.
+        """
         from .epos2 import objects as od
 
         now = time.monotonic()
