@@ -32,8 +32,8 @@ DEVICES = {
 }
 
 #: ``--device`` -> (module, function) of the FTDI opener, ``opener(url, backend=None)``
-FTDI_OPENERS = {"un0rick": ("acquisition.devices", "open_un0rick"),
-                "epos2": ("robots.epos2", "open_epos2_usb")}
+FTDI_OPENERS = {"un0rick": ("acquisition.devices.un0rick", "open_un0rick"),
+                "epos2": ("robots.epos2.usb", "open_epos2_usb")}
 
 #: every device option (the ``dest`` of its flag) and the flag, for the error messages
 OPTION_FLAGS = {"scene": "--scene", "realtime": "--realtime", "prf": "--prf", "fs": "--fs",
@@ -81,10 +81,10 @@ def open_ftdi(device: str, url: str):
     module, name = FTDI_OPENERS[device]
     try:
         opener = getattr(importlib.import_module(module), name)
-        return opener(url)
     except (ImportError, AttributeError) as exc:
         raise ParameterError(f"ftdi:// URLs need {module}.{name} with pyftdi and pyusb installed "
                              f"(pip install pyftdi pyusb) and a libusb back end: {exc}") from None
+    return opener(url)
 
 
 def _check_options(args) -> None:

@@ -328,3 +328,25 @@ def test_listed_urls_open_the_board_they_name():
             assert dev.read_register("PONW") == [ponw]
         finally:
             dev.close()
+
+
+def test_rhinous_acquire_records_an_un0rick_over_the_usb_stack(tmp_path, capsys, monkeypatch):
+    """`rhinous acquire --device un0rick --url ftdi://...` through the CLI's FTDI factory, pyftdi and
+    pyusb, the emulated FT2232H and the FPGA emulator: the recorded lines are the board's codes."""
+    from fusion.cli import _devices, main
+
+    rng = np.random.default_rng(5)
+    lines = rng.integers(0, 1024, (4, N))
+    emu, _, be = board(lambda i: (lines[i % 4] - 512) / 512.0)
+    monkeypatch.setitem(_devices.FTDI_OPENERS, "un0rick", (__name__, "_open_on_emulated_bus"))
+    globals()["_open_on_emulated_bus"] = lambda url: un0rick.open_un0rick(url, backend=be)
+    out = tmp_path / "run"
+    assert main(["acquire", "--device", "un0rick", "--url", URL, "--lines", "4", "--records", "2",
+                 "--out", str(out), "--quiet"]) == 0
+    with open_run(out / "run.h5") as run:
+        data = run["un0rick"].read()
+    assert data.shape[0] == 2 and data.dtype == np.uint16
+    ram = np.asarray(emu.ram[:4 * N]).reshape(4, N)                  # the last acquisition, as stored
+    assert np.array_equal(data[1].reshape(4, N), ram & 0x3FF)
+    assert np.array_equal((ram >> 10) & 3, np.arange(4)[:, None] % 4 + 0 * ram)   # the line bits went over USB
+    assert data[1].std() > 100                                       # the random lines, not a constant
