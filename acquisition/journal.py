@@ -11,11 +11,15 @@ never rewritten. The layout (all integers little-endian) is documented in
   host ns, ``f64`` device time (NaN = none), ``u32`` descriptor length, ``u32`` payload
   length, ``u32`` CRC-32 of the 40 bytes before it), then the JSON descriptor (dtype,
   shape, metadata), the raw payload bytes and the ``u32`` CRC-32 of descriptor + payload.
+  Kinds: record, gap marker, and (journal version 2) durability mark: written after each
+  fsync, it names the segment and byte offset up to which the stream was fsynced, i.e.
+  everything before that point was acknowledged to the producer.
 
 The scanner (:func:`scan_segment`) accepts a frame only when both CRCs match; after a
 bad frame it resynchronises on the next ``b"RREC"`` magic, so one damaged frame costs
 only itself, and bytes after the last good frame of a segment are reported as a torn
-tail.
+tail. A damaged segment header costs no frame either: the frames are self-describing,
+so the scanner reports the header and resynchronises on the first frame after it.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import math
 import os
 import struct
 import threading
+import time
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,15 +38,19 @@ import numpy as np
 
 from .errors import FormatError, RecordingError
 
-__all__ = ["SEGMENT_MAGIC", "FRAME_MAGIC", "KIND_RECORD", "KIND_GAP", "JOURNAL_VERSION",
-           "encode_record_frame", "encode_gap_frame", "Frame", "SegmentScan", "scan_segment",
-           "StreamJournal", "fsync_dir", "segment_paths"]
+__all__ = ["SEGMENT_MAGIC", "FRAME_MAGIC", "KIND_RECORD", "KIND_GAP", "KIND_SYNC", "JOURNAL_VERSION",
+           "READABLE_JOURNAL_VERSIONS", "encode_record_frame", "encode_gap_frame", "encode_sync_frame",
+           "Frame", "SyncMark", "Damage", "SegmentScan", "scan_segment", "read_segment_header",
+           "segment_index", "StreamJournal", "fsync_dir", "segment_paths"]
 
 SEGMENT_MAGIC = b"RHNSJRL1"
 FRAME_MAGIC = b"RREC"
-JOURNAL_VERSION = 1
+#: Version written; 2 added the durability mark (kind 2). Version-1 journals are still read.
+JOURNAL_VERSION = 2
+READABLE_JOURNAL_VERSIONS = (1, 2)
 KIND_RECORD = 0
 KIND_GAP = 1
+KIND_SYNC = 2
 
 _HDR = struct.Struct("<4sB3xQqdII")      # 40 bytes, then u32 header CRC
 _HDR_CRC = struct.Struct("<I")
@@ -111,6 +120,29 @@ def encode_gap_frame(t_start_ns: int, t_end_ns: int, seq_before: int, seq_after:
     return _frame(KIND_GAP, max(int(seq_before), 0), int(t_start_ns), math.nan, descr, b"")
 
 
+def encode_sync_frame(durable_seq: int, segment: int, offset: int, t_host_ns: int = 0) -> bytes:
+    """Encode a durability mark: every byte of the stream before ``offset`` of ``segment`` is fsynced.
+
+    The journal writes one after each successful fsync and before it acknowledges the
+    records (:meth:`StreamJournal.sync`); recovery uses the last one it finds to tell a
+    torn, never-acknowledged tail from damage to acknowledged records.
+
+    Parameters
+    ----------
+    durable_seq : int
+        Highest record sequence number durable at that point (-1: none yet).
+    segment : int
+        Index of the segment (``seg-NNNNNN.rjl``) holding the durable end.
+    offset : int
+        Byte offset in that segment up to which the stream is durable.
+    t_host_ns : int
+        Host monotonic time of the fsync in ns (informative).
+    """
+    descr = json.dumps({"sync": {"durable_seq": int(durable_seq), "segment": int(segment),
+                                 "offset": int(offset)}}, separators=(",", ":")).encode()
+    return _frame(KIND_SYNC, max(int(durable_seq), 0), int(t_host_ns), math.nan, descr, b"")
+
+
 @dataclass
 class Frame:
     """One decoded, CRC-checked frame."""
@@ -130,9 +162,42 @@ class Frame:
         return np.frombuffer(self.payload, dtype=dt).reshape(self.descr["shape"])
 
 
+@dataclass(frozen=True)
+class SyncMark:
+    """A durability mark found in a segment: the stream was fsynced up to (segment, offset)."""
+
+    durable_seq: int
+    segment: int
+    offset: int
+
+
+@dataclass
+class Damage:
+    """A byte range of a segment that held no valid frame (reported by :func:`scan_segment`).
+
+    ``kind`` is ``"header"`` (the segment header), ``"corrupt"`` (bytes between two valid
+    frames: one or more damaged frames) or ``"tail"`` (bytes after the last valid frame).
+    ``seq_before`` / ``seq_after`` are the sequence numbers of the valid records around
+    the range in this segment (None where there is none).
+    """
+
+    kind: str
+    offset: int
+    nbytes: int
+    reason: str
+    seq_before: int | None = None
+    seq_after: int | None = None
+
+
 @dataclass
 class SegmentScan:
-    """What :func:`scan_segment` found in one segment file."""
+    """What :func:`scan_segment` found in one segment file.
+
+    ``header`` is the segment header (None if it is missing or damaged, then ``error``
+    says why and ``header_bytes`` how many bytes were skipped before the first frame);
+    ``frames`` the valid record and gap frames (empty when they were passed to
+    ``on_frame``), ``marks`` the durability marks, ``damage`` every damaged range.
+    """
 
     path: Path
     header: dict | None
@@ -141,31 +206,60 @@ class SegmentScan:
     skipped_bytes: int = 0
     torn_tail_bytes: int = 0
     error: str | None = None
+    header_bytes: int = 0
+    n_frames: int = 0
+    marks: list[SyncMark] = field(default_factory=list)
+    damage: list[Damage] = field(default_factory=list)
+    size: int = 0
 
 
 def _read_segment_header(buf: bytes, path) -> tuple[dict, int]:
     if len(buf) < 16 or buf[:8] != SEGMENT_MAGIC:
-        raise FormatError(f"{path}: not a rhinous journal segment (magic {buf[:8]!r}, "
+        raise FormatError(f"{path}: not a rhinous journal segment (magic {bytes(buf[:8])!r}, "
                           f"expected {SEGMENT_MAGIC!r}) or truncated header ({len(buf)} bytes)")
     (n,) = struct.unpack_from("<I", buf, 8)
     end = 12 + n
     if n > MAX_DESCR_BYTES or len(buf) < end + 4:
         raise FormatError(f"{path}: segment header length {n} exceeds the file ({len(buf)} bytes)")
-    raw = buf[12:end]
+    raw = bytes(buf[12:end])
     (crc,) = struct.unpack_from("<I", buf, end)
     if zlib.crc32(raw) != crc:
-        raise FormatError(f"{path}: segment header CRC mismatch")
+        raise FormatError(f"{path}: segment header CRC mismatch (stored {crc:#010x}, computed "
+                          f"{zlib.crc32(raw):#010x})")
     try:
         header = json.loads(raw)
     except ValueError as exc:
         raise FormatError(f"{path}: segment header is not JSON: {exc}") from None
-    if header.get("journal_version") != JOURNAL_VERSION:
+    if not isinstance(header, dict):
+        raise FormatError(f"{path}: segment header is not a JSON object")
+    if header.get("journal_version") not in READABLE_JOURNAL_VERSIONS:
         raise FormatError(f"{path}: journal_version {header.get('journal_version')!r}, "
-                          f"this reader handles {JOURNAL_VERSION}")
+                          f"this reader handles {', '.join(map(str, READABLE_JOURNAL_VERSIONS))}")
     return header, end + 4
 
 
-def _try_frame(buf: bytes, pos: int) -> Frame | None:
+def read_segment_header(path: os.PathLike) -> dict:
+    """Read and check only the header of a segment file (at most 1 MiB is read).
+
+    Raises :class:`~acquisition.errors.FormatError` naming the file and the fault.
+    """
+    with open(path, "rb") as fh:
+        head = fh.read(16)
+        if len(head) >= 12 and head[:8] == SEGMENT_MAGIC:
+            (n,) = struct.unpack_from("<I", head, 8)
+            if n <= MAX_DESCR_BYTES:
+                head += fh.read(n)
+    return _read_segment_header(head, path)[0]
+
+
+def segment_index(path: os.PathLike) -> int | None:
+    """The index NNNNNN of a ``seg-NNNNNN.rjl`` file name (None if the name is not one)."""
+    stem = Path(path).stem
+    tail = stem[4:]
+    return int(tail) if stem.startswith("seg-") and tail.isdigit() and len(tail) <= 12 else None
+
+
+def _try_frame(buf, pos: int) -> Frame | None:
     """Decode the frame at ``pos`` or return None if it is incomplete or corrupt.
 
     On success the frame's ``end`` attribute is the offset just past its trailing CRC."""
@@ -176,7 +270,7 @@ def _try_frame(buf: bytes, pos: int) -> Frame | None:
     (hcrc,) = _HDR_CRC.unpack_from(buf, pos + _HDR.size)
     if magic != FRAME_MAGIC or zlib.crc32(buf[pos:pos + _HDR.size]) != hcrc:
         return None
-    if kind not in (KIND_RECORD, KIND_GAP) or n_descr > MAX_DESCR_BYTES or \
+    if kind not in (KIND_RECORD, KIND_GAP, KIND_SYNC) or n_descr > MAX_DESCR_BYTES or \
             n_descr + n_payload > MAX_BODY_BYTES:
         return None
     end_body = end_hdr + n_descr + n_payload
@@ -194,23 +288,36 @@ def _try_frame(buf: bytes, pos: int) -> Frame | None:
             shape = [int(s) for s in descr["shape"]]
             if dt.kind not in "biufc" or int(np.prod(shape)) * dt.itemsize != n_payload:
                 return None
-        else:
+        elif kind == KIND_GAP:
             g = descr["gap"]
             _ = (int(g["t_start_ns"]), int(g["t_end_ns"]), int(g["seq_before"]),
                  int(g["seq_after"]), str(g["reason"]))
+        else:
+            m = descr["sync"]
+            _ = (int(m["durable_seq"]), int(m["segment"]), int(m["offset"]))
     except (ValueError, KeyError, TypeError):
         return None
     return Frame(kind, seq, t_host, None if math.isnan(t_dev) else t_dev, descr,
                  bytes(body_p), pos, end_body + 4)
 
 
-def scan_segment(path: os.PathLike) -> SegmentScan:
+def scan_segment(path: os.PathLike, on_frame=None) -> SegmentScan:
     """Read one segment file and return its CRC-valid frames and damage report.
 
     Never raises on damaged frames: they are counted in ``bad_frames`` /
     ``skipped_bytes`` (damage followed by good frames) or ``torn_tail_bytes`` (damage
-    at the end, the usual result of a crash mid-write). A missing or corrupt segment
-    header is reported in ``error`` with no frames.
+    at the end, the usual result of a crash mid-write), and each damaged range is listed
+    in ``damage``. A missing or corrupt segment header is reported in ``error``; the
+    frames after it are still read (they describe themselves), resynchronising on the
+    first valid frame.
+
+    Parameters
+    ----------
+    path : path
+        The segment file (read whole: memory is about the segment's size).
+    on_frame : callable, optional
+        ``on_frame(frame)`` is called for each valid record or gap frame in file order,
+        and ``frames`` stays empty (so a caller that streams them holds one at a time).
 
     Example
     -------
@@ -220,28 +327,66 @@ def scan_segment(path: os.PathLike) -> SegmentScan:
     """
     path = Path(path)
     buf = path.read_bytes()
+    n = len(buf)
     try:
         header, pos = _read_segment_header(buf, path)
+        scan = SegmentScan(path, header, size=n)
     except FormatError as exc:
-        return SegmentScan(path, None, error=str(exc), torn_tail_bytes=len(buf))
-    scan = SegmentScan(path, header)
-    n = len(buf)
+        scan = SegmentScan(path, None, error=str(exc), size=n)
+        # the frames describe themselves: start after the header if its length field is
+        # plausible, else at the start of the file, and resynchronise on the first frame
+        pos = 0
+        if n >= 12 and buf[:8] == SEGMENT_MAGIC:
+            (hl,) = struct.unpack_from("<I", buf, 8)
+            if hl <= MAX_DESCR_BYTES and 16 + hl <= n:
+                pos = 16 + hl
+        if _try_frame(buf, pos) is None:
+            nxt = _next_frame(buf, pos)
+            pos = n if nxt == -1 else nxt
+        scan.header_bytes = pos
+        scan.damage.append(Damage("header", 0, pos, str(exc)))
+    last_seq = None
+    pending_bad: Damage | None = None
     while pos < n:
         fr = _try_frame(buf, pos)
         if fr is not None:
-            scan.frames.append(fr)
             pos = fr.end
+            if fr.kind == KIND_SYNC:
+                m = fr.descr["sync"]
+                scan.marks.append(SyncMark(int(m["durable_seq"]), int(m["segment"]), int(m["offset"])))
+                continue
+            if fr.kind == KIND_RECORD:
+                if pending_bad is not None:
+                    pending_bad.seq_after = fr.seq
+                    pending_bad = None
+                last_seq = fr.seq
+            scan.n_frames += 1
+            if on_frame is None:
+                scan.frames.append(fr)
+            else:
+                on_frame(fr)
             continue
-        nxt = buf.find(FRAME_MAGIC, pos + 1)
-        while nxt != -1 and _try_frame(buf, nxt) is None:
-            nxt = buf.find(FRAME_MAGIC, nxt + 1)
+        nxt = _next_frame(buf, pos)
         if nxt == -1:
             scan.torn_tail_bytes = n - pos
+            scan.damage.append(Damage("tail", pos, n - pos, "no valid frame after this offset "
+                                      "(torn or damaged tail)", last_seq))
             break
         scan.bad_frames += 1
         scan.skipped_bytes += nxt - pos
+        pending_bad = Damage("corrupt", pos, nxt - pos, "frame failed its magic, CRC or "
+                             "descriptor check", last_seq)
+        scan.damage.append(pending_bad)
         pos = nxt
     return scan
+
+
+def _next_frame(buf, pos: int) -> int:
+    """Offset of the next valid frame after ``pos`` (-1 if none)."""
+    nxt = buf.find(FRAME_MAGIC, pos + 1)
+    while nxt != -1 and _try_frame(buf, nxt) is None:
+        nxt = buf.find(FRAME_MAGIC, nxt + 1)
+    return nxt
 
 
 def segment_paths(stream_dir: os.PathLike) -> list[Path]:
@@ -347,13 +492,20 @@ class StreamJournal:
         return self._last_seq != self._durable_seq or bool(self._retired) or self._new_entries
 
     def sync(self, *, close: bool = False) -> int:
-        """fsync what was written so far; return the durable sequence number."""
+        """fsync what was written so far; return the durable sequence number.
+
+        After the fsync a durability mark (:func:`encode_sync_frame`) naming the segment
+        and offset reached is appended, and only then is the sequence number reported
+        durable, so every acknowledged record lies before a mark that a process kill
+        cannot take away (on close the mark itself is fsynced too).
+        """
         with self._sync_lock:
             with self._lock:
                 fds = self._retired
                 self._retired = []
                 current = self._fd
                 seq = self._last_seq
+                where = (self._index, self._size)
                 new_entries = self._new_entries
                 self._new_entries = False
                 if close:
@@ -365,15 +517,37 @@ class StreamJournal:
                     os.close(fd)
                 if current >= 0:
                     os.fsync(current)
-                    if close:
-                        os.close(current)
                 if new_entries:
                     fsync_dir(self.directory)
             except OSError as exc:
+                if close and current >= 0:
+                    os.close(current)
                 raise RecordingError(f"fsync of journal {self.directory} failed: {exc}; records "
                                      f"after seq {self._durable_seq} are not durable") from None
+            if current >= 0:
+                mark = encode_sync_frame(seq, where[0], where[1], time.monotonic_ns())
+                if close:
+                    try:
+                        self._write_fd(current, mark)
+                        os.fsync(current)
+                    except OSError as exc:
+                        raise RecordingError(f"durability mark for journal segment {self.directory}/"
+                                             f"seg-{where[0]:06d}.rjl failed: {exc}") from None
+                    finally:
+                        os.close(current)
+                else:
+                    with self._lock:
+                        if self._fd >= 0:
+                            self._write_all(mark)
             self._durable_seq = max(self._durable_seq, seq)
             return self._durable_seq
+
+    def _write_fd(self, fd: int, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view):]
+        self._size += len(data)
+        self.bytes_written += len(data)
 
     def close(self) -> int:
         """Final sync and close; returns the durable sequence number."""
