@@ -3,7 +3,11 @@
 :func:`write_run` converts a run directory's journals into one HDF5 file (it is both
 the recorder's finalisation and the crash recovery: the journals are the truth, the
 HDF5 file a product). It writes to a temporary name and renames (atomic_path), so a reader never
-sees a half-written file. :func:`open_run` opens a run file lazily, checks the schema
+sees a half-written file. It streams: one segment file and one chunk of records are in memory
+at a time, whatever the run's length. It salvages: a damaged segment header or a ``stream.json``
+that disagrees with the CRC-checked segments costs no frame, and each dropped byte range is
+reported with its reason, the sequence numbers lost and whether they had been acknowledged
+(judged against the journal's durability marks). :func:`open_run` opens a run file lazily, checks the schema
 and version, and turns HDF5 read failures (bad Fletcher-32 chunk checksum, truncated
 file) into :class:`~acquisition.errors.FormatError` naming the dataset.
 :func:`open_recording` reads a run for processing: every stream's times, metadata and
@@ -25,7 +29,7 @@ from ultrasound import __version__
 
 from .errors import FormatError
 from .files import atomic_path
-from .journal import KIND_GAP, KIND_RECORD, scan_segment, segment_paths
+from .journal import KIND_GAP, KIND_RECORD, read_segment_header, scan_segment, segment_index, segment_paths
 from .records import Record
 
 __all__ = ["SCHEMA", "SCHEMA_VERSION", "GAP_DTYPE", "RUN_FILE_NAME", "StreamReport",
@@ -48,7 +52,14 @@ def _h5py():
 
 @dataclass
 class StreamReport:
-    """What the conversion found for one stream."""
+    """What the conversion found for one stream.
+
+    Besides the counts, ``dropped`` lists each damaged range (segment, offset, bytes,
+    reason, the sequence numbers lost, whether they were acknowledged), ``notes`` the
+    salvage decisions (damaged segment header read around, ``stream.json`` overruled),
+    and ``lost_acknowledged`` counts the dropped ranges that lay before the last
+    durability mark: records the recorder had acknowledged as fsynced.
+    """
 
     name: str
     records: int = 0
@@ -62,6 +73,12 @@ class StreamReport:
     first_seq: int | None = None
     last_seq: int | None = None
     errors: list[str] = field(default_factory=list)
+    header_damaged: int = 0
+    lost_acknowledged: int = 0
+    durable_until: tuple[int, int] | None = None
+    dropped: list[dict] = field(default_factory=list)
+    dropped_more: int = 0
+    notes: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -79,6 +96,24 @@ class RunReport:
     def torn_tail_bytes(self) -> int:
         return sum(s.torn_tail_bytes for s in self.streams.values())
 
+    @property
+    def lost_acknowledged(self) -> int:
+        """Dropped ranges (all streams) that held acknowledged (fsynced) records; 0 after a clean kill."""
+        return sum(s.lost_acknowledged for s in self.streams.values())
+
+    def loss_line(self) -> str | None:
+        """One line naming the acknowledged records that were lost, or None if none were."""
+        parts = []
+        for s in self.streams.values():
+            if not s.lost_acknowledged:
+                continue
+            what = [d["lost"] for d in s.dropped if d["acknowledged"]]
+            more = s.lost_acknowledged - len(what)
+            parts.append(f"{s.name}: {'; '.join(what)}" + (f" and {more} more range(s)" if more > 0 else ""))
+        if not parts:
+            return None
+        return "acknowledged records lost to journal damage: " + " | ".join(parts)
+
     def summary(self) -> str:
         """Human-readable multi-line summary."""
         lines = [f"wrote {self.out}: {self.records} records in {len(self.streams)} stream(s)"]
@@ -91,13 +126,30 @@ class RunReport:
                 line += f"; {s.bad_frames} corrupt frame(s), {s.skipped_bytes} bytes skipped"
             if s.rejected:
                 line += f"; {s.rejected} record(s) rejected"
+            if s.header_damaged:
+                line += f"; {s.header_damaged} damaged segment header(s) read around"
             lines.append(line)
             lines.extend(f"    ! {e}" for e in s.errors)
+            lines.extend(f"    note: {n}" for n in s.notes)
+            for d in s.dropped:
+                ack = ("ACKNOWLEDGED (was fsynced)" if d["acknowledged"]
+                       else "after the last durability mark (not acknowledged)")
+                lines.append(f"    dropped {d['segment']} @ {d['offset']}: {d['bytes']} bytes, {d['reason']}; "
+                             f"{d['lost']}; {ack}")
+            if s.dropped_more:
+                lines.append(f"    ... and {s.dropped_more} more dropped range(s)")
+        loss = self.loss_line()
+        if loss:
+            lines.append(loss)
         return "\n".join(lines)
 
 
 class _StreamWriter:
-    """Appends records of one stream to chunked, resizable, checksummed datasets."""
+    """Appends records of one stream to chunked, resizable, checksummed datasets.
+
+    Holds at most one chunk of rows (about 1 MiB of payload, at most 4096 records) before
+    writing them, whatever the stream's length.
+    """
 
     def __init__(self, group, header: dict):
         self.g = group
@@ -126,29 +178,35 @@ class _StreamWriter:
         self.rows = rows
         self.n = 0
         self.n_meta = 0
-        self._buf: list = []
+        self._block = np.empty((rows, *self.shape), self.dtype)
+        self._seq = np.empty(rows, "<i8")
+        self._th = np.empty(rows, "<i8")
+        self._td = np.empty(rows, "<f8")
+        self._metas: list[bytes] = []
+        self._k = 0
 
     def add(self, fr) -> None:
-        self._buf.append(fr)
-        if len(self._buf) >= self.rows:
+        k = self._k
+        self._block[k] = fr.array()
+        self._seq[k] = fr.seq
+        self._th[k] = fr.t_host_ns
+        self._td[k] = np.nan if fr.t_device is None else fr.t_device
+        self._metas.append(json.dumps(fr.descr.get("meta", {}), separators=(",", ":")).encode())
+        self._k = k + 1
+        if self._k >= self.rows:
             self.flush()
 
     def flush(self) -> None:
-        if not self._buf:
+        k = self._k
+        if not k:
             return
-        k = len(self._buf)
         n0, n1 = self.n, self.n + k
-        block = np.empty((k, *self.shape), self.dtype)
-        for i, fr in enumerate(self._buf):
-            block[i] = fr.array()
         self.data.resize(n1, axis=0)
-        self.data[n0:n1] = block
-        for ds, vals in ((self.seq, [f.seq for f in self._buf]),
-                         (self.t_host, [f.t_host_ns for f in self._buf]),
-                         (self.t_dev, [np.nan if f.t_device is None else f.t_device for f in self._buf])):
+        self.data[n0:n1] = self._block[:k]
+        for ds, vals in ((self.seq, self._seq), (self.t_host, self._th), (self.t_dev, self._td)):
             ds.resize(n1, axis=0)
-            ds[n0:n1] = vals
-        metas = [json.dumps(f.descr.get("meta", {}), separators=(",", ":")).encode() for f in self._buf]
+            ds[n0:n1] = vals[:k]
+        metas = self._metas
         blob = np.frombuffer(b"".join(metas), dtype="u1")
         ends = self.n_meta + np.cumsum([len(m) for m in metas])
         self.meta.resize(self.n_meta + blob.size, axis=0)
@@ -158,17 +216,297 @@ class _StreamWriter:
         self.meta_off[n0 + 1:n1 + 1] = ends
         self.n_meta += blob.size
         self.n = n1
-        self._buf = []
+        self._metas = []
+        self._k = 0
 
 
-def _stream_header(stream_dir: Path, segs: list[Path]) -> dict | None:
-    js = stream_dir / "stream.json"
-    if js.exists():
-        try:
-            return json.loads(js.read_text())
-        except ValueError:
-            pass
-    return None
+class _GapWriter:
+    """The stream's gap table, appended in blocks of 256 rows (the dataset's chunk)."""
+
+    def __init__(self, group):
+        self.ds = group.create_dataset("gaps", shape=(0,), maxshape=(None,), dtype=GAP_DTYPE,
+                                       chunks=(256,), fletcher32=True)
+        self.ds.attrs["units"] = "t_*: ns host monotonic; seq_*: -1 when unknown"
+        self.n = 0
+        self._rows: list[tuple] = []
+
+    def add(self, row: tuple) -> None:
+        self._rows.append(row)
+        if len(self._rows) >= 256:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self._rows:
+            return
+        block = np.array(self._rows, dtype=GAP_DTYPE)
+        self.ds.resize(self.n + len(block), axis=0)
+        self.ds[self.n:] = block
+        self.n += len(block)
+        self._rows = []
+
+
+def _description(d, where: str) -> tuple[np.dtype, tuple]:
+    """(dtype, shape) of a stream description dict, or FormatError naming what is wrong."""
+    if not isinstance(d, dict):
+        raise FormatError(f"{where} is not a JSON object")
+    try:
+        dt = np.dtype(d["dtype"])
+        shape = tuple(int(s) for s in d["shape"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise FormatError(f"{where}: dtype/shape {d.get('dtype')!r}/{d.get('shape')!r} unusable ({exc})") from None
+    if dt.kind not in "biufc" or any(s < 0 for s in shape):
+        raise FormatError(f"{where}: dtype {dt.str!r} shape {shape} is not a numeric array description")
+    return dt, shape
+
+
+_HEADER_KEYS = ("dtype", "shape", "units", "description", "attrs")
+_INT64_MAX = (1 << 63) - 1
+
+
+class _StreamConversion:
+    """Converts one stream directory, one segment in memory at a time (see :func:`write_run`).
+
+    The description (dtype, shape, units, attributes) comes from the first segment header
+    that passes its CRC; ``stream.json`` (which has no checksum) only fills in when no
+    header is readable, and then the first valid record frame's own dtype and shape win
+    over it. The HDF5 group is created when the description is settled.
+    """
+
+    MAX_DROPPED = 200
+
+    def __init__(self, streams, sdir: Path):
+        self.streams = streams
+        self.sdir = sdir
+        self.rep = StreamReport(sdir.name)
+        self.segs = segment_paths(sdir)
+        self.rep.segments = len(self.segs)
+        self.g = None
+        self.w: _StreamWriter | None = None
+        self.gw: _GapWriter | None = None
+        self._pending_gaps: list[tuple] = []
+        self.explicit: set[tuple[int, int]] = set()
+        self.last = None            # (seq, t_host_ns) of the last kept record
+        self.seg_name = ""
+        self.seg_index = 0
+        self._open_drops: list[dict] = []    # dropped ranges waiting for the next record's seq
+        self.versions: set = set()
+        self._overflow: list[dict] = []
+        self.ack: tuple[int, int] | None = None
+        self.desc, self.desc_from = self._choose_description()
+
+    # -- description -------------------------------------------------------------------
+    def _choose_description(self):
+        js = self.sdir / "stream.json"
+        sj = None
+        if js.exists():
+            try:
+                sj = json.loads(js.read_text(encoding="utf-8"))
+                _description(sj, str(js))
+            except (ValueError, UnicodeDecodeError, FormatError) as exc:
+                self.rep.notes.append(f"{js} ignored: {exc}")
+                sj = None
+        for sp in self.segs:
+            try:
+                h = read_segment_header(sp)
+                _description(h, f"{sp} header")
+            except (FormatError, OSError):
+                continue            # the scan reports it
+            if sj is not None:
+                diff = [k for k in _HEADER_KEYS if sj.get(k) != h.get(k)]
+                if diff:
+                    self.rep.notes.append(
+                        f"{js} disagrees with the CRC-checked segment header of {sp.name} on "
+                        + ", ".join(f"{k} ({sj.get(k)!r} vs {h.get(k)!r})" for k in diff[:3])
+                        + "; used the segment header")
+            return {k: h.get(k) for k in _HEADER_KEYS}, f"segment header of {sp.name}"
+        if sj is not None:
+            return {k: sj.get(k) for k in _HEADER_KEYS}, str(js)
+        return None, None
+
+    def _settle(self, fr=None) -> bool:
+        """Create the group once the description is known; False if it cannot be."""
+        if self.g is not None:
+            return True
+        desc = self.desc
+        if fr is not None and self.desc_from is not None and not self.desc_from.startswith("segment"):
+            # no CRC-checked header: the frame describes itself, stream.json only fills in
+            fd = (np.dtype(fr.descr["dtype"]).str, [int(s) for s in fr.descr["shape"]])
+            if (np.dtype(desc["dtype"]).str, [int(s) for s in desc["shape"]]) != fd:
+                self.rep.notes.append(
+                    f"{self.desc_from} says dtype {desc['dtype']!r} shape {desc['shape']!r} but no segment "
+                    f"header is readable and the CRC-checked frames say {fd[0]!r} {fd[1]}; used the frames' "
+                    "description (units and attributes from stream.json)")
+                desc = dict(desc, dtype=fd[0], shape=fd[1])
+        elif fr is not None and desc is None:
+            desc = {"dtype": np.dtype(fr.descr["dtype"]).str, "shape": [int(s) for s in fr.descr["shape"]],
+                    "units": "", "description": "", "attrs": {}}
+            self.rep.notes.append("no readable segment header or stream.json: dtype and shape from the "
+                                  "CRC-checked frames; units, description and attributes are lost")
+        if desc is None:
+            return False
+        self.desc = desc
+        g = self.streams.create_group(self.sdir.name)
+        g.attrs["units"] = desc.get("units") or ""
+        g.attrs["description"] = desc.get("description") or ""
+        g.attrs["payload_dtype"] = desc["dtype"]
+        g.attrs["payload_shape"] = list(desc["shape"])
+        g.attrs["attrs_json"] = json.dumps(desc.get("attrs") or {})
+        self.g = g
+        self.w = _StreamWriter(g, desc)
+        self.gw = _GapWriter(g)
+        for row in self._pending_gaps:
+            self.gw.add(row)
+        self._pending_gaps = []
+        return True
+
+    # -- frames ------------------------------------------------------------------------
+    def _gap(self, row: tuple) -> None:
+        if self.gw is None:
+            self._pending_gaps.append(row)
+        else:
+            self.gw.add(row)
+
+    def on_frame(self, fr) -> None:
+        if fr.kind == KIND_GAP:
+            gp = fr.descr["gap"]
+            self._gap((gp["t_start_ns"], gp["t_end_ns"], gp["seq_before"], gp["seq_after"],
+                       gp["reason"].encode()[:96]))
+            self.explicit.add((int(gp["seq_before"]), int(gp["seq_after"])))
+            return
+        if fr.kind != KIND_RECORD:
+            return
+        if not self._settle(fr):
+            return
+        w = self.w
+        why = None
+        if fr.seq > _INT64_MAX:
+            why = f"record seq {fr.seq} is above the largest storable seq {_INT64_MAX}"
+        elif fr.descr["dtype"] != w.dtype.str or tuple(fr.descr["shape"]) != w.shape:
+            why = (f"record seq {fr.seq} has dtype {fr.descr['dtype']!r} shape {tuple(fr.descr['shape'])}, "
+                   f"the stream {w.dtype.str!r} {w.shape}")
+        elif self.last is not None and fr.seq <= self.last[0]:
+            why = f"record seq {fr.seq} is not above the previous seq {self.last[0]}"
+        if why is not None:
+            self.rep.rejected += 1
+            self._finish_drop(self._drop(self.seg_index, fr.offset, fr.end - fr.offset,
+                                         "rejected: " + why, f"lost seq {fr.seq}", None))
+            return
+        for d in self._open_drops:
+            d["seq_after"] = fr.seq
+            self._finish_drop(d)
+        self._open_drops = []
+        last = self.last
+        if last is not None and fr.seq > last[0] + 1 and (last[0], fr.seq) not in self.explicit:
+            self._gap((last[1], fr.t_host_ns, last[0], fr.seq,
+                       b"sequence jump (records missing from the journal)"))
+        if len(self.explicit) > 4096:
+            self.explicit = {p for p in self.explicit if p[0] >= fr.seq}
+        w.add(fr)
+        if self.rep.first_seq is None:
+            self.rep.first_seq = fr.seq
+        self.last = (fr.seq, fr.t_host_ns)
+
+    # -- damage ------------------------------------------------------------------------
+    def _drop(self, seg_index, offset, nbytes, reason, lost, seq_before) -> dict:
+        return {"segment": self.seg_name, "segment_index": seg_index, "offset": int(offset),
+                "bytes": int(nbytes), "reason": reason, "lost": lost, "seq_before": seq_before,
+                "seq_after": None, "acknowledged": False}
+
+    def _finish_drop(self, d: dict) -> None:
+        if d["lost"] is None:
+            a, b = d["seq_before"], d["seq_after"]
+            if a is not None and b is not None:
+                d["lost"] = ("no record lost (a gap or durability frame)" if b == a + 1 else
+                             f"lost seq {a + 1}" if b == a + 2 else f"lost seq {a + 1}..{b - 1}")
+            elif b is not None:
+                d["lost"] = f"lost records before seq {b}"
+            elif a is not None:
+                d["lost"] = f"lost records after seq {a}"
+            else:
+                d["lost"] = "lost records of unknown seq"
+        if len(self.rep.dropped) < self.MAX_DROPPED:
+            self.rep.dropped.append(d)
+        else:
+            self.rep.dropped_more += 1
+            self._overflow.append(d)
+
+    def scan(self) -> None:
+        """Scan every segment in order, writing records as they are found."""
+        for sp in self.segs:
+            self.seg_name = sp.name
+            idx = segment_index(sp)
+            self.seg_index = -1 if idx is None else idx
+            before = None if self.last is None else self.last[0]
+            try:
+                sc = scan_segment(sp, on_frame=self.on_frame)
+            except OSError as exc:
+                self.rep.errors.append(f"{sp}: cannot be read ({exc}); its records are lost")
+                continue
+            if sc.header is not None:
+                self.versions.add(sc.header.get("journal_version"))
+            for m in sc.marks:
+                if self.ack is None or (m.segment, m.offset) > self.ack:
+                    self.ack = (m.segment, m.offset)
+            self.rep.bad_frames += sc.bad_frames
+            self.rep.skipped_bytes += sc.skipped_bytes
+            if sc.torn_tail_bytes:
+                self.rep.torn_tail_bytes += sc.torn_tail_bytes
+                self.rep.torn_segment = sp.name
+            for dmg in sc.damage:
+                if dmg.kind == "header":
+                    self.rep.header_damaged += 1
+                    self.rep.notes.append(f"{sp.name}: {dmg.reason.split(': ', 1)[-1]} ({dmg.nbytes} bytes "
+                                          f"skipped); {sc.n_frames} frame(s) read from their own descriptions")
+                    continue
+                d = self._drop(self.seg_index, dmg.offset, dmg.nbytes,
+                               "corrupt frame(s) (magic, CRC or descriptor check failed)"
+                               if dmg.kind == "corrupt" else "torn or damaged tail (no valid frame after it)",
+                               None, before if dmg.seq_before is None else dmg.seq_before)
+                if dmg.seq_after is not None:
+                    d["seq_after"] = dmg.seq_after
+                    self._finish_drop(d)
+                else:
+                    self._open_drops.append(d)      # closed by the next record of a later segment
+        self._finalise_drops()
+
+    def _finalise_drops(self) -> None:
+        for d in self._open_drops:
+            self._finish_drop(d)
+        self._open_drops = []
+
+    def finish(self) -> StreamReport:
+        rep = self.rep
+        if not self._settle():
+            rep.errors.append(f"{self.sdir}: no readable stream header (stream.json, segment header or "
+                              "record frame); skipped")
+            return rep
+        self.w.flush()
+        self.gw.flush()
+        rep.records = self.w.n
+        rep.last_seq = None if self.last is None else self.last[0]
+        rep.gaps = self.gw.n
+        self.g.attrs["n_records"] = self.w.n
+        rep.durable_until = self.ack
+        self._classify()
+        return rep
+
+    def _classify(self) -> None:
+        """Mark each dropped range acknowledged if it lay before the last durability mark."""
+        rep = self.rep
+        legacy = self.ack is None and 1 in self.versions
+        if legacy:
+            rep.notes.append("journal version 1 has no durability marks: damage before the last valid "
+                             "frame is counted as acknowledged")
+        last_seg = max((segment_index(p) or 0 for p in self.segs), default=0)
+        for d in rep.dropped + self._overflow:
+            if "no record lost" in d["lost"]:
+                continue
+            if legacy:
+                ack = not (d["reason"].startswith("torn") and d["segment_index"] == last_seg)
+            else:
+                ack = self.ack is not None and (d["segment_index"], d["offset"]) < self.ack
+            d["acknowledged"] = ack
+            rep.lost_acknowledged += ack
 
 
 def write_run(run_dir: os.PathLike, out: os.PathLike | None = None) -> RunReport:
@@ -186,7 +524,19 @@ def write_run(run_dir: os.PathLike, out: os.PathLike | None = None) -> RunReport
     Returns
     -------
     RunReport
-        Records recovered per stream, torn tails, corrupt frames, gaps.
+        Records recovered per stream, torn tails, corrupt frames, gaps, every dropped byte
+        range (``StreamReport.dropped``) and ``lost_acknowledged``: dropped ranges that lay
+        before the stream's last durability mark, i.e. records that had been acknowledged.
+
+    Notes
+    -----
+    Memory is bounded by one segment file (``segment_bytes``, 64 MiB by default) plus one
+    chunk of rows (about 1 MiB) per stream, independent of the run's length: each segment
+    is scanned and its records are appended to resizable HDF5 datasets before the next is
+    read. A stream's dtype, shape, units and attributes come from its first segment header
+    that passes its CRC; ``stream.json`` (no checksum) is used only when no header is
+    readable, and even then the first valid record frame's own dtype and shape win. Record
+    frames that disagree with the description are rejected and reported.
 
     Example
     -------
@@ -216,66 +566,9 @@ def write_run(run_dir: os.PathLike, out: os.PathLike | None = None) -> RunReport
         f.attrs["source"] = "journal conversion"
         streams = f.create_group("streams")
         for sdir in sorted(p for p in jdir.iterdir() if p.is_dir()):
-            rep = StreamReport(sdir.name)
-            reports[sdir.name] = rep
-            segs = segment_paths(sdir)
-            rep.segments = len(segs)
-            header = _stream_header(sdir, segs)
-            scans = []
-            for sp in segs:
-                sc = scan_segment(sp)
-                if sc.error:
-                    rep.errors.append(sc.error)
-                if header is None and sc.header is not None:
-                    header = sc.header
-                scans.append(sc)
-                rep.bad_frames += sc.bad_frames
-                rep.skipped_bytes += sc.skipped_bytes
-                if sc.torn_tail_bytes:
-                    rep.torn_tail_bytes += sc.torn_tail_bytes
-                    rep.torn_segment = sp.name
-            if header is None:
-                rep.errors.append(f"{sdir}: no readable stream header (stream.json or segment); skipped")
-                continue
-            g = streams.create_group(sdir.name)
-            g.attrs["units"] = header.get("units", "")
-            g.attrs["description"] = header.get("description", "")
-            g.attrs["payload_dtype"] = header["dtype"]
-            g.attrs["payload_shape"] = list(header["shape"])
-            g.attrs["attrs_json"] = json.dumps(header.get("attrs", {}))
-            w = _StreamWriter(g, header)
-            gaps: list[tuple] = []
-            last = None
-            for sc in scans:
-                for fr in sc.frames:
-                    if fr.kind == KIND_GAP:
-                        gp = fr.descr["gap"]
-                        gaps.append((gp["t_start_ns"], gp["t_end_ns"], gp["seq_before"],
-                                     gp["seq_after"], gp["reason"].encode()[:96]))
-                        continue
-                    if fr.kind != KIND_RECORD:
-                        continue
-                    if (fr.descr["dtype"] != w.dtype.str or tuple(fr.descr["shape"]) != w.shape
-                            or (last is not None and fr.seq <= last.seq)):
-                        rep.rejected += 1
-                        continue
-                    if last is not None and fr.seq > last.seq + 1 and not any(
-                            g_[2] == last.seq and g_[3] == fr.seq for g_ in gaps):
-                        gaps.append((last.t_host_ns, fr.t_host_ns, last.seq, fr.seq,
-                                     b"sequence jump (records missing from the journal)"))
-                    w.add(fr)
-                    if rep.first_seq is None:
-                        rep.first_seq = fr.seq
-                    last = fr
-                sc.frames = []
-            w.flush()
-            rep.records = w.n
-            rep.last_seq = None if last is None else last.seq
-            g.attrs["n_records"] = w.n
-            gt = np.array(gaps, dtype=GAP_DTYPE)
-            gds = g.create_dataset("gaps", data=gt, maxshape=(None,), chunks=(256,), fletcher32=True)
-            gds.attrs["units"] = "t_*: ns host monotonic; seq_*: -1 when unknown"
-            rep.gaps = len(gt)
+            conv = _StreamConversion(streams, sdir)
+            conv.scan()
+            reports[sdir.name] = conv.finish()
     return RunReport(out, reports)
 
 

@@ -195,6 +195,7 @@ def test_sigkill_loses_no_acknowledged_record(tmp_path):
     assert acked["rf"] >= 2000, acked
     report = recover(run)
     assert report.streams["rf"].bad_frames == 0
+    assert report.lost_acknowledged == 0          # the torn tail was never acknowledged
     with open_run(run / "run.h5") as f:
         for name in ("rf", "enc"):
             seqs = f[name].read("seq")
