@@ -441,6 +441,8 @@ class _StreamConversion:
                 sc = scan_segment(sp, on_frame=self.on_frame)
             except OSError as exc:
                 self.rep.errors.append(f"{sp}: cannot be read ({exc}); its records are lost")
+                self._open_drops.append(self._drop(self.seg_index, 0, 0, f"segment cannot be read ({exc})",
+                                                   None, before))
                 continue
             if sc.header is not None:
                 self.versions.add(sc.header.get("journal_version"))
@@ -467,7 +469,20 @@ class _StreamConversion:
                     self._finish_drop(d)
                 else:
                     self._open_drops.append(d)      # closed by the next record of a later segment
+        self._missing_segments()
         self._finalise_drops()
+
+    def _missing_segments(self) -> None:
+        """A segment index missing between present ones, or named by a mark, is lost data."""
+        present = {i for i in (segment_index(p) for p in self.segs) if i is not None}
+        top = max(present | ({self.ack[0]} if self.ack else set()), default=-1)
+        missing = sorted(set(range(top + 1)) - present)
+        for i in missing[:self.MAX_DROPPED]:
+            self.seg_name = f"seg-{i:06d}.rjl"
+            d = self._drop(i, 0, 0, "segment file is missing", "lost the records of a whole segment", None)
+            self._finish_drop(d)
+        if len(missing) > self.MAX_DROPPED:
+            self.rep.dropped_more += len(missing) - self.MAX_DROPPED
 
     def _finalise_drops(self) -> None:
         for d in self._open_drops:

@@ -241,3 +241,44 @@ def test_frames_of_two_descriptions_without_a_header_keep_the_first_and_say_so(t
     assert "not a rhinous journal segment" in text
     assert "record seq 5 has dtype '<f4' shape (3,), the stream '<i2' (14, 50)" in text
     check_records(run, np.arange(5))
+
+
+def test_missing_segment_before_the_last_mark_is_acknowledged_loss(tmp_path, capsys):
+    run = tmp_path / "run"
+    record_run(run, 60, segment_bytes=8192).close(finalize=False)
+    segs = segment_paths(run / "journal" / "rf")
+    assert len(segs) >= 4
+    first_of_2 = scan_segment(segs[2]).frames[0].seq
+    segs[1].unlink()
+    assert main(["recover", str(run)]) == 3
+    cap = capsys.readouterr()
+    assert "seg-000001.rjl" in cap.out and "segment file is missing" in cap.out
+    assert "ACKNOWLEDGED" in cap.out and "rf: lost the records of a whole segment" in cap.err
+    with open_run(run / "run.h5") as f:
+        gaps = f["rf"].gaps                      # the jump is in the gap table too
+        assert len(gaps) == 1 and gaps[0]["seq_after"] == first_of_2
+
+
+def test_acquire_run_with_a_flipped_header_bit_recovers_every_pulse(tmp_path, capsys):
+    """The probe of issue 17: a 200-pulse `rhinous acquire` run, bit 0 of byte 20 of the
+    first rf segment flipped, `rhinous recover`: 200 of 200 kept, exit 0."""
+    from .test_sim_cli import SMALL
+    scene = tmp_path / "small.toml"
+    scene.write_text(SMALL)
+    run = tmp_path / "run"
+    assert main(["acquire", "--device", "sim", "--scene", str(scene), "--out", str(run),
+                 "--records", "200", "--quiet"]) == 0
+    with open_run(run / "run.h5") as f:
+        truth = f["rf"].read("data")
+    seg = run / "journal" / "rf" / "seg-000000.rjl"
+    raw = bytearray(seg.read_bytes())
+    raw[20] ^= 1
+    seg.write_bytes(bytes(raw))
+    (run / "run.h5").unlink()
+    capsys.readouterr()
+    assert main(["recover", str(run)]) == 0
+    out = capsys.readouterr().out
+    assert "rf: 200 records" in out and "segment header CRC mismatch" in out
+    with open_run(run / "run.h5") as f:
+        np.testing.assert_array_equal(f["rf"].read("data"), truth)
+        assert f["rf"].rf_info().fs_hz > 0        # attributes from stream.json
