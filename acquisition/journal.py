@@ -333,16 +333,22 @@ def scan_segment(path: os.PathLike, on_frame=None) -> SegmentScan:
         scan = SegmentScan(path, header, size=n)
     except FormatError as exc:
         scan = SegmentScan(path, None, error=str(exc), size=n)
-        # the frames describe themselves: start after the header if its length field is
-        # plausible, else at the start of the file, and resynchronise on the first frame
-        pos = 0
+        # the frames describe themselves: resynchronise on the first valid frame. If the
+        # header's length field is plausible and that frame starts later, the bytes from
+        # the header's end to it are damaged frames (reported by the loop below); if it
+        # starts earlier, the length field itself was damaged.
+        hdr_end = None
         if n >= 12 and buf[:8] == SEGMENT_MAGIC:
             (hl,) = struct.unpack_from("<I", buf, 8)
             if hl <= MAX_DESCR_BYTES and 16 + hl <= n:
-                pos = 16 + hl
-        if _try_frame(buf, pos) is None:
-            nxt = _next_frame(buf, pos)
-            pos = n if nxt == -1 else nxt
+                hdr_end = 16 + hl
+        first = _next_frame(buf, 0)
+        if first == -1:
+            pos = n if hdr_end is None else hdr_end
+        elif hdr_end is None or first <= hdr_end or _header_ends_at(buf, first):
+            pos = first
+        else:
+            pos = hdr_end
         scan.header_bytes = pos
         scan.damage.append(Damage("header", 0, pos, str(exc)))
     last_seq = None
@@ -379,6 +385,18 @@ def scan_segment(path: os.PathLike, on_frame=None) -> SegmentScan:
         scan.damage.append(pending_bad)
         pos = nxt
     return scan
+
+
+def _header_ends_at(buf, end: int) -> bool:
+    """True if a segment header ends exactly at ``end``: its JSON's CRC is stored just before
+    (the length field was damaged), or too few bytes remain for a frame to hide there."""
+    if end < 16:
+        return False
+    (crc,) = struct.unpack_from("<I", buf, end - 4)
+    if zlib.crc32(buf[12:end - 4]) == crc:
+        return True
+    hl = struct.unpack_from("<I", buf, 8)[0]
+    return end - (16 + hl) < FRAME_HEADER_BYTES + 4
 
 
 def _next_frame(buf, pos: int) -> int:

@@ -282,3 +282,36 @@ def test_acquire_run_with_a_flipped_header_bit_recovers_every_pulse(tmp_path, ca
     with open_run(run / "run.h5") as f:
         np.testing.assert_array_equal(f["rf"].read("data"), truth)
         assert f["rf"].rf_info().fs_hz > 0        # attributes from stream.json
+
+
+@pytest.mark.parametrize("where, bit", [(8, 2), (9, 0), (0, 0), (13, 5)])
+def test_any_flipped_header_bit_costs_no_frame(tmp_path, where, bit):
+    """Length field (+-4 or +-256 bytes), magic, JSON: the scanner still finds the first frame."""
+    run = tmp_path / "run"
+    record_run(run, 30).close(finalize=False)
+    seg = run / "journal" / "rf" / "seg-000000.rjl"
+    raw = bytearray(seg.read_bytes())
+    raw[where] ^= 1 << bit
+    seg.write_bytes(bytes(raw))
+    scan = scan_segment(seg)
+    assert scan.header is None and scan.error and len(scan.frames) == 30
+    assert scan.bad_frames == 0 and scan.torn_tail_bytes == 0 and len(scan.marks) == 1
+    report = recover(run)
+    assert report.streams["rf"].records == 30 and report.lost_acknowledged == 0
+    check_records(run, np.arange(30))
+
+
+def test_damaged_header_and_first_frame_lose_only_that_frame(tmp_path):
+    run = tmp_path / "run"
+    record_run(run, 30).close(finalize=False)
+    seg = run / "journal" / "rf" / "seg-000000.rjl"
+    first = scan_segment(seg).frames[0].offset
+    raw = bytearray(seg.read_bytes())
+    raw[20] ^= 1
+    raw[first + 2] ^= 1                          # the first frame's magic
+    seg.write_bytes(bytes(raw))
+    report = recover(run)
+    s = report.streams["rf"]
+    assert s.records == 29 and s.header_damaged == 1 and s.bad_frames == 1
+    assert [(d["offset"], d["lost"], d["acknowledged"]) for d in s.dropped] == [(first, "lost records before seq 1", True)]
+    check_records(run, np.arange(1, 30))
