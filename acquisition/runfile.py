@@ -179,18 +179,18 @@ class _StreamWriter:
         self.n = 0
         self.n_meta = 0
         self._block = np.empty((rows, *self.shape), self.dtype)
-        self._seq = np.empty(rows, "<i8")
-        self._th = np.empty(rows, "<i8")
-        self._td = np.empty(rows, "<f8")
+        self._seq: list[int] = []
+        self._th: list[int] = []
+        self._td: list[float] = []
         self._metas: list[bytes] = []
         self._k = 0
 
     def add(self, fr) -> None:
         k = self._k
         self._block[k] = fr.array()
-        self._seq[k] = fr.seq
-        self._th[k] = fr.t_host_ns
-        self._td[k] = np.nan if fr.t_device is None else fr.t_device
+        self._seq.append(fr.seq)
+        self._th.append(fr.t_host_ns)
+        self._td.append(np.nan if fr.t_device is None else fr.t_device)
         self._metas.append(json.dumps(fr.descr.get("meta", {}), separators=(",", ":")).encode())
         self._k = k + 1
         if self._k >= self.rows:
@@ -205,7 +205,7 @@ class _StreamWriter:
         self.data[n0:n1] = self._block[:k]
         for ds, vals in ((self.seq, self._seq), (self.t_host, self._th), (self.t_dev, self._td)):
             ds.resize(n1, axis=0)
-            ds[n0:n1] = vals[:k]
+            ds[n0:n1] = np.asarray(vals, ds.dtype)
         metas = self._metas
         blob = np.frombuffer(b"".join(metas), dtype="u1")
         ends = self.n_meta + np.cumsum([len(m) for m in metas])
@@ -217,6 +217,7 @@ class _StreamWriter:
         self.n_meta += blob.size
         self.n = n1
         self._metas = []
+        self._seq, self._th, self._td = [], [], []
         self._k = 0
 
 
