@@ -83,7 +83,12 @@ def count_outlets(data: LeakData, *, max_outlets=3, level=0.01, min_separation=0
         (3 free or 2 in a wall, + 1 for Q);
     (b) every outlet of the ``k + 1`` fit is significant by itself (one-sided Wald test,
         ``p_wald < level``) and localised (1-sigma major semi-axis shorter than the search box's
-        largest side, and not on the search box's boundary);
+        largest side, and not on the search box's boundary). A single outlet (``k + 1 = 1``)
+        whose Wald test fails is still significant when (a) passes at ``level /
+        LOOK_ELSEWHERE``: the Wald test is the quadratic approximation of (a)'s null (no
+        outlet), and it fails where Q and the distance to the gates trade off (a grid survey
+        whose nearest station is 100 mm from the outlet: Q 14 +- 7.6 L/min, Wald p = 0.03
+        beside a deviance of 179 on 4 degrees of freedom);
     (c) no two of its outlets are closer than ``min_separation``.
 
     Otherwise ``k + 1`` is rejected. When (a) passes but (b) fails (the flow is significantly
@@ -173,7 +178,7 @@ def count_outlets(data: LeakData, *, max_outlets=3, level=0.01, min_separation=0
         lv = level if k1 == 1 else level / LOOK_ELSEWHERE
         if not p_lr < lv:
             why = f"{k1} outlets rejected: likelihood ratio p = {p_lr:.3g} >= level {lv:g} (D = {dev:.3g}, df {df})"
-        elif not max(p_w) < lv:
+        elif not max(p_w) < lv and not (k1 == 1 and p_lr < level / LOOK_ELSEWHERE):
             j = int(np.argmax(p_w))
             why = f"{k1} outlets rejected: outlet {j + 1} not significant (Wald p = {p_w[j]:.3g} >= {lv:g})"
         elif not max(ax) < box:

@@ -115,9 +115,12 @@ class FitOptions:
     f_scale : float
         Where the loss turns robust, in standard deviations of a whitened residual.
     n_grid : int
-        Points per axis of the grid of start candidates over the search box (0..50; 0: none,
-        the first outlet then starts from the flow-line intersection alone; a second or
-        third outlet needs the grid).
+        Points of the grid of start candidates along the search box's longest side, the other
+        sides at the same spacing (0..200; 0: none, the first outlet then starts from the
+        flow-line intersection alone; a second or third outlet needs the grid). The default
+        41 spaces the tank's 1.16 m at 29 mm: a sink's field falls off over about its height
+        above the gates, and a coarser grid (7 per axis, 190 mm) left the start of a
+        one-outlet fit in the basin of a wrong minimum 140 mm from the outlet.
     max_passes : int
         Re-evaluations of the effective-variance whitening at the current fit (0..100).
     n_starts : int
@@ -146,7 +149,7 @@ class FitOptions:
 
     loss: str = "soft_l1"
     f_scale: float = 2.0
-    n_grid: int = 7
+    n_grid: int = 41
     max_passes: int = 4
     solver: str = "lm"
     n_starts: int = 4
@@ -155,7 +158,7 @@ class FitOptions:
     def __post_init__(self):
         _robust_weight(np.zeros(1), self.loss)
         object.__setattr__(self, "f_scale", positive("f_scale", self.f_scale))
-        _count("n_grid", self.n_grid, 0, 50)
+        _count("n_grid", self.n_grid, 0, 200)
         _count("max_passes", self.max_passes, 0, 100)
         _count("n_starts", self.n_starts, 1, 20)
         object.__setattr__(self, "model_error", in_range("model_error", self.model_error, 0.0, 1.0))
@@ -437,29 +440,79 @@ class _Problem:
         r = np.maximum(np.linalg.norm(dv, axis=1), self.r_core)
         return -self.k * np.einsum("ij,ij->i", self.d.directions, dv) / r**3
 
-    def linear_qu(self, x0s, fixed=()):
+    def h_many(self, x0s):
+        """:meth:`h` of each candidate (n_c, 3) as columns, (n, n_c)."""
+        x0s = np.asarray(x0s, dtype=np.float64).reshape(-1, 3)
+        p, e = self.d.positions, self.d.directions
+        c = p.mean(axis=0)                        # centred: |p - x0|**2 without cancellation
+        pc, xc = p - c, x0s - c
+        r2 = np.einsum("ij,ij->i", pc, pc)[:, None] + np.einsum("ij,ij->i", xc, xc)[None, :] - 2.0 * (pc @ xc.T)
+        r = np.maximum(np.sqrt(np.maximum(r2, 0.0)), self.r_core)
+        edv = np.einsum("ij,ij->i", e, pc)[:, None] - e @ xc.T
+        return -self.k * edv / r**3
+
+    def linear_qu(self, x0s, fixed=(), chunk=512):
         """Best (q_1 .. q_m >= 0, U) and chi2 with an outlet at each candidate (n_c, 3) in
         turn and the ``fixed`` outlets (m - 1, 3), plain variances. A q that comes out
-        negative (a source, not a sink) is set to 0 (most negative first) and the rest re-solved."""
+        negative (a source, not a sink) is set to 0 (most negative first) and the rest re-solved.
+
+        Vectorised over the candidates: the fixed columns (the other outlets and U, with the U
+        prior rows) are projected out once, and each candidate's q is the 1-D least squares of
+        what is left; candidates where a fixed q would come out negative are re-solved one by
+        one (:meth:`_linear_qu_one`)."""
+        x0s = np.asarray(x0s, dtype=np.float64).reshape(-1, 3)
         e = self.d.directions
         sw = 1.0 / np.sqrt(self.d.variances)
-        y = self.d.values * sw
+        y = np.concatenate([self.d.values * sw, np.zeros(self.n_prior)])
         hf = [self.h(np.asarray(x, dtype=np.float64)) for x in fixed]
+        nf = len(hf)
+        cols = hf + ([e[:, 0], e[:, 1], e[:, 2]] if self.bg else [])
+        if cols:
+            B = np.concatenate([np.stack(cols, axis=1) * sw[:, None], self.prior_rows(len(cols))])
+            Bp = np.linalg.pinv(B)
+            beta_y = Bp @ y
+            ry = y - B @ beta_y
+        else:
+            B = Bp = None
+            ry = y
         out = np.empty(len(x0s))
-        for j, x0 in enumerate(x0s):
-            hq = np.stack(hf + [self.h(x0)], axis=1)
-            A = np.concatenate([hq, e], axis=1) if self.bg else hq
-            Aw = np.concatenate([A * sw[:, None], self.prior_rows(A.shape[1])])
-            yw = np.concatenate([y, np.zeros(self.n_prior)])
-            sol, *_ = np.linalg.lstsq(Aw, yw, rcond=None)
-            nq = hq.shape[1]
-            while nq and np.min(sol[:nq]) < 0:                      # a source, not a sink: q = 0
-                drop = int(np.argmin(sol[:nq]))
-                Aw = np.delete(Aw, drop, axis=1)
-                nq -= 1
-                sol = np.linalg.lstsq(Aw, yw, rcond=None)[0] if Aw.shape[1] else np.zeros(0)
-            out[j] = np.sum((yw - Aw @ sol) ** 2) if Aw.shape[1] else np.sum(y**2)
+        slow = []
+        for a in range(0, len(x0s), chunk):
+            H = self.h_many(x0s[a:a + chunk]) * sw[:, None]
+            H = np.concatenate([H, np.zeros((self.n_prior, H.shape[1]))])
+            if B is not None:
+                beta_h = Bp @ H
+                rh = H - B @ beta_h
+            else:
+                rh = H
+            hh = np.einsum("ic,ic->c", rh, rh)
+            hy = rh.T @ ry
+            q = np.where(hh > 0, hy / np.where(hh > 0, hh, 1.0), 0.0)
+            chi_q = ry @ ry - np.where(q > 0, q * hy, 0.0)
+            out[a:a + chunk] = chi_q
+            if nf:
+                qf = beta_y[:nf, None] - beta_h[:nf] * np.maximum(q, 0.0)[None, :]
+                slow.extend((a + np.flatnonzero(np.any(qf < 0, axis=0))).tolist())
+        for j in slow:
+            out[j] = self._linear_qu_one(x0s[j], hf, sw)
         return out
+
+    def _linear_qu_one(self, x0, hf, sw):
+        """:meth:`linear_qu` of one candidate by explicit least squares with the q >= 0 loop."""
+        e = self.d.directions
+        y = self.d.values * sw
+        hq = np.stack(hf + [self.h(x0)], axis=1)
+        A = np.concatenate([hq, e], axis=1) if self.bg else hq
+        Aw = np.concatenate([A * sw[:, None], self.prior_rows(A.shape[1])])
+        yw = np.concatenate([y, np.zeros(self.n_prior)])
+        sol, *_ = np.linalg.lstsq(Aw, yw, rcond=None)
+        nq = hq.shape[1]
+        while nq and np.min(sol[:nq]) < 0:                      # a source, not a sink: q = 0
+            drop = int(np.argmin(sol[:nq]))
+            Aw = np.delete(Aw, drop, axis=1)
+            nq -= 1
+            sol = np.linalg.lstsq(Aw, yw, rcond=None)[0] if Aw.shape[1] else np.zeros(0)
+        return float(np.sum((yw - Aw @ sol) ** 2)) if Aw.shape[1] else float(np.sum(y**2))
 
 
 def _robust_weight(z, loss):
@@ -621,7 +674,8 @@ def _check_rows(s, n_out):
 def _grid(s):
     """The start candidates of the search box (n_grid per axis; projected onto the wall)."""
     prob, lo, hi = s.prob, s.lo, s.hi
-    ax = [np.linspace(lo[i], hi[i], int(s.opt.n_grid)) for i in range(3)]
+    n = _grid_counts(s)
+    ax = [np.linspace(lo[i], hi[i], n[i]) for i in range(3)]
     g = np.stack(np.meshgrid(*ax, indexing="ij"), axis=-1).reshape(-1, 3)
     if s.wall is not None:
         g = np.unique(np.round(prob.o + ((g - prob.o) @ prob.T) @ prob.T.T, 12), axis=0)
@@ -640,8 +694,17 @@ def _distinct(cands, chi, m, min_dist):
     return keep
 
 
+def _grid_counts(s):
+    """Points per axis of the start grid: ``n_grid`` along the search box's longest side, the
+    other sides at (about) the same spacing, at least 2 each."""
+    ext = s.hi - s.lo
+    step = float(np.max(ext)) / max(int(s.opt.n_grid) - 1, 1)
+    return [max(2, int(math.ceil(e / step - 1e-9)) + 1) if int(s.opt.n_grid) > 1 else 1 for e in ext]
+
+
 def _grid_step(s):
-    return float(np.min((s.hi - s.lo) / max(int(s.opt.n_grid) - 1, 1)))
+    n = _grid_counts(s)
+    return float(np.min([(s.hi[i] - s.lo[i]) / max(n[i] - 1, 1) for i in range(3)]))
 
 
 def _first_starts(s):

@@ -72,8 +72,10 @@ def count(data, **kw):
 
 # ------------------------------------------------------------------- n_outlets = 1 is the old fit
 # Recorded from fit_sink at eeb21b0 (before several outlets): outlet (m), q (m**3/s), diag of
-# outlet_cov (m**2), chi2. The new fit reproduced them exactly (0 difference) on this machine;
-# the tolerance (1e-9 relative) leaves room for another BLAS's rounding.
+# outlet_cov (m**2), chi2. The fit of that time reproduced them exactly; since the start grid is
+# finer (FitOptions.n_grid, 29 mm over the tank instead of 7 points per axis) the one start is
+# another point of the same basin, and the solver stops within its convergence tolerance of the
+# same minimum (measured: 2e-10 m, 3e-6 of the position's sigma): compared in sigma units.
 OLD = {
     "wall_floor": ([-9.234912658499951e-05, -4.6331612008330876e-05, 0.0], 0.00023380974402242773,
                    [2.1341783977776296e-09, 6.635125160251406e-09, 0.0], 1154.659592588468),
@@ -115,10 +117,10 @@ def test_one_outlet_fit_is_the_previous_fit(name):
     assert np.all(np.abs(multi.outlet - fit.outlet) <= 1e-4 * sig + 1e-12)
     assert abs(multi.q - fit.q) <= 1e-4 * fit.q_std
     x0, q, var, chi2 = OLD[name]
-    assert fit.outlet == pytest.approx(x0, rel=1e-9, abs=1e-15)
-    assert fit.q == pytest.approx(q, rel=1e-9)
-    assert np.diag(fit.outlet_cov) == pytest.approx(var, rel=1e-9, abs=1e-24)
-    assert fit.chi2 == pytest.approx(chi2, rel=1e-9)
+    assert np.all(np.abs(fit.outlet - x0) <= 1e-4 * sig + 1e-12)
+    assert abs(fit.q - q) <= 1e-4 * fit.q_std
+    assert np.diag(fit.outlet_cov) == pytest.approx(var, rel=1e-5, abs=1e-24)
+    assert fit.chi2 == pytest.approx(chi2, rel=1e-7)
     # the single-outlet fields are outlets[0]
     assert fit.n_outlets == 1 and len(fit.outlets) == 1 and isinstance(fit.outlets[0], Outlet)
     o = fit.outlets[0]
@@ -307,7 +309,7 @@ def test_bad_counts_and_options_are_refused():
     for bad in (0.0, -0.1, math.nan):
         with pytest.raises(ParameterError, match="min_separation"):
             count_outlets(data, min_separation=bad)
-    with pytest.raises(ParameterError, match=r"n_grid = -1 .*\[0, 50\]"):
+    with pytest.raises(ParameterError, match=r"n_grid = -1 .*\[0, 200\]"):
         FitOptions(n_grid=-1)
     with pytest.raises(ParameterError, match="solver"):
         FitOptions(solver="newton")
