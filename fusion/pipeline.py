@@ -326,7 +326,7 @@ CHAIN_PASSES = 2
 
 
 def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.01, progress=None,
-             pose_errors="shared", max_outlets=3, measurement="chain"):
+             pose_errors="shared", max_outlets=3, measurement="chain", tank=None, floor_z=None):
     """World-frame components of every placed UVP line, the outlet fit and the gridded field.
 
     Parameters
@@ -359,6 +359,18 @@ def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.
         (:func:`ultrasound.uvp.expected_principal`: the measurement volume through the wall
         filter, which reads the slow flows of a leak up to 2 x high across a wide beam), refit
         :data:`CHAIN_PASSES` times (``LeakMap.correction``).
+    tank : ((x0, y0), (x1, y1)) array_like, optional
+        The vessel's floor footprint in the world frame, m: the outlets are searched over it
+        (x, y; z over the gates' extent grown by half, as without it). Without it the search
+        box is the gates' extent grown by half in every axis (:func:`fusion.leak.fit_sink`),
+        which on a survey that has not surrounded the outlet reaches past the walls: a
+        one-outlet fit of 743 L/min outside the tank was the lowest cost there.
+    floor_z : float, optional
+        World z of the vessel's floor, m: with ``model="wall"`` the outlets lie on it (two
+        position parameters each, :func:`fusion.leak.fit_sink`'s ``wall``). Without it an
+        outlet's z is free, and Q trades off against it: a survey that has not surrounded the
+        outlet put it 31 mm under the floor at twice its flow (at the search box's boundary,
+        so not counted), where on the floor it is found 17 mm off at 14.8 +- 1.0 L/min.
 
     Returns
     -------
@@ -368,6 +380,7 @@ def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.
         ``fit`` is None: no outlet.
     """
     from .leak import FitOptions, concat, count_outlets, from_line_result, grid_flow
+    from .leak.fit import SEARCH_PAD
 
     if pose_errors not in ("shared", "per_acquisition"):
         raise ParameterError(f"pose_errors = {pose_errors!r}; choose 'shared' or 'per_acquisition'")
@@ -393,11 +406,26 @@ def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.
         # placed, but no gate saw a flow (all channels incoherent): there is no outlet to find
         return LeakMap(None, None, None, refused, no_flow)
     data = concat(datas)
+    search = None
+    if tank is not None:
+        fp = np.asarray(tank, dtype=np.float64)
+        if fp.shape != (2, 2) or not np.all(np.isfinite(fp)) or np.any(fp[1] <= fp[0]):
+            raise ParameterError(f"tank must be ((x0, y0), (x1, y1)) in m with x0 < x1, y0 < y1; got {tank!r}")
+        lo, hi = data.positions.min(axis=0), data.positions.max(axis=0)
+        pad = np.maximum(0.5 * (hi - lo), SEARCH_PAD)
+        search = np.array([[fp[0, 0], fp[0, 1], lo[2] - pad[2]], [fp[1, 0], fp[1, 1], hi[2] + pad[2]]])
+    wall = None
+    if floor_z is not None and model == "wall":
+        fz = float(floor_z)
+        if not math.isfinite(fz):
+            raise ParameterError(f"floor_z = {floor_z!r} must be a finite world z, m")
+        wall = ((0.0, 0.0, fz), (0.0, 0.0, 1.0))
     shared = _shared_pose_errors(chain, lines) if pose_errors == "shared" else None
     prog.log(f"leak map: counting and fitting outlets (0 to {max_outlets}) to {len(datas)} lines")
 
     def count_on(d):
-        return count_outlets(d, max_outlets=max_outlets, model=model, level=level, shared=shared,
+        return count_outlets(d, max_outlets=max_outlets, model=model, wall=wall, level=level, shared=shared,
+                             search=search,
                              background_sigma=BACKGROUND_SIGMA, options=FitOptions(model_error=MODEL_ERROR))
 
     count = count_on(data)
@@ -648,7 +676,8 @@ def process_run(run, out, *, frames=DEFAULT_FRAMES, backend: str = "numba", prog
     h5_groups = []          # writers of the groups of products.h5: one new file at the end
     if uvp:
         with sw("leak_fit"):
-            lk = leak_map(uvp, uvp_poses, chain, progress=prog)
+            tank, floor_z, _ = _site(rec.metadata)
+            lk = leak_map(uvp, uvp_poses, chain, progress=prog, tank=tank, floor_z=floor_z)
         refused += lk.refused
         n_lines = len(uvp) - len(lk.refused)
         if lk.fit is None:
@@ -663,7 +692,7 @@ def process_run(run, out, *, frames=DEFAULT_FRAMES, backend: str = "numba", prog
             summary["leak"]["lines_without_flow"] = len(lk.no_flow)
             if truth is not None and exact_poses:
                 say("leak map with the exact poses (truth)")
-                ex = leak_map(uvp, _true_poses(truth, uvp), chain)
+                ex = leak_map(uvp, _true_poses(truth, uvp), chain, tank=tank, floor_z=floor_z)
                 if ex.fit is not None:
                     summary["leak_exact_poses"] = _fit_summary(ex.fit, truth, ex.count)
             with sw("leak_products"):

@@ -626,7 +626,8 @@ class _Survey:
         from ultrasound.errors import RhinousError
         from ..pipeline import leak_map
         try:
-            lk = leak_map([u for u, _ in self.live], [p for _, p in self.live], self.chain, model="wall")
+            lk = leak_map([u for u, _ in self.live], [p for _, p in self.live], self.chain, model="wall",
+                          tank=np.asarray(self.cfg.tank_bounds)[:, :2], floor_z=self.cfg.floor_z)
         except RhinousError:
             return None, None
         return lk.fit, lk.data
