@@ -9,7 +9,7 @@ from __future__ import annotations
 from ultrasound.errors import RhinousError
 
 __all__ = ["AcquisitionError", "TransportError", "TransportTimeout", "DeviceUnplugged",
-           "ProtocolError", "RecordingError", "FormatError"]
+           "ProtocolError", "RecordingError", "FormatError", "OutputError"]
 
 
 class AcquisitionError(RhinousError, RuntimeError):
@@ -38,3 +38,8 @@ class RecordingError(AcquisitionError):
 
 class FormatError(AcquisitionError, ValueError):
     """A journal segment or HDF5 run file is corrupted, truncated or of another schema."""
+
+
+class OutputError(AcquisitionError, OSError):
+    """An output path is refused (it would write over an input, a journal, a run file or a folder
+    the command did not create) or writing it failed (disk full, read-only, permission denied)."""

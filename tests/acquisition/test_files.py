@@ -11,7 +11,9 @@ def test_success_replaces_and_keeps_the_suffix(tmp_path):
     target = tmp_path / "surface.vtp"
     target.write_text("old")
     with atomic_path(target) as tmp:
-        assert tmp.parent == tmp_path and tmp.suffix == ".vtp" and tmp.name.startswith(".surface.")
+        # the target's name, in a private folder beside it (no planted link can be followed)
+        assert tmp.parent.parent == tmp_path and tmp.name == "surface.vtp"
+        assert tmp.parent.name.startswith(".surface.vtp.") and (tmp.parent.stat().st_mode & 0o777) == 0o700
         assert not tmp.exists()
         tmp.write_text("new")
         assert target.read_text() == "old"           # not visible before the block ends
