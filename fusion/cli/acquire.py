@@ -11,7 +11,9 @@ device's emulator and changes nothing else.
 from __future__ import annotations
 
 import argparse
+import os
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -39,6 +41,7 @@ def run(args) -> int:
         raise ParameterError(f"--records {args.records} must be >= 1")
     if args.duration is not None and not 0 < args.duration < float("inf"):
         raise ParameterError(f"--duration {args.duration} s must be finite and > 0")
+    _check_run_dir(args.out)
     policy = ReconnectPolicy(args.on_unplug)
     source = open_source(args)
     if source is None:
@@ -71,12 +74,42 @@ def run(args) -> int:
             signal.signal(s, h)
         if not started:              # failed before pump opened it: release the device held for describe
             source.open().close()
-        report = rec.close()
+        report = _close(rec, sys.exc_info()[1])
     print(report.summary())
     print(f"acquired {stats.records} {source.unit}s of {source.stream} from {args.device}"
           f"{' (emulated)' if args.emulate else ''}{' (interrupted)' if stop.is_set() else ''}"
           + (f", {stats.reconnects} reconnect(s)" if stats.reconnects else ""))
     return 0
+
+
+def _close(rec, failing):
+    """Close the recorder and write run.h5; while an error (``failing``) is already on its way out,
+    a second failure of the finalisation (disk still full) is one line on stderr, not a second
+    traceback: the journals keep every acknowledged record and ``rhinous recover`` finishes the
+    run file once there is space."""
+    if failing is None:
+        return rec.close()
+    try:
+        rec.close()
+    except Exception as exc:                      # the first error is the one that is raised
+        print(f"rhinous acquire: {rec.run_dir / 'run.h5'} not written ({exc}); the journals keep every "
+              f"acknowledged record: `rhinous recover {rec.run_dir}` makes the run file once there is space",
+              file=sys.stderr)
+    return None
+
+
+def _check_run_dir(out) -> None:
+    """The run directory must be new or empty: acquire never records into a folder it did not create."""
+    from acquisition.errors import OutputError
+    p = Path(out)
+    if os.path.lexists(p) and not p.is_dir():
+        raise OutputError(f"run directory {p} is a file; give a new --out")
+    if (p / "journal").exists():
+        raise OutputError(f"{p} already holds a journal; use a new run directory (or `rhinous recover` to "
+                          "convert it)")
+    if p.is_dir() and any(p.iterdir()):
+        raise OutputError(f"run directory {p} is not empty; give a new --out (rhinous acquire never records "
+                          "into a folder it did not create)")
 
 
 def _on_record(bar, progress, state):
@@ -136,7 +169,7 @@ def _run_sim(args, policy) -> int:
         for s, h in old.items():
             signal.signal(s, h)
         dev.close()
-        report = rec.close()
+        report = _close(rec, sys.exc_info()[1])
     print(report.summary())
     print(f"acquired {stats.records} pulses{' (interrupted)' if stop.is_set() else ''}")
     return 0

@@ -1,13 +1,29 @@
-"""``rhinous recover RUN_DIR``: rebuild ``run.h5`` from a run directory's journals after a crash."""
+"""``rhinous recover RUN_DIR``: rebuild ``run.h5`` from a run directory's journals after a crash.
+
+The output (default ``RUN_DIR/run.h5``, the file the run's own finalisation makes, which recover
+may make again in place) goes through :func:`acquisition.files.claim_output_file`: never into
+the journal, onto ``run.json`` or a run directory, and another existing file only with ``--force``.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 
+from acquisition.files import claim_output_file
 from acquisition.recorder import recover
+from acquisition.runfile import RUN_FILE_NAME
+
 
 def run(args) -> int:
-    report = recover(args.run_dir, args.out)
+    """``rhinous recover``: the run file from the journals; prints the recovery report."""
+    run_dir = Path(args.run_dir)
+    default = run_dir / RUN_FILE_NAME
+    out = default if args.out is None else Path(args.out)
+    own = out.parent.is_dir() and out.name == RUN_FILE_NAME and default.parent.is_dir() \
+        and out.parent.resolve() == run_dir.resolve()
+    claim_output_file(out, command="recover", inputs=(run_dir, run_dir / "run.json", run_dir / "journal"),
+                      force=args.force, own_run_file=own)
+    report = recover(run_dir, out)
     print(report.summary())
     return 0
 
@@ -17,4 +33,5 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("recover", help="rebuild run.h5 from a run directory's journals after a crash")
     p.add_argument("run_dir", type=Path)
     p.add_argument("--out", type=Path, default=None, help="output file (default RUN_DIR/run.h5)")
+    p.add_argument("--force", action="store_true", help="replace an existing --out file (never a journal or run.json)")
     p.set_defaults(func=run)

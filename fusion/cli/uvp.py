@@ -31,10 +31,10 @@ from pathlib import Path
 
 import numpy as np
 
-from acquisition.files import write_json
+from acquisition.files import claim_output_dir, write_json
 from acquisition.progress import QUIET_HELP, Progress, as_progress
 from ultrasound import ParameterError
-from ultrasound.array import LinearArray, load_probe
+from ultrasound.array import LinearArray, load_probe, load_recorded_probe
 from ultrasound.simulate import (Firing, PoiseuillePipe, PulseTrain, ReceiveWindow, Seeding, SolidBodyRotation,
                                  Uniform, WallSink, ensemble)
 from ultrasound.uvp import MeasurementLine, UVPSettings, flow_map, nyquist_velocity
@@ -122,7 +122,7 @@ def run_simulation(name: str, *, snr_db: float = 20.0, seed: int = 0, n_pulses: 
 
 
 def process_recording(path, *, stream: str = "rf", gate_length: float = 1.5e-3, min_pulses: int = 16,
-                      cutoff=None, receive: str = "own", progress=None) -> tuple:
+                      cutoff=None, receive: str = "own", progress=None, probe=None) -> tuple:
     """Flow map of a recording made by ``rhinous acquire`` (the simulated or a real array device).
 
     Each shot of the device's transmit sequence fires every ``n_shots``-th pulse, so the records of
@@ -137,8 +137,10 @@ def process_recording(path, *, stream: str = "rf", gate_length: float = 1.5e-3, 
     Returns ``(flow_map, truth, meta)``; ``truth`` holds NaN unless the recording's scene states a
     uniform particle velocity, which then is the truth at every gate.
 
-    The stream's sampling rate, first-sample time, speed of sound and probe come from its RF
-    stream schema (:meth:`acquisition.runfile.StreamView.rf_info`), in recordings written with
+    The probe the recording names resolves only to a shipped probe
+    (:func:`ultrasound.array.load_recorded_probe`); ``probe`` (a TOML path or shipped name, the
+    ``--probe`` option) replaces it. The stream's sampling rate, first-sample time, speed of sound
+    and probe come from its RF stream schema (:meth:`acquisition.runfile.StreamView.rf_info`), in recordings written with
     the schema or before it (``settings.fs`` / ``settings.t0``); a recording that lacks one of
     them raises :class:`acquisition.FormatError` naming it.
     """
@@ -154,9 +156,10 @@ def process_recording(path, *, stream: str = "rf", gate_length: float = 1.5e-3, 
     view = run[stream]
     attrs = view.attrs
     info = view.rf_info("c_m_s", "probe")
-    probe = load_probe(info.probe)
+    probe_arg = probe
+    probe = load_recorded_probe(info.probe, probe_arg)
     if not isinstance(probe, DualPlaneArray):
-        raise ParameterError(f"{path}: probe {info.probe!r} is not a dual-plane probe")
+        raise ParameterError(f"{path}: probe {str(probe_arg or info.probe)!r} is not a dual-plane probe")
     fs, t0, c = info.fs_hz, info.t0_s, info.c_m_s
     n = len(view)
     shots = attrs.get("scene", {}).get("shots") or [{"subarray": "upper", "theta": 0.0, "focus_range": None}]
@@ -262,20 +265,21 @@ def run(args) -> int:
     if bool(args.recording) == bool(args.simulate):
         raise ParameterError("give a RECORDING (run.h5 from rhinous acquire) or --simulate "
                              "uniform|rotation|pipe|sink, not both")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    od = claim_output_dir(args.out, command="uvp", force=args.force)
+    out = od.path
+    names = {n: od.file(n) for n in ("flow_map.h5", "flow_map.png", "summary.json")}
     progress = Progress(quiet=args.quiet)
     if args.recording:
         path = Path(args.recording)
         fm, truth, meta = process_recording(path / "run.h5" if path.is_dir() else path, stream=args.stream,
-                                            receive=args.receive, progress=progress)
+                                            receive=args.receive, progress=progress, probe=args.probe)
     else:
         fm, truth, meta = run_simulation(args.simulate, snr_db=args.snr, seed=args.seed, n_pulses=args.pulses,
                                          receive=args.receive, progress=progress)
     summ = summary(fm, truth, meta)
-    write_hdf5(out / "flow_map.h5", fm, truth, meta)
-    quiver_png(out / "flow_map.png", fm, truth, meta)
-    write_json(out / "summary.json", summ)
+    write_hdf5(names["flow_map.h5"], fm, truth, meta)
+    quiver_png(names["flow_map.png"], fm, truth, meta)
+    write_json(names["summary.json"], summ)
     err = summ.get("principal_rms_error_rel")
     what = args.simulate or meta["scenario"]
     if err is not None and args.simulate:
@@ -297,6 +301,9 @@ def register(subparsers) -> None:
     p.add_argument("--stream", default="rf", help="RF stream of the recording (default rf)")
     p.add_argument("--simulate", choices=SCENARIOS, help="simulate a known flow field")
     p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--force", action="store_true", help="replace files in an --out folder rhinous uvp did not create")
+    p.add_argument("--probe", default=None, help="a RECORDING: probe TOML file or shipped name instead of the "
+                                                 "shipped probe the recording names")
     p.add_argument("--snr", type=float, default=20.0, help="SNR in dB (default 20)")
     p.add_argument("--seed", type=int, default=0, help="random seed")
     p.add_argument("--pulses", type=int, default=None, help="ensemble length (default per scenario)")
