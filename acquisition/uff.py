@@ -65,7 +65,8 @@ def _geometry(sensor) -> np.ndarray:
     return np.vstack([uff_xyz, zeros, zeros, widths, widths])
 
 
-def export_uff(run_path: os.PathLike, out: os.PathLike | None = None, *, stream: str = "rf") -> dict:
+def export_uff(run_path: os.PathLike, out: os.PathLike | None = None, *, stream: str = "rf",
+               probe=None) -> dict:
     """Write the RF stream of a run file as a UFF ``ChannelData`` file.
 
     Parameters
@@ -76,6 +77,9 @@ def export_uff(run_path: os.PathLike, out: os.PathLike | None = None, *, stream:
         Output ``.uff`` file (default: next to the run file, ``<stem>.uff``).
     stream : str
         The RF stream (default ``"rf"``); its attributes must describe the device.
+    probe : str or path-like, optional
+        The probe (TOML path or shipped name) instead of the one the recording names, which
+        resolves only to a shipped probe (:func:`ultrasound.array.load_recorded_probe`).
 
     Returns
     -------
@@ -88,7 +92,7 @@ def export_uff(run_path: os.PathLike, out: os.PathLike | None = None, *, stream:
     {'out': 'runs/r1/run.uff', 'waves': 2, 'frames': 500, 'dropped_records': 0}
     """
     pyuff = _pyuff()
-    from ultrasound.array import load_probe
+    from ultrasound.array import load_recorded_probe
 
     p = Path(run_path)
     if p.is_dir():
@@ -122,7 +126,7 @@ def export_uff(run_path: os.PathLike, out: os.PathLike | None = None, *, stream:
     # (frame*wave, ch, t) -> (t, ch, wave, frame)
     cube = data.reshape(n_frames, n_waves, 14, n_s).transpose(3, 2, 1, 0)
 
-    sensor = load_probe(probe_name)
+    sensor = load_recorded_probe(probe_name, probe)
     probe = pyuff.Probe(geometry=_geometry(sensor), origin=pyuff.Point(distance=0.0, azimuth=0.0, elevation=0.0))
     waves = []
     for k, shot in enumerate(shots):

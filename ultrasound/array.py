@@ -31,7 +31,7 @@ from .validate import in_range, positive
 from .config import TomlChecker, read_toml, shipped_names
 from .errors import ConfigError, GeometryError, ParameterError
 
-__all__ = ["LinearArray", "DualPlaneArray", "receive_subarrays", "load_probe", "available_probes"]
+__all__ = ["LinearArray", "DualPlaneArray", "receive_subarrays", "load_probe", "load_recorded_probe", "available_probes"]
 
 
 def _unit(name: str, v) -> np.ndarray:
@@ -411,3 +411,31 @@ def load_probe(name_or_path) -> LinearArray | DualPlaneArray:
         return DualPlaneArray(subs["upper"], subs["lower"], housing=size, name=name)
     except GeometryError as exc:
         raise ConfigError(f"{where}: {exc}") from None
+
+
+def load_recorded_probe(name, probe=None) -> LinearArray | DualPlaneArray:
+    """The probe a recording names, resolved only among the shipped probes.
+
+    A name stored in a recording (an HDF5 attribute, a stream's JSON) is data, not a path: it is
+    never opened as a local file (a crafted run file could otherwise make a command read any
+    file). An explicit ``probe`` (a ``--probe`` option: a TOML path or a shipped name) overrides it.
+
+    Parameters
+    ----------
+    name : str
+        The probe name from the recording (a stem of ``ultrasound/probes/*.toml``).
+    probe : str or path-like, optional
+        The user's explicit probe (:func:`load_probe`), used instead of ``name``.
+
+    Raises
+    ------
+    ConfigError
+        ``name`` is not a shipped probe name (naming it and the shipped ones).
+    """
+    if probe is not None:
+        return load_probe(probe)
+    shipped = available_probes()
+    if not isinstance(name, str) or name not in shipped:
+        raise ConfigError(f"the recording names probe {str(name)[:200]!r}, which is not a shipped probe "
+                          f"({', '.join(shipped)}); give the probe file with --probe")
+    return load_probe(name)
