@@ -299,7 +299,8 @@ class StreamJournal:
         try:
             fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o644)
         except OSError as exc:
-            raise RecordingError(f"cannot create journal segment {path}: {exc}") from None
+            from .files import free_space
+            raise RecordingError(f"cannot create journal segment {path}: {exc} ({free_space(path)})") from None
         if self._fd >= 0:
             self._retired.append(self._fd)
         self._fd = fd
@@ -314,8 +315,9 @@ class StreamJournal:
                 k = os.write(self._fd, view)
                 view = view[k:]
         except OSError as exc:
+            from .files import free_space
             raise RecordingError(f"write to journal segment {self.directory}/seg-{self._index:06d}.rjl "
-                                 f"failed: {exc}") from None
+                                 f"failed: {exc} ({free_space(self.directory)})") from None
         self._size += len(data)
         self.bytes_written += len(data)
 

@@ -149,7 +149,13 @@ class Recorder:
             if name in self._streams:
                 raise RecordingError(f"stream {name!r} is already declared")
             journal = StreamJournal(self._jdir / name, header, segment_bytes=self.segment_bytes)
-            with open(self._jdir / name / "stream.json", "w") as fh:
+            sj = self._jdir / name / "stream.json"
+            try:                          # a new file only: never through a planted link
+                fd = os.open(sj, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
+                             | getattr(os, "O_CLOEXEC", 0), 0o644)
+            except OSError as exc:
+                raise RecordingError(f"cannot create {sj}: {exc}") from None
+            with os.fdopen(fd, "w") as fh:
                 fh.write(raw)
                 fh.flush()
                 os.fsync(fh.fileno())
