@@ -6,18 +6,19 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from acquisition.files import write_json
+from acquisition.files import claim_output_dir, write_json
 from ultrasound.errors import ParameterError
 
 
-def write_summary(out, summary: dict) -> None:
-    """``out/summary.json`` (atomic; nothing when ``out`` is None)."""
+def write_summary(out, summary: dict, *, command: str = "robot", force: bool = False) -> None:
+    """``out/summary.json`` (atomic; nothing when ``out`` is None); ``out`` is claimed for ``command``
+    (:func:`acquisition.files.claim_output_dir`): a summary.json in a folder it did not create is
+    replaced only with ``force``."""
     if out is None:
         return
-    d = Path(out)
+    target = claim_output_dir(out, command=command, force=force).file("summary.json")
     try:
-        d.mkdir(parents=True, exist_ok=True)
-        write_json(d / "summary.json", summary, sort_keys=True)
+        write_json(target, summary, sort_keys=True)
     except OSError as exc:
         raise ParameterError(f"--out {out!r}: cannot write summary.json: {exc}") from None
 
@@ -48,3 +49,5 @@ def sim_options(parser, config_default, out_help, leaf: bool) -> None:
                         "simulated plant (required from the command line)", **kw)
     parser.add_argument("--config", help="configuration name or TOML path", **(kw or {"default": config_default}))
     parser.add_argument("--out", help=out_help, **(kw or {"default": None}))
+    parser.add_argument("--force", action="store_true", help="replace summary.json in an --out folder this command "
+                        "did not create", **(kw or {"default": False}))

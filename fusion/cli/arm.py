@@ -63,7 +63,7 @@ def run(args) -> int:
     """``rhinous arm --sim``."""
     need_sim(args)
     summary = run_arm(config=args.config, rotation_speed_deg=args.rotation_speed, rate=args.rate, out=args.out)
-    write_summary(args.out, summary)
+    write_summary(args.out, summary, command="arm", force=args.force)
     return 0
 
 

@@ -8,7 +8,11 @@ from pathlib import Path
 
 def run(args) -> int:
     """``rhinous dataset``: drop transition-motion and blurred images, write a COLMAP-ready folder."""
+    from acquisition.files import claim_output_dir
     from robots.vision.dataset import create_dataset
+    od = claim_output_dir(args.out, command="dataset", force=args.force)
+    for name in ("images", "image_list.txt", "selection.csv"):
+        od.file(name)
 
     decisions = create_dataset(args.frames_dir, args.labels, args.out, fps=args.fps, threshold=args.threshold,
                                settle_time=args.settle)
@@ -28,6 +32,7 @@ def register(subparsers) -> None:
     d.add_argument("frames_dir")
     d.add_argument("--labels", required=True, help="CSV kind,t_start,t_end of the arm's motions")
     d.add_argument("--out", required=True)
+    d.add_argument("--force", action="store_true", help="replace files in an --out folder rhinous dataset did not create")
     d.add_argument("--fps", type=float, default=10.0, help="frame rate when the folder has no times.csv")
     d.add_argument("--threshold", type=float, default=0.5, help="largest blur degree D kept (default 0.5)")
     d.add_argument("--settle", type=float, default=1.0, help="settling window at each motion end, s")

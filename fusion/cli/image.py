@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from acquisition.files import write_json
+from acquisition.files import claim_output_dir, write_json
 from ultrasound import ParameterError
 from ultrasound.array import DualPlaneArray, load_probe
 from ultrasound.medium import sound_speed_water
@@ -192,6 +192,9 @@ def run(args) -> int:
               file=sys.stderr)
         return 2
     print(f"rhinous image: simulating a {args.simulate} scene with {args.probe} ({args.plane})")
+    od = claim_output_dir(args.out, command="image", force=args.force)
+    for name in ("image.png", "image.npz", "summary.json"):
+        od.file(name)
     f = run_scene(args.simulate, Path(args.out), probe=args.probe, plane=args.plane, backend=args.backend,
                   snr_db=args.snr, temperature=args.temperature, seed=args.seed)
     _print_summary(f, Path(args.out))
@@ -208,6 +211,7 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("image", help="simulate and image a scene (TFM), write PNG/NPZ/summary.json")
     p.add_argument("--simulate", choices=SCENES, help="simulated scene")
     p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--force", action="store_true", help="replace files in an --out folder this command did not create")
     p.add_argument("--probe", default="rhinous-dual-8mhz", help="probe name or TOML file")
     p.add_argument("--plane", default="upper", choices=("upper", "lower"),
                    help="sub-array of a dual-plane probe")

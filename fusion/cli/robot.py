@@ -116,7 +116,7 @@ def run(args) -> int:
     """``rhinous robot --sim drive``."""
     need_sim(args)
     summary = run_drive(args.script, config=args.config)
-    write_summary(args.out, summary)
+    write_summary(args.out, summary, command="robot", force=args.force)
     return 0
 
 

@@ -75,7 +75,11 @@ def run(args) -> int:
     from robots.vision.dataset import _frame_times, list_images
     from robots.vision.vo import VOConfig, run_vo
 
-    out = Path(args.out)
+    from acquisition.files import claim_output_dir
+    od = claim_output_dir(args.out, command="vo", force=args.force)
+    for name in ("mosaic.png", "trajectory.csv", "failures.json", "summary.json", "calib.toml", "frames"):
+        od.file(name)
+    out = od.path
     cfg = VOConfig(min_features=args.min_features, min_match_ratio=args.min_match_ratio)
     if args.simulate:
         from robots.vision.render import CameraRig
@@ -143,6 +147,7 @@ def register(subparsers) -> None:
     p.add_argument("frames_dir", nargs="?", help="folder of frames (sorted by name; times from times.csv or --fps)")
     p.add_argument("--calib", help="calibration TOML (floor homography, top view, R_c)")
     p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--force", action="store_true", help="replace files in an --out folder this command did not create")
     p.add_argument("--simulate", action="store_true", help="run on the synthetic grating drive instead")
     p.add_argument("--length", type=float, default=1.5, help="simulated drive length, m (default 1.5)")
     p.add_argument("--no-failures", action="store_true", help="simulate without the fast stretch and bridge")

@@ -48,7 +48,7 @@ def run(args) -> int:
     need_sim(args)
     summary = run_winch(args.depth, config=args.config, slip=args.slip, offset=tuple(args.offset),
                         closed_loop=not args.open_loop)
-    write_summary(args.out, summary)
+    write_summary(args.out, summary, command="winch", force=args.force)
     return 0
 
 
