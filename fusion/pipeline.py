@@ -119,8 +119,8 @@ def _groups(sd: StreamData):
 
 
 def _probe(rec: Recording, sd: StreamData):
-    from ultrasound.array import load_probe
-    return load_probe(sd.attrs.get("probe", "rhinous-dual-4mhz"))
+    from ultrasound.array import load_recorded_probe
+    return load_recorded_probe(sd.attrs.get("probe", "rhinous-dual-4mhz"))
 
 
 def uvp_ensemble(rf, meta, probe, processors, *, fs, prf, c, t0=0.0, backend="numba"):
@@ -584,8 +584,15 @@ def _product_path(path, out) -> str:
     return str(path)
 
 
+#: The files a processed run may write into its output folder (with ``summary.json`` from the
+#: command): what :func:`fusion.products.productset.product_set` checks before the stages run.
+PRODUCT_FILES = ("products.h5", "leak_map.png", "leak_map_3d.png", "leak_gates.vtp", "leak_grid.vtp",
+                 "leak_outlets.vtp", "debris_volume.vti", "debris_surface.vtp", "debris_surface.png",
+                 "summary.json")
+
+
 def process_run(run, out, *, frames=DEFAULT_FRAMES, backend: str = "numba", progress=None,
-                exact_poses: bool = True) -> dict:
+                exact_poses: bool = True, into=None) -> dict:
     """Process a recording end to end and write the products into ``out``.
 
     Parameters
@@ -604,6 +611,11 @@ def process_run(run, out, *, frames=DEFAULT_FRAMES, backend: str = "numba", prog
         a ``callback(message)`` gets the lines; None: silent.
     exact_poses : bool
         With a truth, also map the same sensor-frame results with the exact poses.
+    into : path, optional
+        The staging folder of a :func:`fusion.products.productset.product_set` the caller commits
+        (with its own summary); products name files relative to ``out`` still. Default: a set of
+        its own in ``out``, committed all-or-nothing when the processing ends (an existing folder
+        that no products command made is refused if a product would replace a file in it).
 
     Returns
     -------
@@ -612,10 +624,15 @@ def process_run(run, out, *, frames=DEFAULT_FRAMES, backend: str = "numba", prog
     """
     from .frames import load_frame_chain
 
+    if into is None:
+        from .products.productset import product_set
+        with product_set(out, command="process", names=PRODUCT_FILES) as ps:
+            return process_run(run, out, frames=frames, backend=backend, progress=progress,
+                               exact_poses=exact_poses, into=ps.folder)
     prog = as_progress(progress)
     say = prog.log
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    dst = Path(into)
     sw = Stopwatch()
     chain = load_frame_chain(frames)
     with sw("read"):
@@ -644,7 +661,7 @@ def process_run(run, out, *, frames=DEFAULT_FRAMES, backend: str = "numba", prog
     with sw("poses"):
         uvp_poses = sensor_poses(al, [u.t_ns for u in uvp])
         fmc_poses = sensor_poses(al, [f.t_ns for f in fmc])
-    h5 = out / "products.h5"
+    h5 = dst / "products.h5"
     h5_groups = []          # writers of the groups of products.h5: one new file at the end
     if uvp:
         with sw("leak_fit"):
@@ -668,7 +685,7 @@ def process_run(run, out, *, frames=DEFAULT_FRAMES, backend: str = "numba", prog
                     summary["leak_exact_poses"] = _fit_summary(ex.fit, truth, ex.count)
             with sw("leak_products"):
                 track = al.base.values[:, :2] if al.base is not None else None
-                summary["leak"]["renderer"] = _write_leak(out, h5_groups, lk, truth, _site(rec.metadata), track,
+                summary["leak"]["renderer"] = _write_leak(dst, h5_groups, lk, truth, _site(rec.metadata), track,
                                                           _stations_xy(chain, uvp, uvp_poses))
     if fmc:
         with sw("debris"):
@@ -688,9 +705,9 @@ def process_run(run, out, *, frames=DEFAULT_FRAMES, backend: str = "numba", prog
             tank = None
             if truth is not None:
                 tank = _tank_bounds(rec.metadata)
-            write_vti(db.map.volume, out / "debris_volume.vti")
+            write_vti(db.map.volume, dst / "debris_volume.vti")
             h5_groups.append(lambda f, m=db.map: write_map_hdf5(f, m))
-            files = write_surface_files(out, db.map, tank_bounds=tank, truth_points=None if tr is None else tr[0])
+            files = write_surface_files(dst, db.map, tank_bounds=tank, truth_points=None if tr is None else tr[0])
         summary["debris"]["renderer"] = files.get("renderer")
     if h5_groups:
         from .products.hdf5 import h5_target

@@ -19,7 +19,7 @@ from .survey import BOUNDS, GROSS_MAHALANOBIS_XY, checks, print_summary, report
 
 __all__ = ["run_demo", "run", "register", "checks", "print_summary", "BOUNDS", "GROSS_MAHALANOBIS_XY"]
 
-def run_demo(out, *, quick: bool = False, backend: str = "numba", progress=None) -> dict:
+def run_demo(out, *, quick: bool = False, backend: str = "numba", progress=None, force: bool = False) -> dict:
     """Simulate the shipped demo scenario into ``out/run``, process it into ``out``; returns the summary.
 
     ``rhinous survey`` on ``fusion/configs/demo/survey.toml`` (``survey-quick.toml`` with
@@ -30,14 +30,16 @@ def run_demo(out, *, quick: bool = False, backend: str = "numba", progress=None)
     from ..sim import load_survey
     from .survey import run_scenario
     cfg = load_survey("survey-quick" if quick else "survey")
-    return run_scenario(cfg, out, backend=backend, progress=progress, head={"demo": cfg.name, "quick": bool(quick)})
+    return run_scenario(cfg, out, backend=backend, progress=progress, head={"demo": cfg.name, "quick": bool(quick)},
+                        command="demo", force=force)
 
 
 def run(args) -> int:
     """``rhinous demo``: survey, processing, summary; exit 1 if a check fails."""
     print(f"rhinous demo{' --quick' if args.quick else ''}: simulated tank survey -> recording -> "
           "UVP + TFM -> leak and debris maps")
-    s = run_demo(Path(args.out), quick=args.quick, backend=args.backend, progress=Progress(quiet=args.quiet))
+    s = run_demo(Path(args.out), quick=args.quick, backend=args.backend, progress=Progress(quiet=args.quiet),
+                 force=args.force)
     return report(s, Path(args.out), "demo")
 
 
@@ -46,6 +48,8 @@ def register(subparsers) -> None:
     d = subparsers.add_parser("demo", help="the simulated tank survey end to end: leak and debris maps, summary")
     d.add_argument("--quick", action="store_true", help="the reduced survey (under a minute)")
     d.add_argument("--out", default="demo-output", help="output folder (default demo-output)")
+    d.add_argument("--force", action="store_true", help="replace files (and a run/ folder) in an --out folder "
+                                                        "no demo or survey created")
     d.add_argument("--backend", default="numba", choices=("numpy", "numba"), help="compute back end")
     d.add_argument("--quiet", action="store_true", help=QUIET_HELP)
     d.set_defaults(func=run)

@@ -110,21 +110,34 @@ def print_summary(s: dict, out: Path) -> None:
     print(f"  wrote {out / 'summary.json'} and the products in {out}")
 
 
-def run_scenario(scenario, out, *, backend: str = "numba", progress=None, head=None) -> dict:
+def run_scenario(scenario, out, *, backend: str = "numba", progress=None, head=None,
+                 command: str = "survey", force: bool = False) -> dict:
     """Simulate ``scenario`` (a name or path for :func:`fusion.sim.load_survey`, or a loaded
     :class:`~fusion.sim.SurveyConfig`) into ``out/run``, process it into ``out``; returns the
     summary (also written to ``out/summary.json``), whose first keys are ``head`` (default
     ``{"scenario": name}``).
+
+    ``out`` is claimed for ``command`` (:func:`acquisition.files.claim_output_dir`): ``out/run``
+    is deleted and recorded again only where a survey or demo made it (its marker file), never a
+    recording of ``rhinous acquire`` (refused in one line unless ``force``). The products and the
+    summary are one all-or-nothing set (:func:`fusion.products.productset.product_set`).
     """
-    from ..pipeline import process_run
+    from acquisition.files import claim_output_dir, write_marker
+
+    from ..pipeline import PRODUCT_FILES, process_run
+    from ..products.productset import product_set
     from ..sim import SurveyConfig, load_survey, run_survey
 
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    run_dir = out / "run"
-    if run_dir.exists():
-        shutil.rmtree(run_dir)           # the command owns DIR/run: a fresh recording each time
     cfg = scenario if isinstance(scenario, SurveyConfig) else load_survey(scenario)
+    od = claim_output_dir(out, command=command, force=force)
+    for name in PRODUCT_FILES:
+        od.file(name)
+    run_dir = out / "run"
+    if od.may_replace("run"):
+        shutil.rmtree(run_dir)           # DIR/run made by a survey: a fresh recording each time
+    run_dir.mkdir()
+    write_marker(run_dir, command)       # before recording: a killed survey's run/ is still its own
     prog = as_progress(progress)
     progress = prog.log
     t_all = time.perf_counter()
@@ -136,7 +149,14 @@ def run_scenario(scenario, out, *, backend: str = "numba", progress=None, head=N
     progress(f"[survey] {sv.records} records ({sv.n_uvp} UVP ensembles, {sv.n_fmc} full-matrix captures) "
              f"in {t_survey:.1f} s")
     progress("[process] " + str(sv.run_file))
-    summ = process_run(sv.run_file, out, backend=backend, progress=prog)
+    with product_set(od, command=command) as ps:
+        summary = _process(sv, cfg, ps.folder, out, head, backend, prog, process_run, t_survey, t_all)
+    return summary
+
+
+def _process(sv, cfg, into, out, head, backend, prog, process_run, t_survey, t_all) -> dict:
+    """Process the survey's recording into the staging folder ``into``; the summary is written there."""
+    summ = process_run(sv.run_file, out, backend=backend, progress=prog, into=into)
     summary = {**(head if head is not None else {"scenario": cfg.name}), "survey_config": cfg.source, "run": str(sv.run_file),
                "plan": {"mode": cfg.plan.mode, "stations": [_station_summary(k, st) for k, st in enumerate(sv.stations)],
                         "notes": list(sv.plan_notes)},
@@ -145,7 +165,7 @@ def run_scenario(scenario, out, *, backend: str = "numba", progress=None, head=N
                           **summ["times_s"], "total": time.perf_counter() - t_all}
     summary["checks"] = checks(summary)
     summary["all_checks_pass"] = all(c["pass"] for c in summary["checks"].values())
-    write_json(out / "summary.json", summary)
+    write_json(Path(into) / "summary.json", summary)
     return summary
 
 
@@ -168,7 +188,8 @@ def report(s: dict, out: Path, command: str) -> int:
 def run(args) -> int:
     """``rhinous survey``: survey, processing, summary; exit 1 if a check fails."""
     print(f"rhinous survey {args.scenario}: simulated survey -> recording -> UVP + TFM -> leak and debris maps")
-    s = run_scenario(args.scenario, Path(args.out), backend=args.backend, progress=Progress(quiet=args.quiet))
+    s = run_scenario(args.scenario, Path(args.out), backend=args.backend, progress=Progress(quiet=args.quiet),
+                     command="survey", force=args.force)
     return report(s, Path(args.out), "survey")
 
 
@@ -178,6 +199,8 @@ def register(subparsers) -> None:
                                              "debris maps, summary")
     d.add_argument("scenario", help="scenario TOML (see fusion/configs/demo/survey.toml), or a shipped name")
     d.add_argument("--out", default="survey-output", help="output folder (default survey-output)")
+    d.add_argument("--force", action="store_true", help="replace files (and a run/ folder) in an --out folder "
+                                                        "no survey or demo created")
     d.add_argument("--backend", default="numba", choices=("numpy", "numba"), help="compute back end")
     d.add_argument("--quiet", action="store_true", help=QUIET_HELP)
     d.set_defaults(func=run)
