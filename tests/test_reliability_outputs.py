@@ -176,6 +176,9 @@ def test_uvp_and_acquire_outputs(recording, scene, tmp_path, capsys):
     assert main(["acquire", "--scene", str(scene), "--out", str(busy), "--records", "2", "--quiet"]) == 1
     _one_line_error(capsys, str(busy), "not empty")
     assert sorted(p.name for p in busy.iterdir()) == ["data.bin"]
+    for bad in (busy / "data.bin", busy / "data.bin" / "run"):           # a file, inside a file
+        assert main(["acquire", "--scene", str(scene), "--out", str(bad), "--records", "2", "--quiet"]) == 1
+        _one_line_error(capsys, "is a file")
 
 
 def test_claim_rules(tmp_path):
@@ -310,6 +313,13 @@ def test_acquire_on_a_real_full_tmpfs(scene, small_disk, tmp_path, capsys):
     with h5py.File(big / "run.h5", "r") as f:
         n = f["streams/rf/data"].shape[0]
     assert 50 <= n < 400 and f"rf: {n} records" in out
+    # starting on the full disk: one line, nothing left under a final or temporary name
+    run2 = small_disk / "run2"
+    r = subprocess.run([sys.executable, "-c", _MAIN, "acquire", "--scene", str(scene), "--out", str(run2),
+                        "--records", "5", "--quiet"], capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 1 and "Traceback" not in r.stderr and "No space left" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) <= 2, r.stderr
+    assert not run2.exists() or not [p for p in run2.rglob("*") if p.is_file()], list(run2.rglob("*"))
     # recover on the full disk itself: one line, no partial file left
     r = subprocess.run([sys.executable, "-c", _MAIN, "recover", str(run)], capture_output=True, text=True,
                        env=env, timeout=300)
@@ -434,8 +444,11 @@ def test_failed_process_leaves_the_old_set_and_no_staging(survey_run, tmp_path, 
     from fusion.products.productset import check_products
 
     out = tmp_path / "out"
+    out.mkdir()
+    (out / "notes.txt").write_text("the user's own file")       # a folder process did not create
     assert main(["process", str(survey_run), "--out", str(out), "--quiet", "--backend", "numpy"]) == 0
     capsys.readouterr()
+    assert not (out / OUTPUT_MARKER).exists()
     before = _tree(out)
 
     def boom(*a, **k):
@@ -444,5 +457,7 @@ def test_failed_process_leaves_the_old_set_and_no_staging(survey_run, tmp_path, 
     monkeypatch.setattr(pipeline, "debris_products", boom)
     with pytest.raises(KeyboardInterrupt):
         main(["process", str(survey_run), "--out", str(out), "--quiet", "--backend", "numpy"])
+    # the second run was allowed (its own products, listed in the manifest) and failed at the debris
     assert _tree(out) == before and not [p for p in out.iterdir() if p.name.endswith(".partial")]
     check_products(out)
+    assert (out / "notes.txt").read_text() == "the user's own file"

@@ -104,6 +104,9 @@ def _check_run_dir(out) -> None:
     p = Path(out)
     if os.path.lexists(p) and not p.is_dir():
         raise OutputError(f"run directory {p} is a file; give a new --out")
+    for anc in p.parents:
+        if anc.exists() and not anc.is_dir():
+            raise OutputError(f"run directory {p}: {anc} is a file, not a folder; give a new --out")
     if (p / "journal").exists():
         raise OutputError(f"{p} already holds a journal; use a new run directory (or `rhinous recover` to "
                           "convert it)")

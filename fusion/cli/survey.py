@@ -125,14 +125,13 @@ def run_scenario(scenario, out, *, backend: str = "numba", progress=None, head=N
     from acquisition.files import claim_output_dir, write_marker
 
     from ..pipeline import PRODUCT_FILES, process_run
-    from ..products.productset import product_set
+    from ..products.productset import check_names, product_set
     from ..sim import SurveyConfig, load_survey, run_survey
 
     out = Path(out)
     cfg = scenario if isinstance(scenario, SurveyConfig) else load_survey(scenario)
     od = claim_output_dir(out, command=command, force=force)
-    for name in PRODUCT_FILES:
-        od.file(name)
+    check_names(od, PRODUCT_FILES)
     run_dir = out / "run"
     if od.may_replace("run"):
         shutil.rmtree(run_dir)           # DIR/run made by a survey: a fresh recording each time

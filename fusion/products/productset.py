@@ -26,7 +26,7 @@ from acquisition.errors import FormatError, OutputError
 from acquisition.files import OUTPUT_MARKER, claim_output_dir, write_json
 from acquisition.journal import fsync_dir
 
-__all__ = ["MANIFEST", "ProductSet", "product_set", "check_products"]
+__all__ = ["MANIFEST", "ProductSet", "product_set", "check_products", "check_names"]
 
 #: The manifest of a complete product set, written last.
 MANIFEST = "products.json"
@@ -63,7 +63,7 @@ class ProductSet:
         for name in staged:
             if not (self.folder / name).is_file() or (self.folder / name).is_symlink():
                 raise OutputError(f"product {self.folder / name} is not a plain file; a product set holds files only")
-            self.out.file(name)                       # refuses a file the command may not replace
+        check_names(self.out, staged)                 # refuses a file the command may not replace
         files = {n: {"bytes": (self.folder / n).stat().st_size, "sha256": _sha256(self.folder / n)} for n in staged}
         dst = self.out.path
         old = _manifest_files(dst)
@@ -104,8 +104,7 @@ def product_set(out, *, command: str, force: bool = False, names=()):
         Write every product into ``.folder``; the block's successful end commits the set.
     """
     od = out if hasattr(out, "file") else claim_output_dir(out, command=command, force=force)
-    for name in names:
-        od.file(name)
+    check_names(od, names)
     for stale in od.path.glob(".*.partial"):          # staging folders of a killed run
         if stale.is_dir() and not stale.is_symlink() and stale.name.split(".")[1] in ("process", "demo", "survey"):
             shutil.rmtree(stale, ignore_errors=True)
@@ -116,6 +115,24 @@ def product_set(out, *, command: str, force: bool = False, names=()):
         ps.commit()
     finally:
         shutil.rmtree(folder, ignore_errors=True)
+
+
+def check_names(out, names) -> None:
+    """Check that the products ``names`` may be written into the claimed folder ``out``
+    (:meth:`acquisition.files.OutputDir.file`); a file an earlier set listed in the folder's
+    manifest was made by a products command and may be replaced, also in a folder it did not create.
+
+    Raises
+    ------
+    OutputError
+        Naming the first file that may not be replaced.
+    """
+    own = _manifest_files(out.path)
+    for name in names:
+        p = out.path / name
+        if name in own and p.is_file() and not p.is_symlink():
+            continue
+        out.file(name)
 
 
 def _manifest_files(folder: Path) -> dict:
