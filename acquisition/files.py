@@ -58,7 +58,8 @@ from .errors import OutputError
 from .journal import fsync_dir
 
 __all__ = ["atomic_path", "write_text", "write_bytes", "write_json", "io_error", "free_space",
-           "claim_output_file", "claim_output_dir", "OutputDir", "OUTPUT_MARKER", "protected_reason"]
+           "claim_output_file", "claim_output_dir", "OutputDir", "OUTPUT_MARKER", "protected_reason",
+           "remove_stale_temporaries"]
 
 #: The marker file a command leaves in an output folder it created (JSON naming the command).
 OUTPUT_MARKER = ".rhinous-output.json"
@@ -187,6 +188,22 @@ def atomic_path(path, *, durable: bool = True) -> Iterator[Path]:
             raise
     finally:
         shutil.rmtree(tmpdir, ignore_errors=True)
+
+
+def remove_stale_temporaries(path) -> list[Path]:
+    """Remove the temporary folders that :func:`atomic_path` left beside ``path`` when its process
+    was killed (``.NAME.<random>.tmp``, private folders); returns what was removed.
+
+    Only a command that is about to write ``path`` again calls this (``rhinous recover`` before
+    rebuilding ``run.h5``): a writer still running on ``path`` would lose its temporary.
+    """
+    path = Path(path)
+    gone = []
+    for d in path.parent.glob(f".{path.name}.*.tmp"):
+        if d.is_dir() and not d.is_symlink() and (d.stat().st_mode & 0o077) == 0:
+            shutil.rmtree(d, ignore_errors=True)
+            gone.append(d)
+    return gone
 
 
 def write_bytes(path, data: bytes, *, durable: bool = True) -> Path:

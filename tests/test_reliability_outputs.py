@@ -102,9 +102,16 @@ def test_recover_never_writes_into_the_journal_or_onto_run_json(recording, capsy
     assert main(["recover", str(recording), "--out", str(recording / "journal" / "rf" / "x.h5")]) == 1
     _one_line_error(capsys, "a journal")
     assert _tree(recording) == before
-    # the journal is intact: recover in place (the run's own run.h5) still keeps every record
+    # the journal is intact: recover in place (the run's own run.h5) still keeps every record, and
+    # removes the temporary of a finalisation that was killed
+    (recording / "run.h5").unlink()
+    stale = recording / ".run.h5.k1ll3d.tmp"
+    stale.mkdir(mode=0o700)
+    (stale / "run.h5").write_bytes(b"\x89HDF half")
     assert main(["recover", str(recording)]) == 0
-    assert "rf: 16 records" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "rf: 16 records" in out and "removed" in out and not stale.exists()
+    assert h5py.is_hdf5(recording / "run.h5")
 
 
 def test_recover_replaces_another_existing_file_only_with_force(recording, tmp_path, capsys):

@@ -3,13 +3,15 @@
 The output (default ``RUN_DIR/run.h5``, the file the run's own finalisation makes, which recover
 may make again in place) goes through :func:`acquisition.files.claim_output_file`: never into
 the journal, onto ``run.json`` or a run directory, and another existing file only with ``--force``.
+The temporary folder a killed finalisation left beside it (``.run.h5.<random>.tmp``) is removed
+first (:func:`acquisition.files.remove_stale_temporaries`), so recover finishes that job.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from acquisition.files import claim_output_file
+from acquisition.files import claim_output_file, remove_stale_temporaries
 from acquisition.recorder import recover
 from acquisition.runfile import RUN_FILE_NAME
 
@@ -23,6 +25,8 @@ def run(args) -> int:
         and out.parent.resolve() == run_dir.resolve()
     claim_output_file(out, command="recover", inputs=(run_dir, run_dir / "run.json", run_dir / "journal"),
                       force=args.force, own_run_file=own)
+    for d in remove_stale_temporaries(out):
+        print(f"removed {d}: the temporary of a finalisation that was killed")
     report = recover(run_dir, out)
     print(report.summary())
     return 0
