@@ -111,7 +111,7 @@ def load_scene(name_or_path) -> Scene:
     stem = Path(src).stem
     ck = TomlChecker(src)
     ck.known(doc, "", {"scene", "device", "shot", "point", "particles", "wall", "winch"})
-    sc = doc.get("scene", {})
+    sc = ck.optional_table(doc, "scene") or {}
     ck.known(sc, "scene", {"name", "description", "water_temperature", "seed"})
     if not isinstance(sc.get("name", stem), str):
         raise ck.err("[scene] name", "must be a string")
@@ -119,7 +119,7 @@ def load_scene(name_or_path) -> Scene:
     scene.water_temperature = ck.number(sc, "scene", "water_temperature", float, 0.0, 95.0, 20.0, "degC")
     scene.seed = ck.number(sc, "scene", "seed", int, 0, 2**31 - 1, 0)
 
-    dev = doc.get("device", {})
+    dev = ck.optional_table(doc, "device") or {}
     ck.known(dev, "device", set(_DEVICE_KEYS) | {"probe", "allow_grating_lobes"})
     probe = dev.get("probe", "rhinous-dual-4mhz")
     from ultrasound.array import DualPlaneArray, load_probe
@@ -143,8 +143,8 @@ def load_scene(name_or_path) -> Scene:
         raise ck.err("[device] allow_grating_lobes", f"= {agl!r} must be true or false")
     scene.allow_grating_lobes = agl
 
-    shots = doc.get("shot", [{}])
-    if not isinstance(shots, list) or not shots or len(shots) > 256:
+    shots = ck.tables(doc, "shot", [{}])
+    if not shots or len(shots) > 256:
         raise ck.err("[[shot]]", "must be a list of 1 to 256 tables")
     scene.shots = []
     for i, s in enumerate(shots):
@@ -157,9 +157,7 @@ def load_scene(name_or_path) -> Scene:
         fr = ck.number(s, sect, "focus_range", float, 1e-3, 10.0, -1.0, "m") if "focus_range" in s else None
         scene.shots.append(Shot(sub, theta, fr))
 
-    pts = doc.get("point", [])
-    if not isinstance(pts, list):
-        raise ck.err("[[point]]", "must be a list of tables")
+    pts = ck.tables(doc, "point")
     pos, amp = [], []
     for i, t in enumerate(pts):
         ck.known(t, f"point {i}", {"position", "amplitude"})
@@ -171,8 +169,7 @@ def load_scene(name_or_path) -> Scene:
         if x < 2e-3:
             raise ck.err(f"[point {i}] position", f"x = {x} m must be >= 0.002 m (in front of the sensor)")
 
-    if "particles" in doc:
-        t = doc["particles"]
+    if (t := ck.optional_table(doc, "particles")) is not None:
         ck.known(t, "particles", {"count", "region_min", "region_max", "velocity", "amplitude"})
         part = {"count": ck.number(t, "particles", "count", int, 1, 100000),
                 "region_min": ck.vec3(t, "particles", "region_min", 5.0),
@@ -185,8 +182,7 @@ def load_scene(name_or_path) -> Scene:
                          "min < max on every axis and min x >= 0.002 m")
         scene.particles = part
 
-    walls = doc.get("wall", [])
-    for i, t in enumerate(walls if isinstance(walls, list) else []):
+    for i, t in enumerate(ck.tables(doc, "wall")):
         sect = f"wall {i}"
         ck.known(t, sect, {"center", "normal", "size", "spacing"})
         w = {"center": ck.vec3(t, sect, "center", 5.0), "normal": ck.vec3(t, sect, "normal", 1e3),
@@ -203,8 +199,7 @@ def load_scene(name_or_path) -> Scene:
                          f"{w['size']} m; use a coarser spacing or a smaller wall")
         scene.walls.append(w)
 
-    if "winch" in doc:
-        t = doc["winch"]
+    if (t := ck.optional_table(doc, "winch")) is not None:
         ck.known(t, "winch", {"speed", "metres_per_count", "rate"})
         scene.winch = {"speed": ck.number(t, "winch", "speed", float, -5.0, 5.0, 0.01, "m/s"),
                        "metres_per_count": ck.number(t, "winch", "metres_per_count", float, 1e-7, 1.0, 1e-4, "m"),

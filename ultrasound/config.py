@@ -95,13 +95,22 @@ def read_toml(name_or_path, folder, *, what: str = "configuration", label: str |
         if not path.is_file():
             raise ConfigError(f"unknown {what} {s!r}; shipped: {', '.join(shipped_names(folder)) or 'none'}")
     try:
-        text = path.read_text()
+        text = path.read_bytes().decode("utf-8")
     except OSError as exc:
         raise ConfigError(f"{where}: cannot read the {what} file: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{where}: the {what} file is not UTF-8 text (byte {exc.start} = "
+                          f"0x{exc.object[exc.start]:02x}); TOML files must be UTF-8") from None
     try:
         return tomllib.loads(text), where
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{where}: not valid TOML: {exc}") from None
+
+
+def _kind(v) -> str:
+    """How a TOML value's type reads in a message ("an integer", "a string", ...)."""
+    return {bool: "a boolean", int: "an integer", float: "a number", str: "a string", list: "an array",
+            dict: "a table"}.get(type(v), f"a {type(v).__name__}")
 
 
 class TomlChecker:
@@ -188,12 +197,58 @@ class TomlChecker:
     def table(self, doc: dict, section: str) -> dict:
         """The sub-table ``doc[section]``, which must exist."""
         t = doc.get(section)
-        if not isinstance(t, dict):
+        if t is None:
             raise ConfigError(f"{self.where}: missing the [{section}] table")
+        self._is_table(t, section)
         return t
 
+    def _is_table(self, table, section: str) -> None:
+        """Refuse a value that is not a table where ``[section]`` must be one."""
+        if isinstance(table, dict):
+            return
+        name = f"[{section}]" if section else "the document"
+        if isinstance(table, list):
+            raise self.err(name, f"is an array ([[{section}]] or a list), but must be a single [{section}] table")
+        raise self.err(name, f"= {table!r} must be a table ([{section}] with keys), not {_kind(table)}")
+
+    def optional_table(self, doc: dict, section: str) -> dict | None:
+        """The sub-table ``doc[section]`` or None when absent; a scalar or an array of tables
+        (``[[section]]``) in its place is refused."""
+        if section not in doc:
+            return None
+        self._is_table(doc[section], section)
+        return doc[section]
+
+    def tables(self, doc: dict, section: str, default=()) -> list[dict]:
+        """The array of tables ``[[section]]`` (``default`` when absent, a list of dicts).
+
+        A single ``[section]`` table where ``[[section]]`` is meant is refused rather than
+        dropped, and so is a scalar or a list holding anything but tables.
+
+        Examples
+        --------
+        >>> TomlChecker("scene.toml").tables({"wall": {"size": [1, 1]}}, "wall")
+        Traceback (most recent call last):
+        ...
+        ultrasound.errors.ConfigError: scene.toml: [wall] is a single table, but must be an array of tables: write [[wall]] for each one
+        """
+        if section not in doc:
+            return [dict(t) for t in default]
+        v = doc[section]
+        if isinstance(v, dict):
+            raise self.err(f"[{section}]", f"is a single table, but must be an array of tables: write "
+                                           f"[[{section}]] for each one")
+        if not isinstance(v, list):
+            raise self.err(f"[[{section}]]", f"= {v!r} must be an array of tables, not {_kind(v)}")
+        for i, t in enumerate(v):
+            if not isinstance(t, dict):
+                raise self.err(f"[[{section}]] entry {i}", f"= {t!r} must be a table, not {_kind(t)}")
+        return v
+
     def known(self, table: dict, section: str, allowed) -> None:
-        """Refuse keys of ``table`` that are not in ``allowed`` (catches typos)."""
+        """Refuse keys of ``table`` that are not in ``allowed`` (catches typos), and a
+        ``table`` that is not a table at all (``scene = 5`` where ``[scene]`` is meant)."""
+        self._is_table(table, section)
         extra = sorted(set(table) - set(allowed))
         if extra:
             raise self.err(f"[{section}]" if section else "top level",

@@ -236,9 +236,9 @@ def load_survey(name_or_path="survey") -> SurveyConfig:
         raise ck.err("[debris] size", f"= {list(cfg.debris_size)} must be 3 positive lengths in m")
     _inside_tank(ck, cfg, "debris", "centre", cfg.debris_centre)
 
-    ots = doc.get("outlet", [])
-    if not isinstance(ots, list) or len(ots) > MAX_OUTLETS or not all(isinstance(t, dict) for t in ots):
-        raise ck.err("[[outlet]]", f"must be 0 to {MAX_OUTLETS} tables, got {ots!r}")
+    ots = ck.tables(doc, "outlet")
+    if len(ots) > MAX_OUTLETS:
+        raise ck.err("[[outlet]]", f"must be 0 to {MAX_OUTLETS} tables, got {len(ots)}")
     outlets = []
     for i, t in enumerate(ots):
         sect = f"outlet {i}"
@@ -288,9 +288,7 @@ def load_survey(name_or_path="survey") -> SurveyConfig:
         raise ck.err("[errors] host_latency", f"= {list(e['host_latency'])} must be [min, max] with min <= max")
     cfg.errors = e
 
-    sts = doc.get("station", [])
-    if not isinstance(sts, list) or not all(isinstance(t, dict) for t in sts):
-        raise ck.err("[[station]]", "must be a list of tables")
+    sts = ck.tables(doc, "station")
     for i, t in enumerate(sts):
         sect = f"station {i}"
         ck.known(t, sect, {"exit", "depths", "yaws", "flow", "fmc"})
@@ -312,8 +310,6 @@ def _plan(ck, pl, cfg, has_stations) -> PlanSpec:
         if has_stations:
             return PlanSpec(mode="stations")
         pl = {"mode": "grid"}
-    if not isinstance(pl, dict):
-        raise ck.err("[plan]", "must be a table")
     ck.known(pl, "plan", {"mode", "spacing", "depths", "yaws", "margin", "lattice_pitch", "lattice_origin",
                           "target_sigma", "max_stations"})
     mode = ck.string(pl, "plan", "mode", PLAN_MODES, "stations" if has_stations else "grid")

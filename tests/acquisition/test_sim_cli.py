@@ -74,11 +74,31 @@ def test_shipped_scenes_load():
     (("t0 = 50e-6", "t0 = 50e-6\nfs = 8e6"), r"\[device\] fs = 8e\+06 Hz must exceed"),
     (("t0 = 50e-6", "t0 = 50e-6\nprf = 19000.0"), r"\[device\] prf = 19000 Hz: the pulse period"),
     (("[scene]", "[scene\n"), r"not valid TOML"),
+    (('[scene]\nname = "small"\nseed = 3\n', "scene = 5\n"), r"small.toml: \[scene\] = 5 must be a table"),
+    (("[winch]", "[wall]\ncenter = [0.05, 0.0, 0.0]\nnormal = [-1.0, 0.0, 0.0]\nsize = [0.02, 0.02]\n[winch]"),
+     r"small.toml: \[wall\] is a single table, but must be an array of tables: write \[\[wall\]\]"),
+    (("[winch]", "[[winch]]"), r"\[winch\] is an array"),
+    (("[particles]", "[particle]"), r"top level has unknown key\(s\) \['particle'\]"),
 ])
 def test_scene_errors_name_file_key_and_range(tmp_path, edit, match):
     p = tmp_path / "small.toml"
     p.write_text(SMALL.replace(*edit, 1))
     with pytest.raises(ConfigError, match=match):
+        load_scene(p)
+
+
+def test_scene_shot_that_is_not_a_table(tmp_path):
+    shots = '[[shot]]\nsubarray = "upper"\n[[shot]]\nsubarray = "lower"\ntheta = 0.1\n'
+    p = tmp_path / "small.toml"
+    p.write_text("shot = [1, 2]\n" + SMALL.replace(shots, ""))
+    with pytest.raises(ConfigError, match=r"small.toml: \[\[shot\]\] entry 0 = 1 must be a table, not an integer"):
+        load_scene(p)
+
+
+def test_scene_that_is_not_utf8(tmp_path):
+    p = tmp_path / "latin1.toml"
+    p.write_bytes(SMALL.replace('"small"', '"sm\xe5ll"').encode("latin-1"))
+    with pytest.raises(ConfigError, match=r"latin1.toml: the scene file is not UTF-8 text \(byte \d+ = 0xe5\)"):
         load_scene(p)
 
 
