@@ -115,6 +115,9 @@ def load_arm_config(name_or_path="bwd-arm") -> ArmConfig:
     a = doc.get("arm")
     if not isinstance(a, dict):
         raise ConfigError(f"{where}: missing the [arm] table")
+    ck = TomlChecker(where)
+    ck.known(doc, "", {"arm", "joint1", "joint2", "joint3"})
+    ck.known(a, "arm", {"link_lengths", "joint_limits", "slack_tolerance", "motor_counts_per_rev"})
     links = a.get("link_lengths")
     if (not isinstance(links, list) or len(links) != 3
             or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and 0.01 <= v <= 10 for v in links)):
@@ -134,6 +137,7 @@ def load_arm_config(name_or_path="bwd-arm") -> ArmConfig:
         w = f"{where} [joint{j}]"
         if not isinstance(t, dict):
             raise ConfigError(f"{where}: missing the [joint{j}] table")
+        ck.known(t, f"joint{j}", {"kind", "reduction"})
         r = ck.number(t, f"joint{j}", "reduction", float, -1e5, 1e5)
         if abs(r) < 1e-6:
             raise ConfigError(f"{w}: reduction = {r} must not be 0")

@@ -9,6 +9,7 @@ frame of the grating floor: x forward, y left, heading ``theta`` (rad) about z.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -82,10 +83,12 @@ def load_base_config(name_or_path="rhinous2-base") -> BaseConfig:
     b = doc.get("base")
     if not isinstance(b, dict):
         raise ConfigError(f"{where}: missing the [base] table")
-    nodes = b.get("nodes", {})
-    if not isinstance(nodes, dict):
-        raise ConfigError(f"{where}: [base.nodes] must be a table")
     ck = TomlChecker(where)
+    ck.known(doc, "", {"base", "odometry"})
+    ck.known(b, "base", {f.name for f in dataclasses.fields(BaseConfig) if "lo" in f.metadata}
+             | {"right_motor_sign", "nodes"})
+    nodes = b.get("nodes", {})
+    ck.known(nodes, "base.nodes", set(_WHEELS))
     defaults = BaseConfig()
     ids = tuple(ck.number(nodes, "base.nodes", k, int, 1, 127, d) for k, d in zip(_WHEELS, defaults.nodes))
     if len(set(ids)) != 4:
@@ -94,6 +97,7 @@ def load_base_config(name_or_path="rhinous2-base") -> BaseConfig:
     if sign == 0:
         raise ConfigError(f"{where}: [base] right_motor_sign must be -1 or 1, got 0")
     o = doc.get("odometry", {})
+    ck.known(o, "odometry", {"k_left", "k_right"})
     k = {key: ck.number(o, "odometry", key, float, 0.0, 1.0, getattr(defaults, key), "m^2/m")
          for key in ("k_left", "k_right")}
     return BaseConfig(**ck.fields(b, "base", BaseConfig), right_motor_sign=sign, nodes=ids, **k)

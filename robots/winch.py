@@ -18,6 +18,7 @@ horizontal offset from the opening centre (grating frame: x along the long side)
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -110,7 +111,10 @@ def load_winch_config(name_or_path="rhinous2-winch") -> tuple[WinchConfig, Rotat
     """
     doc, where = load_config(name_or_path)
     ck = TomlChecker(where)
+    ck.known(doc, "", {"winch", "rotation", "lattice"})
     w, r, g = (ck.table(doc, t) for t in ("winch", "rotation", "lattice"))
+    for tab, name, cls in ((w, "winch", WinchConfig), (r, "rotation", RotationConfig), (g, "lattice", LatticeConfig)):
+        ck.known(tab, name, {f.name for f in dataclasses.fields(cls) if "lo" in f.metadata})
     wc = WinchConfig(**ck.fields(w, "winch", WinchConfig))
     if wc.drum_node == wc.roller_node:
         raise ConfigError(f"{where}: drum_node and roller_node must differ, both are {wc.drum_node}")

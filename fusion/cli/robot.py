@@ -21,47 +21,66 @@ Drive script (TOML) for ``rhinous robot --sim drive SCRIPT.toml``::
 from __future__ import annotations
 
 import math
-import tomllib
 from pathlib import Path
 
 import numpy as np
 
+from ultrasound.config import TomlChecker, read_toml
 from ultrasound.errors import ConfigError
 
 from ._robots import need_sim, sim_command, write_summary
 
 __all__ = ["register", "run", "run_drive", "load_drive_script"]
 
+_STEP_KEYS = {"v", "omega", "duration", "heartbeat"}
+
 
 def load_drive_script(path) -> tuple[list[dict], dict]:
-    """Steps and ``[sim]`` options of a drive script; :class:`ConfigError` naming file and key."""
+    """Steps and ``[sim]`` options of a drive script.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The drive script (UTF-8 TOML): ``[[step]]`` tables with ``v`` (m/s), ``omega``
+        (rad/s), ``duration`` (s, in (0, 3600]) and ``heartbeat``; an optional ``[sim]`` table
+        with ``true_track_width`` and ``true_wheel_diameter`` (m).
+
+    Returns
+    -------
+    steps, sim : list of dict, dict
+
+    Raises
+    ------
+    ConfigError
+        Naming the file, the step and the key: a missing file, non-UTF-8 text, invalid TOML,
+        an unknown or misspelt key (``omgea``) or table, a ``[step]`` where ``[[step]]`` is
+        meant, a value of the wrong type or outside its range.
+    """
     p = Path(path)
     if not p.is_file():
         raise ConfigError(f"drive script {str(path)!r} does not exist")
-    try:
-        doc = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
-    steps = doc.get("step")
-    if not isinstance(steps, list) or not steps:
-        raise ConfigError(f"{p}: needs at least one [[step]] table (v, omega, duration)")
+    doc, where = read_toml(p, p.parent, what="drive script")
+    ck = TomlChecker(where)
+    ck.known(doc, "", {"step", "sim"})
+    steps = ck.tables(doc, "step")
+    if not steps:
+        raise ConfigError(f"{where}: needs at least one [[step]] table (v, omega, duration)")
     out = []
     for i, s in enumerate(steps):
-        where = f"{p} step {i + 1}"
-        for key in ("v", "omega", "duration"):
-            v = s.get(key, 0.0 if key != "duration" else None)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise ConfigError(f"{where}: {key} = {v!r} must be a finite number")
-        if not 0 < s["duration"] <= 3600:
-            raise ConfigError(f"{where}: duration = {s['duration']!r} s must be in (0, 3600] s")
+        sect = f"step {i + 1}"
+        ck.known(s, sect, _STEP_KEYS)
+        v = ck.number(s, sect, "v", float, -10.0, 10.0, 0.0, "m/s")
+        omega = ck.number(s, sect, "omega", float, -100.0, 100.0, 0.0, "rad/s")
+        duration = ck.number(s, sect, "duration", float, 0.0, 3600.0, None, "s")
+        if duration <= 0:
+            raise ck.err(f"[{sect}] duration", f"= {duration!r} s must be in (0, 3600] s")
         hb = s.get("heartbeat", True)
         if not isinstance(hb, bool):
-            raise ConfigError(f"{where}: heartbeat = {hb!r} must be true or false")
-        out.append({"v": float(s.get("v", 0.0)), "omega": float(s.get("omega", 0.0)),
-                    "duration": float(s["duration"]), "heartbeat": hb})
-    sim = doc.get("sim", {})
-    if not isinstance(sim, dict):
-        raise ConfigError(f"{p}: [sim] must be a table")
+            raise ck.err(f"[{sect}] heartbeat", f"= {hb!r} must be true or false")
+        out.append({"v": v, "omega": omega, "duration": duration, "heartbeat": hb})
+    sim = ck.optional_table(doc, "sim") or {}
+    ck.known(sim, "sim", {"true_track_width", "true_wheel_diameter"})
+    sim = {k: ck.number(sim, "sim", k, float, 0.01, 10.0, None, "m") for k in sim}
     return out, sim
 
 

@@ -57,9 +57,21 @@ def test_arm_trajectory_summary_and_samples(tmp_path):
 def test_drive_script_errors(tmp_path):
     p = Path(tmp_path) / "s.toml"
     p.write_text("[[step]]\nv = 0.1\n")
-    with pytest.raises(ConfigError, match="step 1: duration"):
+    with pytest.raises(ConfigError, match=r"\[step 1\] duration is missing"):
+        load_drive_script(p)
+    p.write_text("[[step]]\nv = 0.1\nomgea = 0.5\nduration = 1.0\n")     # misspelt key: refused, not ignored
+    with pytest.raises(ConfigError, match=r"\[step 1\] has unknown key\(s\) \['omgea'\]; allowed: .*'omega'"):
+        load_drive_script(p)
+    p.write_text("[step]\nv = 0.1\nduration = 1.0\n")                     # [step] where [[step]] is meant
+    with pytest.raises(ConfigError, match=r"\[step\] is a single table.*\[\[step\]\]"):
+        load_drive_script(p)
+    p.write_bytes(b"\xff[[step]]\nduration = 1.0\n")
+    with pytest.raises(ConfigError, match="not UTF-8"):
         load_drive_script(p)
     p.write_text("x = 1\n")
+    with pytest.raises(ConfigError, match=r"top level has unknown key\(s\) \['x'\]"):
+        load_drive_script(p)
+    p.write_text("# no steps\n")
     with pytest.raises(ConfigError, match=r"\[\[step\]\]"):
         load_drive_script(p)
     assert main(["robot", "--sim", "drive", str(p)]) == 1
