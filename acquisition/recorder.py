@@ -175,41 +175,67 @@ class Recorder:
 
     # -------------------------------------------------------------------- writing
     def append(self, record: Record) -> int:
-        """Journal one record; returns its sequence number (durable after the next sync)."""
+        """Journal one record; returns its sequence number (durable after the next sync).
+
+        Safe to call from several threads; on one stream the sequence numbers must still rise
+        (a record whose ``seq`` is not above the last one journalled is refused), so threads
+        sharing a stream should use :meth:`record`, which numbers them.
+        """
         self._check_open()
         st = self._get(record.stream)
-        p = record.payload
-        if p.dtype != st.dtype or p.shape != st.shape:
-            raise ShapeError(f"record for stream {st.name!r} has dtype {p.dtype} shape {p.shape}; the "
-                             f"stream is declared as dtype {st.dtype} shape {st.shape}")
-        frame = encode_record_frame(record.seq, record.t_host_ns, record.t_device, p,
+        self._check_payload(st, record.payload)
+        frame = encode_record_frame(record.seq, record.t_host_ns, record.t_device, record.payload,
                                     record.metadata_json())
         with st.lock:
-            if record.seq < st.next_seq:
-                raise RecordingError(f"stream {st.name!r}: seq {record.seq} is not above the last "
-                                     f"recorded seq {st.next_seq - 1}")
-            st.journal.append(frame, record.seq)
-            st.next_seq = record.seq + 1
-            st.records += 1
-            st.bytes += len(frame)
-            st.unsynced += 1
-            kick = st.unsynced >= self.fsync_every
-        if kick:
-            with self._cond:
-                self._kick = True
-                self._cond.notify()
+            self._journal(st, record.seq, frame)
+        self._kick_if(st)
         return record.seq
 
     def record(self, stream: str, payload, *, t_device: float | None = None,
                metadata: dict | None = None, t_host_ns: int | None = None) -> Record:
-        """Build a record with the next sequence number (and now as host time) and append it."""
+        """Build a record with the next sequence number (and now as host time) and append it.
+
+        Thread-safe on one stream: the next sequence number is taken and the frame journalled
+        under the stream's lock, so records from several threads get distinct, rising numbers
+        and none is refused. As with :meth:`append`, the record is in the journal (written,
+        durable after the next sync) when this returns.
+        """
+        self._check_open()
         st = self._get(stream)
+        arr = np.asarray(payload)
+        self._check_payload(st, arr)
+        meta = metadata or {}
         with st.lock:
-            seq = st.next_seq
-        rec = Record(stream, seq, now_ns() if t_host_ns is None else int(t_host_ns), t_device,
-                     np.asarray(payload), metadata or {})
-        self.append(rec)
+            rec = Record(stream, st.next_seq, now_ns() if t_host_ns is None else int(t_host_ns), t_device,
+                         arr, meta)
+            frame = encode_record_frame(rec.seq, rec.t_host_ns, rec.t_device, arr, rec.metadata_json())
+            self._journal(st, rec.seq, frame)
+        self._kick_if(st)
         return rec
+
+    @staticmethod
+    def _check_payload(st: _Stream, p: np.ndarray) -> None:
+        if p.dtype != st.dtype or p.shape != st.shape:
+            raise ShapeError(f"record for stream {st.name!r} has dtype {p.dtype} shape {p.shape}; the "
+                             f"stream is declared as dtype {st.dtype} shape {st.shape}")
+
+    def _journal(self, st: _Stream, seq: int, frame: bytes) -> None:
+        """Write one frame to the stream's journal and advance its counters (under ``st.lock``)."""
+        if seq < st.next_seq:
+            raise RecordingError(f"stream {st.name!r}: seq {seq} is not above the last "
+                                 f"recorded seq {st.next_seq - 1}")
+        st.journal.append(frame, seq)
+        st.next_seq = seq + 1
+        st.records += 1
+        st.bytes += len(frame)
+        st.unsynced += 1
+
+    def _kick_if(self, st: _Stream) -> None:
+        """Wake the sync thread once ``fsync_every`` records of ``st`` wait for their fsync."""
+        if st.unsynced >= self.fsync_every:
+            with self._cond:
+                self._kick = True
+                self._cond.notify()
 
     def add_gap(self, stream: str, t_start_ns: int, t_end_ns: int, reason: str, *,
                 seq_before: int = -1, seq_after: int = -1) -> None:

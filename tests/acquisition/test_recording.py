@@ -66,6 +66,44 @@ def test_round_trip_records_metadata_and_gaps(tmp_path):
         assert f.h5.attrs["schema_version"] == SCHEMA_VERSION
 
 
+def test_record_from_several_threads_on_one_stream(tmp_path):
+    """Two threads x 5000 records on one stream: none refused (377 were), distinct rising seq,
+    each thread's records in its own order, every acknowledged record in the journal and the run
+    file (issue 17 item 8)."""
+    import threading
+
+    rec = Recorder(tmp_path / "run", fsync_every=16)
+    rec.add_stream("enc", dtype="i8", shape=(2,))
+    acked = {0: [], 1: []}
+    errors = []
+    start = threading.Barrier(2)
+
+    def produce(k):
+        start.wait()
+        try:
+            for i in range(5000):
+                acked[k].append(rec.record("enc", np.array([k, i], np.int64)).seq)
+        except Exception as exc:          # noqa: BLE001 - collected and asserted below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=produce, args=(k,)) for k in (0, 1)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []
+    assert sorted(acked[0] + acked[1]) == list(range(10000))
+    assert all(np.all(np.diff(acked[k]) > 0) for k in (0, 1))
+    report = rec.close()
+    assert report.records == 10000 and report.torn_tail_bytes == 0
+    with open_run(tmp_path / "run" / "run.h5") as f:
+        enc = f["enc"]
+        np.testing.assert_array_equal(enc.read("seq"), np.arange(10000))
+        data = enc.read()
+        for k in (0, 1):                  # each payload sits at the seq its thread was given
+            np.testing.assert_array_equal(data[acked[k]], np.column_stack([np.full(5000, k), np.arange(5000)]))
+
+
 def test_acknowledged_means_fsynced_and_counts(tmp_path):
     acks = []
     run, rec = make_run(tmp_path, n=0, fsync_every=8, fsync_interval=10.0,
