@@ -30,6 +30,7 @@ import numpy as np
 from .validate import in_range, positive
 from .config import TomlChecker, read_toml, shipped_names
 from .errors import ConfigError, GeometryError, ParameterError
+from .limits import check_allocation
 
 __all__ = ["LinearArray", "DualPlaneArray", "receive_subarrays", "load_probe", "available_probes"]
 
@@ -152,6 +153,12 @@ class LinearArray:
         grid : (n_depth, n_lateral, 3) ndarray
             Points in the sensor frame, m.
 
+        Raises
+        ------
+        ParameterError
+            The grid would need more than the allocation limit
+            (:func:`ultrasound.limits.check_allocation`).
+
         Examples
         --------
         >>> a = LinearArray(7, 2.5e-3, 4e6)
@@ -160,6 +167,8 @@ class LinearArray:
         """
         lat = np.asarray(lateral, dtype=np.float64).reshape(-1)
         dep = np.asarray(depth, dtype=np.float64).reshape(-1)
+        check_allocation(2 * dep.size * lat.size * 3 * 8,
+                         f"plane grid ({dep.size} depths x {lat.size} lateral positions x 3 float64)")
         o = np.asarray(self.origin)
         return (o[None, None, :]
                 + dep[:, None, None] * np.asarray(self.normal)[None, None, :]

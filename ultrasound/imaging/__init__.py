@@ -39,6 +39,7 @@ import numpy as np
 from ..validate import finite_array, in_range
 from ..array import LinearArray
 from ..errors import BackendError, GeometryError, ShapeError
+from ..limits import check_allocation
 from ..signal import analytic, log_compress
 from ._common import (aperture_mask, check_data, check_f_number, check_grid, check_in_front,
                       check_scalars, geometry, n_contributing)
@@ -80,12 +81,21 @@ def _finish(job: Job, runner, shape, *, coherence: bool, envelope: bool, cf_only
     return out.astype(np.complex64 if out.dtype.kind == "c" else np.float32)
 
 
+#: Working memory of a beamformer per image point and element (the two aperture masks, depth and
+#: lateral offset in float64), and per image point (points, output, contributing pairs), bytes.
+_BYTES_PER_PIXEL_ELEMENT = 2 + 2 * 8
+_BYTES_PER_PIXEL = 3 * 8 + 8 + 8 + 8
+
+
 def _setup(data, array, grid, c, fs, t0, f_number, pairs, envelope):
     geom = geometry(array)
     c, fs, t0 = check_scalars(geom, c, fs, t0)
     fn = check_f_number(f_number)
     d = check_data(data, geom.n, pairs)
     g = check_grid(grid)
+    n_pix = int(np.prod(g.shape[:-1]))
+    check_allocation(n_pix * (geom.n * _BYTES_PER_PIXEL_ELEMENT + _BYTES_PER_PIXEL),
+                     f"image working memory ({n_pix} points x {geom.n} elements)")
     pts = np.ascontiguousarray(g.reshape(-1, 3))
     check_in_front(geom, pts)
     if envelope and d.dtype.kind != "c":
@@ -136,7 +146,8 @@ def tfm(data, array, grid, *, c, fs, t0=0.0, backend="numba", f_number=None, coh
     ------
     ShapeError, DataError, ParameterError, GeometryError, BackendError
         Wrong shapes, NaN/inf, fs <= 2 f0 or c out of range, points at or behind the
-        array face, unknown back end.
+        array face, unknown back end; a grid whose working memory would exceed the
+        allocation limit (:func:`ultrasound.limits.check_allocation`), checked first.
 
     Examples
     --------

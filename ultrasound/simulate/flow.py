@@ -55,6 +55,7 @@ import numpy as np
 from ..validate import finite_array, in_range, points, positive
 from ..array import LinearArray, receive_subarrays
 from ..errors import GeometryError, ParameterError, ShapeError
+from ..limits import check_allocation
 from .forward import ReceiveWindow, signal_level, transmit
 
 __all__ = ["FlowField", "Uniform", "SolidBodyRotation", "PoiseuillePipe", "WallSink", "WallSinks", "RoundJet",
@@ -619,6 +620,13 @@ def ensemble(array, field: FlowField, *, window: ReceiveWindow, pulses: PulseTra
         :class:`ultrasound.uvp.MeasurementLine` ``receivers``; anything else raises
         :class:`~ultrasound.errors.ParameterError`.
 
+    Raises
+    ------
+    ParameterError
+        Besides bad arguments: the particle tracks or the RF would need more than the
+        allocation limit (:func:`ultrasound.limits.check_allocation`), checked before
+        anything is allocated.
+
     Returns
     -------
     Ensemble
@@ -646,9 +654,14 @@ def ensemble(array, field: FlowField, *, window: ReceiveWindow, pulses: PulseTra
     seeding = _expect("seeding", seeding, Seeding)
     firing = _expect("firing", firing, Firing)
     gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    n_t, n_p = pulses.n_pulses, seeding.count
+    n_rx = sum(s.n_elements for s in subs)
+    check_allocation(n_t * n_p * 3 * 8, f"particle positions ({n_t} pulses x {n_p} particles x 3 float64)")
+    check_allocation(n_t * n_rx * window.n_samples * 4 * 3,
+                     f"RF ensemble ({n_t} pulses x {n_rx} channels x {window.n_samples} samples float32, "
+                     "with noise and its working copies)")
     times = pulses.times
     lo, hi = seeding.lo, seeding.hi
-    n_p = seeding.count
 
     def seed(k, where):
         out = np.empty((0, 3))
@@ -679,7 +692,6 @@ def ensemble(array, field: FlowField, *, window: ReceiveWindow, pulses: PulseTra
     if len(subs) == 1:
         rf = transmit(array, delays, pos, amps, window=window, apodization=apod, spreading=spreading)
     else:                                       # the other sub-array is silent, every element receives
-        n_rx = sum(s.n_elements for s in subs)
         tch = slice(offset, offset + array.n_elements)
         d_all, a_all = np.zeros(n_rx), np.zeros(n_rx)
         d_all[tch], a_all[tch] = delays, apod
