@@ -25,10 +25,46 @@ import time
 
 from ultrasound.validate import positive
 
-from .errors import DeviceUnplugged, TransportError, TransportTimeout
+from .errors import DeviceUnplugged, ProtocolError, TransportError, TransportTimeout
 
 __all__ = ["Transport", "SerialTransport", "FdTransport", "VirtualTransport", "virtual_pair",
-           "pty_pair", "open_transport"]
+           "pty_pair", "open_transport", "wire_bytes"]
+
+
+def wire_bytes(data, what: str) -> bytes:
+    """``data`` as :class:`bytes` for a protocol parser, refusing anything that is not bytes.
+
+    Parameters
+    ----------
+    data : bytes, bytearray or memoryview
+        Bytes from the wire.
+    what : str
+        What they are, for the message ("SCIP reply", "SERIAL V2 chunk", ...).
+
+    Returns
+    -------
+    bytes
+
+    Raises
+    ------
+    ProtocolError
+        ``data`` is a str, None, an int (which ``bytes()`` would turn into that many zero
+        bytes) or anything else that is not a bytes-like object.
+
+    Examples
+    --------
+    >>> wire_bytes(bytearray(b"ok"), "reply")
+    b'ok'
+    >>> wire_bytes("ok", "SCIP reply")
+    Traceback (most recent call last):
+    ...
+    acquisition.errors.ProtocolError: SCIP reply must be bytes (bytes, bytearray or memoryview), not str 'ok'
+    """
+    if isinstance(data, (bytes, bytearray, memoryview)):
+        return bytes(data)
+    shown = repr(data)
+    shown = shown if len(shown) <= 40 else shown[:37] + "..."
+    raise ProtocolError(f"{what} must be bytes (bytes, bytearray or memoryview), not {type(data).__name__} {shown}")
 
 
 class Transport(abc.ABC):

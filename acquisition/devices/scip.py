@@ -42,7 +42,7 @@ import numpy as np
 from ultrasound.errors import ParameterError
 
 from ..errors import ProtocolError
-from ..transport import Transport
+from ..transport import Transport, wire_bytes
 
 __all__ = ["encode", "decode", "encode_values", "decode_values", "checksum", "format_reply",
            "parse_reply", "ScipReply", "parse_scan", "TimestampUnwrapper", "UTM30LX_PARAMS",
@@ -233,8 +233,12 @@ def parse_reply(block: bytes, expect_echo: bytes | None = None, *, text: bool = 
     Raises
     ------
     ProtocolError
-        Truncated block, wrong echo, bad sum, a data line longer than 64 characters.
+        Truncated block, wrong echo, bad sum, a data line longer than 64 characters; a
+        ``block`` or ``expect_echo`` that is not bytes.
     """
+    block = wire_bytes(block, "SCIP reply")
+    if expect_echo is not None:
+        expect_echo = wire_bytes(expect_echo, "SCIP expected echo")
     if len(block) < 6 or not block.endswith(b"\n\n"):
         raise ProtocolError(f"SCIP reply of {len(block)} bytes is truncated (no terminating empty line)")
     lines = block[:-2].split(LF)

@@ -37,6 +37,7 @@ from ultrasound.errors import ParameterError, ShapeError
 
 from ..errors import ProtocolError, TransportTimeout
 from ..records import Record, now_ns
+from ..transport import wire_bytes
 
 __all__ = ["REGISTERS", "BY_ADDRESS", "ADDR", "Register", "RAM_WORDS_PER_LINE", "RAM_WORDS", "MAX_LINES", "FS",
            "TGC_STEP_S", "N_TGC", "TIMING_CLOCK_HZ", "encode_control", "encode_transaction",
@@ -154,8 +155,12 @@ def decode_transaction(out: bytes, readlen: int = 0) -> Transaction:
     match the control word, an unknown register, a write to a read-only register, a
     value wider than the register, or a burst running over registers of another kind.
     Reading a write-only (pulse) register is allowed: the firmware answers 0 (csr.v).
+    ``out`` that is not bytes, or a ``readlen`` that is not an integer >= 0, is a
+    :class:`ProtocolError` too.
     """
-    out = bytes(out)
+    out = wire_bytes(out, "SPI transaction")
+    if isinstance(readlen, bool) or not isinstance(readlen, int) or readlen < 0:
+        raise ProtocolError(f"SPI read length {readlen!r} must be an integer >= 0 (bytes)")
     if len(out) < 3:
         raise ProtocolError(f"SPI transaction of {len(out)} bytes has no 3-byte control word")
     ctrl = int.from_bytes(out[:3], "big")

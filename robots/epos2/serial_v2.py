@@ -55,6 +55,7 @@ import time
 from dataclasses import dataclass
 
 from acquisition.errors import ProtocolError, TransportTimeout
+from acquisition.transport import wire_bytes
 from ultrasound.validate import positive
 from ultrasound.errors import ParameterError
 
@@ -344,8 +345,11 @@ class FrameDecoder:
         self._reset()
 
     def feed(self, chunk: bytes) -> list[Frame]:
+        """Decode the bytes of ``chunk`` (bytes, bytearray or memoryview); returns the frames
+        completed by it. Damaged frames are counted in ``errors`` (``last_error`` says why) and
+        skipped; a ``chunk`` that is not bytes is a :class:`ProtocolError`."""
         out: list[Frame] = []
-        for b in bytes(chunk):
+        for b in wire_bytes(chunk, "SERIAL V2 chunk"):
             st = self._state
             if st == "idle":
                 if b == DLE:
@@ -580,6 +584,12 @@ class SerialV2Link:
                     if len(frames) > 1 or dec.pending or dec.discarded:
                         raise ProtocolError(f"EPOS2 answer rejected: {len(frames)} frame(s), "
                                             f"{dec.discarded} stray and {dec.pending} extra byte(s)")
+                    if len(frames[0].data) < 4:
+                        # 90 02 00 00 00 00 is a valid frame (opcode 0, no words, CRC of zeros 0),
+                        # but every answer starts with its DWORD error code
+                        raise ProtocolError(f"EPOS2 answer rejected: opcode 0x{frames[0].opcode:02x} with "
+                                            f"{len(frames[0].data)} data bytes; an answer holds at least the "
+                                            "4-byte error code")
                     self.exchanges += 1
                     return frames[0]
 

@@ -213,3 +213,19 @@ def test_ultratek_answer_parser_fuzz():
 def test_scip_degenerate_frames_are_rejected(blob):
     with pytest.raises(ProtocolError):
         scip_parse(blob, b"GD0000002001", 21)
+
+
+@pytest.mark.parametrize("parse, args, match", [
+    (scip.parse_reply, ("GD0000002001\n00P\n\n",), r"SCIP reply must be bytes .*not str"),
+    (scip.parse_reply, (None,), r"SCIP reply must be bytes .*not NoneType"),
+    (scip.parse_reply, (b"GD\n00P\n\n", "GD"), r"SCIP expected echo must be bytes"),
+    (un0rick.decode_transaction, (None, 2), r"SPI transaction must be bytes .*not NoneType None"),
+    (un0rick.decode_transaction, (10**9, 0), r"SPI transaction must be bytes .*not int"),   # bytes(int) = zeros
+    (un0rick.decode_transaction, (b"\x00\x00\x00", -2), r"SPI read length -2 must be an integer >= 0"),
+    (un0rick.decode_transaction, (b"\x00\x00\x00", 2.0), r"SPI read length 2.0 must be an integer"),
+])
+def test_parsers_refuse_what_is_not_bytes_with_protocol_error(parse, args, match):
+    """A str, None or an int where wire bytes are meant is the project's ProtocolError, not a
+    TypeError (issue 17 item 10)."""
+    with pytest.raises(ProtocolError, match=match):
+        parse(*args)

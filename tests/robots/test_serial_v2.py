@@ -200,3 +200,28 @@ def test_error_only_answer_to_a_read_is_an_error_not_a_value():
     # an error-free answer without data is malformed for a read
     with pytest.raises(ProtocolError, match="8 expected"):
         sv2.parse_read_object_response(sv2.decode_frame(sv2.write_object_response(0)))
+
+
+@pytest.mark.parametrize("chunk", ["abc", None, 12, 3.5, [0x90, 0x02]])
+def test_decoder_refuses_what_is_not_bytes(chunk):
+    """``feed("abc")`` was a TypeError and ``feed(12)`` decoded 12 zero bytes (issue 17 item 10)."""
+    dec = sv2.FrameDecoder()
+    with pytest.raises(ProtocolError, match=r"SERIAL V2 chunk must be bytes"):
+        dec.feed(chunk)
+    assert dec.feed(bytearray(sv2.encode_frame(0x00, b"\x00" * 4))) == [sv2.Frame(0, b"\x00" * 4)]
+
+
+def test_zero_length_answer_frame_is_refused_by_the_link():
+    """``90 02 00 00 00 00`` passes the framing (opcode 0, no words, the CRC of zeros is 0), so
+    the link refuses it: every answer starts with its 4-byte error code."""
+    from acquisition.transport import virtual_pair
+
+    wire = bytes.fromhex("900200000000")
+    assert sv2.FrameDecoder().feed(wire) == [sv2.Frame(0, b"")]      # the framing alone accepts it
+    for call in (lambda link: link.read_raw(1, 0x6041, 0), lambda link: link.write_raw(1, 0x6040, 0, b"\x06\x00")):
+        host, device = virtual_pair()
+        device.write(wire)
+        with pytest.raises(ProtocolError, match=r"opcode 0x00 with 0 data bytes; an answer holds at least the 4-byte"):
+            call(sv2.SerialV2Link(host, timeout=0.5))
+        host.close()
+        device.close()
