@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -20,6 +21,8 @@ from acquisition.policy import ReconnectPolicy, pump
 from acquisition.progress import QUIET_HELP, Progress
 from acquisition.recorder import DEFAULT_FSYNC_EVERY, DEFAULT_FSYNC_INTERVAL, Recorder
 from ultrasound.errors import ParameterError
+
+from ._paths import usable_out
 
 
 def _rates(state) -> str:
@@ -33,6 +36,7 @@ def run(args) -> int:
     """``rhinous acquire``: pump the device into the recorder until --records / --duration / Ctrl-C."""
     from ._devices import open_source
 
+    usable_out(args.out, "dir")
     if args.records is None and args.duration is None:
         raise ParameterError("give --records N or --duration S")
     if args.records is not None and args.records < 1:
@@ -67,16 +71,59 @@ def run(args) -> int:
             stats = pump(open_device, rec, source.stream, n_records=args.records, duration=args.duration,
                          policy=policy, stop=stop, on_record=_on_record(bar, progress, state))
     finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-        if not started:              # failed before pump opened it: release the device held for describe
-            source.open().close()
-        report = rec.close()
+        try:
+            if not started:          # failed before pump opened it: release the device held for describe
+                source.open().close()
+        finally:
+            report = _finalise(rec, old)
     print(report.summary())
     print(f"acquired {stats.records} {source.unit}s of {source.stream} from {args.device}"
           f"{' (emulated)' if args.emulate else ''}{' (interrupted)' if stop.is_set() else ''}"
           + (f", {stats.reconnects} reconnect(s)" if stats.reconnects else ""))
     return 0
+
+
+FINALISING_NOTE = ("rhinous acquire: finishing the run file, please wait; the journal already holds every "
+                   "acknowledged record (if this is killed, `rhinous recover RUN_DIR` finishes it)")
+
+
+def _finalise(rec, old_handlers):
+    """Close the recorder (write ``run.h5``) with Ctrl-C and SIGTERM deferred, then restore
+    ``old_handlers``.
+
+    Parameters
+    ----------
+    rec : acquisition.recorder.Recorder
+        The recorder to close.
+    old_handlers : dict
+        Signal number -> handler to reinstate once the run file is written.
+
+    Returns
+    -------
+    report
+        What :meth:`Recorder.close` returns.
+
+    Notes
+    -----
+    A second Ctrl-C while the run file is being written used to raise KeyboardInterrupt inside
+    the writer: a traceback and no ``run.h5``. Now it prints :data:`FINALISING_NOTE` once and
+    finalising goes on; a SIGKILL still leaves the journal, which ``rhinous recover`` turns into
+    the run file.
+    """
+    told = []
+
+    def defer(signum, frame):
+        if not told:
+            told.append(signum)
+            print(FINALISING_NOTE, file=sys.stderr, flush=True)
+
+    for s in old_handlers:
+        signal.signal(s, defer)
+    try:
+        return rec.close()
+    finally:
+        for s, h in old_handlers.items():
+            signal.signal(s, h)
 
 
 def _on_record(bar, progress, state):
@@ -133,10 +180,10 @@ def _run_sim(args, policy) -> int:
             stats = pump(open_device, rec, "rf", n_records=args.records, duration=args.duration,
                          policy=policy, stop=stop, on_record=on_record)
     finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-        dev.close()
-        report = rec.close()
+        try:
+            dev.close()
+        finally:
+            report = _finalise(rec, old)
     print(report.summary())
     print(f"acquired {stats.records} pulses{' (interrupted)' if stop.is_set() else ''}")
     return 0

@@ -4,8 +4,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ._paths import usable_out
+
+
 def run(args) -> int:
     from acquisition.uff import export_uff
+    if args.out is not None:
+        usable_out(args.out, "file")
     res = export_uff(args.file, args.out, stream=args.stream)
     print(f"wrote {res['out']}: {res['waves']} wave(s) x {res['frames']} frame(s)"
           + (f", {res['dropped_records']} trailing record(s) of an incomplete cycle not exported"

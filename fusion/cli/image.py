@@ -20,6 +20,8 @@ from ultrasound.medium import sound_speed_water
 from ultrasound.quality import point_spread
 from ultrasound.signal import log_compress
 
+from ._paths import usable_out
+
 SCENES = ("point", "debris")
 
 
@@ -191,6 +193,7 @@ def run(args) -> int:
         print("rhinous image: give --simulate point|debris (imaging recordings arrives with acquisition)",
               file=sys.stderr)
         return 2
+    usable_out(args.out, "dir")
     print(f"rhinous image: simulating a {args.simulate} scene with {args.probe} ({args.plane})")
     f = run_scene(args.simulate, Path(args.out), probe=args.probe, plane=args.plane, backend=args.backend,
                   snr_db=args.snr, temperature=args.temperature, seed=args.seed)

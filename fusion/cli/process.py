@@ -13,6 +13,7 @@ from acquisition.files import write_json
 from acquisition.progress import QUIET_HELP, Progress
 from ultrasound import ParameterError
 
+from ._paths import usable_out
 from .demo import print_summary
 
 
@@ -22,7 +23,7 @@ def run(args) -> int:
     run = Path(args.run)
     if not run.exists():
         raise ParameterError(f"recording {str(run)!r} does not exist (give run.h5 or its run directory)")
-    out = Path(args.out)
+    out = usable_out(args.out, "dir")
     print(f"rhinous process: {run}")
     s = process_run(run, out, frames=args.frames or DEFAULT_FRAMES, backend=args.backend,
                     progress=Progress(quiet=args.quiet))

@@ -6,7 +6,12 @@ from pathlib import Path
 
 from acquisition.recorder import recover
 
+from ._paths import usable_out
+
+
 def run(args) -> int:
+    if args.out is not None:
+        usable_out(args.out, "file")
     report = recover(args.run_dir, args.out)
     print(report.summary())
     return 0

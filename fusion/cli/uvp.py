@@ -40,6 +40,7 @@ from ultrasound.simulate import (Firing, PoiseuillePipe, PulseTrain, ReceiveWind
 from ultrasound.uvp import MeasurementLine, UVPSettings, flow_map, nyquist_velocity
 
 from ..products.uvp import quiver_png, write_hdf5
+from ._paths import usable_out
 
 SCENARIOS = ("uniform", "rotation", "pipe", "sink")
 RECEIVE = ("own", "both")
@@ -67,7 +68,7 @@ def _scenario(name: str, n_pulses: int | None, receive: str = "own"):
         lines = [MeasurementLine(arr, theta=t, first_gate=0.035, gate_spacing=3e-3, gate_length=3e-3, n_gates=11,
                                  receivers=rx) for t in np.deg2rad([-10.0, -5.0, 0.0, 5.0, 10.0])]
         region = ([0.015, -0.045, z - 0.0015], [0.085, 0.045, z + 0.0015])
-        return dict(array=arr, field=field, lines=lines, prf=prf, n_pulses=n_pulses or 128, n_samples=1600,
+        return dict(array=arr, field=field, lines=lines, prf=prf, n_pulses=128 if n_pulses is None else n_pulses, n_samples=1600,
                     region=region, density=2e8, process=dict(), receivers=rx)
     arr = LinearArray(1, 1e-3, 4e6, element_width=5e-3, name="uvp-5mm")
     if name == "pipe":
@@ -77,12 +78,12 @@ def _scenario(name: str, n_pulses: int | None, receive: str = "own"):
         chord = r_pipe / math.sin(alpha)
         lines = [MeasurementLine(arr, first_gate=0.06 - chord, gate_spacing=0.75e-3, gate_length=1e-3,
                                  n_gates=int(2 * chord / 0.75e-3) + 1)]
-        return dict(array=arr, field=field, lines=lines, prf=2e3, n_pulses=n_pulses or 512, n_samples=1700,
+        return dict(array=arr, field=field, lines=lines, prf=2e3, n_pulses=512 if n_pulses is None else n_pulses, n_samples=1700,
                     region=([0.035, -0.025, -0.00075], [0.085, 0.025, 0.00075]), density=2e9, process=dict())
     if name == "sink":
         field = WallSink(14e-3 / 60.0, outlet=(0.2, 0.0, 0.0), wall_normal=(-1.0, 0.0, 0.0))
         lines = [MeasurementLine(arr, first_gate=0.05, gate_spacing=5e-3, gate_length=1.5e-3, n_gates=21)]
-        n = n_pulses or 512
+        n = 512 if n_pulses is None else n_pulses
         # the 1 Hz wall filter the slow far field needs, or the lowest the ensemble allows
         cutoff = max(1.0, 0.45 * 1e3 / n)
         return dict(array=arr, field=field, lines=lines, prf=1e3, n_pulses=n, n_samples=3400,
@@ -262,8 +263,9 @@ def run(args) -> int:
     if bool(args.recording) == bool(args.simulate):
         raise ParameterError("give a RECORDING (run.h5 from rhinous acquire) or --simulate "
                              "uniform|rotation|pipe|sink, not both")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    if args.pulses is not None and args.pulses < 1:
+        raise ParameterError(f"--pulses {args.pulses} must be >= 1 (leave it out for the scenario's default)")
+    out = usable_out(args.out, "dir")
     progress = Progress(quiet=args.quiet)
     if args.recording:
         path = Path(args.recording)
@@ -273,6 +275,7 @@ def run(args) -> int:
         fm, truth, meta = run_simulation(args.simulate, snr_db=args.snr, seed=args.seed, n_pulses=args.pulses,
                                          receive=args.receive, progress=progress)
     summ = summary(fm, truth, meta)
+    out.mkdir(parents=True, exist_ok=True)
     write_hdf5(out / "flow_map.h5", fm, truth, meta)
     quiver_png(out / "flow_map.png", fm, truth, meta)
     write_json(out / "summary.json", summ)
