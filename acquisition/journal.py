@@ -50,6 +50,8 @@ FRAME_HEADER_BYTES = _HDR.size + 4       # 44
 MAX_BODY_BYTES = 1 << 30
 #: Largest accepted descriptor JSON (1 MiB).
 MAX_DESCR_BYTES = 1 << 20
+#: Sequence numbers, host times and gap bounds are int64 in the run file.
+_I64 = 1 << 63
 
 
 def fsync_dir(path: os.PathLike) -> None:
@@ -177,7 +179,7 @@ def _try_frame(buf: bytes, pos: int) -> Frame | None:
     if magic != FRAME_MAGIC or zlib.crc32(buf[pos:pos + _HDR.size]) != hcrc:
         return None
     if kind not in (KIND_RECORD, KIND_GAP) or n_descr > MAX_DESCR_BYTES or \
-            n_descr + n_payload > MAX_BODY_BYTES:
+            n_descr + n_payload > MAX_BODY_BYTES or seq >= _I64:   # the recorder writes seq < 2**63
         return None
     end_body = end_hdr + n_descr + n_payload
     if end_body + 4 > len(buf):
@@ -196,8 +198,9 @@ def _try_frame(buf: bytes, pos: int) -> Frame | None:
                 return None
         else:
             g = descr["gap"]
-            _ = (int(g["t_start_ns"]), int(g["t_end_ns"]), int(g["seq_before"]),
-                 int(g["seq_after"]), str(g["reason"]))
+            if not all(-_I64 <= int(g[k]) < _I64 for k in ("t_start_ns", "t_end_ns", "seq_before", "seq_after")) \
+                    or not isinstance(g["reason"], str):
+                return None
     except (ValueError, KeyError, TypeError):
         return None
     return Frame(kind, seq, t_host, None if math.isnan(t_dev) else t_dev, descr,
@@ -219,6 +222,8 @@ def scan_segment(path: os.PathLike) -> SegmentScan:
     (1200, 0)
     """
     path = Path(path)
+    if not path.is_file():
+        return SegmentScan(path, None, error=f"{path} is named like a journal segment but is not a file; skipped")
     buf = path.read_bytes()
     try:
         header, pos = _read_segment_header(buf, path)

@@ -22,6 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from ultrasound import __version__
+from ultrasound.errors import ParameterError
+from ultrasound.limits import check_allocation
 
 from .errors import FormatError
 from .files import atomic_path
@@ -163,11 +165,49 @@ class _StreamWriter:
 
 def _stream_header(stream_dir: Path, segs: list[Path]) -> dict | None:
     js = stream_dir / "stream.json"
-    if js.exists():
+    if js.is_file():
         try:
-            return json.loads(js.read_text())
+            header = json.loads(js.read_text())
         except ValueError:
-            pass
+            return None
+        return header if header_problem(header) is None else None
+    return None
+
+
+def header_problem(header) -> str | None:
+    """Why a stream header (``stream.json`` or a segment's) cannot describe the stream, or None.
+
+    A header must be a JSON object with a numeric ``dtype``, a ``shape`` of lengths >= 0 whose
+    payload fits the allocation limit, and (where given) ``attrs`` an object and ``units`` /
+    ``description`` strings; a crafted one is then treated like an unreadable one.
+
+    Examples
+    --------
+    >>> header_problem({"dtype": "<i2", "shape": [14, 2000]}) is None
+    True
+    >>> header_problem({"dtype": "zz", "shape": [3]})
+    "dtype 'zz' is not a numeric NumPy dtype"
+    """
+    if not isinstance(header, dict):
+        return f"is a JSON {type(header).__name__}, not an object"
+    try:
+        dt = np.dtype(header.get("dtype"))
+    except (TypeError, ValueError):
+        dt = None
+    if dt is None or dt.kind not in "biufc" or header.get("dtype") is None:
+        return f"dtype {header.get('dtype')!r} is not a numeric NumPy dtype"
+    shape = header.get("shape")
+    if not (isinstance(shape, list) and len(shape) <= 32
+            and all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in shape)):
+        return f"shape {shape!r} is not a list of lengths >= 0"
+    try:
+        check_allocation(float(np.prod(shape, dtype=np.float64)) * dt.itemsize, f"one payload of shape {shape}")
+    except ParameterError as exc:
+        return str(exc)
+    if not isinstance(header.get("attrs", {}), dict):
+        return f"attrs {header.get('attrs')!r} is not an object"
+    if not all(isinstance(header.get(k, ""), str) for k in ("units", "description")):
+        return "units and description must be strings"
     return None
 
 
@@ -206,6 +246,8 @@ def write_run(run_dir: os.PathLike, out: os.PathLike | None = None) -> RunReport
             run_meta = json.loads(rj.read_text())
         except ValueError as exc:
             raise FormatError(f"{rj} is not valid JSON: {exc}") from None
+        if not isinstance(run_meta, dict):
+            raise FormatError(f"{rj} is a JSON {type(run_meta).__name__}, not an object")
     reports: dict[str, StreamReport] = {}
     with atomic_path(out) as tmp, h5py.File(tmp, "w") as f:
         f.attrs["schema"] = SCHEMA
@@ -226,7 +268,7 @@ def write_run(run_dir: os.PathLike, out: os.PathLike | None = None) -> RunReport
                 sc = scan_segment(sp)
                 if sc.error:
                     rep.errors.append(sc.error)
-                if header is None and sc.header is not None:
+                if header is None and sc.header is not None and header_problem(sc.header) is None:
                     header = sc.header
                 scans.append(sc)
                 rep.bad_frames += sc.bad_frames
@@ -303,6 +345,17 @@ class _StreamsByName:
         self.close()
 
 
+def _rows(sel, n: int) -> int:
+    """Rows along the first axis that ``sel`` (an int, a slice, a tuple starting with one, or an
+    index array) selects from ``n``."""
+    first = sel[0] if isinstance(sel, tuple) and sel else sel
+    if isinstance(first, slice):
+        return len(range(*first.indices(n)))
+    if isinstance(first, (int, np.integer)):
+        return 1
+    return int(np.size(first)) if first is not Ellipsis else n
+
+
 class StreamView:
     """Lazy access to one stream of a run file; datasets are read only when indexed.
 
@@ -319,10 +372,28 @@ class StreamView:
             if key not in group:
                 raise FormatError(f"{run.path}: dataset /streams/{name}/{key} is missing "
                                   f"(schema {SCHEMA} v{SCHEMA_VERSION} requires {', '.join(need)})")
+        for key in need:
+            if not isinstance(group[key], _h5py().Dataset):
+                raise FormatError(f"{run.path}: /streams/{name}/{key} is a {type(group[key]).__name__}, "
+                                  "not a dataset")
         self.data = group["data"]
         self.seq = group["seq"]
         self.t_host_ns = group["t_host_ns"]
         self.t_device = group["t_device"]
+        declared = group.attrs.get("payload_shape")
+        if self.data.ndim < 1:
+            raise FormatError(f"{run.path}: dataset /streams/{name}/data is a scalar; it must have one row "
+                              "per record (rank >= 1)")
+        if declared is not None:
+            try:
+                declared = tuple(int(x) for x in np.atleast_1d(declared)) if np.size(declared) else ()
+            except (TypeError, ValueError):
+                raise FormatError(f"{run.path}: /streams/{name} attribute payload_shape = {declared!r} is not "
+                                  "a list of lengths") from None
+            if self.data.shape[1:] != declared:
+                raise FormatError(f"{run.path}: dataset /streams/{name}/data has shape {self.data.shape} "
+                                  f"(rank {self.data.ndim}); the stream declares payloads of shape "
+                                  f"{declared}, so (n, {', '.join(map(str, declared))}) was expected")
         n = self.data.shape[0]
         for key in ("seq", "t_host_ns", "t_device"):
             if group[key].shape != (n,):
@@ -337,8 +408,20 @@ class StreamView:
         return int(self.data.shape[0])
 
     def read(self, key: str = "data", sel=slice(None)) -> np.ndarray:
-        """Read ``sel`` of dataset ``key``, raising :class:`FormatError` naming it on corruption."""
+        """Read ``sel`` of dataset ``key``, raising :class:`FormatError` naming it on corruption.
+
+        The size of the read is checked against the allocation limit first
+        (:func:`ultrasound.limits.check_allocation`): a crafted file that declares 1e11 rows
+        is a FormatError naming the dataset, not an attempt to allocate 745 GiB.
+        """
         ds = self.group[key]
+        rows = _rows(sel, ds.shape[0]) if ds.ndim else 1
+        per_row = int(np.prod(ds.shape[1:], dtype=np.float64)) if ds.ndim else 1
+        try:
+            check_allocation(float(rows) * per_row * ds.dtype.itemsize,
+                             f"reading {rows} rows of dataset {ds.name} ({ds.dtype}, shape {ds.shape})")
+        except ParameterError as exc:
+            raise FormatError(f"{self._run.path}: {exc}") from None
         try:
             return ds[sel]
         except (OSError, RuntimeError, KeyError) as exc:
@@ -381,7 +464,7 @@ class StreamView:
         """The stream attributes (``attrs_json``: the device configuration), as written."""
         try:
             a = json.loads(self.group.attrs.get("attrs_json", "{}"))
-        except ValueError as exc:
+        except (TypeError, ValueError) as exc:
             raise FormatError(f"{self._run.path}: /streams/{self.name} attrs_json is not JSON: {exc}") from None
         if not isinstance(a, dict):
             raise FormatError(f"{self._run.path}: /streams/{self.name} attrs_json is not a JSON object")
@@ -466,7 +549,13 @@ class RunFile(_StreamsByName):
                                   f"reader handles version {SCHEMA_VERSION}")
             if "streams" not in self.h5:
                 raise FormatError(f"{self.path}: group /streams is missing")
-            self.metadata = json.loads(self.h5.attrs.get("run_json", "{}"))
+            raw = self.h5.attrs.get("run_json", "{}")
+            if not isinstance(raw, (str, bytes)):
+                raise FormatError(f"{self.path}: root attribute run_json is {type(raw).__name__} {raw!r}, "
+                                  "not JSON text")
+            self.metadata = json.loads(raw)
+            if not isinstance(self.metadata, dict):
+                raise FormatError(f"{self.path}: root attribute run_json is not a JSON object")
             self._views = {name: StreamView(self, name, self.h5["streams"][name])
                            for name in self.h5["streams"]}
         except (OSError, KeyError, ValueError) as exc:

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ultrasound.errors import MissingExtraError
+from ultrasound.errors import DataError, MissingExtraError
 
 from .errors import FormatError
 from .files import atomic_path
@@ -117,7 +117,12 @@ def export_uff(run_path: os.PathLike, out: os.PathLike | None = None, *, stream:
             raise FormatError(f"{p}: stream {stream!r} holds {n_rec} records, fewer than one cycle of "
                               f"{n_waves} shots")
         data = view.read("data", slice(0, n_frames * n_waves)).astype(np.float32)
+        seq = view.read("seq", slice(0, n_frames * n_waves))
         meta = run.metadata
+    if data.ndim != 3 or data.shape[1] != 14:
+        raise FormatError(f"{p}: stream {stream!r} records have shape {data.shape[1:]}; the dual-plane "
+                          "export needs (14 channels, samples)")
+    _refuse_non_finite(data, seq, p, stream)
     n_s = data.shape[-1]
     # (frame*wave, ch, t) -> (t, ch, wave, frame)
     cube = data.reshape(n_frames, n_waves, 14, n_s).transpose(3, 2, 1, 0)
@@ -159,6 +164,24 @@ def export_uff(run_path: os.PathLike, out: os.PathLike | None = None, *, stream:
     return {"out": str(out), "waves": n_waves, "frames": n_frames, "dropped_records": n_rec - n_frames * n_waves}
 
 
+def _refuse_non_finite(data: np.ndarray, seq: np.ndarray, path: Path, stream: str) -> None:
+    """Refuse RF that holds NaN or inf (as stored, or out of float32 range), naming the first
+    such record: a UFF file is read as measured data, so it must not carry them silently.
+
+    Raises
+    ------
+    DataError
+        Naming the record (index and sequence number) and how many of its samples are bad.
+    """
+    bad = ~np.isfinite(data.reshape(len(data), -1)).all(axis=1)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        n_bad = int((~np.isfinite(data[i])).sum())
+        raise DataError(f"{path}: stream {stream!r} record {i} (seq {int(seq[i])}) holds {n_bad} NaN/inf "
+                        f"sample(s) of {data[i].size} ({int(bad.sum())} record(s) affected); UFF export needs "
+                        "finite RF")
+
+
 def _export_single_element(pyuff, p: Path, out: Path, run, view, stream: str) -> dict:
     """The un0rick case of :func:`export_uff`: (t, 1 channel, 1 wave, lines x records)."""
     try:
@@ -166,6 +189,10 @@ def _export_single_element(pyuff, p: Path, out: Path, run, view, stream: str) ->
     except FormatError as exc:
         raise FormatError(f"{exc} (UFF needs the speed of sound: import with --c M_S)") from None
     data = view.read("data").astype(np.float32)                  # (records, lines, samples)
+    if data.ndim != 3:
+        raise FormatError(f"{p}: stream {stream!r} records have shape {data.shape[1:]}; the un0rick export "
+                          "needs (lines, samples)")
+    _refuse_non_finite(data, view.read("seq"), p, stream)
     n_rec, n_lines, n_s = data.shape
     cube = data.reshape(n_rec * n_lines, n_s).T[:, None, None, :]
     origin = pyuff.Point(distance=0.0, azimuth=0.0, elevation=0.0)
