@@ -15,7 +15,6 @@ top-view images show forward up and the robot's left on the left.
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,6 +22,7 @@ from ._cv import cv2
 import numpy as np
 from scipy.optimize import least_squares
 
+from ultrasound.config import TomlChecker, read_toml
 from ultrasound.errors import ConfigError, GeometryError, ParameterError, ShapeError
 from ultrasound.validate import finite_array, positive
 
@@ -388,6 +388,11 @@ def save_calibration(path, tv: TopView, *, fps: float | None = None) -> None:
     Path(path).write_text("\n".join(lines))
 
 
+#: The tables and keys of a calibration file (what :func:`save_calibration` writes).
+_CALIBRATION_KEYS = {"camera": {"width", "height", "fps", "K", "dist"}, "homography": {"ground_to_image"},
+                     "top_view": {"x_range", "y_range", "mm_per_px"}, "robot": {"r_c"}}
+
+
 def load_calibration(path):
     """Read a calibration TOML written by :func:`save_calibration`.
 
@@ -399,15 +404,18 @@ def load_calibration(path):
     Raises
     ------
     ConfigError
-        Missing file, key or a bad value; the message names the file and key.
+        Missing file, key or a bad value, an unknown key or table, text that is not UTF-8
+        or not TOML; the message names the file and key.
     """
     p = Path(path)
-    try:
-        cfg = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"calibration file {p} does not exist") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML ({exc})") from None
+    if not p.is_file():
+        raise ConfigError(f"calibration file {p} does not exist")
+    cfg, where = read_toml(p, p.parent, what="calibration")
+    ck = TomlChecker(where)
+    ck.known(cfg, "", set(_CALIBRATION_KEYS))
+    for section, keys in _CALIBRATION_KEYS.items():
+        if section in cfg:
+            ck.known(cfg[section], section, keys)
 
     def get(section, key, default=...):
         try:

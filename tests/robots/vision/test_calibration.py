@@ -114,6 +114,13 @@ def test_calibration_toml_roundtrip(tmp_path):
         load_calibration(tmp_path / "bad.toml")
     with pytest.raises(ConfigError, match="does not exist"):
         load_calibration(tmp_path / "none.toml")
+    good = (tmp_path / "c.toml").read_text()
+    (tmp_path / "typo.toml").write_text(good.replace("mm_per_px", "mm_per_pix"))
+    with pytest.raises(ConfigError, match=r"\[top_view\] has unknown key\(s\) \['mm_per_pix'\]"):
+        load_calibration(tmp_path / "typo.toml")
+    (tmp_path / "latin1.toml").write_bytes(b"# cam\xe9ra\n" + good.encode())
+    with pytest.raises(ConfigError, match="not UTF-8"):
+        load_calibration(tmp_path / "latin1.toml")
 
 
 def test_fit_rigid_2d_with_outliers():
