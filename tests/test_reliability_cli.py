@@ -120,6 +120,10 @@ CASES = {
     "export-uff-out-in-file": (("export-uff", "run", "--out", "afile/x.uff"), "which is a file"),
     "export-uff-out-missing-folder": (("export-uff", "run", "--out", "nofolder/x.uff"), "does not exist"),
     "image-out-file": (("image", "--simulate", "point", "--out", "afile"), "'afile' is a file"),
+    "demo-out-file": (("demo", "--quick", "--out", "afile"), "'afile' is a file"),
+    "survey-out-in-file": (("survey", "survey-quick", "--out", "afile/x"), "which is a file"),
+    "vo-out-file": (("vo", "--out", "afile"), "'afile' is a file"),
+    "import-out-file": (("import", "un0rick", "x.npz", "--out", "afile"), "'afile' is a file"),
     # scene and drive-script files
     "scene-5": (("acquire", "--scene", "scene5.toml", "--records", "2", "--out", "o"), "[scene] = 5"),
     "scene-shot-list": (("acquire", "--scene", "shot12.toml", "--records", "2", "--out", "o"),

@@ -5,10 +5,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ._paths import usable_out
+
 
 def run(args) -> int:
     """``rhinous dataset``: drop transition-motion and blurred images, write a COLMAP-ready folder."""
     from robots.vision.dataset import create_dataset
+    usable_out(args.out, "dir")
 
     decisions = create_dataset(args.frames_dir, args.labels, args.out, fps=args.fps, threshold=args.threshold,
                                settle_time=args.settle)

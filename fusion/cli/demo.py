@@ -15,6 +15,7 @@ from pathlib import Path
 
 from acquisition.progress import QUIET_HELP, Progress
 
+from ._paths import usable_out
 from .survey import BOUNDS, GROSS_MAHALANOBIS_XY, checks, print_summary, report
 
 __all__ = ["run_demo", "run", "register", "checks", "print_summary", "BOUNDS", "GROSS_MAHALANOBIS_XY"]
@@ -35,6 +36,7 @@ def run_demo(out, *, quick: bool = False, backend: str = "numba", progress=None)
 
 def run(args) -> int:
     """``rhinous demo``: survey, processing, summary; exit 1 if a check fails."""
+    usable_out(args.out, "dir")
     print(f"rhinous demo{' --quick' if args.quick else ''}: simulated tank survey -> recording -> "
           "UVP + TFM -> leak and debris maps")
     s = run_demo(Path(args.out), quick=args.quick, backend=args.backend, progress=Progress(quiet=args.quiet))

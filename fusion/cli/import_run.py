@@ -4,10 +4,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ._paths import usable_out
+
 
 def run(args) -> int:
     from acquisition.devices.un0rick_import import import_capture
 
+    usable_out(args.out, "dir")
     report = import_capture(args.file, args.out, stream=args.stream, c=args.c, f0=args.f0)
     print(report.summary())
     return 0

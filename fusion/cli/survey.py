@@ -20,6 +20,8 @@ from pathlib import Path
 from acquisition.files import write_json
 from acquisition.progress import QUIET_HELP, Progress, as_progress
 
+from ._paths import usable_out
+
 #: The acceptance bounds of issue 7 that the demo checks in its own summary.
 BOUNDS = {"outlet_error_exact_mm": 10.0, "outlet_error_mm": 30.0, "accuracy_5mm": 0.90, "completeness_5mm": 0.80}
 #: Top-view Mahalanobis distance of the true outlet beyond which the stated covariance is
@@ -167,6 +169,7 @@ def report(s: dict, out: Path, command: str) -> int:
 
 def run(args) -> int:
     """``rhinous survey``: survey, processing, summary; exit 1 if a check fails."""
+    usable_out(args.out, "dir")
     print(f"rhinous survey {args.scenario}: simulated survey -> recording -> UVP + TFM -> leak and debris maps")
     s = run_scenario(args.scenario, Path(args.out), backend=args.backend, progress=Progress(quiet=args.quiet))
     return report(s, Path(args.out), "survey")

@@ -20,6 +20,8 @@ import numpy as np
 
 from ultrasound.errors import ConfigError, DataError
 
+from ._paths import usable_out
+
 
 def _write_trajectory(path: Path, res) -> None:
     with path.open("w", newline="") as fh:
@@ -69,6 +71,7 @@ def _write_outputs(out: Path, frames, res, tv, summary: dict, grating_kw=None) -
 
 def run(args) -> int:
     """``rhinous vo``: VO over a frames folder or the simulated drive; needs OpenCV (extra ``vision``)."""
+    usable_out(args.out, "dir")
     from robots.vision import require_opencv
     cv2 = require_opencv()
     from robots.vision.calibration import load_calibration, save_calibration
