@@ -289,3 +289,49 @@ def test_recover_of_a_crafted_journal_keeps_every_good_record(work, tmp_path, ca
         np.testing.assert_array_equal(f["rf"].read("seq"), np.arange(6))
         assert f["rf"].read("data").shape == (6, 14, 600)
         assert len(f["winch"]) >= 1 and f["winch"].read("seq").max() < 2**63
+
+
+def test_ctrl_c_storm_on_a_real_acquire_still_leaves_a_complete_run(work, tmp_path):
+    """A user pressing Ctrl-C again and again (every 10 ms for 3 s) once ``acquire`` stops: the
+    presses during finalising are deferred, so run.h5 holds every journalled record and no
+    traceback is printed; a press after finalising is one 'interrupted' line (exit 130) or ends
+    the interpreter as it exits.
+    Run without RHINOUS_DEBUG, as a user runs it."""
+    import time
+
+    from acquisition.runfile import open_run
+
+    env = {k: v for k, v in os.environ.items() if k != "RHINOUS_DEBUG"}
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")
+    run = tmp_path / "run"
+    p = subprocess.Popen([sys.executable, "-c", "import sys; from fusion.cli import main; sys.exit(main())",
+                          "acquire", "--device", "sim", "--scene", str(work / "scene.toml"), "--duration", "120",
+                          "--quiet", "--out", str(run)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)
+    try:
+        seg = run / "journal" / "rf" / "seg-000000.rjl"
+        deadline = time.monotonic() + 60
+        while not (seg.exists() and seg.stat().st_size > 4_000_000) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert seg.exists(), "acquire did not start recording"
+        end = time.monotonic() + 3.0
+        while time.monotonic() < end and p.poll() is None:
+            p.send_signal(signal.SIGINT)
+            time.sleep(0.01)
+        out, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert "Traceback" not in err, err
+    # 0: finished; 130: a press after finalising reached main; -SIGINT: one reached the interpreter
+    # as it exited, after main returned (nothing left to lose, and Python prints nothing)
+    assert p.returncode in (0, 130, -signal.SIGINT), (p.returncode, err)
+    lines = [ln for ln in err.strip().splitlines() if ln]
+    assert set(lines) <= {"rhinous acquire: interrupted",
+                          "rhinous acquire: finishing the run file, please wait; the journal already holds every "
+                          "acknowledged record (if this is killed, `rhinous recover RUN_DIR` finishes it)"}, err
+    with open_run(run / "run.h5") as f:
+        n = len(f["rf"])
+        assert n > 100
+        np.testing.assert_array_equal(f["rf"].read("seq"), np.arange(n))
+        assert f.verify()["rf"] == n
