@@ -189,12 +189,9 @@ def test_bad_argument_in_a_real_process(work, case):
 def test_an_unexpected_exception_is_one_line_unless_debug(monkeypatch, capsys):
     """A bug (an exception that is no project error) is one line and exit 70 for a user, and
     propagates with its traceback under --debug or RHINOUS_DEBUG=1 (as in this test suite)."""
-    import fusion.cli.info as info
-
     def broken(args):
         raise ZeroDivisionError("division by zero in a stage")
 
-    monkeypatch.setattr(info, "run", broken)
     parser_args = ["info"]
     monkeypatch.setattr("fusion.cli.build_parser", _parser_with(broken))
     with pytest.raises(ZeroDivisionError):
@@ -208,7 +205,21 @@ def test_an_unexpected_exception_is_one_line_unless_debug(monkeypatch, capsys):
         main(["--debug", *parser_args])
 
 
+def test_out_of_memory_is_one_line(monkeypatch, capsys):
+    def hungry(args):
+        raise MemoryError("Unable to allocate 745 GiB")
+
+    monkeypatch.setattr("fusion.cli.build_parser", _parser_with(hungry))
+    with pytest.raises(MemoryError):
+        main(["info"])                    # RHINOUS_DEBUG=1: propagates
+    monkeypatch.delenv("RHINOUS_DEBUG")
+    assert main(["info"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("rhinous info: error: out of memory: Unable to allocate 745 GiB")
+
+
 def _parser_with(func):
+    """A build_parser whose ``info`` command runs ``func``."""
     from fusion.cli import build_parser as real
 
     def build():

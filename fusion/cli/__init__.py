@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
 
     Exit codes: 0 success; 1 a :class:`~ultrasound.errors.RhinousError` (bad input, or a
     device or file problem the project names) or an operating-system error, each one line on
-    stderr; 2 usage; 70 any other exception (a bug: one line with the hint to run with
+    stderr (so is running out of memory); 2 usage; 70 any other exception (a bug: one line with the hint to run with
     ``--debug``); 130 interrupted.
 
     ``--debug`` prints a RhinousError's traceback before its line and lets every other
@@ -99,6 +99,12 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"{name}: interrupted", file=sys.stderr)
         return 130
+    except MemoryError as exc:
+        if propagate:
+            raise
+        print(f"{name}: error: out of memory{': ' + _one_line(exc) if str(exc) else ''} (a size that is "
+              "checked against the allocation limit, RHINOUS_MAX_ALLOCATION_GIB, can be lowered)", file=sys.stderr)
+        return 1
     except OSError as exc:
         if propagate:
             raise
