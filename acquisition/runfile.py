@@ -163,15 +163,17 @@ class _StreamWriter:
         self._buf = []
 
 
-def _stream_header(stream_dir: Path, segs: list[Path]) -> dict | None:
+def _stream_header(stream_dir: Path, segs: list[Path]) -> tuple[dict | None, str | None]:
+    """``stream.json`` of a stream directory if it is usable, and why not otherwise."""
     js = stream_dir / "stream.json"
-    if js.is_file():
-        try:
-            header = json.loads(js.read_text())
-        except ValueError:
-            return None
-        return header if header_problem(header) is None else None
-    return None
+    if not js.exists():
+        return None, None
+    try:
+        header = json.loads(js.read_text())
+    except (OSError, ValueError) as exc:
+        return None, f"is unreadable or not JSON ({exc})"
+    problem = header_problem(header)
+    return (header, None) if problem is None else (None, problem)
 
 
 def header_problem(header) -> str | None:
@@ -262,7 +264,9 @@ def write_run(run_dir: os.PathLike, out: os.PathLike | None = None) -> RunReport
             reports[sdir.name] = rep
             segs = segment_paths(sdir)
             rep.segments = len(segs)
-            header = _stream_header(sdir, segs)
+            header, problem = _stream_header(sdir, segs)
+            if problem is not None:
+                rep.errors.append(f"{sdir / 'stream.json'} {problem}; the segment header describes the stream")
             scans = []
             for sp in segs:
                 sc = scan_segment(sp)

@@ -295,7 +295,12 @@ def test_recover_of_a_crafted_journal_keeps_every_good_record(work, tmp_path, ca
     shutil.copytree(work / "run", run, ignore=shutil.ignore_patterns("run.h5"))
     CRAFTED_JOURNALS[case](run)
     main(["recover", str(run)])
-    assert "Traceback" not in capsys.readouterr().err
+    out, err = capsys.readouterr()
+    assert "Traceback" not in err
+    if case.startswith("stream-json"):      # the report says what was passed over, and why
+        assert "stream.json" in out and "the segment header describes the stream" in out, out
+    if case.startswith("folder"):
+        assert "seg-000001.rjl is named like a journal segment but is not a file" in out, out
     with open_run(run / "run.h5") as f:
         np.testing.assert_array_equal(f["rf"].read("seq"), np.arange(6))
         assert f["rf"].read("data").shape == (6, 14, 600)
