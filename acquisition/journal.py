@@ -59,6 +59,8 @@ FRAME_HEADER_BYTES = _HDR.size + 4       # 44
 MAX_BODY_BYTES = 1 << 30
 #: Largest accepted descriptor JSON (1 MiB).
 MAX_DESCR_BYTES = 1 << 20
+#: Sequence numbers, host times and gap bounds are int64 in the run file.
+_I64 = 1 << 63
 
 
 def fsync_dir(path: os.PathLike) -> None:
@@ -272,6 +274,7 @@ def _try_frame(buf, pos: int) -> Frame | None:
         return None
     if kind not in (KIND_RECORD, KIND_GAP, KIND_SYNC) or n_descr > MAX_DESCR_BYTES or \
             n_descr + n_payload > MAX_BODY_BYTES:
+        # (a record seq >= 2**63 passes here: the conversion rejects and reports that record)
         return None
     end_body = end_hdr + n_descr + n_payload
     if end_body + 4 > len(buf):
@@ -286,16 +289,18 @@ def _try_frame(buf, pos: int) -> Frame | None:
         if kind == KIND_RECORD:
             dt = np.dtype(descr["dtype"])
             shape = [int(s) for s in descr["shape"]]
-            if dt.kind not in "biufc" or int(np.prod(shape)) * dt.itemsize != n_payload:
+            if dt.kind not in "biufc" or min(shape, default=0) < 0 or \
+                    math.prod(shape) * dt.itemsize != n_payload:     # exact: np.prod wraps at 2**63
                 return None
         elif kind == KIND_GAP:
             g = descr["gap"]
-            _ = (int(g["t_start_ns"]), int(g["t_end_ns"]), int(g["seq_before"]),
-                 int(g["seq_after"]), str(g["reason"]))
+            if not all(-_I64 <= int(g[k]) < _I64 for k in ("t_start_ns", "t_end_ns", "seq_before", "seq_after")) \
+                    or not isinstance(g["reason"], str):
+                return None         # the gap table stores int64 bounds and a text reason
         else:
             m = descr["sync"]
             _ = (int(m["durable_seq"]), int(m["segment"]), int(m["offset"]))
-    except (ValueError, KeyError, TypeError):
+    except (ValueError, KeyError, TypeError, OverflowError):     # OverflowError: int(Infinity)
         return None
     return Frame(kind, seq, t_host, None if math.isnan(t_dev) else t_dev, descr,
                  bytes(body_p), pos, end_body + 4)
@@ -326,6 +331,8 @@ def scan_segment(path: os.PathLike, on_frame=None) -> SegmentScan:
     (1200, 0)
     """
     path = Path(path)
+    if not path.is_file():
+        return SegmentScan(path, None, error=f"{path} is named like a journal segment but is not a file; skipped")
     buf = path.read_bytes()
     n = len(buf)
     try:

@@ -26,6 +26,8 @@ from pathlib import Path
 import numpy as np
 
 from ultrasound import __version__
+from ultrasound.errors import ParameterError
+from ultrasound.limits import check_allocation
 
 from .errors import FormatError
 from .files import atomic_path
@@ -247,17 +249,15 @@ class _GapWriter:
 
 
 def _description(d, where: str) -> tuple[np.dtype, tuple]:
-    """(dtype, shape) of a stream description dict, or FormatError naming what is wrong."""
-    if not isinstance(d, dict):
-        raise FormatError(f"{where} is not a JSON object")
-    try:
-        dt = np.dtype(d["dtype"])
-        shape = tuple(int(s) for s in d["shape"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise FormatError(f"{where}: dtype/shape {d.get('dtype')!r}/{d.get('shape')!r} unusable ({exc})") from None
-    if dt.kind not in "biufc" or any(s < 0 for s in shape):
-        raise FormatError(f"{where}: dtype {dt.str!r} shape {shape} is not a numeric array description")
-    return dt, shape
+    """(dtype, shape) of a stream description dict, or FormatError naming what is wrong.
+
+    The checks are :func:`header_problem`'s (an object, a numeric dtype, lengths >= 0 whose
+    payload fits the allocation limit, ``attrs`` an object, ``units``/``description`` strings).
+    """
+    problem = header_problem(d)
+    if problem is not None:
+        raise FormatError(f"{where} {problem}" if not isinstance(d, dict) else f"{where}: {problem}")
+    return np.dtype(d["dtype"]), tuple(int(s) for s in d["shape"])
 
 
 _HEADER_KEYS = ("dtype", "shape", "units", "description", "attrs")
@@ -279,7 +279,12 @@ class _StreamConversion:
         self.streams = streams
         self.sdir = sdir
         self.rep = StreamReport(sdir.name)
-        self.segs = segment_paths(sdir)
+        self.segs = []
+        for sp in segment_paths(sdir):
+            if sp.is_file():
+                self.segs.append(sp)
+            else:               # a folder (or other non-file) named like a segment holds no frames
+                self.rep.errors.append(scan_segment(sp).error)
         self.rep.segments = len(self.segs)
         self.g = None
         self.w: _StreamWriter | None = None
@@ -299,12 +304,16 @@ class _StreamConversion:
     def _choose_description(self):
         js = self.sdir / "stream.json"
         sj = None
+        sj_problem = None
         if js.exists():
             try:
                 sj = json.loads(js.read_text(encoding="utf-8"))
                 _description(sj, str(js))
-            except (ValueError, UnicodeDecodeError, FormatError) as exc:
-                self.rep.notes.append(f"{js} ignored: {exc}")
+            except FormatError as exc:          # JSON, but not a usable description
+                sj_problem = str(exc)
+                sj = None
+            except (OSError, ValueError) as exc:    # unreadable, not UTF-8 or not JSON
+                sj_problem = f"{js} is unreadable or not JSON ({exc})"
                 sj = None
         for sp in self.segs:
             try:
@@ -319,7 +328,12 @@ class _StreamConversion:
                         f"{js} disagrees with the CRC-checked segment header of {sp.name} on "
                         + ", ".join(f"{k} ({sj.get(k)!r} vs {h.get(k)!r})" for k in diff[:3])
                         + "; used the segment header")
+            if sj_problem is not None:
+                self.rep.notes.append(f"{sj_problem}; ignored: the segment header describes the stream "
+                                      f"({sp.name})")
             return {k: h.get(k) for k in _HEADER_KEYS}, f"segment header of {sp.name}"
+        if sj_problem is not None:
+            self.rep.notes.append(f"{sj_problem}; ignored: no segment header is readable either")
         if sj is not None:
             return {k: sj.get(k) for k in _HEADER_KEYS}, str(js)
         return None, None
@@ -525,6 +539,43 @@ class _StreamConversion:
             rep.lost_acknowledged += ack
 
 
+def header_problem(header) -> str | None:
+    """Why a stream header (``stream.json`` or a segment's) cannot describe the stream, or None.
+
+    A header must be a JSON object with a numeric ``dtype``, a ``shape`` of lengths >= 0 whose
+    payload fits the allocation limit, and (where given) ``attrs`` an object and ``units`` /
+    ``description`` strings; a crafted one is then treated like an unreadable one.
+
+    Examples
+    --------
+    >>> header_problem({"dtype": "<i2", "shape": [14, 2000]}) is None
+    True
+    >>> header_problem({"dtype": "zz", "shape": [3]})
+    "dtype 'zz' is not a numeric NumPy dtype"
+    """
+    if not isinstance(header, dict):
+        return f"is a JSON {type(header).__name__}, not an object"
+    try:
+        dt = np.dtype(header.get("dtype"))
+    except (TypeError, ValueError):
+        dt = None
+    if dt is None or dt.kind not in "biufc" or header.get("dtype") is None:
+        return f"dtype {header.get('dtype')!r} is not a numeric NumPy dtype"
+    shape = header.get("shape")
+    if not (isinstance(shape, list) and len(shape) <= 32
+            and all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in shape)):
+        return f"shape {shape!r} is not a list of lengths >= 0"
+    try:
+        check_allocation(float(np.prod(shape, dtype=np.float64)) * dt.itemsize, f"one payload of shape {shape}")
+    except ParameterError as exc:
+        return str(exc)
+    if not isinstance(header.get("attrs", {}), dict):
+        return f"attrs {header.get('attrs')!r} is not an object"
+    if not all(isinstance(header.get(k, ""), str) for k in ("units", "description")):
+        return "units and description must be strings"
+    return None
+
+
 def write_run(run_dir: os.PathLike, out: os.PathLike | None = None) -> RunReport:
     """Build the run's HDF5 file from its journals.
 
@@ -572,6 +623,8 @@ def write_run(run_dir: os.PathLike, out: os.PathLike | None = None) -> RunReport
             run_meta = json.loads(rj.read_text())
         except ValueError as exc:
             raise FormatError(f"{rj} is not valid JSON: {exc}") from None
+        if not isinstance(run_meta, dict):
+            raise FormatError(f"{rj} is a JSON {type(run_meta).__name__}, not an object")
     reports: dict[str, StreamReport] = {}
     with atomic_path(out) as tmp, h5py.File(tmp, "w") as f:
         f.attrs["schema"] = SCHEMA
@@ -612,6 +665,17 @@ class _StreamsByName:
         self.close()
 
 
+def _rows(sel, n: int) -> int:
+    """Rows along the first axis that ``sel`` (an int, a slice, a tuple starting with one, or an
+    index array) selects from ``n``."""
+    first = sel[0] if isinstance(sel, tuple) and sel else sel
+    if isinstance(first, slice):
+        return len(range(*first.indices(n)))
+    if isinstance(first, (int, np.integer)):
+        return 1
+    return int(np.size(first)) if first is not Ellipsis else n
+
+
 class StreamView:
     """Lazy access to one stream of a run file; datasets are read only when indexed.
 
@@ -628,10 +692,28 @@ class StreamView:
             if key not in group:
                 raise FormatError(f"{run.path}: dataset /streams/{name}/{key} is missing "
                                   f"(schema {SCHEMA} v{SCHEMA_VERSION} requires {', '.join(need)})")
+        for key in need:
+            if not isinstance(group[key], _h5py().Dataset):
+                raise FormatError(f"{run.path}: /streams/{name}/{key} is a {type(group[key]).__name__}, "
+                                  "not a dataset")
         self.data = group["data"]
         self.seq = group["seq"]
         self.t_host_ns = group["t_host_ns"]
         self.t_device = group["t_device"]
+        declared = group.attrs.get("payload_shape")
+        if self.data.ndim < 1:
+            raise FormatError(f"{run.path}: dataset /streams/{name}/data is a scalar; it must have one row "
+                              "per record (rank >= 1)")
+        if declared is not None:
+            try:
+                declared = tuple(int(x) for x in np.atleast_1d(declared)) if np.size(declared) else ()
+            except (TypeError, ValueError):
+                raise FormatError(f"{run.path}: /streams/{name} attribute payload_shape = {declared!r} is not "
+                                  "a list of lengths") from None
+            if self.data.shape[1:] != declared:
+                raise FormatError(f"{run.path}: dataset /streams/{name}/data has shape {self.data.shape} "
+                                  f"(rank {self.data.ndim}); the stream declares payloads of shape "
+                                  f"{declared}, so (n, {', '.join(map(str, declared))}) was expected")
         n = self.data.shape[0]
         for key in ("seq", "t_host_ns", "t_device"):
             if group[key].shape != (n,):
@@ -646,8 +728,20 @@ class StreamView:
         return int(self.data.shape[0])
 
     def read(self, key: str = "data", sel=slice(None)) -> np.ndarray:
-        """Read ``sel`` of dataset ``key``, raising :class:`FormatError` naming it on corruption."""
+        """Read ``sel`` of dataset ``key``, raising :class:`FormatError` naming it on corruption.
+
+        The size of the read is checked against the allocation limit first
+        (:func:`ultrasound.limits.check_allocation`): a crafted file that declares 1e11 rows
+        is a FormatError naming the dataset, not an attempt to allocate 745 GiB.
+        """
         ds = self.group[key]
+        rows = _rows(sel, ds.shape[0]) if ds.ndim else 1
+        per_row = int(np.prod(ds.shape[1:], dtype=np.float64)) if ds.ndim else 1
+        try:
+            check_allocation(float(rows) * per_row * ds.dtype.itemsize,
+                             f"reading {rows} rows of dataset {ds.name} ({ds.dtype}, shape {ds.shape})")
+        except ParameterError as exc:
+            raise FormatError(f"{self._run.path}: {exc}") from None
         try:
             return ds[sel]
         except (OSError, RuntimeError, KeyError) as exc:
@@ -690,7 +784,7 @@ class StreamView:
         """The stream attributes (``attrs_json``: the device configuration), as written."""
         try:
             a = json.loads(self.group.attrs.get("attrs_json", "{}"))
-        except ValueError as exc:
+        except (TypeError, ValueError) as exc:
             raise FormatError(f"{self._run.path}: /streams/{self.name} attrs_json is not JSON: {exc}") from None
         if not isinstance(a, dict):
             raise FormatError(f"{self._run.path}: /streams/{self.name} attrs_json is not a JSON object")
@@ -775,7 +869,13 @@ class RunFile(_StreamsByName):
                                   f"reader handles version {SCHEMA_VERSION}")
             if "streams" not in self.h5:
                 raise FormatError(f"{self.path}: group /streams is missing")
-            self.metadata = json.loads(self.h5.attrs.get("run_json", "{}"))
+            raw = self.h5.attrs.get("run_json", "{}")
+            if not isinstance(raw, (str, bytes)):
+                raise FormatError(f"{self.path}: root attribute run_json is {type(raw).__name__} {raw!r}, "
+                                  "not JSON text")
+            self.metadata = json.loads(raw)
+            if not isinstance(self.metadata, dict):
+                raise FormatError(f"{self.path}: root attribute run_json is not a JSON object")
             self._views = {name: StreamView(self, name, self.h5["streams"][name])
                            for name in self.h5["streams"]}
         except (OSError, KeyError, ValueError) as exc:

@@ -9,12 +9,16 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ._paths import usable_out
+
 
 def run(args) -> int:
     """``rhinous export-uff``: write the UFF file; prints what it holds."""
     from acquisition.files import claim_output_file
     from acquisition.runfile import RUN_FILE_NAME
     from acquisition.uff import export_uff
+    if args.out is not None:
+        usable_out(args.out, "file")
     src = Path(args.file)
     run_file = src / RUN_FILE_NAME if src.is_dir() else src
     out = Path(args.out) if args.out is not None else run_file.with_suffix(".uff")
