@@ -247,8 +247,9 @@ def test_atomic_write_on_a_full_disk_is_one_line_and_keeps_the_old_file(tmp_path
 
 
 def test_acquire_on_a_full_disk_one_line_then_recover_in_place(scene, tmp_path, monkeypatch, capsys):
-    """ENOSPC from the journal's os.write after ~60 kB: one line naming the segment and the free space,
-    no traceback, the acknowledged records on disk; once there is space, recover in place."""
+    """ENOSPC from the journal's os.write after ~60 kB: one line naming the segment and the free space
+    (and one saying run.h5 was not written and how recover makes it), no traceback, the journalled
+    records on disk; once there is space, recover in place."""
     real = os.write
     budget = {"left": 60_000}
 
@@ -265,17 +266,20 @@ def test_acquire_on_a_full_disk_one_line_then_recover_in_place(scene, tmp_path, 
     err = capsys.readouterr().err
     assert "Traceback" not in err and "No space left on device" in err and "free of" in err and "seg-" in err, err
     print(err, file=sys.__stderr__)
-    # HDF5 writes through its own C calls, which this patch leaves alone: the finalisation of the
-    # records the journal holds succeeded, and run.h5 is complete (the real tmpfs test below has
-    # the finalisation fail too)
-    with h5py.File(run / "run.h5", "r") as f:
-        n_final = f["streams/rf/data"].shape[0]
+    # closing the journal appends its final durability mark through the same os.write, which
+    # fails too: finalising is then one more line naming recover, not a second traceback, and no
+    # run.h5 (nor a partial one) is left under the final name
+    assert "run.h5 not written" in err and f"rhinous recover {run}" in err, err
+    assert not (run / "run.h5").exists()
+    journalled = sum(fr.kind == acquisition.journal.KIND_RECORD
+                     for p in acquisition.journal.segment_paths(run / "journal" / "rf")
+                     for fr in acquisition.journal.scan_segment(p).frames)
     monkeypatch.setattr(acquisition.journal.os, "write", real)                 # space is back
     assert main(["recover", str(run)]) == 0                                    # in place: its own run file
     out = capsys.readouterr().out
     with h5py.File(run / "run.h5", "r") as f:
         n = f["streams/rf/data"].shape[0]
-    assert 1 <= n < 40 and n == n_final and f"rf: {n} records" in out
+    assert 1 <= n < 40 and n == journalled and f"rf: {n} records" in out
     assert not [p.name for p in run.iterdir() if p.name.startswith(".")]           # no temporary left
 
 
