@@ -23,6 +23,8 @@ from acquisition.progress import QUIET_HELP, Progress
 from acquisition.recorder import DEFAULT_FSYNC_EVERY, DEFAULT_FSYNC_INTERVAL, Recorder
 from ultrasound.errors import ParameterError
 
+from ._paths import usable_out
+
 
 def _rates(state) -> str:
     """Per-stream rate, throughput and durable sequence number since the start (the bar's note)."""
@@ -35,6 +37,7 @@ def run(args) -> int:
     """``rhinous acquire``: pump the device into the recorder until --records / --duration / Ctrl-C."""
     from ._devices import open_source
 
+    usable_out(args.out, "dir")
     if args.records is None and args.duration is None:
         raise ParameterError("give --records N or --duration S")
     if args.records is not None and args.records < 1:
@@ -70,11 +73,11 @@ def run(args) -> int:
             stats = pump(open_device, rec, source.stream, n_records=args.records, duration=args.duration,
                          policy=policy, stop=stop, on_record=_on_record(bar, progress, state))
     finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-        if not started:              # failed before pump opened it: release the device held for describe
-            source.open().close()
-        report = _close(rec, sys.exc_info()[1])
+        try:
+            if not started:          # failed before pump opened it: release the device held for describe
+                source.open().close()
+        finally:
+            report = _finalise(rec, old, sys.exc_info()[1])
     print(report.summary())
     print(f"acquired {stats.records} {source.unit}s of {source.stream} from {args.device}"
           f"{' (emulated)' if args.emulate else ''}{' (interrupted)' if stop.is_set() else ''}"
@@ -82,20 +85,60 @@ def run(args) -> int:
     return 0
 
 
-def _close(rec, failing):
-    """Close the recorder and write run.h5; while an error (``failing``) is already on its way out,
-    a second failure of the finalisation (disk still full) is one line on stderr, not a second
-    traceback: the journals keep every acknowledged record and ``rhinous recover`` finishes the
-    run file once there is space."""
-    if failing is None:
-        return rec.close()
+FINALISING_NOTE = ("rhinous acquire: finishing the run file, please wait; the journal already holds every "
+                   "acknowledged record (if this is killed, `rhinous recover RUN_DIR` finishes it)")
+
+
+def _finalise(rec, old_handlers, failing=None):
+    """Close the recorder (write ``run.h5``) with Ctrl-C and SIGTERM deferred, then restore
+    ``old_handlers``.
+
+    Parameters
+    ----------
+    rec : acquisition.recorder.Recorder
+        The recorder to close.
+    old_handlers : dict
+        Signal number -> handler to reinstate once the run file is written.
+    failing : BaseException, optional
+        An error already on its way out (disk full, device lost). A second failure of the
+        finalisation is then one line on stderr, not a second traceback, and None is returned:
+        the journals keep every acknowledged record and ``rhinous recover`` finishes the run
+        file once there is space.
+
+    Returns
+    -------
+    report
+        What :meth:`Recorder.close` returns (None when it failed while ``failing``).
+
+    Notes
+    -----
+    A second Ctrl-C while the run file is being written used to raise KeyboardInterrupt inside
+    the writer: a traceback and no ``run.h5``. Now it prints :data:`FINALISING_NOTE` once and
+    finalising goes on; a SIGKILL still leaves the journal, which ``rhinous recover`` turns into
+    the run file.
+    """
+    told = []
+
+    def defer(signum, frame):
+        if not told:
+            told.append(signum)
+            print(FINALISING_NOTE, file=sys.stderr, flush=True)
+
+    for s in old_handlers:
+        signal.signal(s, defer)
     try:
-        rec.close()
-    except Exception as exc:                      # the first error is the one that is raised
-        print(f"rhinous acquire: {rec.run_dir / 'run.h5'} not written ({exc}); the journals keep every "
-              f"acknowledged record: `rhinous recover {rec.run_dir}` makes the run file once there is space",
-              file=sys.stderr)
-    return None
+        if failing is None:
+            return rec.close()
+        try:
+            rec.close()
+        except Exception as exc:                      # the first error is the one that is raised
+            print(f"rhinous acquire: {rec.run_dir / 'run.h5'} not written ({exc}); the journals keep every "
+                  f"acknowledged record: `rhinous recover {rec.run_dir}` makes the run file once there is "
+                  "space", file=sys.stderr)
+        return None
+    finally:
+        for s, h in old_handlers.items():
+            signal.signal(s, h)
 
 
 def _check_run_dir(out) -> None:
@@ -169,10 +212,10 @@ def _run_sim(args, policy) -> int:
             stats = pump(open_device, rec, "rf", n_records=args.records, duration=args.duration,
                          policy=policy, stop=stop, on_record=on_record)
     finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-        dev.close()
-        report = _close(rec, sys.exc_info()[1])
+        try:
+            dev.close()
+        finally:
+            report = _finalise(rec, old, sys.exc_info()[1])
     print(report.summary())
     print(f"acquired {stats.records} pulses{' (interrupted)' if stop.is_set() else ''}")
     return 0

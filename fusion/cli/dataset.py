@@ -5,11 +5,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ._paths import usable_out
+
 
 def run(args) -> int:
     """``rhinous dataset``: drop transition-motion and blurred images, write a COLMAP-ready folder."""
     from acquisition.files import claim_output_dir
     from robots.vision.dataset import create_dataset
+    usable_out(args.out, "dir")
     od = claim_output_dir(args.out, command="dataset", force=args.force)
     for name in ("images", "image_list.txt", "selection.csv"):
         od.file(name)

@@ -22,6 +22,8 @@ from acquisition.files import claim_output_file, remove_stale_temporaries
 from acquisition.recorder import recover
 from acquisition.runfile import RUN_FILE_NAME
 
+from ._paths import usable_out
+
 
 #: Exit status when run.h5 was written but acknowledged records were lost to damage.
 EXIT_ACKNOWLEDGED_LOSS = 3
@@ -29,6 +31,8 @@ EXIT_ACKNOWLEDGED_LOSS = 3
 
 def run(args) -> int:
     """``rhinous recover``: the run file from the journals; prints the recovery report."""
+    if args.out is not None:
+        usable_out(args.out, "file")
     run_dir = Path(args.run_dir)
     default = run_dir / RUN_FILE_NAME
     out = default if args.out is None else Path(args.out)
