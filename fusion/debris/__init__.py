@@ -13,8 +13,10 @@ Pipeline
    known voxels in the neighbourhood is at least ``min_known_ratio``.
 3. ``isosurface(volume)`` (pyvista ``contour``) at :func:`surface_level` (a fraction of a robust
    maximum), and/or :func:`first_echo_points` (per-beam first echo peak picking).
-4. ``insonified_truth(...)`` and ``score_surface(...)``: accuracy and completeness (thesis
-   Eqs. 5.2, 5.3) at 20 mm and 5 mm, completeness against the insonified part of the truth.
+4. ``surface_coverage(...)``: accuracy against the whole true surface and completeness of its
+   whole sensor-facing (upward) part, sampled by area (:func:`area_samples`), at 2, 5, 10 and
+   20 mm, the covered area and the largest covered component; ``insonified_truth(...)`` and
+   ``score_surface(...)``: the secondary completeness of what the views insonified.
 5. Writers: :mod:`fusion.products.debris` (``write_vti``, ``write_vtp``, ``write_hdf5``,
    ``render_png``, all of them ``write_products``), which imports this package; nothing here
    imports them back.
@@ -24,8 +26,8 @@ Modules
 volume    :class:`VoxelGrid`, :class:`DebrisVolume`, :func:`compound`, :func:`merge`,
           :func:`fill_holes`, :func:`image_weight`, :func:`grating_ghost_mask`
 surface   :func:`surface_level`, :func:`isosurface`, :func:`first_echo_points`, :func:`image_data`
-score     :class:`View`, :func:`yaw_pose`, :func:`truth_samples`, :func:`insonified_truth`,
-          :func:`score_surface`
+score     :class:`View`, :func:`yaw_pose`, :func:`truth_samples`, :func:`area_samples`,
+          :func:`insonified_truth`, :func:`score_surface`, :func:`surface_coverage`
 mapping   :func:`debris_map` (all of the above in one call), :class:`DebrisMap`
 simulate  :func:`simulate_view` (tests, demo), :func:`crop_faces`
 _kernels  the numba scatter-add of :func:`compound`
@@ -45,7 +47,7 @@ Example
 from __future__ import annotations
 
 from .mapping import DebrisMap, debris_map
-from .score import View, insonified_truth, score_surface, truth_samples, yaw_pose
+from .score import SCORE_THRESHOLDS, View, area_samples, insonified_truth, score_surface, surface_coverage, truth_samples, yaw_pose
 from .simulate import simulate_view
 from .surface import first_echo_points, isosurface, surface_level
 from .volume import (MAX_VOXELS, DebrisVolume, VoxelGrid, compound, fill_holes,  # noqa: F401 - MAX_VOXELS as before
@@ -53,4 +55,4 @@ from .volume import (MAX_VOXELS, DebrisVolume, VoxelGrid, compound, fill_holes, 
 
 __all__ = ["VoxelGrid", "DebrisVolume", "DebrisMap", "View", "debris_map", "compound", "merge", "fill_holes", "image_weight",
            "surface_level", "isosurface", "first_echo_points", "grating_ghost_mask", "truth_samples", "insonified_truth",
-           "score_surface", "simulate_view", "yaw_pose"]
+           "score_surface", "area_samples", "surface_coverage", "SCORE_THRESHOLDS", "simulate_view", "yaw_pose"]

@@ -9,7 +9,7 @@ import numpy as np
 from ultrasound.errors import DataError, ParameterError
 from ultrasound.validate import points
 
-from .score import insonified_truth, score_surface
+from .score import SCORE_THRESHOLDS, insonified_truth, score_surface, surface_coverage
 from .surface import isosurface, surface_level
 from .volume import DebrisVolume, VoxelGrid, compound, fill_holes
 
@@ -28,9 +28,13 @@ class DebrisMap:
     level : float
         Iso value used.
     scores : dict or None
-        :func:`score_surface` result (``"20mm"``, ``"5mm"``) when a truth was given.
+        Per threshold (``"2mm"``, ``"5mm"``, ``"10mm"``, ``"20mm"``) when a truth was given:
+        ``accuracy`` and ``completeness`` (with ``truth_mesh``: of the whole sensor-facing
+        surface, :func:`~fusion.debris.score.surface_coverage`; otherwise of all the given truth
+        samples), ``completeness_insonified`` (with ``views``: of the insonified samples only),
+        ``n_rec``, ``n_truth``, ``threshold`` (m).
     insonified : ndarray of bool or None
-        Which truth samples count for completeness.
+        Which truth samples the views insonify (the reference of ``completeness_insonified``).
     times : dict
         Seconds per stage: ``compound``, ``fill``, ``surface``, ``score``.
     n_pixels : int
@@ -45,6 +49,7 @@ class DebrisMap:
     insonified: np.ndarray | None
     times: dict
     n_pixels: int
+    coverage: dict | None = None
 
     def summary(self) -> dict:
         """Plain figures for ``summary.json``."""
@@ -56,14 +61,25 @@ class DebrisMap:
                "known_voxels_per_s": int(self.volume.known.sum()) / max(self.times.get("compound", 0.0), 1e-9)}
         if self.scores is not None:
             out["scores"] = self.scores
-            out["insonified_truth_samples"] = int(self.insonified.sum())
+            if self.insonified is not None:
+                out["insonified_truth_samples"] = int(self.insonified.sum())
+            sc = list(self.scores.values())
+            mm = [f"{v['threshold'] * 1e3:g}" for v in sc]
+            out["completeness_mm"] = {k: v["completeness"] for k, v in zip(mm, sc)}
+            out["accuracy_mm"] = {k: v["accuracy"] for k, v in zip(mm, sc)}
+            if "completeness_insonified" in sc[0]:
+                out["completeness_insonified_mm"] = {k: v["completeness_insonified"] for k, v in zip(mm, sc)}
+        if self.coverage is not None:
+            for k in ("covered_area_m2", "top_area_m2", "largest_component_share", "n_components",
+                      "covered_threshold_m", "min_normal_z"):
+                out[k] = self.coverage[k]
         return out
 
 
 def debris_map(images, positions, weights=None, *, spacing: float = 1e-3, margin: float = 2e-3, grid=None,
                fill: bool = True, fill_radius: int = 1, min_known_ratio: float = 0.3,
-               level_fraction: float = 0.1, field: str = "maximum", truth=None, views=None, c=None,
-               thresholds=(0.02, 0.005), backend: str = "numba") -> DebrisMap:
+               level_fraction: float = 0.1, field: str = "maximum", truth=None, truth_mesh=None, views=None,
+               c=None, thresholds=SCORE_THRESHOLDS, backend: str = "numba") -> DebrisMap:
     """Compound images into a world voxel grid, extract the surface and (optionally) score it.
 
     Parameters
@@ -80,8 +96,13 @@ def debris_map(images, positions, weights=None, *, spacing: float = 1e-3, margin
         Isosurface level as a fraction of the robust maximum (:func:`surface_level`).
     field : {"maximum", "mean"}
     truth : (points, normals), optional
-        Truth surface samples (world frame); with ``views`` and ``c`` completeness is computed
-        against :func:`insonified_truth`, otherwise against all of them.
+        Truth surface samples (world frame, m); without ``truth_mesh`` accuracy and completeness
+        are against all of them; with ``views`` and ``c`` also ``completeness_insonified``,
+        against the samples :func:`insonified_truth` finds.
+    truth_mesh : (vertices, faces), optional
+        The truth mesh (world frame, m): accuracy against its whole surface, completeness of
+        its sensor-facing part (:func:`~fusion.debris.score.surface_coverage`, from above), with
+        the covered area and the largest covered component (:attr:`DebrisMap.coverage`).
     views : sequence of View, optional
     c : float, optional
         Speed of sound, m/s (needed with ``views``).
@@ -123,19 +144,32 @@ def debris_map(images, positions, weights=None, *, spacing: float = 1e-3, margin
     level = surface_level(vol, fraction=level_fraction, field=field)
     surf = isosurface(vol, level, field=field)
     times["surface"] = time.perf_counter() - t
-    scores = ins = None
-    if truth is not None:
+    scores = ins = cov = None
+    if truth is not None or truth_mesh is not None:
         t = time.perf_counter()
-        tp, tn = truth
-        tp = points("truth points", tp)
-        if views is not None:
-            if c is None:
-                raise ParameterError("c (m/s) is needed to find the insonified truth from views")
-            ins = insonified_truth(tp, tn, views, c=c)
-        else:
-            ins = np.ones(tp.shape[0], dtype=bool)
         if surf.n_points == 0:
             raise DataError(f"the isosurface at level {level:g} is empty: no debris surface to score")
-        scores = score_surface(np.asarray(surf.points), tp, ins, thresholds=thresholds)
+        rec = np.asarray(surf.points)
+        scores = {}
+        if truth is not None:
+            tp, tn = truth
+            tp = points("truth points", tp)
+            scores = score_surface(rec, tp, thresholds=thresholds)
+            ins = np.ones(tp.shape[0], dtype=bool)
+            if views is not None:
+                if c is None:
+                    raise ParameterError("c (m/s) is needed to find the insonified truth from views")
+                ins = insonified_truth(tp, tn, views, c=c)
+                si = score_surface(rec, tp, ins, thresholds=thresholds)
+                for k, v in si.items():
+                    scores[k]["completeness_insonified"] = v["completeness"]
+                    scores[k]["n_insonified"] = v["n_truth"]
+        if truth_mesh is not None:
+            cov = surface_coverage(rec, *truth_mesh, thresholds=thresholds)
+            for th in thresholds:
+                k = f"{th * 1e3:g}"
+                scores.setdefault(f"{k}mm", {"threshold": float(th)}).update(
+                    accuracy=cov["accuracy_mm"][k], completeness=cov["completeness_mm"][k], n_rec=cov["n_rec"],
+                    n_truth=cov["n_top_samples"])
         times["score"] = time.perf_counter() - t
-    return DebrisMap(vol, surf, level, scores, ins, times, n_pix)
+    return DebrisMap(vol, surf, level, scores, ins, times, n_pix, cov)

@@ -1,5 +1,16 @@
 """The debris map against its truth: views (pose and slab of an image), truth samples of a mesh,
-the insonified part of the truth, and accuracy / completeness (thesis Eqs. 5.2, 5.3)."""
+the insonified part of the truth, and accuracy / completeness (thesis Eqs. 5.2, 5.3).
+
+Two completeness figures, not to be confused:
+
+* :func:`surface_coverage` (the primary one): the share of the truth's whole sensor-facing
+  surface (faces whose unit normal has z > ``min_normal_z``, for a survey from above), sampled
+  uniformly by area, with a reconstructed point within the threshold; with the covered area,
+  the largest connected covered patch and accuracy against the whole true surface.
+* :func:`score_surface` with an ``insonified`` mask (:func:`insonified_truth`): the
+  "completeness of what was insonified", i.e. of the truth samples the views happened to see.
+  It says how well the seen parts were imaged, never how much of the object was mapped.
+"""
 
 from __future__ import annotations
 
@@ -11,7 +22,11 @@ import numpy as np
 from ultrasound.errors import DataError, GeometryError, ParameterError, ShapeError
 from ultrasound.validate import finite_array, in_range, points, positive
 
-__all__ = ["View", "yaw_pose", "truth_samples", "insonified_truth", "score_surface"]
+__all__ = ["View", "yaw_pose", "truth_samples", "area_samples", "insonified_truth", "score_surface",
+           "surface_coverage", "SCORE_THRESHOLDS"]
+
+#: Distance thresholds of the debris scores, m (2, 5, 10 and 20 mm).
+SCORE_THRESHOLDS = (0.002, 0.005, 0.010, 0.020)
 
 @dataclass(frozen=True, eq=False)
 class View:
@@ -229,3 +244,169 @@ def score_surface(reconstruction, truth_points, insonified=None, *, thresholds=(
         out[f"{th * 1e3:g}mm"] = {"accuracy": a.accuracy, "completeness": cmp.completeness,
                                   "n_rec": a.n_rec, "n_truth": cmp.n_truth, "threshold": float(th)}
     return out
+
+
+def _mesh(vertices, faces):
+    v = points("vertices", vertices)
+    if v.ndim != 2 or v.shape[0] < 3:
+        raise ShapeError(f"vertices must be (n >= 3, 3) m, got shape {v.shape}")
+    f = np.asarray(faces)
+    if f.ndim != 2 or f.shape[1] != 3 or f.shape[0] == 0 or f.dtype.kind not in "iu":
+        raise ShapeError(f"faces must be a non-empty (m, 3) integer array, got shape {f.shape} {f.dtype}")
+    if f.min() < 0 or f.max() >= v.shape[0]:
+        raise DataError(f"faces index vertices {int(f.min())}..{int(f.max())}, outside 0..{v.shape[0] - 1}")
+    return v, f.astype(np.int64)
+
+
+def area_samples(vertices, faces, *, density: float = 1e6, min_normal_z: float | None = None,
+                 seed: int = 0):
+    """Points sampled uniformly by area on a triangle mesh (all faces, or those facing up).
+
+    The number of samples is ``round(area * density)`` (at least one); each picks a face with
+    probability proportional to its area and a uniform point on it (seeded
+    :func:`numpy.random.default_rng`, so the same mesh always gives the same samples).
+
+    Parameters
+    ----------
+    vertices : (n, 3) array_like
+        Mesh vertices, m.
+    faces : (m, 3) array_like of int
+        Triangles (vertex indices); outward normals by the right-hand rule.
+    density : float
+        Samples per m^2 (1e6: one per mm^2, mean spacing 1 mm).
+    min_normal_z : float, optional
+        Keep only faces whose unit normal has z > ``min_normal_z`` (in [-1, 1)); default all.
+    seed : int
+        Seed of the sampler.
+
+    Returns
+    -------
+    points, normals : (k, 3) ndarray
+        Samples (m) and the unit normals of their faces.
+    area : float
+        Area of the sampled faces, m^2.
+
+    Example
+    -------
+    >>> from ultrasound.simulate import plane_mesh
+    >>> p, n, a = area_samples(*plane_mesh((0, 0, 0), (0, 0, 1), (0.01, 0.02)), density=1e6)
+    >>> p.shape, round(a, 9), n[0].tolist()
+    ((200, 3), 0.0002, [0.0, 0.0, 1.0])
+    """
+    v, f = _mesh(vertices, faces)
+    dens = positive("density", density, "1/m^2")
+    tri = v[f]
+    cr = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    dbl = np.linalg.norm(cr, axis=1)
+    keep = dbl > 0.0
+    if min_normal_z is not None:
+        zmin = in_range("min_normal_z", min_normal_z, -1.0, 1.0, hi_open=True)
+        keep &= cr[:, 2] > zmin * dbl
+    if not np.any(keep):
+        raise DataError(f"no face of positive area{'' if min_normal_z is None else f' with normal z > {min_normal_z:g}'}"
+                        " to sample")
+    tri, cr, dbl = tri[keep], cr[keep], dbl[keep]
+    area = 0.5 * float(dbl.sum())
+    n = max(1, int(round(area * dens)))
+    rng = np.random.default_rng(int(seed))
+    k = rng.choice(tri.shape[0], size=n, p=dbl / dbl.sum())
+    r1, r2 = np.sqrt(rng.random(n)), rng.random(n)
+    pts = ((1 - r1)[:, None] * tri[k, 0] + (r1 * (1 - r2))[:, None] * tri[k, 1]
+           + (r1 * r2)[:, None] * tri[k, 2])
+    return pts, cr[k] / dbl[k, None], area
+
+
+def surface_coverage(reconstruction, vertices, faces, *, thresholds=SCORE_THRESHOLDS, min_normal_z: float = 0.3,
+                     density: float = 1e6, accuracy_density: float = 4e6, covered_threshold: float = 5e-3,
+                     link: float = 2.0, seed: int = 0) -> dict:
+    """Completeness of the whole sensor-facing truth surface, accuracy against the whole surface.
+
+    * ``completeness_mm[t]``: share of the sensor-facing truth surface (faces with unit normal
+      z > ``min_normal_z``: seen from above), sampled uniformly by area at ``density``
+      (:func:`area_samples`), that has a reconstructed point within ``t``; it equals the covered
+      share of that area to sampling accuracy (binomial, about ``sqrt(p (1 - p) / n)``).
+    * ``accuracy_mm[t]``: share of the reconstructed points within ``t`` of the whole true
+      surface (every face), sampled at ``accuracy_density``; the distance to the nearest sample
+      exceeds the distance to the surface by at most about one sample spacing
+      (``accuracy_density ** -0.5``, 0.5 mm at 4e6 / m^2).
+    * ``covered_area_m2``: the sensor-facing area within ``covered_threshold`` of the
+      reconstruction (``completeness`` there times ``top_area_m2``).
+    * ``largest_component_share``: the largest connected patch of that covered area as a share of
+      ``top_area_m2``; covered samples are connected when closer than ``link`` sample spacings
+      (``link / sqrt(density)`` m), components by :func:`scipy.sparse.csgraph.connected_components`.
+
+    Parameters
+    ----------
+    reconstruction : (n, 3) array_like
+        Reconstructed surface points (e.g. the isosurface vertices), world frame, m.
+    vertices, faces
+        The truth mesh, world frame (vertices in m, faces (m, 3) vertex indices).
+    thresholds : sequence of float
+        Distance thresholds, m (keys of the result in mm, ``"2"``, ``"5"``, ...).
+    min_normal_z : float
+        Sensor-facing faces have unit normal z above this (0.3: within about 73 deg of up).
+    density, accuracy_density : float
+        Samples per m^2 of the sensor-facing surface and of the whole surface.
+    covered_threshold : float
+        Distance that counts a surface sample as covered for the area and components, m.
+    link : float
+        Connection radius of the components, in mean sample spacings (``1 / sqrt(density)``).
+        The samples are random, so 2 (about 12 neighbours on average): at 1.5 (7 neighbours)
+        covered samples come off as fragments along the patch edges (a half-covered 20 x 20 mm
+        plate: 3 components, largest 0.72 of 0.755 covered; at 2: one, 0.755). A corner sample
+        can still come off alone (about 1 in 1600 on a fully covered 40 x 40 mm plate).
+    seed : int
+        Seed of :func:`area_samples`.
+
+    Returns
+    -------
+    dict
+        ``completeness_mm``, ``accuracy_mm`` (dicts keyed by the threshold in mm as a string),
+        ``covered_area_m2``, ``top_area_m2``, ``largest_component_share``, ``n_components``,
+        ``covered_threshold_m``, ``n_top_samples``, ``n_rec``, ``min_normal_z``.
+
+    Example
+    -------
+    >>> from ultrasound.simulate import plane_mesh
+    >>> v, f = plane_mesh((0, 0, 0), (0, 0, 1), (0.02, 0.02))
+    >>> rec = np.stack(np.meshgrid(np.arange(-10, 0.5, 0.5) * 1e-3, np.arange(-10, 10.5, 0.5) * 1e-3,
+    ...                            [0.0], indexing="ij"), -1).reshape(-1, 3)   # the half x < 0
+    >>> s = surface_coverage(rec, v, f)
+    >>> round(s["completeness_mm"]["2"], 1), round(s["completeness_mm"]["5"], 1), s["accuracy_mm"]["2"]
+    (0.6, 0.8, 1.0)
+    >>> s["n_components"], s["largest_component_share"] == s["completeness_mm"]["5"]
+    (1, True)
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    rec = points("reconstruction", reconstruction)
+    if rec.ndim != 2 or rec.shape[0] == 0:
+        raise DataError(f"reconstruction must be a non-empty (n, 3) point cloud in m, got shape {rec.shape}")
+    ths = [positive("threshold", t, "m") for t in thresholds]
+    if not ths:
+        raise ParameterError("thresholds is empty: give at least one distance, m")
+    cth = positive("covered_threshold", covered_threshold, "m")
+    lk = positive("link", link, "sample spacings")
+    dens = positive("density", density, "1/m^2")
+    top, _, top_area = area_samples(vertices, faces, density=dens, min_normal_z=min_normal_z, seed=seed)
+    allp, _, _ = area_samples(vertices, faces, density=accuracy_density, seed=seed + 1)
+    d_top, _ = cKDTree(rec).query(top, k=1)
+    d_rec, _ = cKDTree(allp).query(rec, k=1)
+    key = [f"{t * 1e3:g}" for t in ths]
+    covered = d_top <= cth
+    n_top = top.shape[0]
+    largest, n_comp = 0, 0
+    if np.any(covered):
+        cp = top[covered]
+        pairs = cKDTree(cp).query_pairs(lk / math.sqrt(dens), output_type="ndarray")
+        g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(cp.shape[0],) * 2)
+        n_comp, lab = connected_components(g, directed=False)
+        largest = int(np.bincount(lab).max())
+    return {"completeness_mm": {k: float(np.mean(d_top <= t)) for k, t in zip(key, ths)},
+            "accuracy_mm": {k: float(np.mean(d_rec <= t)) for k, t in zip(key, ths)},
+            "covered_area_m2": float(covered.mean()) * top_area, "top_area_m2": top_area,
+            "largest_component_share": largest / n_top, "n_components": int(n_comp),
+            "covered_threshold_m": cth, "n_top_samples": int(n_top), "n_rec": int(rec.shape[0]),
+            "min_normal_z": float(min_normal_z)}

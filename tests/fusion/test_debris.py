@@ -282,6 +282,93 @@ def test_score_surface_fails_a_displaced_reconstruction():
         D.score_surface(tp, tp, np.zeros(len(tp), bool))
 
 
+
+def _box(lo, hi):
+    """A closed box mesh (8 vertices, 12 triangles, outward normals): vertex index x + 2 y + 4 z."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    v = np.array([[(hi if i & b else lo)[a] for a, b in enumerate((1, 2, 4))] for i in range(8)])
+    f = np.array([[0, 2, 3], [0, 3, 1], [4, 5, 7], [4, 7, 6], [0, 1, 5], [0, 5, 4],
+                  [2, 6, 7], [2, 7, 3], [0, 4, 6], [0, 6, 2], [1, 3, 7], [1, 7, 5]])
+    return v, f
+
+
+def _grid_points(x0, x1, y0, y1, z, step=0.5e-3):
+    x = np.arange(x0, x1 + step / 2, step)
+    y = np.arange(y0, y1 + step / 2, step)
+    return np.stack(np.meshgrid(x, y, [z], indexing="ij"), -1).reshape(-1, 3)
+
+
+def test_area_samples_uniform_by_area_and_facing_up():
+    v, f = _box((-0.02, -0.02, -0.01), (0.02, 0.02, 0.0))       # 40 x 40 x 10 mm
+    p, n, a = D.area_samples(v, f, density=1e6, min_normal_z=0.3)
+    assert a == pytest.approx(0.04 * 0.04) and len(p) == 1600    # the top only: 1 per mm^2
+    assert np.all(n[:, 2] == 1.0) and np.allclose(p[:, 2], 0.0)
+    # uniform by area: each quadrant of the top holds a quarter (binomial, 4 sigma = 0.05)
+    for sx in (-1, 1):
+        for sy in (-1, 1):
+            assert abs(np.mean((sx * p[:, 0] > 0) & (sy * p[:, 1] > 0)) - 0.25) < 0.05
+    pa, na, aa = D.area_samples(v, f, density=1e6)
+    assert aa == pytest.approx(2 * 0.04 ** 2 + 4 * 0.04 * 0.01)
+    # the side faces get their share of the samples (4 * 400 of 4800 mm^2)
+    assert abs(np.mean(np.abs(na[:, 2]) < 0.5) - 1600 / 4800) < 0.03
+    np.testing.assert_array_equal(D.area_samples(v, f, seed=4)[0], D.area_samples(v, f, seed=4)[0])
+    with pytest.raises(DataError, match="normal z > 0.99"):
+        D.area_samples(v[[0, 1, 4]], [[0, 1, 2]], min_normal_z=0.99)      # a vertical triangle
+    with pytest.raises(DataError, match="outside 0..7"):
+        D.area_samples(v, f + 1)
+    with pytest.raises(ParameterError, match="density"):
+        D.area_samples(v, f, density=0.0)
+    with pytest.raises(ShapeError, match="faces"):
+        D.area_samples(v, f[:, :2])
+
+
+def test_surface_coverage_counts_the_whole_top_not_what_was_seen():
+    """Completeness is the covered share of the top (the half of it seen: ~0.5 at 5 mm, not 1.0)."""
+    v, f = _box((-0.02, -0.02, -0.01), (0.02, 0.02, 0.0))
+    full = D.surface_coverage(_grid_points(-0.02, 0.02, -0.02, 0.02, 0.0), v, f)
+    assert all(c == 1.0 for c in full["completeness_mm"].values())
+    assert all(a == 1.0 for a in full["accuracy_mm"].values())
+    assert full["top_area_m2"] == pytest.approx(1.6e-3) and full["covered_area_m2"] == pytest.approx(1.6e-3)
+    # random area samples: a corner sample may have no neighbour within 2 spacings (a fragment)
+    assert full["largest_component_share"] == pytest.approx(1.0, abs=0.005) and full["n_components"] <= 3
+    # the half x < 0 of the top reconstructed: covered for x < t, (20 + t) / 40 of the top
+    half = D.surface_coverage(_grid_points(-0.02, 0.0, -0.02, 0.02, 0.0), v, f)
+    sigma = math.sqrt(0.25 / half["n_top_samples"])
+    for key, t in (("2", 2.0), ("5", 5.0), ("10", 10.0), ("20", 20.0)):
+        assert abs(half["completeness_mm"][key] - (20.0 + t) / 40.0) < 4 * sigma, (key, half)
+    assert abs(half["completeness_mm"]["5"] - 0.625) < 4 * sigma
+    assert half["covered_area_m2"] == pytest.approx(0.625 * 1.6e-3, abs=4 * sigma * 1.6e-3)
+    assert half["largest_component_share"] == pytest.approx(half["completeness_mm"]["5"], abs=0.005)
+    # the insonified-only figure of the same half (the samples it saw) would have said 1.0:
+    seen = D.area_samples(v, f, min_normal_z=0.3)[0]
+    ins = seen[:, 0] < 0.0
+    assert D.score_surface(_grid_points(-0.02, 0.0, -0.02, 0.02, 0.0), seen, ins)["5mm"]["completeness"] == 1.0
+    # two strips 20 mm apart: two components, the largest holds one strip's (10 + 5) / 40
+    two = np.concatenate([_grid_points(-0.02, -0.01, -0.02, 0.02, 0.0), _grid_points(0.01, 0.02, -0.02, 0.02, 0.0)])
+    s2 = D.surface_coverage(two, v, f)
+    assert 2 <= s2["n_components"] <= 4
+    assert abs(s2["completeness_mm"]["5"] - 0.75) < 4 * sigma
+    assert abs(s2["largest_component_share"] - 0.375) < 4 * sigma
+
+
+def test_surface_coverage_accuracy_against_the_whole_surface():
+    v, f = _box((-0.02, -0.02, -0.01), (0.02, 0.02, 0.0))
+    top = _grid_points(-0.015, 0.015, -0.015, 0.015, 0.0, step=1e-3)
+    for d_mm, within in ((1.5, {"2": 1.0, "5": 1.0}), (3.0, {"2": 0.0, "5": 1.0}), (7.0, {"5": 0.0, "10": 1.0})):
+        s = D.surface_coverage(top + [0.0, 0.0, d_mm * 1e-3], v, f)           # d mm above the top
+        for key, acc in within.items():
+            assert s["accuracy_mm"][key] == acc, (d_mm, key, s["accuracy_mm"])
+    # 3 mm outside a side wall: accurate (the whole surface counts), though no top is covered at 2 mm
+    side = np.column_stack([np.full(50, 0.023), np.linspace(-0.015, 0.015, 50), np.full(50, -0.005)])
+    s = D.surface_coverage(side, v, f)
+    assert s["accuracy_mm"]["5"] == 1.0 and s["accuracy_mm"]["2"] == 0.0 and s["completeness_mm"]["2"] == 0.0
+    with pytest.raises(DataError, match="reconstruction"):
+        D.surface_coverage(np.zeros((0, 3)), v, f)
+    with pytest.raises(ParameterError, match="threshold"):
+        D.surface_coverage(top, v, f, thresholds=(-0.005,))
+    with pytest.raises(DataError, match="normal z > 0.3"):
+        D.surface_coverage(top, v, f[4:10])                                    # the box without its top
+
 # ---------------------------------------------------------------------------- acceptance
 
 
@@ -350,7 +437,11 @@ def test_debris_map_pipeline_and_products(tmp_path, slug_survey):
     s = slug_survey
     m = D.debris_map(s["imgs"], s["pix"], truth=(s["tp"], s["tn"]), views=s["views"], c=C)
     assert m.volume.filled.any()                 # the crossing slices leave fillable holes
-    assert m.scores["5mm"]["accuracy"] >= 0.90 and m.scores["5mm"]["completeness"] >= 0.80, m.scores
+    sc = m.scores["5mm"]
+    assert sc["accuracy"] >= 0.90 and sc["completeness_insonified"] >= 0.80, m.scores
+    # seen from one side, the map is far from the whole slug: the primary completeness says so
+    assert sc["completeness"] < 0.5 * sc["completeness_insonified"], m.scores
+    assert set(m.scores) == {"2mm", "5mm", "10mm", "20mm"}
     np.testing.assert_array_equal(m.insonified, s["ins"])
     summ = m.summary()
     assert summ["pixels"] == sum(e.size for e in s["imgs"])       # every pixel is inside the grid
