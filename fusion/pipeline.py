@@ -475,14 +475,16 @@ def _chain_correction(data, frame, fit):
 LEVEL_FRACTION = 0.3
 
 
-def debris_products(fmc, poses, chain, *, truth=None, c=None, views_truth=None, spacing=1e-3,
+def debris_products(fmc, poses, chain, *, truth=None, c=None, views_truth=None, truth_mesh=None, spacing=1e-3,
                     level_fraction=LEVEL_FRACTION, progress=None):
     """Compound every placed TFM image into the world voxel grid; surface; scores against a truth.
 
-    ``truth`` is ``(points, normals)`` of the truth surface and ``views_truth`` the
-    :class:`fusion.debris.View` of each image at its true pose (completeness is computed against
-    the part they insonify); both optional. ``progress`` (as :func:`leak_map`) counts the images
-    placed, then says the compounding.
+    ``truth_mesh`` is ``(vertices, faces)`` of the truth (world frame, m): the primary scores,
+    accuracy against its whole surface and completeness of its whole upward-facing surface
+    (:func:`fusion.debris.surface_coverage`). ``truth`` is ``(points, normals)`` samples of the
+    truth surface and ``views_truth`` the :class:`fusion.debris.View` of each image at its true
+    pose: the secondary ``completeness_insonified``, of the part they insonify. All optional.
+    ``progress`` (as :func:`leak_map`) counts the images placed, then says the compounding.
     """
     from .debris import debris_map, image_weight
 
@@ -503,7 +505,8 @@ def debris_products(fmc, poses, chain, *, truth=None, c=None, views_truth=None, 
         placed_acq = {it.acq for it, _ in placed}
         views = [v for a, v in views_truth if a in placed_acq]
     prog.log(f"debris map: compounding {len(imgs)} images, surface, scores")
-    m = debris_map(imgs, pix, w, spacing=spacing, truth=truth, views=views, c=c, level_fraction=level_fraction)
+    m = debris_map(imgs, pix, w, spacing=spacing, truth=truth, truth_mesh=truth_mesh, views=views, c=c,
+                   level_fraction=level_fraction)
     return DebrisProducts(m, refused, len(imgs))
 
 
@@ -718,15 +721,18 @@ def process_run(run, out, *, frames=DEFAULT_FRAMES, backend: str = "numba", prog
                                                           _stations_xy(chain, uvp, uvp_poses))
     if fmc:
         with sw("debris"):
-            tr = views = None
+            tr = views = mesh = None
             if truth is not None:
                 tr, views = _debris_truth(truth, fmc, chain, al)
-            db = debris_products(fmc, fmc_poses, chain, truth=tr, c=c, views_truth=views, progress=prog)
+                mesh = (truth["debris_vertices"], truth["debris_faces"])
+            db = debris_products(fmc, fmc_poses, chain, truth=tr, c=c, views_truth=views, truth_mesh=mesh,
+                                 progress=prog)
         summary["debris"] = _debris_summary(db)
         refused += db.refused
         if truth is not None and exact_poses:
             say("debris map with the exact poses (truth)")
-            dx = debris_products(fmc, _true_poses(truth, fmc), chain, truth=tr, c=c, views_truth=views)
+            dx = debris_products(fmc, _true_poses(truth, fmc), chain, truth=tr, c=c, views_truth=views,
+                                 truth_mesh=mesh)
             summary["debris_exact_poses"] = _debris_summary(dx)
         say(f"writing the debris products into {out}")
         with sw("debris_products"):

@@ -20,8 +20,15 @@ from pathlib import Path
 from acquisition.files import write_json
 from acquisition.progress import QUIET_HELP, Progress, as_progress
 
-#: The acceptance bounds of issue 7 that the demo checks in its own summary.
-BOUNDS = {"outlet_error_exact_mm": 10.0, "outlet_error_mm": 30.0, "accuracy_5mm": 0.90, "completeness_5mm": 0.80}
+#: The acceptance bounds that the demo checks in its own summary: the outlet and accuracy bounds
+#: of issue 7; ``completeness_5mm`` is the share of the debris's whole upward-facing surface
+#: within 5 mm of the map (exact poses, :func:`fusion.debris.surface_coverage`). That one is a
+#: REGRESSION FLOOR under what the current fixed-station survey honestly reaches (quick demo,
+#: 4 captures: 0.181 with the exact poses; the full demo about 0.5), not the goal: issue 14 asks
+#: for >= 0.80 at 5 mm from a survey that finds and covers the debris itself, which is later
+#: work. (Until issue 14 this check read the completeness of what was insonified, 1.0 on the
+#: quick demo, against 0.80.)
+BOUNDS = {"outlet_error_exact_mm": 10.0, "outlet_error_mm": 30.0, "accuracy_5mm": 0.90, "completeness_5mm": 0.12}
 #: Top-view Mahalanobis distance of the true outlet beyond which the stated covariance is
 #: grossly wrong: a calibrated 2-D Gaussian puts the truth beyond it once in a million runs
 #: (P(d > r) = exp(-r^2 / 2)). The 2-sigma coverage of a correct system is 86.5 %, so one run
@@ -39,7 +46,9 @@ def checks(summary: dict) -> dict:
     distance below the gross bound :data:`GROSS_MAHALANOBIS_XY` (the 2-sigma coverage itself is
     judged over many runs, ``benchmarks/leak_coverage.py``). With one true outlet the checks keep
     their single names (``outlet_estimated_poses_within_30mm``, ...); with several they are
-    numbered by the true outlet (``outlet_1_...``).
+    numbered by the true outlet (``outlet_1_...``). The debris map with the exact poses: accuracy
+    (to the whole true surface) and completeness (of the whole upward-facing truth surface, not
+    only what was insonified) at 5 mm, the latter against a regression floor (:data:`BOUNDS`).
     """
     out = {}
     lk, lx = summary.get("leak"), summary.get("leak_exact_poses")
@@ -97,10 +106,19 @@ def print_summary(s: dict, out: Path) -> None:
             print(f"  outlet (exact poses) error {errs} mm")
     for key, label in (("debris", "debris"), ("debris_exact_poses", "debris (exact poses)")):
         d = s.get(key)
-        if d and "scores" in d:
-            a, b = d["scores"]["20mm"], d["scores"]["5mm"]
-            print(f"  {label:15s} Acc / Com at 20 mm {100 * a['accuracy']:5.1f} / {100 * a['completeness']:5.1f} %,"
-                  f" at 5 mm {100 * b['accuracy']:5.1f} / {100 * b['completeness']:5.1f} %")
+        if d and "completeness_mm" in d:
+            mm = list(d["completeness_mm"])
+            def row(name, vals):
+                return f"{name} " + " / ".join(f"{100 * vals[k]:.1f}" for k in mm) + f" % at {' / '.join(mm)} mm"
+            print(f"  {label:20s} " + row("accuracy (of the map, to the whole true surface)", d["accuracy_mm"]))
+            print(f"  {'':20s} " + row("completeness (of the whole upward surface)", d["completeness_mm"]))
+            if "completeness_insonified_mm" in d:
+                print(f"  {'':20s} " + row("completeness of what was insonified", d["completeness_insonified_mm"]))
+            if "covered_area_m2" in d:
+                print(f"  {'':20s} covered area {1e4 * d['covered_area_m2']:.1f} of {1e4 * d['top_area_m2']:.1f} cm^2 "
+                      f"of upward surface within {1e3 * d['covered_threshold_m']:g} mm of the map; largest "
+                      f"connected patch {100 * d['largest_component_share']:.1f} % of the upward surface "
+                      f"({d['n_components']} patches)")
     if s.get("refused"):
         print(f"  refused         {len(s['refused'])} acquisition(s): {s['refused'][0]['reason']}")
     t = s.get("times_s", {})

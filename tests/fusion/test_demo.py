@@ -72,6 +72,19 @@ def test_demo_checks_fail_only_on_bounds_a_correct_system_meets():
     # no outlet in the scenario and none found: the count passes and nothing else is checked
     c = cli_demo.checks({"leak": _leak([], n_true=0, detected=False)})
     assert c == {"outlet_count": {"value": 0, "bound": 0, "pass": True}}
+    # the debris checks read the completeness of the whole upward surface, not of what was insonified
+    floor = cli_demo.BOUNDS["completeness_5mm"]
+    assert floor < 0.5          # a regression floor under today's fixed-station survey, not issue 14's 0.80
+
+    def debris(com, ins=1.0, acc=0.95):
+        return {"debris_exact_poses": {"scores": {"5mm": {"accuracy": acc, "completeness": com,
+                                                          "completeness_insonified": ins}}}}
+    c = cli_demo.checks(debris(floor + 0.01))
+    assert c["debris_exact_poses_completeness_5mm"]["pass"] and c["debris_exact_poses_accuracy_5mm"]["pass"]
+    c = cli_demo.checks(debris(floor - 0.01, ins=1.0))
+    assert not c["debris_exact_poses_completeness_5mm"]["pass"]
+    assert c["debris_exact_poses_completeness_5mm"]["value"] == pytest.approx(floor - 0.01)
+    assert not cli_demo.checks(debris(0.5, acc=0.89))["debris_exact_poses_accuracy_5mm"]["pass"]
 
 
 def test_quick_demo_meets_the_issue_bounds(quick_demo, capsys):
@@ -94,7 +107,26 @@ def test_quick_demo_meets_the_issue_bounds(quick_demo, capsys):
             sc = s[key]["scores"][th]
             assert 0.0 <= sc["accuracy"] <= 1.0 and 0.0 <= sc["completeness"] <= 1.0
     assert s["debris_exact_poses"]["scores"]["5mm"]["accuracy"] >= 0.90
-    assert s["debris_exact_poses"]["scores"]["5mm"]["completeness"] >= 0.80
+    assert s["debris_exact_poses"]["scores"]["5mm"]["completeness"] >= cli_demo.BOUNDS["completeness_5mm"]
+    for key in ("debris", "debris_exact_poses"):
+        d = s[key]
+        assert set(d["completeness_mm"]) == {"2", "5", "10", "20"}
+        assert d["completeness_mm"]["5"] == d["scores"]["5mm"]["completeness"]
+        assert list(d["completeness_mm"].values()) == sorted(d["completeness_mm"].values())
+        # the map covers less of the top than of what the stations insonified (quick survey: 0.18 vs 1.0)
+        assert d["completeness_mm"]["5"] < 0.5 <= d["completeness_insonified_mm"]["5"]
+        assert d["covered_area_m2"] == pytest.approx(d["completeness_mm"]["5"] * d["top_area_m2"])
+        assert 0.0 < d["largest_component_share"] <= d["completeness_mm"]["5"]
+    # recompute the completeness from the truth mesh beside the recording and the written surface, with
+    # another sampler (the simulator's centroid scatterers of the upward faces, about 1 per mm^2)
+    import pyvista as pv
+    from scipy.spatial import cKDTree
+    from ultrasound.simulate import mesh_scatterers
+    with np.load(out / "run" / "truth.npz") as z:
+        sc = mesh_scatterers(z["debris_vertices"], z["debris_faces"], spacing=1e-3)
+    up = sc.positions[sc.normals[:, 2] > 0.3]
+    d_up, _ = cKDTree(np.asarray(pv.read(out / "debris_surface.vtp").points)).query(up)
+    assert np.mean(d_up <= 5e-3) == pytest.approx(s["debris"]["completeness_mm"]["5"], abs=0.03)
     for stage in ("survey", "align", "uvp", "tfm", "leak_fit", "debris", "total"):
         assert s["times_s"][stage] >= 0.0
     assert s["refused"] == []
