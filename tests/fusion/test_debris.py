@@ -548,3 +548,22 @@ def test_headless_render_prints_no_vtk_display_warning(tmp_path):
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() in ("pyvista", "matplotlib") and (tmp_path / "x.png").stat().st_size > 1000
     assert "X server" not in r.stderr and "DISPLAY" not in r.stderr, r.stderr
+
+
+def test_debris_map_scores_against_the_truth_mesh_alone():
+    """debris_map(truth_mesh=) scores a slab over half a box's top: about half complete, accurate."""
+    v, f = _box((-0.02, -0.02, -0.01), (0.02, 0.02, 0.0))
+    g = D.VoxelGrid((-0.025, -0.025, -0.006), 1e-3, (51, 51, 13))
+    c = g.centers().reshape(-1, 3)
+    img = ((np.abs(c[:, 2]) <= 1.0e-3) & (c[:, 0] < 0.0) & (c[:, 0] >= -0.02) & (np.abs(c[:, 1]) <= 0.02)).astype(float)
+    m = D.debris_map([img], [c], grid=g, fill=False, level_fraction=0.5, backend="numpy", truth_mesh=(v, f))
+    summ = m.summary()
+    assert m.insonified is None and "insonified_truth_samples" not in summ
+    assert "completeness_insonified_mm" not in summ and set(summ["completeness_mm"]) == {"2", "5", "10", "20"}
+    assert summ["accuracy_mm"]["2"] >= 0.95, summ
+    # the isosurface ends at x = -0.5 mm: the top is covered for x < t - 0.5 mm, (19.5 + t) / 40 of it
+    for key, t in (("2", 2.0), ("5", 5.0), ("10", 10.0), ("20", 20.0)):
+        assert summ["completeness_mm"][key] == pytest.approx((19.5 + t) / 40.0, abs=0.05), (key, summ)
+    assert summ["top_area_m2"] == pytest.approx(1.6e-3)
+    assert summ["covered_area_m2"] == pytest.approx(summ["completeness_mm"]["5"] * 1.6e-3)
+    assert m.scores["5mm"]["completeness"] == summ["completeness_mm"]["5"] and m.scores["5mm"]["n_truth"] == 1600
