@@ -348,7 +348,7 @@ def test_stages_take_and_return_typed_records(quick_demo):
     """The pipeline's stages pass dataclasses, refusals included: UVPLine / TFMImage in the sensor
     frame, a RigState (or Refusal) per acquisition, LeakMap and DebrisProducts; the world
     positions of a line's gates are FrameChain.place of its RigState."""
-    from fusion.pipeline import (DebrisProducts, LeakMap, TFMImage, UVPLine, debris_products, leak_map,
+    from fusion.pipeline import (DebrisProducts, LeakMap, TFMImage, UVPLine, _site, debris_products, leak_map,
                                  process_fmc, process_uvp)
     from fusion.timebase import ClockFit, Track
 
@@ -357,6 +357,8 @@ def test_stages_take_and_return_typed_records(quick_demo):
     with read_recording(out / "run" / "run.h5") as rec:
         al = align(rec)
         uvp, fmc = process_uvp(rec, al), process_fmc(rec, al)
+        tank, floor_z, _ = _site(rec.metadata)            # the site the summary's leak map used
+    assert tank is not None and floor_z is not None
     assert isinstance(al.clock, ClockFit) and all(isinstance(t, Track) for t in (al.base, al.depth, al.yaw))
     assert uvp and all(isinstance(u, UVPLine) for u in uvp) and all(isinstance(f, TFMImage) for f in fmc)
     poses = sensor_poses(al, [u.t_ns for u in uvp])
@@ -367,7 +369,7 @@ def test_stages_take_and_return_typed_records(quick_demo):
                                         angle_var=poses[0].angle_var)
     np.testing.assert_array_equal(pos, want)
     np.testing.assert_array_equal(cov, want_cov)
-    lk = leak_map(uvp, poses, chain)
+    lk = leak_map(uvp, poses, chain, tank=tank, floor_z=floor_z)
     assert isinstance(lk, LeakMap) and lk.refused == [] and lk.fit is not None
     np.testing.assert_allclose(lk.fit.outlet, s["leak"]["outlet_m"], rtol=0, atol=1e-12)
     # a refused pose becomes the line's Refusal, with its acquisition
