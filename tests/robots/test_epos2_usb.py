@@ -141,3 +141,27 @@ def test_bad_urls_are_refused():
         open_epos2_usb("/dev/ttyUSB0", backend=be)
     with pytest.raises(TransportError, match="cannot open serial port"):
         open_epos2_usb(backend=FtdiBackend())          # nothing plugged in
+
+
+def test_rhinous_acquire_samples_an_epos2_over_the_usb_stack(tmp_path, monkeypatch):
+    """`rhinous acquire --device epos2 --url ftdi://...` through the CLI's FTDI factory, pyftdi, pyusb,
+    the emulated FTDI UART and the SerialGateway: the sampled statusword is the drive's."""
+    import numpy as np
+
+    from acquisition import open_run
+    from fusion.cli import _devices, main
+
+    clk, emu, chip, be, log = usb_rig()
+    monkeypatch.setitem(_devices.FTDI_OPENERS, "epos2", (__name__, "_open_on_emulated_bus"))
+    globals()["_open_on_emulated_bus"] = lambda url: open_epos2_usb(url, backend=be, timeout=2.0)
+    out = tmp_path / "run"
+    assert main(["acquire", "--device", "epos2", "--url", EPOS2_USB_URL, "--records", "3", "--period", "0.001",
+                 "--out", str(out), "--quiet"]) == 0
+    with open_run(out / "run.h5") as run:
+        data = run["epos2"].read()
+    sw = emu.read(*od.STATUSWORD_IDX)
+    assert data.shape == (3, 3) and sw == 0x0140                                   # switch on disabled
+    assert np.all(data[:, 2] == sw)
+    # what went over the emulated USB UART: EPOS2-set reads (opcode 0x10), never an EPOS4 0x60
+    rx = [b for d, b in log if d == "rx"]
+    assert rx and any(b"\x90\x02\x10" in b for b in rx) and not any(b"\x90\x02\x60" in b for b in rx)
