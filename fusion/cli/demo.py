@@ -4,7 +4,8 @@
 ``fusion/configs/demo/survey.toml``: it plays the simulated tank survey (:mod:`fusion.sim.survey`) into a real recording in
 ``DIR/run`` (``run.h5`` + the truth beside it), processes it (:mod:`fusion.pipeline`) into
 ``DIR`` and prints and writes ``DIR/summary.json``: the outlet position error (mm) with its
-1-sigma, the debris accuracy / completeness at 20 mm and 5 mm, each stage's time, and the
+1-sigma, the debris accuracy and completeness of the whole upward-facing surface at 2, 5, 10 and
+20 mm (with the completeness of what was insonified beside it), each stage's time, and the
 acceptance checks (:func:`checks`; exit code 1 if one fails). ``--quick`` runs the reduced survey
 (``fusion/configs/demo/survey-quick.toml``, under a minute; the tests run it).
 """
