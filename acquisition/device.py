@@ -24,11 +24,37 @@ Example
 
 from __future__ import annotations
 
+import math
+import time
 from typing import Protocol, runtime_checkable
+
+from ultrasound.errors import ParameterError
 
 from .records import Record
 
-__all__ = ["Device"]
+__all__ = ["Device", "Pacer"]
+
+
+class Pacer:
+    """Paces a polled device's reads at most one every ``period`` s (monotonic clock).
+
+    :meth:`wait` returns at once the first time, then sleeps until ``period`` s after the
+    previous read's slot (0: never sleeps). Raises ParameterError for a period that is not
+    finite and >= 0.
+    """
+
+    def __init__(self, period: float):
+        if not math.isfinite(period) or period < 0:
+            raise ParameterError(f"period = {period!r} s must be finite and >= 0")
+        self.period = float(period)
+        self._next = None
+
+    def wait(self) -> None:
+        """Sleep until the next read's slot, and book the one after it."""
+        now = time.monotonic()
+        if self._next is not None and now < self._next:
+            time.sleep(self._next - now)
+        self._next = max(now, self._next or now) + self.period
 
 
 @runtime_checkable

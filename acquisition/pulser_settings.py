@@ -25,13 +25,13 @@ Example
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 
 from ultrasound.errors import ParameterError
 
 from .devices.ultratek import COMMANDS, QUERYABLE, CompactPulser
+from .device import Pacer
 from .records import Record, now_ns
 
 __all__ = ["PulserSettingsDevice"]
@@ -62,13 +62,11 @@ class PulserSettingsDevice:
     def __init__(self, pulser: CompactPulser, *, period: float = 1.0, stream: str = "pulser"):
         if not isinstance(pulser, CompactPulser):
             raise ParameterError(f"pulser {type(pulser).__name__} is not an acquisition.devices.ultratek.CompactPulser")
-        if not np.isfinite(period) or period < 0:
-            raise ParameterError(f"period = {period!r} s must be finite and >= 0")
         self.pulser = pulser
-        self.period = float(period)
+        self._pacer = Pacer(period)
+        self.period = self._pacer.period
         self.stream = stream
         self._seq = 0
-        self._next = None
 
     def describe(self) -> dict:
         """Stream description (``Recorder.add_stream`` keywords)."""
@@ -89,10 +87,7 @@ class PulserSettingsDevice:
         TransportTimeout
             The device did not answer within ``timeout`` s.
         """
-        now = time.monotonic()
-        if self._next is not None and now < self._next:
-            time.sleep(self._next - now)
-        self._next = max(now, self._next or now) + self.period
+        self._pacer.wait()
         self.pulser.timeout = float(timeout)
         t = now_ns()
         confirmed = self.pulser.confirm()            # raises on a setting that differs

@@ -23,10 +23,10 @@ Example
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 
+from acquisition.device import Pacer
 from acquisition.records import Record, now_ns
 from ultrasound.errors import ParameterError
 
@@ -61,13 +61,11 @@ class DriveSampler:
     def __init__(self, drive: Epos2, *, period: float = 0.01, stream: str = "epos2"):
         if not isinstance(drive, Epos2):
             raise ParameterError(f"drive {type(drive).__name__} is not a robots.epos2.driver.Epos2")
-        if not np.isfinite(period) or period < 0:
-            raise ParameterError(f"period = {period!r} s must be finite and >= 0")
         self.drive = drive
-        self.period = float(period)
+        self._pacer = Pacer(period)
+        self.period = self._pacer.period
         self.stream = stream
         self._seq = 0
-        self._next = None
 
     def describe(self) -> dict:
         """Stream description (``Recorder.add_stream`` keywords)."""
@@ -86,10 +84,7 @@ class DriveSampler:
         """
         from .epos2 import objects as od
 
-        now = time.monotonic()
-        if self._next is not None and now < self._next:
-            time.sleep(self._next - now)
-        self._next = max(now, self._next or now) + self.period
+        self._pacer.wait()
         t = now_ns()
         sw = self.drive.statusword()
         values = [self.drive.position(), self.drive.velocity(), sw]
