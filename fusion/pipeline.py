@@ -380,7 +380,7 @@ def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.
         ``fit`` is None: no outlet.
     """
     from .leak import FitOptions, concat, count_outlets, from_line_result, grid_flow
-    from .leak.fit import SEARCH_PAD
+    from .leak.fit import default_search
 
     if pose_errors not in ("shared", "per_acquisition"):
         raise ParameterError(f"pose_errors = {pose_errors!r}; choose 'shared' or 'per_acquisition'")
@@ -411,9 +411,8 @@ def leak_map(uvp, poses, chain, *, component="principal", model="wall", level=0.
         fp = np.asarray(tank, dtype=np.float64)
         if fp.shape != (2, 2) or not np.all(np.isfinite(fp)) or np.any(fp[1] <= fp[0]):
             raise ParameterError(f"tank must be ((x0, y0), (x1, y1)) in m with x0 < x1, y0 < y1; got {tank!r}")
-        lo, hi = data.positions.min(axis=0), data.positions.max(axis=0)
-        pad = np.maximum(0.5 * (hi - lo), SEARCH_PAD)
-        search = np.array([[fp[0, 0], fp[0, 1], lo[2] - pad[2]], [fp[1, 0], fp[1, 1], hi[2] + pad[2]]])
+        search = default_search(data)
+        search[:, :2] = fp
     wall = None
     if floor_z is not None and model == "wall":
         fz = float(floor_z)

@@ -631,6 +631,14 @@ class _Raw(NamedTuple):
     method: str
 
 
+def default_search(data: LeakData) -> np.ndarray:
+    """The default search box of :func:`fit_sink`: the gates' box grown by half its size, at least
+    :data:`SEARCH_PAD` on each side; ``((xmin, ymin, zmin), (xmax, ymax, zmax))`` m, (2, 3)."""
+    lo, hi = data.positions.min(axis=0), data.positions.max(axis=0)
+    pad = np.maximum(0.5 * (hi - lo), SEARCH_PAD)
+    return np.array([lo - pad, hi + pad])
+
+
 def _setup(data, model, wall, background, background_sigma, level, r_core, search, shared, options):
     if not isinstance(data, LeakData):
         raise ParameterError(f"data must be a LeakData (see leak_data), got {type(data).__name__}")
@@ -651,9 +659,7 @@ def _setup(data, model, wall, background, background_sigma, level, r_core, searc
     prob = _Problem(data, k, wall, bool(background), r_core, background_sigma, shared)
     prob.model_error = float(options.model_error)
     if search is None:
-        lo, hi = data.positions.min(axis=0), data.positions.max(axis=0)
-        pad = np.maximum(0.5 * (hi - lo), SEARCH_PAD)
-        lo, hi = lo - pad, hi + pad
+        lo, hi = default_search(data)
     else:
         box = finite_array("search", search, dtype=np.float64)
         if box.shape != (2, 3) or np.any(box[1] <= box[0]):
